@@ -1,0 +1,125 @@
+"""Configuration of one trial: data, validated at load time, with derived values as properties."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from workers.auxiliary import check_task
+from workers.envs import EnvPreset, preset_for, resolve_env_id
+from workers.ofenet import OFENetConfig
+from workers.sac import SACConfig
+from workers.td3 import TD3Config
+
+ALGOS = ("td3", "sac")
+
+
+class TrialConfig(BaseModel):
+    """One (env, algo, aux, seed) trial with everything it needs to run."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    env: str = Field(description="gymnasium id; the paper's -v2/-v1 ids are accepted as aliases")
+    algo: Literal["td3", "sac"] = Field(description="the agent")
+    aux: str = Field(description="auxiliary task: none (baseline, raw observations), rwp, fsp, fsdp")
+    seed: int = Field(ge=0, description="seeds torch, numpy, the envs and the replay buffer")
+    her: bool = Field(False, description="hindsight experience replay (goal envs only)")
+    steps: int = Field(gt=0, description="total environment steps, warm-up included")
+    eval_every: int = Field(10_000, gt=0, description="environment steps between evaluations")
+    eval_episodes: int = Field(10, gt=0, description="deterministic episodes per evaluation")
+    warmup_steps: int | None = Field(None, ge=0, description="random-policy steps (None: 1,000 Pendulum, else 10,000)")
+    pretrain_steps: int | None = Field(None, ge=0, description="OFENet updates on warm-up data (None: = warm-up steps)")
+    batch_size: int = Field(256, gt=0, description="transitions per update (OFENet and agent share the batch)")
+    buffer_size: int | None = Field(None, gt=0, description="replay capacity (None: all steps)")
+    log_every: int = Field(1_000, gt=0, description="environment steps between train/aux metric reports")
+    checkpoint_every: int | None = Field(None, gt=0, description="environment steps between checkpoints")
+    checkpoint_dir: str | None = Field(None, description="where checkpoints go (needed by checkpoint_every)")
+    device: str = Field("auto", description="auto (CUDA when present), cpu, cuda or cuda:N")
+    threads: int = Field(1, gt=0, description="torch intra-op threads")
+    ofenet: OFENetConfig = Field(default_factory=OFENetConfig)
+    td3: TD3Config = Field(default_factory=TD3Config)
+    sac: SACConfig = Field(default_factory=SACConfig)
+
+    @field_validator("env")
+    @classmethod
+    def _known_env(cls, env: str) -> str:
+        resolve_env_id(env)
+        return env
+
+    @field_validator("aux")
+    @classmethod
+    def _known_task(cls, aux: str) -> str:
+        return check_task(aux)
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, device: str) -> str:
+        if device not in ("auto", "cpu", "cuda") and not (device.startswith("cuda:") and device[5:].isdigit()):
+            raise ValueError(f"device must be auto, cpu, cuda or cuda:N, not {device!r}")
+        return device
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TrialConfig:
+        if self.her:
+            raise ValueError("her: hindsight experience replay is not available in this version yet")
+        if self.checkpoint_every and not self.checkpoint_dir:
+            raise ValueError("checkpoint_every needs a checkpoint_dir")
+        return self
+
+    @property
+    def env_preset(self) -> EnvPreset:
+        return preset_for(self.env)
+
+    @property
+    def resolved_env(self) -> str:
+        return resolve_env_id(self.env)
+
+    @property
+    def warmup(self) -> int:
+        return self.env_preset.warmup_steps if self.warmup_steps is None else self.warmup_steps
+
+    @property
+    def pretrain(self) -> int:
+        return self.warmup if self.pretrain_steps is None else self.pretrain_steps
+
+    @property
+    def ofenet_layers(self) -> int:
+        return self.ofenet.layers or self.env_preset.layers
+
+    @property
+    def ofenet_units(self) -> int:
+        return self.ofenet.units or self.env_preset.units
+
+    @property
+    def uses_ofenet(self) -> bool:
+        return self.aux != "none"
+
+    @property
+    def run_name(self) -> str:
+        return f"{self.env}/{self.algo}/{self.aux}/seed{self.seed}"
+
+    def agent_config(self) -> TD3Config | SACConfig:
+        return self.td3 if self.algo == "td3" else self.sac
+
+    def resolved(self) -> dict[str, Any]:
+        """The config with every default that depends on the env filled in (for tracking)."""
+        data = self.model_dump(mode="json")
+        data["warmup_steps"] = self.warmup
+        data["pretrain_steps"] = self.pretrain
+        data["buffer_size"] = self.buffer_size or self.steps
+        data["ofenet"] = {**data["ofenet"], "layers": self.ofenet_layers, "units": self.ofenet_units}
+        data.pop(("sac" if self.algo == "td3" else "td3"))
+        if not self.uses_ofenet:
+            data.pop("ofenet")
+        return data
+
+
+def describe_validation_error(err: ValidationError) -> str:
+    """One line per problem: 'field.path: reason'."""
+    lines = []
+    for e in err.errors():
+        path = ".".join(str(p) for p in e["loc"]) or "config"
+        msg = e["msg"].removeprefix("Value error, ")
+        lines.append(f"{path}: {msg}")
+    return "; ".join(lines)

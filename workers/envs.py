@@ -1,0 +1,166 @@
+"""Environments: the paper's ids on today's gymnasium stack, goal-env flattening and per-env facts.
+
+The paper ran mujoco-py ``-v2`` ids; gymnasium 1.x only ships the ``mujoco``-binding ``-v5``
+ones (and gymnasium-robotics ``FetchSlideDense-v4``), so the paper's ids are accepted as
+aliases and the substitution is logged.
+"""
+
+from __future__ import annotations
+
+import difflib
+import logging
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+PAPER_ALIASES: dict[str, str] = {
+    "Hopper-v2": "Hopper-v5",
+    "HalfCheetah-v2": "HalfCheetah-v5",
+    "Humanoid-v2": "Humanoid-v5",
+    "FetchSlideDense-v1": "FetchSlideDense-v4",
+}
+
+# Goal envs are flattened in this order (paper Table 1: 25 + 3 + 3 = 31 dims for FetchSlideDense).
+GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
+
+
+@dataclass(frozen=True, kw_only=True)
+class EnvPreset:
+    """What the paper fixes per environment."""
+
+    layers: int
+    """OFENet MLP-DenseNet blocks per part (Table 1)."""
+    units: int
+    """Width of each block (Table 1)."""
+    warmup_steps: int
+    """Random-policy steps before training (Sect. 5: 1,000 for Pendulum, 10,000 otherwise)."""
+    target_dim: int | None
+    """Leading observation entries predicted by fsp/fsdp; None = the whole observation."""
+
+
+# target_dim: Humanoid's 292 in the reference code is the v2 observation without its contact
+# forces (cfrc_ext); the same cut on Humanoid-v5's 348-dim observation leaves 348 - 78 = 270.
+# FetchSlide: only the 25-dim 'observation' part moves; achieved_goal repeats the puck position
+# and desired_goal is constant within an episode, so neither is worth predicting.
+PRESETS: dict[str, EnvPreset] = {
+    "Pendulum-v1": EnvPreset(layers=2, units=10, warmup_steps=1_000, target_dim=None),
+    "Hopper-v5": EnvPreset(layers=6, units=40, warmup_steps=10_000, target_dim=None),
+    "HalfCheetah-v5": EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=None),
+    "Humanoid-v5": EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=270),
+    "FetchSlideDense-v4": EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=25),
+}
+DEFAULT_PRESET = EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=None)
+
+
+class UnknownEnvError(ValueError):
+    """The id is neither a paper alias nor a registered gymnasium id."""
+
+
+def _register_robotics() -> None:
+    try:
+        import gymnasium_robotics  # noqa: F401  (registers the Fetch envs on import)
+
+        gym.register_envs(gymnasium_robotics)
+    except ImportError:  # pragma: no cover - gymnasium-robotics is a project dependency
+        pass
+
+
+def registered_ids() -> list[str]:
+    _register_robotics()
+    return sorted(gym.registry.keys())
+
+
+def resolve_env_id(env_id: str) -> str:
+    """Map a paper id to today's id; raise UnknownEnvError listing the known ids otherwise."""
+    resolved = PAPER_ALIASES.get(env_id, env_id)
+    known = registered_ids()
+    if resolved not in known:
+        close = difflib.get_close_matches(env_id, known + list(PAPER_ALIASES), n=3, cutoff=0.6)
+        hint = f" Did you mean: {', '.join(close)}?" if close else ""
+        paper = ", ".join([*PRESETS, *PAPER_ALIASES])
+        raise UnknownEnvError(
+            f"unknown environment {env_id!r}.{hint} The paper's environments are: {paper}; "
+            f"any of the {len(known)} registered gymnasium ids works too (`auxrl envs` lists them)."
+        )
+    return resolved
+
+
+def preset_for(env_id: str) -> EnvPreset:
+    return PRESETS.get(resolve_env_id(env_id), DEFAULT_PRESET)
+
+
+class FlattenGoalObservation(gym.ObservationWrapper):
+    """Concatenates a goal env's dict observation into one float32 vector (GOAL_KEYS order)."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        spaces = env.observation_space.spaces
+        self.key_dims = {key: int(np.prod(spaces[key].shape)) for key in GOAL_KEYS}
+        total = sum(self.key_dims.values())
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(total,), dtype=np.float32)
+
+    def observation(self, observation: dict) -> np.ndarray:
+        return np.concatenate([np.asarray(observation[k], dtype=np.float32).ravel() for k in GOAL_KEYS])
+
+
+class Float32Observation(gym.ObservationWrapper):
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        space = env.observation_space
+        self.observation_space = gym.spaces.Box(
+            space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32
+        )
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        return np.asarray(observation, dtype=np.float32)
+
+
+def is_goal_space(space: gym.Space) -> bool:
+    return isinstance(space, gym.spaces.Dict) and all(k in space.spaces for k in GOAL_KEYS)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EnvInfo:
+    env_id: str
+    """The id actually built (after alias resolution)."""
+    obs_dim: int
+    act_dim: int
+    target_dim: int
+    """Leading observation entries that fsp/fsdp predict."""
+    goal_env: bool
+    preset: EnvPreset
+
+
+def make_env(env_id: str) -> tuple[gym.Env, EnvInfo]:
+    """Build ``env_id`` (paper ids accepted) with a flat float32 Box observation."""
+    resolved = resolve_env_id(env_id)
+    if resolved != env_id:
+        log.info("environment %s is not on today's stack: using %s instead", env_id, resolved)
+    env = gym.make(resolved)
+    if not isinstance(env.action_space, gym.spaces.Box):
+        env.close()
+        raise UnknownEnvError(f"environment {env_id!r} has a {type(env.action_space).__name__} action "
+                              "space; TD3 and SAC need a continuous (Box) one")
+    goal_env = is_goal_space(env.observation_space)
+    if goal_env:
+        env = FlattenGoalObservation(env)
+    elif isinstance(env.observation_space, gym.spaces.Box):
+        env = Float32Observation(env)
+    else:
+        env.close()
+        raise UnknownEnvError(f"environment {env_id!r} has an unsupported observation space "
+                              f"{env.observation_space}")
+    preset = PRESETS.get(resolved, DEFAULT_PRESET)
+    obs_dim = int(env.observation_space.shape[0])
+    info = EnvInfo(
+        env_id=resolved,
+        obs_dim=obs_dim,
+        act_dim=int(env.action_space.shape[0]),
+        target_dim=min(preset.target_dim or obs_dim, obs_dim),
+        goal_env=goal_env,
+        preset=preset,
+    )
+    return env, info

@@ -1,0 +1,83 @@
+"""SE80 and normalised maximum return (paper Sect. 6), as pure functions over learning curves.
+
+For one environment x algorithm (x HER) group, the baseline (``aux: none``) runs define
+R0 = mean of the seeds' step-0 evaluations and Rmax = maximum of the baseline's seed-mean
+curve. threshold = R0 + 0.8 (Rmax - R0). A run's SE80 is the first training step whose
+evaluation reaches the threshold, divided by the total training steps (lower is better); its
+normalised max return is (max of its curve - R0) / (Rmax - R0). Returns may be negative, so
+nothing is ever divided by a raw return.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+SE80_FRACTION = 0.8
+
+
+@dataclass(frozen=True, slots=True)
+class Curve:
+    """One run's evaluation curve: scores at increasing training steps, the first at step 0."""
+
+    steps: np.ndarray
+    values: np.ndarray
+
+    @classmethod
+    def of(cls, steps: Sequence[float], values: Sequence[float]) -> Curve:
+        s, v = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
+        if s.shape != v.shape or s.ndim != 1 or s.size == 0:
+            raise ValueError(f"a curve needs equally long, non-empty 1-d steps and values (got {s.shape}, {v.shape})")
+        if np.any(np.diff(s) <= 0):
+            raise ValueError("curve steps must be strictly increasing")
+        return cls(s, v)
+
+
+@dataclass(frozen=True, slots=True)
+class Reference:
+    """R0 and Rmax of a group's baseline."""
+
+    r0: float
+    rmax: float
+
+    @property
+    def threshold(self) -> float:
+        return self.r0 + SE80_FRACTION * (self.rmax - self.r0)
+
+    @property
+    def degenerate(self) -> bool:
+        """The baseline never improved on its untrained score: nothing can be normalised by it."""
+        return not self.rmax > self.r0
+
+
+def baseline_reference(baseline: Sequence[Curve]) -> Reference:
+    """R0 and Rmax from the baseline runs (seed-mean over the evaluation steps they share)."""
+    if not baseline:
+        raise ValueError("no baseline runs: SE80 and normalised return need the group's 'none' runs")
+    if any(c.steps[0] != 0 for c in baseline):
+        raise ValueError("every baseline curve must start with an evaluation at step 0")
+    common = baseline[0].steps
+    for c in baseline[1:]:
+        common = np.intersect1d(common, c.steps)
+    mean_curve = np.mean([c.values[np.searchsorted(c.steps, common)] for c in baseline], axis=0)
+    r0 = float(np.mean([c.values[0] for c in baseline]))
+    return Reference(r0=r0, rmax=float(mean_curve.max()))
+
+
+def se80(curve: Curve, ref: Reference, total_steps: float) -> float | None:
+    """Fraction of the training steps needed to first reach the threshold; None if never reached."""
+    if ref.degenerate:
+        return None
+    if total_steps <= 0:
+        raise ValueError("total_steps must be positive")
+    reached = np.nonzero(curve.values >= ref.threshold)[0]
+    return float(curve.steps[reached[0]] / total_steps) if reached.size else None
+
+
+def normalized_max_return(curve: Curve, ref: Reference) -> float | None:
+    """(max of the curve - R0) / (Rmax - R0): 1.0 is the baseline's best; None if degenerate."""
+    if ref.degenerate:
+        return None
+    return float((curve.values.max() - ref.r0) / (ref.rmax - ref.r0))

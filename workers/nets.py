@@ -1,0 +1,34 @@
+"""Small network pieces shared by TD3 and SAC."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    """ReLU MLP, as in Fujimoto's TD3 and the SAC implementations the paper used."""
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), nn.ReLU()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class TwinQ(nn.Module):
+    """Two independent Q heads on the same (state-action) features (clipped double Q)."""
+
+    def __init__(self, in_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.q1 = mlp(in_dim, hidden, 1)
+        self.q2 = mlp(in_dim, hidden, 1)
+
+    def forward(self, z_oa: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.q1(z_oa).squeeze(-1), self.q2(z_oa).squeeze(-1)
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """Polyak averaging: target <- (1 - tau) * target + tau * source."""
+    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)

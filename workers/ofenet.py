@@ -1,0 +1,135 @@
+"""OFENet (Ota et al., ICML 2020) as used by the paper (Sect. 4.1, Fig. 3).
+
+Part 1 maps o_t to z_o, part 2 maps (z_o, a_t) to z_oa; both stack MLP-DenseNet blocks
+(Linear -> BatchNorm -> swish, then concatenated with the block's input), so the
+representation always contains o_t and a_t raw. A linear head predicts the auxiliary target
+from z_oa. ``IdentityFeatures`` is the ``none`` baseline with the same interface.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from typing import Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import nn
+from torch.nn import functional as F
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {"swish": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+class OFENetConfig(BaseModel):
+    """OFENet hyperparameters; layers/units default to the environment's Table 1 preset."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    layers: int | None = Field(None, ge=1, le=64, description="DenseNet blocks per part (None: Table 1 preset)")
+    units: int | None = Field(None, ge=1, le=4096, description="width of each block (None: Table 1 preset)")
+    activation: Literal["swish", "relu", "tanh"] = Field("swish", description="block activation")
+    batch_norm: bool = Field(True, description="BatchNorm after each block's Linear")
+    # Keras' BatchNormalization (original TF code) uses momentum 0.99 / eps 1e-3; torch's
+    # defaults are 0.1 / 1e-5. We keep the original's statistics: torch momentum 0.01 == Keras 0.99.
+    bn_momentum: float = Field(0.01, gt=0, le=1, description="torch-style BatchNorm momentum")
+    bn_eps: float = Field(1e-3, gt=0, description="BatchNorm epsilon")
+    # The original TF code uses 3e-4; the authors' PyTorch port silently used 1e-3.
+    lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of the auxiliary loss")
+
+
+class DenseBlock(nn.Module):
+    def __init__(self, in_dim: int, units: int, cfg: OFENetConfig):
+        super().__init__()
+        self.linear = nn.Linear(in_dim, units)
+        self.norm = nn.BatchNorm1d(units, momentum=cfg.bn_momentum, eps=cfg.bn_eps) if cfg.batch_norm else nn.Identity()
+        self.act = ACTIVATIONS[cfg.activation]()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.act(self.norm(self.linear(x))), x], dim=-1)
+
+
+def dense_stack(in_dim: int, layers: int, units: int, cfg: OFENetConfig) -> nn.Sequential:
+    return nn.Sequential(*(DenseBlock(in_dim + i * units, units, cfg) for i in range(layers)))
+
+
+class OFENet(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, target_size: int, *, layers: int, units: int,
+                 cfg: OFENetConfig):
+        super().__init__()
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.z_o_dim = obs_dim + layers * units
+        self.z_oa_dim = self.z_o_dim + act_dim + layers * units
+        self.phi_o = dense_stack(obs_dim, layers, units, cfg)
+        self.phi_oa = dense_stack(self.z_o_dim + act_dim, layers, units, cfg)
+        self.head = nn.Linear(self.z_oa_dim, target_size)
+
+    def z_o(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.phi_o(obs)
+
+    def z_oa(self, z_o: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.phi_oa(torch.cat([z_o, act], dim=-1))
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.head(self.z_oa(self.z_o(obs), act))
+
+
+class Features:
+    """What the agent sees: z_o for the actor, z_oa for the critics.
+
+    Inside ``agent_view()`` OFENet is frozen: BatchNorm uses running statistics and no OFENet
+    parameter receives a gradient, but gradients still flow to the action input (the actor's
+    loss goes through z_oa(z_o, pi(z_o))). The ``none`` baseline passes raw inputs through.
+    """
+
+    def __init__(self, ofenet: OFENet | None, obs_dim: int, act_dim: int):
+        self.net = ofenet
+        self.obs_dim = ofenet.z_o_dim if ofenet else obs_dim
+        self.obs_act_dim = ofenet.z_oa_dim if ofenet else obs_dim + act_dim
+        self._params = list(ofenet.parameters()) if ofenet else []
+
+    @contextlib.contextmanager
+    def agent_view(self) -> Iterator[None]:
+        if self.net is None:
+            yield
+            return
+        was_training = self.net.training
+        self.net.eval()
+        for p in self._params:
+            p.requires_grad_(False)
+        try:
+            yield
+        finally:
+            for p in self._params:
+                p.requires_grad_(True)
+            self.net.train(was_training)
+
+    def z_o(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs if self.net is None else self.net.z_o(obs)
+
+    def z_oa(self, z_o: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        if self.net is None:
+            return torch.cat([z_o, act], dim=-1)
+        return self.net.z_oa(z_o, act)
+
+
+class AuxLearner:
+    """Trains OFENet on its auxiliary loss (MSE between prediction and target)."""
+
+    def __init__(self, ofenet: OFENet, cfg: OFENetConfig):
+        self.net = ofenet
+        self.optimizer = torch.optim.Adam(ofenet.parameters(), lr=cfg.lr)
+
+    def update(self, obs: torch.Tensor, act: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+        self.net.train()
+        loss = F.mse_loss(self.net(obs, act), target)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        return {"aux/loss": loss.item()}
+
+    def state_dict(self) -> dict:
+        return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["net"])
+        self.optimizer.load_state_dict(state["optimizer"])

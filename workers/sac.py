@@ -1,0 +1,148 @@
+"""SAC (Haarnoja et al., 2018) on raw observations or OFENet features.
+
+Yarats' pytorch_sac lineage (which the paper used): twin Q, tanh-squashed Gaussian actor with
+tanh-bounded log-std, automatic temperature towards entropy -dim(a). Widths, learning rates
+and batch follow the common 256-256 / 3e-4 / 256 setting (REFERENCE.md), not Yarats' 1024-wide
+nets; the authors' port fixed alpha = 0.05 (``autotune: false, init_alpha: 0.05`` reproduces it).
+Actions live in [-1, 1]; the trial loop rescales them to the environment's bounds.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import nn
+from torch.nn import functional as F
+
+from workers.nets import TwinQ, mlp, soft_update
+from workers.ofenet import Features
+from workers.replay import Batch
+
+
+class SACConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    hidden: tuple[int, ...] = Field((256, 256), min_length=1, description="actor and critic hidden widths")
+    lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of actor and critic")
+    alpha_lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of the temperature")
+    gamma: float = Field(0.99, gt=0, le=1, description="discount factor")
+    tau: float = Field(0.005, gt=0, le=1, description="Polyak rate of the target critic")
+    init_alpha: float = Field(0.1, gt=0, description="initial temperature (pytorch_sac: 0.1)")
+    autotune: bool = Field(True, description="learn the temperature towards target entropy -dim(a)")
+    log_std_min: float = Field(-5.0, description="lower bound of the actor's log-std")
+    log_std_max: float = Field(2.0, description="upper bound of the actor's log-std")
+    actor_freq: int = Field(1, ge=1, description="actor and temperature updates every N critic updates")
+    target_freq: int = Field(1, ge=1, description="target critic updates every N critic updates")
+
+
+class Actor(nn.Module):
+    def __init__(self, in_dim: int, act_dim: int, cfg: SACConfig):
+        super().__init__()
+        self.net = mlp(in_dim, cfg.hidden, 2 * act_dim)
+        self.log_std_min, self.log_std_max = cfg.log_std_min, cfg.log_std_max
+
+    def forward(self, z_o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_std = self.net(z_o).chunk(2, dim=-1)
+        # Smooth bound of the log-std into [min, max] (pytorch_sac).
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1)
+        return mu, log_std
+
+    def sample(self, z_o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised tanh-Gaussian sample and its log-probability."""
+        mu, log_std = self(z_o)
+        std = log_std.exp()
+        u = mu + std * torch.randn_like(mu)
+        log_prob = (-0.5 * ((u - mu) / std).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)), numerically stable.
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return torch.tanh(u), log_prob
+
+
+class SAC:
+    def __init__(self, features: Features, act_dim: int, cfg: SACConfig, device: torch.device):
+        self.cfg, self.features, self.device = cfg, features, device
+        self.act_dim = act_dim
+        self.actor = Actor(features.obs_dim, act_dim, cfg).to(device)
+        self.critic = TwinQ(features.obs_act_dim, cfg.hidden).to(device)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=device, requires_grad=cfg.autotune)
+        self.target_entropy = -float(act_dim)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        self.updates = 0
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.detach().exp()
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, *, deterministic: bool) -> np.ndarray:
+        with self.features.agent_view():
+            z_o = self.features.z_o(torch.as_tensor(obs, device=self.device).unsqueeze(0))
+            action = torch.tanh(self.actor(z_o)[0]) if deterministic else self.actor.sample(z_o)[0]
+        return action[0].cpu().numpy()
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        cfg = self.cfg
+        n = batch.obs.shape[0]
+        metrics: dict[str, float] = {}
+        with self.features.agent_view():
+            alpha = self.alpha
+            with torch.no_grad():
+                # One pass over obs and next_obs together: exact, since BatchNorm is in eval mode.
+                z_o, z_next = self.features.z_o(torch.cat([batch.obs, batch.next_obs])).split(n)
+                next_act, next_log_prob = self.actor.sample(z_next)
+                z_oa, z_oa_next = self.features.z_oa(
+                    torch.cat([z_o, z_next]), torch.cat([batch.act, next_act])
+                ).split(n)
+                target_v = torch.min(*self.critic_target(z_oa_next)) - alpha * next_log_prob
+                target_q = batch.rew + batch.not_done * cfg.gamma * target_v
+
+            q1, q2 = self.critic(z_oa)
+            critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+            self.critic_optimizer.zero_grad(set_to_none=True)
+            critic_loss.backward()
+            self.critic_optimizer.step()
+            metrics["train/critic_loss"] = critic_loss.item()
+            metrics["train/q"] = q1.mean().item()
+
+            self.updates += 1
+            if self.updates % cfg.actor_freq == 0:
+                action, log_prob = self.actor.sample(z_o)
+                q = torch.min(*self.critic(self.features.z_oa(z_o, action)))
+                actor_loss = (alpha * log_prob - q).mean()
+                self.actor_optimizer.zero_grad(set_to_none=True)
+                actor_loss.backward()
+                self.actor_optimizer.step()
+                metrics["train/actor_loss"] = actor_loss.item()
+                metrics["train/entropy"] = -log_prob.mean().item()
+                if cfg.autotune:
+                    alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+                    self.alpha_optimizer.zero_grad(set_to_none=True)
+                    alpha_loss.backward()
+                    self.alpha_optimizer.step()
+                metrics["train/alpha"] = self.alpha.item()
+            if self.updates % cfg.target_freq == 0:
+                soft_update(self.critic_target, self.critic, cfg.tau)
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "alpha_optimizer": self.alpha_optimizer.state_dict(), "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in ("actor", "critic", "critic_target", "actor_optimizer", "critic_optimizer", "alpha_optimizer"):
+            getattr(self, name).load_state_dict(state[name])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.updates = int(state["updates"])

@@ -1,0 +1,112 @@
+"""TD3 (Fujimoto et al., 2018) on raw observations or OFENet features.
+
+Defaults follow Fujimoto's reference implementation, which the paper used (Sect. 5). The
+agent works in a normalised action space [-1, 1] (max_action = 1); the trial loop rescales
+actions to the environment's bounds.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import nn
+from torch.nn import functional as F
+
+from workers.nets import TwinQ, mlp, soft_update
+from workers.ofenet import Features
+from workers.replay import Batch
+
+
+class TD3Config(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    hidden: tuple[int, ...] = Field((256, 256), min_length=1, description="actor and critic hidden widths")
+    lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of actor and critic")
+    gamma: float = Field(0.99, gt=0, le=1, description="discount factor")
+    tau: float = Field(0.005, gt=0, le=1, description="Polyak rate of the target networks")
+    exploration_noise: float = Field(0.1, ge=0, description="Gaussian action noise std (x max_action)")
+    policy_noise: float = Field(0.2, ge=0, description="target policy smoothing noise std (x max_action)")
+    noise_clip: float = Field(0.5, ge=0, description="clip of the target policy noise (x max_action)")
+    policy_freq: int = Field(2, ge=1, description="actor and target updates every N critic updates")
+
+
+class Actor(nn.Module):
+    def __init__(self, in_dim: int, act_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.net = mlp(in_dim, hidden, act_dim)
+
+    def forward(self, z_o: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(z_o))
+
+
+class TD3:
+    def __init__(self, features: Features, act_dim: int, cfg: TD3Config, device: torch.device):
+        self.cfg, self.features, self.device = cfg, features, device
+        self.act_dim = act_dim
+        self.actor = Actor(features.obs_dim, act_dim, cfg.hidden).to(device)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic = TwinQ(features.obs_act_dim, cfg.hidden).to(device)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        self.updates = 0
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, *, deterministic: bool) -> np.ndarray:
+        with self.features.agent_view():
+            z_o = self.features.z_o(torch.as_tensor(obs, device=self.device).unsqueeze(0))
+            action = self.actor(z_o)[0]
+        if not deterministic:
+            action = (action + self.cfg.exploration_noise * torch.randn_like(action)).clamp(-1.0, 1.0)
+        return action.cpu().numpy()
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        cfg = self.cfg
+        n = batch.obs.shape[0]
+        metrics: dict[str, float] = {}
+        with self.features.agent_view():
+            with torch.no_grad():
+                # One pass over obs and next_obs together: exact, since BatchNorm is in eval mode.
+                z_o, z_next = self.features.z_o(torch.cat([batch.obs, batch.next_obs])).split(n)
+                noise = (torch.randn_like(batch.act) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
+                next_act = (self.actor_target(z_next) + noise).clamp(-1.0, 1.0)
+                z_oa, z_oa_next = self.features.z_oa(
+                    torch.cat([z_o, z_next]), torch.cat([batch.act, next_act])
+                ).split(n)
+                target_q = torch.min(*self.critic_target(z_oa_next))
+                target_q = batch.rew + batch.not_done * cfg.gamma * target_q
+
+            q1, q2 = self.critic(z_oa)
+            critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+            self.critic_optimizer.zero_grad(set_to_none=True)
+            critic_loss.backward()
+            self.critic_optimizer.step()
+            metrics["train/critic_loss"] = critic_loss.item()
+            metrics["train/q"] = q1.mean().item()
+
+            self.updates += 1
+            if self.updates % cfg.policy_freq == 0:
+                actor_loss = -self.critic.q1(self.features.z_oa(z_o, self.actor(z_o))).mean()
+                self.actor_optimizer.zero_grad(set_to_none=True)
+                actor_loss.backward()
+                self.actor_optimizer.step()
+                soft_update(self.critic_target, self.critic, cfg.tau)
+                soft_update(self.actor_target, self.actor, cfg.tau)
+                metrics["train/actor_loss"] = actor_loss.item()
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
+            "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(), "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in ("actor", "actor_target", "critic", "critic_target", "actor_optimizer", "critic_optimizer"):
+            getattr(self, name).load_state_dict(state[name])
+        self.updates = int(state["updates"])

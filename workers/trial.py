@@ -1,0 +1,316 @@
+"""One trial end to end: warm-up, OFENet pre-training, decoupled updates, evaluation, checkpoints.
+
+Protocol (paper Sect. 5): a random policy fills the buffer for ``warmup`` steps; OFENet is
+pre-trained on that data; then every environment step does one OFENet update on its auxiliary
+loss (agent frozen) and one agent update (OFENet frozen) on the same sampled batch. Steps are
+environment steps, warm-up included; only agent updates count as training steps, so one
+environment step is one training step. Evaluations run at step 0, every ``eval_every`` steps
+and at the last step.
+
+Resuming is exact: a checkpoint holds networks, targets, optimisers, temperature, OFENet, the
+buffer, every RNG and counter, and the actions of the episode in progress, which are replayed
+on a freshly reset environment (reset seeds are derived from (seed, episode index)), so the
+environment is back in the same state without pickling simulator internals.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from workers.auxiliary import aux_target, target_size
+from workers.config import TrialConfig
+from workers.envs import EnvInfo, make_env
+from workers.ofenet import AuxLearner, Features, OFENet
+from workers.replay import ReplayBuffer
+from workers.sac import SAC
+from workers.td3 import TD3
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FILE = "checkpoint.pt"
+EVAL_SEED_STREAM = 1  # evaluation resets draw from a seed stream apart from training resets
+
+MetricsSink = Callable[[int, dict[str, float]], None]
+"""Receives (env step, metrics) for every train/aux/time report and every evaluation."""
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"device {name!r} requested but CUDA is not available on this machine")
+    return device
+
+
+def reset_seed(seed: int, *stream: int) -> int:
+    return int(np.random.SeedSequence([seed, *stream]).generate_state(1)[0])
+
+
+@dataclass
+class Evaluation:
+    step: int
+    ret: float
+    success_rate: float | None
+    length: float
+
+    def metrics(self) -> dict[str, float]:
+        out = {"eval/return": self.ret, "eval/episode_length": self.length}
+        if self.success_rate is not None:
+            out["eval/success_rate"] = self.success_rate
+        return out
+
+
+@dataclass
+class EpisodeState:
+    """The training episode in progress, enough to rebuild the environment's state."""
+
+    index: int = 0
+    actions: list[np.ndarray] = field(default_factory=list)
+    ret: float = 0.0
+
+
+class Trial:
+    def __init__(self, cfg: TrialConfig):
+        self.cfg = cfg
+        torch.set_num_threads(cfg.threads)
+        self.device = resolve_device(cfg.device)
+        torch.manual_seed(cfg.seed)
+        self.env, self.info = make_env(cfg.env)
+        self.eval_env, _ = make_env(cfg.env)
+        self.rng = np.random.default_rng(reset_seed(cfg.seed, 2))
+        self.env.action_space.seed(cfg.seed)
+        space = self.env.action_space
+        self.act_low, self.act_scale = space.low.astype(np.float32), ((space.high - space.low) / 2).astype(np.float32)
+
+        info = self.info
+        self.ofenet: OFENet | None = None
+        self.aux: AuxLearner | None = None
+        if cfg.uses_ofenet:
+            self.ofenet = OFENet(
+                info.obs_dim, info.act_dim, target_size(cfg.aux, info.target_dim),
+                layers=cfg.ofenet_layers, units=cfg.ofenet_units, cfg=cfg.ofenet,
+            ).to(self.device)
+            self.aux = AuxLearner(self.ofenet, cfg.ofenet)
+        self.features = Features(self.ofenet, info.obs_dim, info.act_dim)
+        agent_cls = TD3 if cfg.algo == "td3" else SAC
+        self.agent: TD3 | SAC = agent_cls(self.features, info.act_dim, cfg.agent_config(), self.device)
+        self.buffer = ReplayBuffer(
+            info.obs_dim, info.act_dim, cfg.buffer_size or cfg.steps, seed=reset_seed(cfg.seed, 3), device=self.device
+        )
+
+        self.step = 0
+        self.pretrained = False
+        self.curve: list[Evaluation] = []
+        self.episode = EpisodeState()
+        self._sums: dict[str, float] = {}
+        self._counts: dict[str, int] = {}
+        self.obs = self._reset_episode()
+
+    @property
+    def env_info(self) -> EnvInfo:
+        return self.info
+
+    def _reset_episode(self) -> np.ndarray:
+        obs, _ = self.env.reset(seed=reset_seed(self.cfg.seed, 0, self.episode.index))
+        return obs
+
+    def to_env_action(self, action: np.ndarray) -> np.ndarray:
+        return self.act_low + (action + 1.0) * self.act_scale
+
+    def _accumulate(self, metrics: dict[str, float]) -> None:
+        for k, v in metrics.items():
+            self._sums[k] = self._sums.get(k, 0.0) + v
+            self._counts[k] = self._counts.get(k, 0) + 1
+
+    def _drain(self) -> dict[str, float]:
+        out = {k: self._sums[k] / self._counts[k] for k in self._sums}
+        self._sums, self._counts = {}, {}
+        return out
+
+    def _aux_update(self, batch) -> dict[str, float]:
+        target = aux_target(self.cfg.aux, batch, self.info.target_dim)
+        return self.aux.update(batch.obs, batch.act, target)
+
+    def _pretrain(self) -> dict[str, float]:
+        """OFENet pre-training on the warm-up data (reference code: one update per warm-up step)."""
+        losses = [self._aux_update(self.buffer.sample(self.cfg.batch_size))["aux/loss"]
+                  for _ in range(self.cfg.pretrain)]
+        return {"aux/pretrain_loss": float(np.mean(losses))} if losses else {}
+
+    def _env_step(self) -> None:
+        if self.step < self.cfg.warmup:
+            action = self.rng.uniform(-1.0, 1.0, size=self.info.act_dim).astype(np.float32)
+        else:
+            action = self.agent.act(self.obs, deterministic=False)
+        next_obs, reward, terminated, truncated, _ = self.env.step(self.to_env_action(action))
+        self.buffer.add(self.obs, action, reward, next_obs, terminated, truncated)
+        self.episode.actions.append(action)
+        self.episode.ret += float(reward)
+        if terminated or truncated:
+            self._accumulate({"train/episode_return": self.episode.ret})
+            self.episode = EpisodeState(index=self.episode.index + 1)
+            next_obs = self._reset_episode()
+        self.obs = next_obs
+
+    def _train_step(self) -> None:
+        batch = self.buffer.sample(self.cfg.batch_size)
+        if self.aux is not None:
+            self._accumulate(self._aux_update(batch))
+        self._accumulate(self.agent.update(batch))
+
+    def evaluate(self) -> Evaluation:
+        returns, lengths, successes = [], [], []
+        for ep in range(self.cfg.eval_episodes):
+            obs, _ = self.eval_env.reset(seed=reset_seed(self.cfg.seed, EVAL_SEED_STREAM, ep))
+            done, ret, length, info = False, 0.0, 0, {}
+            while not done:
+                action = self.agent.act(obs, deterministic=True)
+                obs, reward, terminated, truncated, info = self.eval_env.step(self.to_env_action(action))
+                ret += float(reward)
+                length += 1
+                done = terminated or truncated
+            returns.append(ret)
+            lengths.append(length)
+            if "is_success" in info:
+                successes.append(float(info["is_success"]))
+        return Evaluation(
+            step=self.step, ret=float(np.mean(returns)), length=float(np.mean(lengths)),
+            success_rate=float(np.mean(successes)) if successes else None,
+        )
+
+    def run(self, sink: MetricsSink | None = None, *, progress: bool = True,
+            on_evaluation: Callable[[Trial, Evaluation], None] | None = None) -> list[Evaluation]:
+        """Train until ``cfg.steps``; returns the evaluation curve (also of earlier, resumed parts)."""
+        cfg = self.cfg
+        emit = sink or (lambda step, metrics: None)
+
+        def record_evaluation() -> None:
+            evaluation = self.evaluate()
+            self.curve.append(evaluation)
+            emit(self.step, evaluation.metrics())
+            bar.set_postfix_str(f"eval {evaluation.ret:.1f}", refresh=False)
+            if on_evaluation:
+                on_evaluation(self, evaluation)
+
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=cfg.run_name, unit="step", disable=not progress,
+                   mininterval=1.0, smoothing=0.05, dynamic_ncols=True)
+        if not self.curve:
+            record_evaluation()
+        start_training = max(cfg.warmup, 1)
+        tick, tick_step = time.perf_counter(), self.step
+        while self.step < cfg.steps:
+            self._env_step()
+            self.step += 1
+            if self.step >= start_training:
+                if not self.pretrained:
+                    if self.aux is not None:
+                        emit(self.step, self._pretrain())
+                    self.pretrained = True
+                self._train_step()
+            if self.step % 100 == 0:
+                bar.update(self.step - bar.n)
+            if self.step % cfg.log_every == 0:
+                now = time.perf_counter()
+                metrics = self._drain()
+                metrics["time/steps_per_sec"] = (self.step - tick_step) / max(now - tick, 1e-9)
+                tick, tick_step = now, self.step
+                emit(self.step, metrics)
+            if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
+                record_evaluation()
+            if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                self.save(Path(cfg.checkpoint_dir) / CHECKPOINT_FILE)
+        bar.update(self.step - bar.n)
+        bar.close()
+        return self.curve
+
+    def state_dict(self) -> dict:
+        return {
+            "config": self.cfg.model_dump(mode="json"),
+            "step": self.step,
+            "pretrained": self.pretrained,
+            "curve": [vars(e) for e in self.curve],
+            "episode": {"index": self.episode.index, "ret": self.episode.ret,
+                        "actions": np.asarray(self.episode.actions, dtype=np.float32)},
+            "obs": self.obs,
+            "metric_sums": (dict(self._sums), dict(self._counts)),
+            "agent": self.agent.state_dict(),
+            "aux": self.aux.state_dict() if self.aux else None,
+            "buffer": self.buffer.state_dict(),
+            "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
+                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+                    "action_space": self.env.action_space.np_random.bit_generator.state},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        saved = TrialConfig.model_validate(state["config"])
+        for key in ("env", "algo", "aux", "seed"):
+            if getattr(saved, key) != getattr(self.cfg, key):
+                raise ValueError(f"checkpoint is of another trial: {key} {getattr(saved, key)!r} "
+                                 f"!= {getattr(self.cfg, key)!r}")
+        self.step, self.pretrained = int(state["step"]), bool(state["pretrained"])
+        self.curve = [Evaluation(**e) for e in state["curve"]]
+        self._sums, self._counts = (dict(d) for d in state["metric_sums"])
+        self.agent.load_state_dict(state["agent"])
+        if self.aux is not None:
+            self.aux.load_state_dict(state["aux"])
+        self.buffer.load_state_dict(state["buffer"])
+        rng = state["rng"]
+        self.rng.bit_generator.state = rng["numpy"]
+        self.env.action_space.np_random.bit_generator.state = rng["action_space"]
+        torch.set_rng_state(rng["torch"])
+        if rng["cuda"] is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(rng["cuda"])
+        self._restore_episode(state["episode"], state["obs"])
+
+    def _restore_episode(self, episode: dict, obs: np.ndarray) -> None:
+        self.episode = EpisodeState(index=int(episode["index"]), ret=float(episode["ret"]))
+        self.obs = self._reset_episode()
+        for action in episode["actions"]:
+            self.obs, *_ = self.env.step(self.to_env_action(action))
+            self.episode.actions.append(action)
+        if not np.allclose(self.obs, obs, atol=1e-5):
+            log.warning("replaying the episode in progress did not reproduce its observation: "
+                        "the environment is not deterministic; the resumed run continues from here")
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the whole trial state atomically (a crash mid-write leaves the last one intact)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, path)
+        return path
+
+    def load(self, path: str | os.PathLike) -> None:
+        self.load_state_dict(torch.load(path, map_location=self.device, weights_only=False))
+
+    def close(self) -> None:
+        self.env.close()
+        self.eval_env.close()
+
+
+def run_trial(cfg: TrialConfig, sink: MetricsSink | None = None, *, resume: bool = False,
+              progress: bool = True) -> list[Evaluation]:
+    """Build, optionally resume from ``cfg.checkpoint_dir``, run and close one trial."""
+    trial = Trial(cfg)
+    try:
+        ckpt = Path(cfg.checkpoint_dir) / CHECKPOINT_FILE if cfg.checkpoint_dir else None
+        if resume:
+            if ckpt is None or not ckpt.exists():
+                raise FileNotFoundError(f"--resume: no checkpoint at {ckpt or '(no checkpoint dir given)'}")
+            trial.load(ckpt)
+            log.info("resumed %s from %s at step %d", cfg.run_name, ckpt, trial.step)
+        return trial.run(sink, progress=progress)
+    finally:
+        trial.close()
+
