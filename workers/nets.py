@@ -28,6 +28,12 @@ class TwinQ(nn.Module):
         return self.q1(z_oa).squeeze(-1), self.q2(z_oa).squeeze(-1)
 
 
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with the fused kernel (CPU and CUDA): one kernel per step instead of ~10 per tensor,
+    which matters because these small-network updates are dispatch-bound."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 @torch.no_grad()
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """Polyak averaging: target <- (1 - tau) * target + tau * source."""

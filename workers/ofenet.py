@@ -17,6 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 from torch.nn import functional as F
 
+from workers.nets import adam
+
 ACTIVATIONS: dict[str, type[nn.Module]] = {"swish": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
@@ -76,31 +78,31 @@ class OFENet(nn.Module):
 class Features:
     """What the agent sees: z_o for the actor, z_oa for the critics.
 
-    Inside ``agent_view()`` OFENet is frozen: BatchNorm uses running statistics and no OFENet
-    parameter receives a gradient, but gradients still flow to the action input (the actor's
-    loss goes through z_oa(z_o, pi(z_o))). The ``none`` baseline passes raw inputs through.
+    Inside ``agent_view()`` OFENet is frozen, while gradients still flow to the action input
+    (the actor's loss goes through z_oa(z_o, pi(z_o))). The ``none`` baseline passes raw inputs.
     """
 
     def __init__(self, ofenet: OFENet | None, obs_dim: int, act_dim: int):
         self.net = ofenet
         self.obs_dim = ofenet.z_o_dim if ofenet else obs_dim
         self.obs_act_dim = ofenet.z_oa_dim if ofenet else obs_dim + act_dim
-        self._params = list(ofenet.parameters()) if ofenet else []
 
     @contextlib.contextmanager
     def agent_view(self) -> Iterator[None]:
+        """BatchNorm on running statistics while the agent reads features.
+
+        No OFENet parameter can change here: agents compute features under ``no_grad`` or call
+        ``backward(inputs=<their own parameters>)``, so autograd never computes an OFENet weight
+        gradient (cheaper than toggling ``requires_grad`` twice per step).
+        """
         if self.net is None:
             yield
             return
         was_training = self.net.training
         self.net.eval()
-        for p in self._params:
-            p.requires_grad_(False)
         try:
             yield
         finally:
-            for p in self._params:
-                p.requires_grad_(True)
             self.net.train(was_training)
 
     def z_o(self, obs: torch.Tensor) -> torch.Tensor:
@@ -117,7 +119,7 @@ class AuxLearner:
 
     def __init__(self, ofenet: OFENet, cfg: OFENetConfig):
         self.net = ofenet
-        self.optimizer = torch.optim.Adam(ofenet.parameters(), lr=cfg.lr)
+        self.optimizer = adam(ofenet.parameters(), lr=cfg.lr)
 
     def update(self, obs: torch.Tensor, act: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
         self.net.train()

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 from torch.nn import functional as F
 
-from workers.nets import TwinQ, mlp, soft_update
+from workers.nets import TwinQ, adam, mlp, soft_update
 from workers.ofenet import Features
 from workers.replay import Batch
 
@@ -71,9 +71,9 @@ class SAC:
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=device, requires_grad=cfg.autotune)
         self.target_entropy = -float(act_dim)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
-        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        self.actor_optimizer = adam(self.actor.parameters(), lr=cfg.lr)
+        self.critic_optimizer = adam(self.critic.parameters(), lr=cfg.lr)
+        self.alpha_optimizer = adam([self.log_alpha], lr=cfg.alpha_lr)
         self.updates = 0
 
     @property
@@ -117,14 +117,15 @@ class SAC:
                 q = torch.min(*self.critic(self.features.z_oa(z_o, action)))
                 actor_loss = (alpha * log_prob - q).mean()
                 self.actor_optimizer.zero_grad(set_to_none=True)
-                actor_loss.backward()
+                # Only actor gradients: no critic or OFENet weight gradient is computed at all.
+                actor_loss.backward(inputs=list(self.actor.parameters()))
                 self.actor_optimizer.step()
                 metrics["train/actor_loss"] = actor_loss.item()
                 metrics["train/entropy"] = -log_prob.mean().item()
                 if cfg.autotune:
                     alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
                     self.alpha_optimizer.zero_grad(set_to_none=True)
-                    alpha_loss.backward()
+                    alpha_loss.backward(inputs=[self.log_alpha])
                     self.alpha_optimizer.step()
                 metrics["train/alpha"] = self.alpha.item()
             if self.updates % cfg.target_freq == 0:

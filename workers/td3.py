@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 from torch.nn import functional as F
 
-from workers.nets import TwinQ, mlp, soft_update
+from workers.nets import TwinQ, adam, mlp, soft_update
 from workers.ofenet import Features
 from workers.replay import Batch
 
@@ -50,8 +50,8 @@ class TD3:
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic = TwinQ(features.obs_act_dim, cfg.hidden).to(device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+        self.actor_optimizer = adam(self.actor.parameters(), lr=cfg.lr)
+        self.critic_optimizer = adam(self.critic.parameters(), lr=cfg.lr)
         self.updates = 0
 
     @torch.no_grad()
@@ -91,7 +91,8 @@ class TD3:
             if self.updates % cfg.policy_freq == 0:
                 actor_loss = -self.critic.q1(self.features.z_oa(z_o, self.actor(z_o))).mean()
                 self.actor_optimizer.zero_grad(set_to_none=True)
-                actor_loss.backward()
+                # Only actor gradients: no critic or OFENet weight gradient is computed at all.
+                actor_loss.backward(inputs=list(self.actor.parameters()))
                 self.actor_optimizer.step()
                 soft_update(self.critic_target, self.critic, cfg.tau)
                 soft_update(self.actor_target, self.actor, cfg.tau)
