@@ -7,7 +7,9 @@ aliases and the substitution is logged.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
+import io
 import logging
 from dataclasses import dataclass
 
@@ -61,8 +63,9 @@ class UnknownEnvError(ValueError):
 
 def _register_robotics() -> None:
     try:
-        import gymnasium_robotics  # noqa: F401  (registers the Fetch envs on import)
-
+        # Its import prints a notice about Adroit reward versions (envs we never use).
+        with contextlib.redirect_stderr(io.StringIO()):
+            import gymnasium_robotics  # registers the Fetch envs
         gym.register_envs(gymnasium_robotics)
     except ImportError:  # pragma: no cover - gymnasium-robotics is a project dependency
         pass

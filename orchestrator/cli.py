@@ -1,0 +1,175 @@
+"""The ``auxrl`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+
+from pydantic import ValidationError
+
+from workers.config import ALGOS, TrialConfig, describe_validation_error
+
+log = logging.getLogger("auxrl")
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line, exit status 2, nothing started."""
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="auxrl",
+        description="Decoupled representation learning (OFENet) with auxiliary tasks for TD3 and SAC: "
+        "run trials, record them in MLflow.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    run = sub.add_parser(
+        "run", help="run one trial (env x algo x aux x seed) and record it in MLflow",
+        description="Run one trial and record it as one MLflow run named {env}/{algo}/{aux}/seed{seed}.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    t = run.add_argument_group("trial")
+    t.add_argument("--env", required=True, help="gymnasium id; the paper's ids (Hopper-v2, ...) are aliases")
+    t.add_argument("--algo", required=True, choices=ALGOS, help="the agent")
+    t.add_argument("--aux", required=True, metavar="{none,rwp,fsp,fsdp}",
+                   help="auxiliary task; none = baseline on raw observations")
+    t.add_argument("--seed", required=True, type=_non_negative, help="random seed")
+    t.add_argument("--steps", required=True, type=_positive, help="total environment steps, warm-up included")
+    t.add_argument("--eval-every", type=_positive, default=10_000, help="steps between evaluations")
+    t.add_argument("--eval-episodes", type=_positive, default=10, help="deterministic episodes per evaluation")
+    t.add_argument("--warmup-steps", type=_non_negative, default=None,
+                   help="random-policy steps (default: 1,000 for Pendulum, 10,000 otherwise)")
+    t.add_argument("--pretrain-steps", type=_non_negative, default=None,
+                   help="OFENet updates on the warm-up data (default: the warm-up steps)")
+    t.add_argument("--log-every", type=_positive, default=1_000, help="steps between train/aux metric reports")
+    o = run.add_argument_group("OFENet (default: the env's Table 1 preset)")
+    o.add_argument("--layers", type=_positive, default=None, help="DenseNet blocks per OFENet part")
+    o.add_argument("--units", type=_positive, default=None, help="width of each block")
+    x = run.add_argument_group("execution")
+    x.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda or cuda:N")
+    x.add_argument("--threads", type=_positive, default=1, help="torch intra-op threads")
+    x.add_argument("--checkpoint-dir", default=None, help="directory for the trial's checkpoint")
+    x.add_argument("--checkpoint-every", type=_positive, default=None,
+                   help="steps between checkpoints (default: every evaluation when --checkpoint-dir is set)")
+    x.add_argument("--resume", action="store_true", help="continue from the checkpoint in --checkpoint-dir")
+    x.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr = run.add_argument_group("tracking")
+    tr.add_argument("--tracking-uri", default=None,
+                    help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)")
+    tr.add_argument("--experiment", default="auxrl", help="MLflow experiment name")
+    run.set_defaults(handler=cmd_run)
+
+    envs = sub.add_parser("envs", help="list the environments: the paper's, their aliases, all registered ids")
+    envs.set_defaults(handler=cmd_envs)
+    return parser
+
+
+def trial_config_from_args(args: argparse.Namespace) -> TrialConfig:
+    ofenet = {k: v for k, v in (("layers", args.layers), ("units", args.units)) if v is not None}
+    checkpoint_every = args.checkpoint_every or (args.eval_every if args.checkpoint_dir else None)
+    if args.resume and not args.checkpoint_dir:
+        raise UsageError("--resume needs --checkpoint-dir (where the checkpoint is)")
+    try:
+        return TrialConfig(
+            env=args.env, algo=args.algo, aux=args.aux, seed=args.seed, steps=args.steps,
+            eval_every=args.eval_every, eval_episodes=args.eval_episodes, warmup_steps=args.warmup_steps,
+            pretrain_steps=args.pretrain_steps, log_every=args.log_every, checkpoint_every=checkpoint_every,
+            checkpoint_dir=args.checkpoint_dir, device=args.device, threads=args.threads, ofenet=ofenet,
+        )
+    except ValidationError as err:
+        raise UsageError(describe_validation_error(err)) from None
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from orchestrator.tracking import resolve_tracking_uri, start_trial_run
+    from workers.trial import CHECKPOINT_FILE, Trial
+
+    cfg = trial_config_from_args(args)
+    try:
+        trial = Trial(cfg)
+    except Exception as err:  # env construction, device selection: bad input, nothing recorded
+        raise UsageError(f"cannot build the trial: {err}") from None
+    try:
+        if args.resume:
+            path = f"{cfg.checkpoint_dir}/{CHECKPOINT_FILE}"
+            try:
+                trial.load(path)
+            except FileNotFoundError:
+                raise UsageError(f"--resume: no checkpoint at {path}") from None
+            log.info("resumed from %s at step %d", path, trial.step)
+        uri = resolve_tracking_uri(args.tracking_uri)
+        log.info("%s on %s, tracking in %s (experiment %r)", cfg.run_name, trial.device, uri, args.experiment)
+        run = start_trial_run(cfg, tracking_uri=uri, experiment=args.experiment)
+        try:
+            curve = trial.run(run.log, progress=not args.no_progress,
+                              on_evaluation=lambda _trial, _evaluation: run.flush())
+        except KeyboardInterrupt:
+            run.finish("KILLED", "interrupted by the user")
+            hint = f" (resume with --resume --checkpoint-dir {cfg.checkpoint_dir})" if cfg.checkpoint_dir else ""
+            print(f"auxrl run: interrupted{hint}", file=sys.stderr)
+            return 130
+        except Exception as err:
+            reason = f"{type(err).__name__}: {err}"
+            run.finish("FAILED", reason)
+            print(f"auxrl run: trial failed: {reason}", file=sys.stderr)
+            return 1
+        run.finish("FINISHED")
+    finally:
+        trial.close()
+    best = max(e.ret for e in curve)
+    print(f"{cfg.run_name}: step-0 return {curve[0].ret:.1f}, best {best:.1f}, final {curve[-1].ret:.1f} "
+          f"(MLflow run {run.run_id})")
+    return 0
+
+
+def cmd_envs(args: argparse.Namespace) -> int:
+    from workers.envs import PAPER_ALIASES, PRESETS, registered_ids
+
+    print("paper environments (Table 1 preset: layers x units, warm-up steps, predicted dims):")
+    for env_id, p in PRESETS.items():
+        print(f"  {env_id:<20} {p.layers} x {p.units:<3} warm-up {p.warmup_steps:>6}  target_dim {p.target_dim or 'all'}")
+    print("paper ids accepted as aliases:")
+    for old, new in PAPER_ALIASES.items():
+        print(f"  {old:<20} -> {new}")
+    print("all registered gymnasium ids (continuous-action ones work with TD3/SAC):")
+    print("  " + " ".join(registered_ids()))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="auxrl: %(message)s")
+    for noisy in ("alembic", "mlflow", "urllib3"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    args = build_parser().parse_args(argv)
+    try:
+        return args.handler(args)
+    except UsageError as err:
+        print(f"auxrl {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
