@@ -1,0 +1,57 @@
+import logging
+
+import numpy as np
+import pytest
+
+from workers.envs import PAPER_ALIASES, UnknownEnvError, make_env, preset_for, resolve_env_id
+
+
+@pytest.mark.parametrize(("paper_id", "today"), sorted(PAPER_ALIASES.items()))
+def test_paper_ids_resolve_to_todays_ids(paper_id, today):
+    assert resolve_env_id(paper_id) == today
+
+
+def test_alias_substitution_is_logged(caplog):
+    with caplog.at_level(logging.INFO, logger="workers.envs"):
+        env, info = make_env("HalfCheetah-v2")
+    env.close()
+    assert info.env_id == "HalfCheetah-v5"
+    assert "HalfCheetah-v2" in caplog.text and "HalfCheetah-v5" in caplog.text
+
+
+def test_unknown_id_is_a_clear_error_listing_known_ones():
+    with pytest.raises(UnknownEnvError) as err:
+        resolve_env_id("Hoper-v5")
+    text = str(err.value)
+    assert "Hoper-v5" in text and "Hopper-v5" in text  # suggestion
+    for known in ("Pendulum-v1", "HalfCheetah-v5", "FetchSlideDense-v4", "Humanoid-v2"):
+        assert known in text
+
+
+def test_fetch_slide_dict_observation_is_flattened_to_31_dims_in_documented_order():
+    env, info = make_env("FetchSlideDense-v1")
+    try:
+        assert (info.obs_dim, info.act_dim, info.goal_env, info.target_dim) == (31, 4, True, 25)
+        flat, _ = env.reset(seed=3)
+        raw = env.unwrapped._get_obs()  # the dict the wrapper flattened (same state: no step since)
+        expected = np.concatenate([raw["observation"], raw["achieved_goal"], raw["desired_goal"]])
+        assert flat.dtype == np.float32 and flat.shape == (31,)
+        np.testing.assert_allclose(flat, expected.astype(np.float32))
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize(("env_id", "obs", "act", "target"), [
+    ("Pendulum-v1", 3, 1, 3), ("Hopper-v5", 11, 3, 11), ("HalfCheetah-v5", 17, 6, 17), ("Humanoid-v5", 348, 17, 270),
+])
+def test_dimensions_and_predicted_slice(env_id, obs, act, target):
+    env, info = make_env(env_id)
+    env.close()
+    assert (info.obs_dim, info.act_dim, info.target_dim) == (obs, act, target)
+
+
+def test_presets_follow_table_1_and_warmups_follow_sect_5():
+    assert (preset_for("Pendulum-v1").layers, preset_for("Pendulum-v1").units) == (2, 10)
+    assert (preset_for("Hopper-v2").layers, preset_for("Hopper-v2").units) == (6, 40)
+    assert preset_for("Pendulum-v1").warmup_steps == 1_000
+    assert preset_for("Humanoid-v5").warmup_steps == 10_000

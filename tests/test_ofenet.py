@@ -1,0 +1,113 @@
+import copy
+
+import pytest
+import torch
+
+from tests.conftest import tiny
+from workers.auxiliary import aux_target
+from workers.ofenet import AuxLearner, Features, OFENet, OFENetConfig
+from workers.trial import Trial
+
+
+@pytest.mark.parametrize(("obs", "act", "layers", "units", "z_o", "z_oa"), [
+    (3, 1, 2, 10, 23, 44),      # Pendulum-v1
+    (11, 3, 6, 40, 251, 494),   # Hopper-v2
+    (17, 6, 8, 30, 257, 503),   # HalfCheetah-v2
+    (292, 17, 8, 30, 532, 789),  # Humanoid-v2
+    (31, 4, 8, 30, 271, 515),   # FetchSlideDense-v1
+])
+def test_table_1_representation_sizes(obs, act, layers, units, z_o, z_oa):
+    net = OFENet(obs, act, obs, layers=layers, units=units, cfg=OFENetConfig()).eval()
+    o, a = torch.randn(4, obs), torch.randn(4, act)
+    zo = net.z_o(o)
+    zoa = net.z_oa(zo, a)
+    assert (net.z_o_dim, net.z_oa_dim) == (z_o, z_oa)
+    assert zo.shape == (4, z_o) and zoa.shape == (4, z_oa)
+    assert net(o, a).shape == (4, obs)
+
+
+def test_densenet_concatenation_keeps_raw_inputs_in_the_representation():
+    net = OFENet(3, 1, 3, layers=2, units=10, cfg=OFENetConfig()).eval()
+    o, a = torch.randn(5, 3), torch.randn(5, 1)
+    zo = net.z_o(o)
+    zoa = net.z_oa(zo, a)
+    # Each block puts its new features in front of its input: the raw input ends each vector.
+    assert torch.equal(zo[:, -3:], o)
+    assert torch.equal(zoa[:, -4:], torch.cat([zo, a], -1)[:, -4:])
+
+
+def test_block_is_linear_batchnorm_swish():
+    net = OFENet(3, 1, 3, layers=1, units=4, cfg=OFENetConfig())
+    block = net.phi_o[0]
+    assert isinstance(block.linear, torch.nn.Linear)
+    assert isinstance(block.norm, torch.nn.BatchNorm1d)
+    assert isinstance(block.act, torch.nn.SiLU)
+    assert isinstance(OFENet(3, 1, 3, layers=1, units=4, cfg=OFENetConfig(batch_norm=False)).phi_o[0].norm,
+                      torch.nn.Identity)
+
+
+def test_agent_sees_batchnorm_running_statistics():
+    net = OFENet(3, 1, 3, layers=2, units=10, cfg=OFENetConfig())
+    features = Features(net, 3, 1)
+    x = torch.randn(8, 3) * 5 + 3
+    with features.agent_view():
+        assert not net.training
+        single = features.z_o(x[:1])
+        batched = features.z_o(x)
+    assert torch.allclose(single[0], batched[0], atol=1e-6)  # eval mode: no batch statistics
+
+
+def _agent_params(agent) -> dict[str, torch.Tensor]:
+    nets = ["actor", "critic", "critic_target"] + (["actor_target"] if hasattr(agent, "actor_target") else [])
+    out = {f"{n}.{k}": v.clone() for n in nets for k, v in getattr(agent, n).state_dict().items()}
+    if hasattr(agent, "log_alpha"):
+        out["log_alpha"] = agent.log_alpha.detach().clone()
+    return out
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_agent_update_leaves_every_ofenet_parameter_and_statistic_unchanged(algo):
+    trial = Trial(tiny(algo=algo, steps=200, warmup_steps=100))
+    for _ in range(100):
+        trial._env_step()
+    batch = trial.buffer.sample(32)
+    before = copy.deepcopy(trial.ofenet.state_dict())  # weights and BatchNorm running stats
+    changed = _agent_params(trial.agent)
+    for _ in range(4):  # both TD3 branches (critic only, critic + actor)
+        trial.agent.update(batch)
+    after = trial.ofenet.state_dict()
+    for key, value in before.items():
+        assert torch.equal(value, after[key]), key
+    assert all(p.grad is None for p in trial.ofenet.parameters())
+    moved = _agent_params(trial.agent)
+    assert any(not torch.equal(changed[k], moved[k]) for k in changed if k.startswith("actor."))
+    assert any(not torch.equal(changed[k], moved[k]) for k in changed if k.startswith("critic."))
+    trial.close()
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_ofenet_update_leaves_every_agent_parameter_unchanged(algo):
+    trial = Trial(tiny(algo=algo, steps=200, warmup_steps=100))
+    for _ in range(100):
+        trial._env_step()
+    batch = trial.buffer.sample(32)
+    before_agent = _agent_params(trial.agent)
+    before_ofenet = copy.deepcopy(trial.ofenet.state_dict())
+    trial.aux.update(batch.obs, batch.act, aux_target("fsp", batch, trial.info.target_dim))
+    after_agent = _agent_params(trial.agent)
+    for key, value in before_agent.items():
+        assert torch.equal(value, after_agent[key]), key
+    assert any(not torch.equal(v, trial.ofenet.state_dict()[k]) for k, v in before_ofenet.items())
+    trial.close()
+
+
+def test_auxiliary_loss_decreases_on_a_fixed_batch():
+    torch.manual_seed(0)
+    net = OFENet(3, 1, 3, layers=2, units=10, cfg=OFENetConfig(lr=1e-3))
+    learner = AuxLearner(net, OFENetConfig(lr=1e-3))
+    obs, act = torch.randn(64, 3), torch.randn(64, 1)
+    target = obs * 0.5 + act
+    first = learner.update(obs, act, target)["aux/loss"]
+    for _ in range(200):
+        last = learner.update(obs, act, target)["aux/loss"]
+    assert last < 0.2 * first
