@@ -150,7 +150,8 @@ def cmd_envs(args: argparse.Namespace) -> int:
 
     print("paper environments (Table 1 preset: layers x units, warm-up steps, predicted dims):")
     for env_id, p in PRESETS.items():
-        print(f"  {env_id:<20} {p.layers} x {p.units:<3} warm-up {p.warmup_steps:>6}  target_dim {p.target_dim or 'all'}")
+        target = p.target_dim or "all"
+        print(f"  {env_id:<20} {p.layers} x {p.units:<3} warm-up {p.warmup_steps:>6}  target_dim {target}")
     print("paper ids accepted as aliases:")
     for old, new in PAPER_ALIASES.items():
         print(f"  {old:<20} -> {new}")

@@ -109,7 +109,7 @@ class TrialConfig(BaseModel):
         data["pretrain_steps"] = self.pretrain
         data["buffer_size"] = self.buffer_size or self.steps
         data["ofenet"] = {**data["ofenet"], "layers": self.ofenet_layers, "units": self.ofenet_units}
-        data.pop(("sac" if self.algo == "td3" else "td3"))
+        data.pop("sac" if self.algo == "td3" else "td3")
         if not self.uses_ofenet:
             data.pop("ofenet")
         return data

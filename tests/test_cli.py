@@ -1,0 +1,144 @@
+"""``auxrl run`` end to end against a real MLflow store (SQLite under tmp_path)."""
+
+import subprocess
+import sys
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from orchestrator import cli
+from orchestrator.tracking import flatten, resolve_tracking_uri
+
+SMALL = ["--env", "Pendulum-v1", "--algo", "sac", "--aux", "fsdp", "--seed", "3", "--steps", "300",
+         "--eval-every", "150", "--eval-episodes", "1", "--warmup-steps", "100", "--pretrain-steps", "10",
+         "--log-every", "100", "--layers", "2", "--units", "4", "--no-progress"]
+
+
+def auxrl(*args, cwd, env=None):
+    return subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], cwd=cwd, capture_output=True,
+                          text=True, env=env, timeout=600)
+
+
+def only_run(uri, experiment="auxrl"):
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(experiment)
+    runs = client.search_runs([exp.experiment_id])
+    assert len(runs) == 1
+    return client, runs[0]
+
+
+def test_run_records_one_mlflow_run_with_tags_params_and_metric_histories(tmp_path):
+    uri = f"sqlite:///{tmp_path}/store.db"
+    result = auxrl("run", *SMALL, "--tracking-uri", uri, "--experiment", "cli-test", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "Pendulum-v1/sac/fsdp/seed3" in result.stdout
+    client, run = only_run(uri, "cli-test")
+    assert run.info.run_name == "Pendulum-v1/sac/fsdp/seed3"
+    assert run.info.status == "FINISHED"
+    for key, value in {"env": "Pendulum-v1", "algo": "sac", "aux": "fsdp", "seed": "3", "her": "false"}.items():
+        assert run.data.tags[key] == value
+        assert run.data.params[key] in (value, value.capitalize())
+    params = run.data.params
+    assert params["ofenet.layers"] == "2" and params["ofenet.units"] == "4"
+    assert params["sac.tau"] == "0.005" and params["warmup_steps"] == "100"
+    assert "td3.tau" not in params  # only the agent that ran
+    history = client.get_metric_history(run.info.run_id, "eval/return")
+    assert sorted(m.step for m in history) == [0, 150, 300]
+    assert [m.step for m in client.get_metric_history(run.info.run_id, "aux/loss")] == [100, 200, 300]
+    for key in ("train/critic_loss", "train/alpha", "time/steps_per_sec", "aux/pretrain_loss"):
+        assert client.get_metric_history(run.info.run_id, key), key
+
+
+def test_default_store_is_mlflow_db_in_the_working_directory_and_env_var_overrides_it(tmp_path):
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    assert auxrl("run", *SMALL, "--steps", "150", cwd=tmp_path, env=env).returncode == 0
+    assert (tmp_path / "mlflow.db").exists()
+    only_run(f"sqlite:///{tmp_path}/mlflow.db")
+
+    other = tmp_path / "other.db"
+    env["MLFLOW_TRACKING_URI"] = f"sqlite:///{other}"
+    assert auxrl("run", *SMALL, "--steps", "150", cwd=tmp_path, env=env).returncode == 0
+    only_run(f"sqlite:///{other}")
+
+
+def test_metrics_are_sent_in_batches_not_one_request_per_key(tmp_path, monkeypatch):
+    calls = {"log_batch": 0, "log_metric": 0}
+    real_batch = MlflowClient.log_batch
+
+    def counting_batch(self, *args, **kwargs):
+        calls["log_batch"] += 1
+        return real_batch(self, *args, **kwargs)
+
+    monkeypatch.setattr(MlflowClient, "log_batch", counting_batch)
+    monkeypatch.setattr(MlflowClient, "log_metric", lambda *a, **k: calls.__setitem__("log_metric", 1))
+    uri = f"sqlite:///{tmp_path}/store.db"
+    assert cli.main(["run", *SMALL, "--log-every", "50", "--tracking-uri", uri]) == 0
+    client, run = only_run(uri)
+    n_metrics = sum(len(client.get_metric_history(run.info.run_id, k)) for k in run.data.metrics)
+    assert calls["log_metric"] == 0
+    assert n_metrics > 30 and calls["log_batch"] < n_metrics / 3
+
+
+def test_failed_trial_ends_failed_with_its_reason(tmp_path, monkeypatch):
+    from workers.trial import Trial
+
+    def explode(self, step, metrics):
+        raise FloatingPointError("critic diverged")
+
+    real_run = Trial.run
+    monkeypatch.setattr(Trial, "run", lambda self, sink, **kw: real_run(self, lambda s, m: explode(self, s, m), **kw))
+    uri = f"sqlite:///{tmp_path}/store.db"
+    assert cli.main(["run", *SMALL, "--tracking-uri", uri]) == 1
+    _, run = only_run(uri)
+    assert run.info.status == "FAILED"
+    assert run.data.tags["failure_reason"] == "FloatingPointError: critic diverged"
+
+
+def test_checkpoint_and_resume_from_the_command_line(tmp_path):
+    uri = f"sqlite:///{tmp_path}/store.db"
+    ckpt = tmp_path / "ckpt"
+    assert auxrl("run", *SMALL, "--tracking-uri", uri, "--checkpoint-dir", str(ckpt), cwd=tmp_path).returncode == 0
+    assert (ckpt / "checkpoint.pt").exists()
+    again = auxrl("run", *SMALL, "--steps", "450", "--tracking-uri", uri, "--checkpoint-dir", str(ckpt),
+                  "--resume", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert "resumed" in again.stderr
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--aux", "sr"], "aux: auxiliary task 'sr' is refused"),
+    (["--aux", "inv"], "critic's gradient"),
+    (["--aux", "foo"], "unknown auxiliary task"),
+    (["--env", "NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
+    (["--env", "CartPole-v1"], "continuous (Box)"),
+    (["--steps", "0"], "--steps: expected a positive integer"),
+    (["--seed", "x"], "--seed: expected a non-negative integer"),
+    (["--algo", "ppo"], "invalid choice"),
+    (["--device", "tpu"], "device must be auto, cpu, cuda or cuda:N"),
+    (["--resume"], "--resume needs --checkpoint-dir"),
+    (["--resume", "--checkpoint-dir", "nowhere"], "no checkpoint at nowhere"),
+])
+def test_bad_input_exits_nonzero_with_one_line_and_no_traceback(tmp_path, args, message):
+    result = auxrl("run", *SMALL, *args, cwd=tmp_path)
+    assert result.returncode == 2
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "mlflow.db").exists()  # nothing was recorded
+
+
+def test_help_is_complete(tmp_path):
+    top = auxrl("--help", cwd=tmp_path).stdout
+    assert "run" in top and "envs" in top
+    text = auxrl("run", "--help", cwd=tmp_path).stdout
+    for flag in ("--env", "--algo", "--aux", "--seed", "--steps", "--eval-every", "--eval-episodes", "--warmup-steps",
+                 "--layers", "--units", "--tracking-uri", "--experiment", "--device", "--threads",
+                 "--checkpoint-dir", "--resume"):
+        assert flag in text, flag
+
+
+def test_tracking_helpers():
+    assert flatten({"a": 1, "b": {"c": 2, "d": {"e": "x"}}}) == {"a": "1", "b.c": "2", "b.d.e": "x"}
+    assert resolve_tracking_uri("sqlite:///rel.db").startswith("sqlite:////")
+    assert resolve_tracking_uri("http://127.0.0.1:5000") == "http://127.0.0.1:5000"
