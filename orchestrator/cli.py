@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from pydantic import ValidationError
 
@@ -82,6 +83,23 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--experiment", default="auxrl", help="MLflow experiment name")
     run.set_defaults(handler=cmd_run)
 
+    sm = sub.add_parser(
+        "submit", help="run every trial of a grid spec on Ray Tune, recorded in MLflow",
+        description="Expand SPEC (YAML) into its env x algo x aux x seed (x her) trials, schedule them with Ray "
+        "Tune (a local Ray unless --address / $RAY_ADDRESS names a cluster) and record each as an MLflow run "
+        "under one parent run for the grid. Ctrl-C stops cleanly; --resume finishes what is missing.",
+    )
+    sm.add_argument("spec", help="grid spec file (see experiments/)")
+    sm.add_argument("--address", default=None, help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
+    sm.add_argument("--tracking-uri", default=None,
+                    help="MLflow tracking URI (default: the spec's tracking.uri, $MLFLOW_TRACKING_URI, ./mlflow.db)")
+    sm.add_argument("--dry-run", action="store_true", help="print the trials and a cost estimate; start nothing")
+    sm.add_argument("--resume", action="store_true", help="finish an interrupted grid (same MLflow runs)")
+    sm.add_argument("--max-concurrent", type=_non_negative, default=None,
+                    help="trials at once (default: the spec's execution.max_concurrent; 0 = as resources allow)")
+    sm.add_argument("--no-progress", action="store_true", help="no live progress bar")
+    sm.set_defaults(handler=cmd_submit)
+
     envs = sub.add_parser("envs", help="list the environments: the paper's, their aliases, all registered ids")
     envs.set_defaults(handler=cmd_envs)
     return parser
@@ -143,6 +161,34 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"{cfg.run_name}: step-0 return {curve[0].ret:.1f}, best {best:.1f}, final {curve[-1].ret:.1f} "
           f"(MLflow run {run.run_id})")
     return 0
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    from orchestrator.spec import SpecError, load_spec
+
+    try:
+        spec = load_spec(args.spec)
+    except SpecError as err:
+        raise UsageError(str(err)) from None
+    if args.dry_run:
+        from orchestrator.driver import print_dry_run
+
+        print_dry_run(spec)
+        return 0
+    from orchestrator.driver import SubmitError, submit
+
+    try:
+        result = submit(spec, Path(args.spec).read_text(), address=args.address, tracking_uri=args.tracking_uri,
+                        resume=args.resume, max_concurrent=args.max_concurrent, progress=not args.no_progress)
+    except SubmitError as err:
+        raise UsageError(str(err)) from None
+    if result.interrupted:
+        print(f"auxrl submit: interrupted with {result.finished} trials finished; resume with:\n"
+              f"  auxrl submit {args.spec} --resume", file=sys.stderr)
+        return 130
+    print(f"grid {spec.name}: {result.finished} trials finished, {result.failed} failed "
+          f"(MLflow parent run {result.parent_run_id})")
+    return 1 if result.failed else 0
 
 
 def cmd_envs(args: argparse.Namespace) -> int:

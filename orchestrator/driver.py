@@ -1,0 +1,226 @@
+"""``auxrl submit``: a spec's grid scheduled by Ray Tune, recorded in MLflow from the driver.
+
+Data flows one way: spec -> TrialConfigs -> Tune trials (workers, no MLflow) -> reports ->
+this driver's callback -> MLflow. Crashed trials are re-run from their last checkpoint
+(``FailureConfig``); an interrupted grid resumes with Tune's restore and the same MLflow runs.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # MLflow is our logger; no CSV/TB files
+os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1")
+
+import ray
+from ray import tune
+from tqdm.auto import tqdm
+
+from orchestrator.costs import estimate_cpu_hours
+from orchestrator.spec import GridSpec, trial_key
+from orchestrator.tracking import GridRecorder, resolve_tracking_uri
+from orchestrator.trainable import run_trial_on_tune
+from workers.config import TrialConfig
+
+log = logging.getLogger("auxrl")
+
+
+class SubmitError(Exception):
+    """A grid that cannot be submitted as asked (reported in one line, nothing started)."""
+
+
+class RecordingCallback(tune.Callback):
+    """Sends every trial report to MLflow (via GridRecorder) and draws the live progress bar."""
+
+    def __init__(self, recorder: GridRecorder, total_steps: int, progress: bool = True):
+        self.recorder = recorder
+        self.total_steps = total_steps
+        self.progress = progress
+        self._steps: dict[str, int] = {}
+        self._bar = None
+
+    def __getstate__(self) -> dict:
+        return {"recorder": self.recorder, "total_steps": self.total_steps, "progress": self.progress}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(**state)
+
+    @staticmethod
+    def key(trial) -> str:
+        return trial.config["grid"]["key"]
+
+    def setup(self, **info: Any) -> None:
+        self._bar = tqdm(total=self.total_steps, desc="grid", unit="step", disable=not self.progress,
+                         dynamic_ncols=True, mininterval=1.0, smoothing=0.1)
+        for row in self.recorder.score():  # trials finished in an earlier session
+            if row["status"] == "FINISHED":
+                self._steps[self._row_key(row)] = self.recorder.trials[self._row_key(row)].steps
+        self._refresh()
+
+    def _row_key(self, row: dict) -> str:
+        return next(k for k, c in self.recorder.trials.items()
+                    if (c.env, c.algo, c.aux, c.seed, c.her) == (row["env"], row["algo"], row["aux"], row["seed"],
+                                                                 row["her"]))
+
+    def _refresh(self, trials: list | None = None) -> None:
+        if self._bar is None:
+            return
+        self._bar.n = min(sum(self._steps.values()), self.total_steps)
+        if trials is not None:
+            counts: dict[str, int] = {}
+            for t in trials:
+                counts[t.status] = counts.get(t.status, 0) + 1
+            self._bar.set_postfix_str(
+                f"done {counts.get('TERMINATED', 0)} running {counts.get('RUNNING', 0)} "
+                f"pending {counts.get('PENDING', 0) + counts.get('PAUSED', 0)} failed {counts.get('ERROR', 0)}",
+                refresh=False,
+            )
+        self._bar.refresh()
+
+    def on_trial_start(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        self.recorder.start(self.key(trial))
+        self._refresh(trials)
+
+    def on_trial_result(self, iteration: int, trials: list, trial, result: dict, **info: Any) -> None:
+        key = self.key(trial)
+        self.recorder.log_records(key, result.get("records", []))
+        self._steps[key] = int(result.get("env_step", 0))
+        self._refresh(trials)
+
+    def on_trial_recover(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        self.recorder.tag(self.key(trial), "auxrl.retries", str(trial.run_metadata.num_failures))
+        log.warning("trial %s failed (%s); retrying from its last checkpoint", self.key(trial), _error_of(trial))
+
+    def on_trial_complete(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        key = self.key(trial)
+        self.recorder.finish(key, "FINISHED")
+        self._steps[key] = self.recorder.trials[key].steps
+        self.recorder.write_summary(self.recorder.score())
+        self._refresh(trials)
+
+    def on_trial_error(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        reason = _error_of(trial)
+        self.recorder.finish(self.key(trial), "FAILED", reason)
+        log.error("trial %s failed for good: %s", self.key(trial), reason)
+        self._refresh(trials)
+
+    def on_experiment_end(self, trials: list, **info: Any) -> None:
+        rows = self.recorder.score()
+        self.recorder.write_summary(rows)
+        if self._bar is not None:
+            self._refresh(trials)
+            self._bar.close()
+
+
+def _error_of(trial) -> str:
+    """The last line of the trial's error (the exception), not the whole remote traceback."""
+    try:
+        text = Path(trial.error_file).read_text() if trial.error_file else ""
+    except OSError:
+        text = ""
+    lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
+    return lines[-1] if lines else "unknown error (see the Tune trial logs)"
+
+
+@dataclass(frozen=True)
+class SubmitResult:
+    finished: int
+    failed: int
+    interrupted: bool
+    parent_run_id: str
+    experiment_path: str
+
+
+def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
+    rows = []
+    for cfg in spec.trials():
+        rows.append({"key": trial_key(cfg), "env": cfg.env, "algo": cfg.algo, "aux": cfg.aux, "seed": cfg.seed,
+                     "her": cfg.her, "steps": cfg.steps, "warmup": cfg.warmup,
+                     "ofenet": f"{cfg.ofenet_layers}x{cfg.ofenet_units}" if cfg.uses_ofenet else "-"})
+    return rows
+
+
+def print_dry_run(spec: GridSpec, out=sys.stdout) -> None:
+    rows = trial_table(spec)
+    header = f"{'env':<20} {'algo':<4} {'aux':<5} {'seed':>4} {'her':<5} {'steps':>9} {'warm-up':>8} {'ofenet':>6}"
+    print(header, file=out)
+    for r in rows:
+        print(f"{r['env']:<20} {r['algo']:<4} {r['aux']:<5} {r['seed']:>4} {r['her']!s:<5} {r['steps']:>9} "
+              f"{r['warmup']:>8} {r['ofenet']:>6}", file=out)
+    total = sum(r["steps"] for r in rows)
+    hours, notes = estimate_cpu_hours(spec.trials())
+    print(f"\n{len(rows)} trials, {total:,} env steps in all, about {hours:,.1f} CPU-hours at 1 core per trial "
+          f"(steps/s measured by benchmarks/throughput.py on a 2-core Xeon)", file=out)
+    for note in notes:
+        print(f"  note: {note}", file=out)
+
+
+def _storage_path(spec: GridSpec) -> str:
+    return str(Path(spec.execution.storage_path or "ray_results").expanduser().resolve())
+
+
+def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracking_uri: str | None = None,
+           resume: bool = False, max_concurrent: int | None = None, progress: bool = True,
+           ray_init_kwargs: dict | None = None) -> SubmitResult:
+    trials: dict[str, TrialConfig] = {trial_key(cfg): cfg for cfg in spec.trials()}
+    storage = _storage_path(spec)
+    experiment_path = os.path.join(storage, spec.name)
+    exists = os.path.exists(os.path.join(experiment_path, "tuner.pkl"))
+    if resume and not exists:
+        raise SubmitError(f"--resume: no interrupted grid {spec.name!r} under {storage}")
+    if not resume and exists:
+        raise SubmitError(f"a grid named {spec.name!r} already exists at {experiment_path}: finish it with "
+                          f"--resume, or rename the grid (name:) / remove that directory")
+    uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
+    recorder = GridRecorder(tracking_uri=uri, experiment=spec.name, grid_name=spec.name, digest=spec.digest(),
+                            trials=trials)
+    parent = recorder.open_parent(spec_text=spec_text, resume=resume)
+    log.info("grid %s: %d trials, tracking %s (parent run %s), Tune storage %s", spec.name, len(trials), uri, parent,
+             experiment_path)
+
+    address = address or os.environ.get("RAY_ADDRESS")
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
+                 configure_logging=True, **(ray_init_kwargs or {}))
+    trainable = tune.with_resources(run_trial_on_tune, {"cpu": spec.resources.cpu, "gpu": spec.resources.gpu})
+    param_space = {"grid": tune.grid_search([
+        {"key": key, "trial": cfg.model_dump(mode="json"), "checkpoint_every": spec.execution.checkpoint_every}
+        for key, cfg in trials.items()
+    ])}
+    callback = RecordingCallback(recorder, total_steps=sum(c.steps for c in trials.values()), progress=progress)
+    concurrent = spec.execution.max_concurrent if max_concurrent is None else max_concurrent
+    if resume:
+        tuner = tune.Tuner.restore(experiment_path, trainable=trainable, resume_errored=True, param_space=param_space)
+    else:
+        tuner = tune.Tuner(
+            trainable,
+            param_space=param_space,
+            tune_config=tune.TuneConfig(max_concurrent_trials=concurrent or None, reuse_actors=False,
+                                        trial_dirname_creator=lambda t: t.trial_id),
+            run_config=tune.RunConfig(
+                name=spec.name, storage_path=storage, verbose=0, callbacks=[callback],
+                failure_config=tune.FailureConfig(max_failures=spec.execution.max_failures),
+                checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
+            ),
+        )
+    start = time.perf_counter()
+    interrupted = False
+    try:
+        tuner.fit()
+    except KeyboardInterrupt:
+        interrupted = True
+    rows = recorder.score()
+    finished = sum(r["status"] == "FINISHED" for r in rows)
+    failed = sum(r["status"] == "FAILED" for r in rows)
+    interrupted = interrupted or finished + failed < len(trials)
+    if not interrupted:
+        recorder.close(failed=failed)
+    log.info("grid %s: %d finished, %d failed in %.0f s", spec.name, finished, failed, time.perf_counter() - start)
+    return SubmitResult(finished=finished, failed=failed, interrupted=interrupted, parent_run_id=parent,
+                        experiment_path=experiment_path)

@@ -1,0 +1,233 @@
+"""Grid spec files: one YAML describing env x algo x aux x seed (x her), validated with pydantic.
+
+Every error names the field path and, where YAML knows it, the line: ``grid.aux[2] (line 7):
+auxiliary task 'inv' is refused: ...``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from workers.auxiliary import check_task
+from workers.config import ALGOS, TrialConfig, describe_validation_error
+from workers.envs import resolve_env_id
+from workers.ofenet import OFENetConfig
+from workers.sac import SACConfig
+from workers.td3 import TD3Config
+
+
+class SpecError(ValueError):
+    """A spec that cannot be run; the message names the field (and line) and the reason."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class TrackingSpec(_Strict):
+    uri: str | None = Field(None, description="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else ./mlflow.db)")
+
+
+class GridAxes(_Strict):
+    env: list[str] = Field(min_length=1, description="gymnasium ids (paper ids accepted)")
+    algo: list[str] = Field(min_length=1, description="td3, sac")
+    aux: list[str] = Field(min_length=1, description="none, rwp, fsp, fsdp")
+    seed: list[int] = Field(min_length=1, description="random seeds")
+    her: list[bool] = Field([False], min_length=1, description="hindsight experience replay on/off")
+
+    @field_validator("env")
+    @classmethod
+    def _envs(cls, envs: list[str]) -> list[str]:
+        for env in envs:
+            resolve_env_id(env)
+        return _unique(envs, "env")
+
+    @field_validator("algo")
+    @classmethod
+    def _algos(cls, algos: list[str]) -> list[str]:
+        for algo in algos:
+            if algo not in ALGOS:
+                raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}")
+        return _unique(algos, "algo")
+
+    @field_validator("aux")
+    @classmethod
+    def _tasks(cls, tasks: list[str]) -> list[str]:
+        for task in tasks:
+            check_task(task)
+        return _unique(tasks, "aux")
+
+    @field_validator("seed")
+    @classmethod
+    def _seeds(cls, seeds: list[int]) -> list[int]:
+        if any(s < 0 for s in seeds):
+            raise ValueError("seeds must be non-negative")
+        return _unique(seeds, "seed")
+
+
+def _unique(values: list, axis: str) -> list:
+    dupes = sorted({str(v) for v in values if values.count(v) > 1})
+    if dupes:
+        raise ValueError(f"{axis} lists {', '.join(dupes)} more than once")
+    return values
+
+
+class TrainSpec(_Strict):
+    steps: int | None = Field(None, gt=0, description="total env steps per trial, warm-up included")
+    eval_every: int | None = Field(None, gt=0, description="env steps between evaluations")
+    eval_episodes: int | None = Field(None, gt=0, description="episodes per evaluation")
+    warmup_steps: int | None = Field(None, ge=0, description="random-policy steps (default per env)")
+    pretrain_steps: int | None = Field(None, ge=0, description="OFENet pre-training updates (default: warm-up)")
+    batch_size: int | None = Field(None, gt=0, description="batch of OFENet and agent updates")
+    log_every: int | None = Field(None, gt=0, description="env steps between train/aux metric reports")
+    buffer_size: int | None = Field(None, gt=0, description="replay capacity (default: all steps)")
+
+    def values(self) -> dict[str, Any]:
+        return self.model_dump(exclude_none=True)
+
+
+class Override(_Strict):
+    train: TrainSpec = Field(default_factory=TrainSpec)
+    ofenet: OFENetConfig = Field(default_factory=OFENetConfig)
+    td3: TD3Config = Field(default_factory=TD3Config)
+    sac: SACConfig = Field(default_factory=SACConfig)
+
+
+class ResourcesSpec(_Strict):
+    cpu: float = Field(1.0, gt=0, description="CPUs per trial (also its torch threads, at least 1)")
+    gpu: float = Field(0.0, ge=0, description="GPUs per trial; fractional values share a GPU")
+
+
+class ExecutionSpec(_Strict):
+    max_concurrent: int = Field(0, ge=0, description="trials at once (0: as many as resources allow)")
+    max_failures: int = Field(2, ge=0, description="retries of a crashed trial from its last checkpoint")
+    checkpoint_every: int | None = Field(None, gt=0, description="env steps between trial checkpoints "
+                                         "(taken at evaluations; default: every evaluation)")
+    storage_path: str | None = Field(None, description="Tune's storage (shared storage on multi-node clusters)")
+
+
+class GridSpec(_Strict):
+    name: str = Field(min_length=1, description="MLflow experiment name and Tune run name")
+    tracking: TrackingSpec = Field(default_factory=TrackingSpec)
+    grid: GridAxes
+    train: TrainSpec = Field(default_factory=TrainSpec)
+    ofenet: OFENetConfig = Field(default_factory=OFENetConfig, description="default: the env's Table 1 preset")
+    td3: TD3Config = Field(default_factory=TD3Config, description="TD3 hyperparameters (workers/td3.py)")
+    sac: SACConfig = Field(default_factory=SACConfig, description="SAC hyperparameters (workers/sac.py)")
+    overrides: dict[str, Override] = Field(default_factory=dict, description="per env id: train/ofenet fields")
+    resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
+    execution: ExecutionSpec = Field(default_factory=ExecutionSpec)
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, name: str) -> str:
+        if not all(c.isalnum() or c in "-_." for c in name):
+            raise ValueError("use letters, digits, '-', '_' and '.' only (it names directories too)")
+        return name
+
+    @model_validator(mode="after")
+    def _complete(self) -> GridSpec:
+        for env in self.overrides:
+            if env not in self.grid.env:
+                raise ValueError(f"overrides.{env}: {env!r} is not in grid.env")
+        for env in self.grid.env:
+            if self.train_values(env).get("steps") is None:
+                raise ValueError(f"train.steps: missing for {env} (set train.steps or overrides.{env}.train.steps)")
+        return self
+
+    def train_values(self, env: str) -> dict[str, Any]:
+        override = self.overrides.get(env)
+        return {**self.train.values(), **(override.train.values() if override else {})}
+
+    def trials(self) -> list[TrialConfig]:
+        """The grid in a stable order: env, algo, her, aux, seed."""
+        axes = self.grid
+        out = []
+        for env, algo, her, aux, seed in itertools.product(axes.env, axes.algo, axes.her, axes.aux, axes.seed):
+            override = self.overrides.get(env) or Override()
+            merged = {part: {**_set_fields(getattr(self, part)), **_set_fields(getattr(override, part))}
+                      for part in ("ofenet", "td3", "sac")}
+            out.append(TrialConfig(
+                env=env, algo=algo, aux=aux, seed=seed, her=her, **self.train_values(env), **merged,
+                threads=max(1, int(self.resources.cpu)), device="auto" if self.resources.gpu > 0 else "cpu",
+            ))
+        return out
+
+    def digest(self) -> str:
+        """Identifies what the grid computes (not how it is scheduled)."""
+        data = self.model_dump(mode="json", exclude={"resources", "execution", "tracking"})
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _set_fields(model: BaseModel) -> dict[str, Any]:
+    return model.model_dump(exclude_unset=True)
+
+
+def trial_key(cfg: TrialConfig) -> str:
+    """Deterministic identity of a trial inside its grid: retries and resumes map to the same run."""
+    return f"{cfg.env}/{cfg.algo}/{cfg.aux}/seed{cfg.seed}/her{int(cfg.her)}"
+
+
+def _line_of(node: yaml.Node | None, loc: tuple) -> int | None:
+    """Line (1-based) of the YAML node at ``loc``, as deep as the document goes."""
+    line = node.start_mark.line + 1 if node is not None else None
+    for part in loc:
+        if isinstance(node, yaml.MappingNode):
+            match = next((v for k, v in node.value if k.value == str(part)), None)
+        elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
+            match = node.value[part]
+        else:
+            match = None
+        if match is None:
+            break
+        node, line = match, match.start_mark.line + 1
+    return line
+
+
+def _format_errors(err: ValidationError, root: yaml.Node | None) -> str:
+    lines = []
+    for e in err.errors():
+        loc = tuple(p for p in e["loc"] if p not in ("function-after",))
+        path = ""
+        for p in loc:
+            path += f"[{p}]" if isinstance(p, int) else (f".{p}" if path else str(p))
+        line = _line_of(root, loc)
+        where = f"{path or 'spec'}" + (f" (line {line})" if line else "")
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key"
+        lines.append(f"{where}: {msg}")
+    return "\n".join(lines)
+
+
+def load_spec(path: str | Path) -> GridSpec:
+    path = Path(path)
+    if not path.is_file():
+        raise SpecError(f"{path}: no such spec file")
+    text = path.read_text()
+    try:
+        root = yaml.compose(text)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
+        problem = getattr(err, "problem", None) or str(err)
+        raise SpecError(f"{path}: not valid YAML{where}: {problem}") from None
+    if not isinstance(data, dict):
+        raise SpecError(f"{path}: a spec is a YAML mapping with at least 'name', 'grid' and 'train'")
+    try:
+        spec = GridSpec.model_validate(data)
+    except ValidationError as err:
+        raise SpecError(f"{path}: invalid spec\n{_format_errors(err, root)}") from None
+    try:
+        spec.trials()
+    except ValidationError as err:
+        raise SpecError(f"{path}: invalid trial\n{describe_validation_error(err)}") from None
+    return spec

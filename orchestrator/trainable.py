@@ -1,0 +1,50 @@
+"""The Ray Tune function trainable: one auxrl trial, reporting at every evaluation.
+
+Runs on the workers; it never talks to MLflow. Every report carries the metric records made
+since the previous report (train/aux/time every ``log_every`` steps, the evaluation itself),
+and a checkpoint when ``checkpoint_every`` steps have passed since the last one (and at the
+end). A retried trial restarts from its last checkpoint, so records between that checkpoint
+and the crash are reported again; the driver drops points it already logged.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from ray import tune
+
+from workers.config import TrialConfig
+from workers.trial import CHECKPOINT_FILE, Evaluation, Trial
+
+
+def run_trial_on_tune(config: dict[str, Any]) -> None:
+    grid = config["grid"]
+    cfg = TrialConfig.model_validate(grid["trial"])
+    checkpoint_every = int(grid.get("checkpoint_every") or cfg.eval_every)
+    trial = Trial(cfg)
+    checkpoint = tune.get_checkpoint()
+    if checkpoint is not None:
+        with checkpoint.as_directory() as directory:
+            trial.load(Path(directory) / CHECKPOINT_FILE)
+    records: list[tuple[int, dict[str, float]]] = []
+    last_checkpoint = trial.step
+
+    def on_evaluation(current: Trial, evaluation: Evaluation) -> None:
+        nonlocal records, last_checkpoint
+        result = {"env_step": current.step, "eval_return": evaluation.ret, "records": records}
+        records = []
+        due = current.step - last_checkpoint >= checkpoint_every or current.step >= cfg.steps
+        if not due or current.step == 0:
+            tune.report(result)
+            return
+        with tempfile.TemporaryDirectory() as directory:
+            current.save(Path(directory) / CHECKPOINT_FILE)
+            last_checkpoint = current.step
+            tune.report(result, checkpoint=tune.Checkpoint.from_directory(directory))
+
+    try:
+        trial.run(lambda step, metrics: records.append((step, metrics)), progress=False, on_evaluation=on_evaluation)
+    finally:
+        trial.close()

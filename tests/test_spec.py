@@ -1,0 +1,101 @@
+"""Spec validation and grid expansion (no Ray needed)."""
+
+from pathlib import Path
+
+import pytest
+
+from orchestrator import cli
+from orchestrator.spec import SpecError, load_spec, trial_key
+
+ROOT = Path(__file__).resolve().parents[1]
+GOOD = """\
+name: g
+grid:
+  env: [Pendulum-v1, HalfCheetah-v2]
+  algo: [td3, sac]
+  aux: [none, fsp]
+  seed: [0, 1]
+train: {steps: 1000, eval_every: 500}
+overrides:
+  Pendulum-v1: {train: {steps: 300, warmup_steps: 100}, ofenet: {units: 4}}
+"""
+
+
+def write(tmp_path, text: str) -> Path:
+    path = tmp_path / "spec.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_grid_is_the_product_of_its_axes_with_overrides_applied(tmp_path):
+    spec = load_spec(write(tmp_path, GOOD))
+    trials = spec.trials()
+    assert len(trials) == 2 * 2 * 2 * 2
+    pendulum = [t for t in trials if t.env == "Pendulum-v1"]
+    assert {t.steps for t in pendulum} == {300} and {t.warmup for t in pendulum} == {100}
+    assert {t.ofenet_units for t in pendulum} == {4} and {t.ofenet_layers for t in pendulum} == {2}  # Table 1 layers
+    cheetah = [t for t in trials if t.env == "HalfCheetah-v2"]
+    assert {t.steps for t in cheetah} == {1000} and {(t.ofenet_layers, t.ofenet_units) for t in cheetah} == {(8, 30)}
+    assert len({trial_key(t) for t in trials}) == len(trials)
+
+
+def test_paper_grid_has_200_trials_with_the_papers_warmups_and_presets():
+    spec = load_spec(ROOT / "experiments" / "paper.yaml")
+    trials = spec.trials()
+    assert len(trials) == 200
+    by_env = {t.env: t for t in trials}
+    assert by_env["Pendulum-v1"].warmup == 1000 and by_env["Hopper-v2"].warmup == 10000
+    assert (by_env["Hopper-v2"].ofenet_layers, by_env["Hopper-v2"].ofenet_units) == (6, 40)
+    assert (by_env["Pendulum-v1"].ofenet_layers, by_env["Pendulum-v1"].ofenet_units) == (2, 10)
+    assert {t.seed for t in trials} == {0, 1, 2, 3, 4}
+
+
+def test_smoke_grid_is_small():
+    trials = load_spec(ROOT / "experiments" / "smoke.yaml").trials()
+    assert len(trials) <= 8 and sum(t.steps for t in trials) <= 20_000
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    (GOOD + "colour: blue\n", "colour (line 10): unknown key"),
+    (GOOD.replace("seed: [0, 1]", "seed: [0, one]"), "grid.seed[1] (line 6)"),
+    (GOOD.replace("aux: [none, fsp]", "aux: [none, inv]"), "grid.aux (line 5): auxiliary task 'inv' is refused"),
+    (GOOD.replace("aux: [none, fsp]", "aux: [none, sr]"), "already"),
+    (GOOD.replace("algo: [td3, sac]", "algo: [td3, ppo]"), "grid.algo (line 4): unknown algorithm 'ppo'"),
+    (GOOD.replace("Pendulum-v1, HalfCheetah-v2", "Pendulum-v1, Cheetah-v9"), "unknown environment 'Cheetah-v9'"),
+    (GOOD.replace("seed: [0, 1]", "seed: []"), "grid.seed (line 6): List should have at least 1 item"),
+    (GOOD.replace("steps: 1000,", "steps: 0,"), "train.steps (line 7): Input should be greater than 0"),
+    (GOOD.replace("steps: 300,", "steps: -5,"), "overrides.Pendulum-v1.train.steps (line 9)"),
+    (GOOD.replace("{steps: 1000, eval_every: 500}", "{eval_every: 500}"), "train.steps: missing for HalfCheetah-v2"),
+    (GOOD + "td3: {tau: 2}\n", "td3.tau (line 10): Input should be less than or equal to 1"),
+    (GOOD + "resources: {cpu: 0}\n", "resources.cpu (line 10)"),
+    (GOOD.replace("grid:", "grid: [\n"), "not valid YAML (line"),
+    ("- a\n- b\n", "a spec is a YAML mapping"),
+    (GOOD.replace("Pendulum-v1: {train", "Hopper-v5: {train"), "'Hopper-v5' is not in grid.env"),
+    (GOOD.replace("seed: [0, 1]", "seed: [1, 1]"), "grid.seed (line 6): seed lists 1 more than once"),
+])
+def test_bad_specs_fail_with_field_path_and_line(tmp_path, text, message):
+    with pytest.raises(SpecError) as err:
+        load_spec(write(tmp_path, text))
+    assert message in str(err.value)
+
+
+def test_missing_spec_file(tmp_path):
+    with pytest.raises(SpecError, match="no such spec file"):
+        load_spec(tmp_path / "nope.yaml")
+
+
+def test_cli_reports_spec_errors_in_one_block_without_traceback(tmp_path, capsys):
+    path = write(tmp_path, GOOD.replace("aux: [none, fsp]", "aux: [none, inv]"))
+    assert cli.main(["submit", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "grid.aux (line 5)" in err and "Traceback" not in err
+
+
+def test_dry_run_prints_trials_count_and_cost_without_ray(tmp_path, capsys):
+    import sys
+
+    assert cli.main(["submit", str(write(tmp_path, GOOD)), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "16 trials, 10,400 env steps in all" in out and "CPU-hours" in out
+    assert out.count("HalfCheetah-v2") == 8
+    assert "ray" not in sys.modules or not __import__("ray").is_initialized()
