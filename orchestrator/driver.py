@@ -60,13 +60,8 @@ class RecordingCallback(tune.Callback):
                          dynamic_ncols=True, mininterval=1.0, smoothing=0.1)
         for row in self.recorder.score():  # trials finished in an earlier session
             if row["status"] == "FINISHED":
-                self._steps[self._row_key(row)] = self.recorder.trials[self._row_key(row)].steps
+                self._steps[row["key"]] = self.recorder.trials[row["key"]].steps
         self._refresh()
-
-    def _row_key(self, row: dict) -> str:
-        return next(k for k, c in self.recorder.trials.items()
-                    if (c.env, c.algo, c.aux, c.seed, c.her) == (row["env"], row["algo"], row["aux"], row["seed"],
-                                                                 row["her"]))
 
     def _refresh(self, trials: list | None = None) -> None:
         if self._bar is None:

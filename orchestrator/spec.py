@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from workers.auxiliary import check_task
 from workers.config import ALGOS, TrialConfig, describe_validation_error
-from workers.envs import resolve_env_id
+from workers.envs import make_env, resolve_env_id
 from workers.ofenet import OFENetConfig
 from workers.sac import SACConfig
 from workers.td3 import TD3Config
@@ -207,7 +207,18 @@ def _format_errors(err: ValidationError, root: yaml.Node | None) -> str:
     return "\n".join(lines)
 
 
-def load_spec(path: str | Path) -> GridSpec:
+def check_envs_build(spec: GridSpec) -> None:
+    """Build each environment once, so that a registered but unusable id (e.g. a mujoco-py
+    ``-v3``) fails at submission, not in every trial."""
+    for env_id in spec.grid.env:
+        try:
+            env, _ = make_env(env_id)
+            env.close()
+        except Exception as err:
+            raise SpecError(f"grid.env: cannot build {env_id!r}: {err}") from None
+
+
+def load_spec(path: str | Path, *, check_envs: bool = True) -> GridSpec:
     path = Path(path)
     if not path.is_file():
         raise SpecError(f"{path}: no such spec file")
@@ -230,4 +241,6 @@ def load_spec(path: str | Path) -> GridSpec:
         spec.trials()
     except ValidationError as err:
         raise SpecError(f"{path}: invalid trial\n{describe_validation_error(err)}") from None
+    if check_envs:
+        check_envs_build(spec)
     return spec

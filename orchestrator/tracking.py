@@ -263,7 +263,7 @@ class GridRecorder:
         """
         children = {run.data.tags.get("auxrl.trial_key"): run for run in self.children()}
         rows = []
-        for group, keys in _groups(self.trials).items():
+        for keys in _groups(self.trials).values():
             baseline_keys = [k for k in keys if self.trials[k].aux == "none"]
             baseline_runs = [children.get(k) for k in baseline_keys]
             note = ""
@@ -280,13 +280,13 @@ class GridRecorder:
                     ref = baseline_reference([c for _, c in curves])
                     note = "baseline never improved (degenerate)" if ref.degenerate else ""
             for key in keys:
-                rows.append(self._score_run(key, children.get(key), ref, note, group))
+                rows.append(self._score_run(key, children.get(key), ref, note))
         return rows
 
-    def _score_run(self, key: str, run, ref: Reference | None, note: str, group: tuple) -> dict[str, Any]:
+    def _score_run(self, key: str, run, ref: Reference | None, note: str) -> dict[str, Any]:
         cfg = self.trials[key]
         row: dict[str, Any] = {
-            "env": cfg.env, "algo": cfg.algo, "her": cfg.her, "aux": cfg.aux, "seed": cfg.seed,
+            "key": key, "env": cfg.env, "algo": cfg.algo, "her": cfg.her, "aux": cfg.aux, "seed": cfg.seed,
             "status": run.info.status if run else "PENDING", "run_id": run.info.run_id if run else "",
             "final": "", "max": "", "se80": "", "se80_reached": "", "norm_max_return": "", "note": note,
         }

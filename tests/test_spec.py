@@ -40,7 +40,7 @@ def test_grid_is_the_product_of_its_axes_with_overrides_applied(tmp_path):
 
 
 def test_paper_grid_has_200_trials_with_the_papers_warmups_and_presets():
-    spec = load_spec(ROOT / "experiments" / "paper.yaml")
+    spec = load_spec(ROOT / "experiments" / "paper.yaml", check_envs=False)
     trials = spec.trials()
     assert len(trials) == 200
     by_env = {t.env: t for t in trials}
@@ -72,6 +72,7 @@ def test_smoke_grid_is_small():
     ("- a\n- b\n", "a spec is a YAML mapping"),
     (GOOD.replace("Pendulum-v1: {train", "Hopper-v5: {train"), "'Hopper-v5' is not in grid.env"),
     (GOOD.replace("seed: [0, 1]", "seed: [1, 1]"), "grid.seed (line 6): seed lists 1 more than once"),
+    (GOOD.replace("Pendulum-v1, HalfCheetah-v2", "Pendulum-v1, Hopper-v3"), "grid.env: cannot build 'Hopper-v3'"),
 ])
 def test_bad_specs_fail_with_field_path_and_line(tmp_path, text, message):
     with pytest.raises(SpecError) as err:

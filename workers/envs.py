@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import difflib
+import importlib
 import io
 import logging
 from dataclasses import dataclass
@@ -77,7 +78,20 @@ def registered_ids() -> list[str]:
 
 
 def resolve_env_id(env_id: str) -> str:
-    """Map a paper id to today's id; raise UnknownEnvError listing the known ids otherwise."""
+    """Map a paper id to today's id; raise UnknownEnvError listing the known ids otherwise.
+
+    ``package.module:EnvName-v0`` (gymnasium's own syntax) imports the module, which registers
+    a custom environment, in every process that builds it.
+    """
+    if ":" in env_id:
+        module, _, name = env_id.partition(":")
+        try:
+            importlib.import_module(module)
+        except ImportError as err:
+            raise UnknownEnvError(f"environment {env_id!r}: cannot import module {module!r} ({err})") from None
+        if name not in gym.registry:
+            raise UnknownEnvError(f"environment {env_id!r}: module {module!r} registers no {name!r}")
+        return env_id
     resolved = PAPER_ALIASES.get(env_id, env_id)
     known = registered_ids()
     if resolved not in known:
