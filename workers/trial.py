@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 
 from workers.auxiliary import aux_target, target_size
 from workers.config import TrialConfig
-from workers.envs import EnvInfo, make_env
+from workers.envs import make_env
 from workers.ofenet import AuxLearner, Features, OFENet
 from workers.replay import ReplayBuffer
 from workers.sac import SAC
@@ -115,10 +115,6 @@ class Trial:
         self._sums: dict[str, float] = {}
         self._counts: dict[str, int] = {}
         self.obs = self._reset_episode()
-
-    @property
-    def env_info(self) -> EnvInfo:
-        return self.info
 
     def _reset_episode(self) -> np.ndarray:
         obs, _ = self.env.reset(seed=reset_seed(self.cfg.seed, 0, self.episode.index))
