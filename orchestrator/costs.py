@@ -13,11 +13,18 @@ from collections.abc import Iterable
 from workers.config import TrialConfig
 
 # (env, algo, uses OFENet) -> training env steps/s, 1 thread, batch 256, Table 1 OFENet preset.
+# Measured 2026-12-13 (benchmarks/results/): HalfCheetah rates are training steps only;
+# Pendulum rates are whole 15k-step trials (warm-up and evaluations included), OFENet averaged
+# over rwp/fsp/fsdp.
 STEPS_PER_SEC: dict[tuple[str, str, bool], float] = {
-    ("HalfCheetah-v5", "td3", False): 160.0,
-    ("HalfCheetah-v5", "td3", True): 40.0,
-    ("HalfCheetah-v5", "sac", False): 100.0,
-    ("HalfCheetah-v5", "sac", True): 30.0,
+    ("HalfCheetah-v5", "td3", False): 148.3,
+    ("HalfCheetah-v5", "td3", True): 33.4,
+    ("HalfCheetah-v5", "sac", False): 94.1,
+    ("HalfCheetah-v5", "sac", True): 25.6,
+    ("Pendulum-v1", "td3", False): 145.6,
+    ("Pendulum-v1", "td3", True): 89.8,
+    ("Pendulum-v1", "sac", False): 91.7,
+    ("Pendulum-v1", "sac", True): 71.5,
 }
 FALLBACK_ENV = "HalfCheetah-v5"
 
