@@ -87,9 +87,15 @@ def test_tiny_grid_end_to_end(tmp_path, local_ray):
         assert run.data.params["steps"] == "300"
         assert run.data.params.get("ofenet.units") == ("4" if tags["aux"] == "fsp" else None)
 
+    scored_groups = 0
     for algo in ("td3", "sac"):
         group = [r for r in kids if r.data.tags["algo"] == algo]
         ref = baseline_reference([curve_of(client, r) for r in group if r.data.tags["aux"] == "none"])
+        if ref.degenerate:  # the baseline's best was its step-0 score: nothing to normalise by
+            assert all("norm_max_return" not in r.data.metrics for r in group)
+            assert "baseline never improved" in summary
+            continue
+        scored_groups += 1
         for run in group:
             curve = curve_of(client, run)
             expected_norm = normalized_max_return(curve, ref)
@@ -100,6 +106,7 @@ def test_tiny_grid_end_to_end(tmp_path, local_ray):
             else:
                 assert run.data.tags["se80_reached"] == "true"
                 assert run.data.metrics["se80"] == pytest.approx(expected_se80)
+    assert scored_groups >= 1
 
 
 def test_group_without_baseline_is_reported_not_guessed(tmp_path, local_ray):
