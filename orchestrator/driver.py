@@ -100,7 +100,7 @@ class RecordingCallback(tune.Callback):
         key = self.key(trial)
         self.recorder.finish(key, "FINISHED")
         self._steps[key] = self.recorder.trials[key].steps
-        self.recorder.write_summary(self.recorder.score())
+        self.recorder.score(only_group_of=key)  # scores the group once its baseline is complete
         self._refresh(trials)
 
     def on_trial_error(self, iteration: int, trials: list, trial, **info: Any) -> None:
@@ -200,7 +200,9 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
         tuner = tune.Tuner(
             trainable,
             param_space=param_space,
-            tune_config=tune.TuneConfig(max_concurrent_trials=concurrent or None, reuse_actors=False,
+            # Reusing actors saves each trial a fresh worker process (imports of torch, MuJoCo, ...);
+            # safe because a Trial seeds everything it uses and holds no global state.
+            tune_config=tune.TuneConfig(max_concurrent_trials=concurrent or None, reuse_actors=True,
                                         trial_dirname_creator=lambda t: t.trial_id),
             run_config=tune.RunConfig(
                 name=spec.name, storage_path=storage, verbose=0, callbacks=[callback],

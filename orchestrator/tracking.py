@@ -13,6 +13,7 @@ import io
 import os
 import time
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -119,13 +120,32 @@ def _log_params(client: MlflowClient, run_id: str, params: Iterable[tuple[str, s
 SCORE_METRICS = ("eval/success_rate", "eval/return")  # goal envs are scored by success rate (Sect. 4.3)
 
 
+@dataclass
+class _TrialState:
+    """What the driver knows of one trial's run, kept in memory so that scoring needs no reads."""
+
+    run_id: str
+    status: str = "RUNNING"
+    scored: bool = False
+    last_step: dict[str, int] = field(default_factory=dict)
+    curves: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
+
+    def curve(self) -> tuple[str, Curve] | None:
+        for metric in SCORE_METRICS:
+            points = sorted(self.curves.get(metric, []))
+            if points:
+                return metric, Curve.of([s for s, _ in points], [v for _, v in points])
+        return None
+
+
 class GridRecorder:
     """Records a grid in MLflow from the driver: one parent run, one child run per trial key.
 
     A trial's run is found again by its deterministic key (tag ``auxrl.trial_key`` under the
     grid's parent run), so retries and resumes continue it instead of creating a second one,
-    and metric points at steps already logged are dropped. Picklable (Tune stores callbacks
-    with the experiment): the client and caches are rebuilt after unpickling.
+    and metric points at steps already logged are dropped. State of runs from an earlier
+    session is read once (``sync``); afterwards everything is known in memory. Picklable (Tune
+    stores callbacks with the experiment): the client and the state are rebuilt after unpickling.
     """
 
     def __init__(self, *, tracking_uri: str, experiment: str, grid_name: str, digest: str,
@@ -141,12 +161,12 @@ class GridRecorder:
     def _reset_caches(self) -> None:
         self._client: MlflowClient | None = None
         self._experiment_id: str | None = None
-        self._run_ids: dict[str, str] = {}
-        self._last_step: dict[str, dict[str, int]] = {}
+        self._state: dict[str, _TrialState] = {}
+        self._synced = False
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        for key in ("_client", "_experiment_id", "_run_ids", "_last_step"):
+        for key in ("_client", "_experiment_id", "_state", "_synced"):
             state.pop(key, None)
         return state
 
@@ -187,133 +207,139 @@ class GridRecorder:
         self.client.log_text(self.parent_run_id, spec_text, "spec.yaml")
         return self.parent_run_id
 
-    def _find_child(self, key: str):
+    def sync(self) -> None:
+        """Read the runs an earlier session left under the parent (once per session)."""
+        if self._synced:
+            return
+        self._synced = True
         runs = self.client.search_runs(
-            [self.experiment_id],
-            filter_string=f"tags.`mlflow.parentRunId` = '{self.parent_run_id}' and tags.`auxrl.trial_key` = '{key}'",
-            max_results=2,
+            [self.experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{self.parent_run_id}'",
+            max_results=10_000,
         )
-        return runs[0] if runs else None
+        for run in runs:
+            key = run.data.tags.get("auxrl.trial_key")
+            if key not in self.trials or key in self._state:
+                continue
+            state = _TrialState(run_id=run.info.run_id, status=run.info.status,
+                                scored=run.data.tags.get("auxrl.scored") == "true")
+            for metric in run.data.metrics:
+                history = self.client.get_metric_history(run.info.run_id, metric)
+                state.last_step[metric] = max(m.step for m in history)
+                if metric in SCORE_METRICS:
+                    state.curves[metric] = [(m.step, m.value) for m in history]
+            self._state[key] = state
 
-    def run_id(self, key: str) -> str:
-        """The trial's run: cached, else found under the parent, else created."""
-        if key in self._run_ids:
-            return self._run_ids[key]
-        existing = self._find_child(key)
-        if existing is not None:
-            run_id = existing.info.run_id
-            self._last_step[key] = {
-                metric: max(m.step for m in self.client.get_metric_history(run_id, metric))
-                for metric in existing.data.metrics
-            }
-        else:
+    def _trial(self, key: str) -> _TrialState:
+        """The trial's run state: known, else found under the parent, else a new run."""
+        self.sync()
+        if key not in self._state:
             cfg = self.trials[key]
             tags = {**trial_tags(cfg), "auxrl.trial_key": key, "mlflow.parentRunId": self.parent_run_id,
                     "auxrl.grid": self.grid_name}
             run_id = self.client.create_run(self.experiment_id, run_name=cfg.run_name, tags=tags).info.run_id
             _log_params(self.client, run_id, flatten(cfg.resolved()).items())
-            self._last_step[key] = {}
-        self._run_ids[key] = run_id
-        return run_id
+            self._state[key] = _TrialState(run_id=run_id)
+        return self._state[key]
+
+    def run_id(self, key: str) -> str:
+        return self._trial(key).run_id
+
+    def status(self, key: str) -> str:
+        self.sync()
+        return self._state[key].status if key in self._state else "PENDING"
 
     def start(self, key: str) -> None:
-        self.client.update_run(self.run_id(key), status="RUNNING")
+        state = self._trial(key)
+        state.status = "RUNNING"
+        self.client.update_run(state.run_id, status="RUNNING")
 
     def log_records(self, key: str, records: Iterable[tuple[int, Mapping[str, float]]]) -> int:
         """Log (step, metrics) records in batches, dropping points at steps already logged."""
-        run_id = self.run_id(key)
-        last = self._last_step.setdefault(key, {})
+        state = self._trial(key)
         now_ms = int(time.time() * 1000)
         fresh: list[Metric] = []
         for step, metrics in records:
             for name, value in metrics.items():
-                if step > last.get(name, -1):
+                if step > state.last_step.get(name, -1):
                     fresh.append(Metric(name, float(value), now_ms, int(step)))
-                    last[name] = int(step)
+                    state.last_step[name] = int(step)
+                    if name in SCORE_METRICS:
+                        state.curves.setdefault(name, []).append((int(step), float(value)))
         for i in range(0, len(fresh), MAX_BATCH):
-            self.client.log_batch(run_id, metrics=fresh[i:i + MAX_BATCH])
+            self.client.log_batch(state.run_id, metrics=fresh[i:i + MAX_BATCH])
         return len(fresh)
 
     def finish(self, key: str, status: str, reason: str | None = None) -> None:
-        run_id = self.run_id(key)
+        state = self._trial(key)
         if reason:
-            self.client.set_tag(run_id, "failure_reason", reason[:5000])
-        self.client.set_terminated(run_id, status=status)
+            self.client.set_tag(state.run_id, "failure_reason", reason[:5000])
+        self.client.set_terminated(state.run_id, status=status)
+        state.status = status
 
     def tag(self, key: str, name: str, value: str) -> None:
         self.client.set_tag(self.run_id(key), name, value)
 
-    def children(self) -> list:
-        return self.client.search_runs(
-            [self.experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{self.parent_run_id}'",
-            max_results=5000,
-        )
-
-    def _curve(self, run) -> tuple[str, Curve] | None:
-        for metric in SCORE_METRICS:
-            if metric in run.data.metrics:
-                history = sorted(self.client.get_metric_history(run.info.run_id, metric), key=lambda m: m.step)
-                return metric, Curve.of([m.step for m in history], [m.value for m in history])
-        return None
-
-    def score(self) -> list[dict[str, Any]]:
+    def score(self, only_group_of: str | None = None) -> list[dict[str, Any]]:
         """SE80 and normalised max return for every finished run whose group's baseline is complete.
 
-        Returns one summary row per trial of the grid (scored or not), for the parent's CSV.
+        Logs ``se80``/``norm_max_return`` once per run; returns one summary row per trial of the
+        grid (or of one trial's group), scored or not, for the parent's summary CSV.
         """
-        children = {run.data.tags.get("auxrl.trial_key"): run for run in self.children()}
+        self.sync()
+        groups = _groups(self.trials)
+        if only_group_of is not None:
+            cfg = self.trials[only_group_of]
+            groups = {g: keys for g, keys in groups.items() if g == (cfg.env, cfg.algo, cfg.her)}
         rows = []
-        for keys in _groups(self.trials).values():
-            baseline_keys = [k for k in keys if self.trials[k].aux == "none"]
-            baseline_runs = [children.get(k) for k in baseline_keys]
-            note = ""
-            ref = None
-            if not baseline_keys:
-                note = "no baseline (aux: none) in this grid"
-            elif any(r is None or r.info.status != "FINISHED" for r in baseline_runs):
-                note = "baseline not finished"
-            else:
-                curves = [self._curve(r) for r in baseline_runs]
-                if any(c is None for c in curves):
-                    note = "baseline has no evaluations"
-                else:
-                    ref = baseline_reference([c for _, c in curves])
-                    note = "baseline never improved (degenerate)" if ref.degenerate else ""
-            for key in keys:
-                rows.append(self._score_run(key, children.get(key), ref, note))
+        for keys in groups.values():
+            ref, note = self._reference([k for k in keys if self.trials[k].aux == "none"])
+            rows.extend(self._score_run(key, ref, note) for key in keys)
         return rows
 
-    def _score_run(self, key: str, run, ref: Reference | None, note: str) -> dict[str, Any]:
+    def _reference(self, baseline_keys: list[str]) -> tuple[Reference | None, str]:
+        if not baseline_keys:
+            return None, "no baseline (aux: none) in this grid"
+        if any(self.status(k) != "FINISHED" for k in baseline_keys):
+            return None, "baseline not finished"
+        curves = [self._state[k].curve() for k in baseline_keys]
+        if any(c is None for c in curves):
+            return None, "baseline has no evaluations"
+        ref = baseline_reference([c for _, c in curves])
+        return ref, "baseline never improved (degenerate)" if ref.degenerate else ""
+
+    def _score_run(self, key: str, ref: Reference | None, note: str) -> dict[str, Any]:
         cfg = self.trials[key]
+        state = self._state.get(key)
         row: dict[str, Any] = {
             "key": key, "env": cfg.env, "algo": cfg.algo, "her": cfg.her, "aux": cfg.aux, "seed": cfg.seed,
-            "status": run.info.status if run else "PENDING", "run_id": run.info.run_id if run else "",
+            "status": state.status if state else "PENDING", "run_id": state.run_id if state else "",
             "final": "", "max": "", "se80": "", "se80_reached": "", "norm_max_return": "", "note": note,
         }
-        if run is None:
+        scored = state.curve() if state else None
+        if scored is None:
             return row
-        scored = self._curve(run)
-        if scored is not None:
-            _, curve = scored
-            row["final"], row["max"] = float(curve.values[-1]), float(curve.values.max())
-        if ref is None or ref.degenerate or run.info.status != "FINISHED" or scored is None:
+        metric, curve = scored
+        row["final"], row["max"] = float(curve.values[-1]), float(curve.values.max())
+        if ref is None or ref.degenerate or state.status != "FINISHED":
             return row
-        value = se80(scored[1], ref, cfg.steps)
-        norm = normalized_max_return(scored[1], ref)
+        value = se80(curve, ref, cfg.steps)
+        norm = normalized_max_return(curve, ref)
         row.update(se80="" if value is None else value, se80_reached=value is not None, norm_max_return=norm)
-        if run.data.tags.get("auxrl.scored") != "true":
-            metrics = [Metric("norm_max_return", norm, int(time.time() * 1000), 0)]
+        if not state.scored:
+            now_ms = int(time.time() * 1000)
+            metrics = [Metric("norm_max_return", norm, now_ms, 0)]
             if value is not None:
-                metrics.append(Metric("se80", value, int(time.time() * 1000), 0))
-            self.client.log_batch(run.info.run_id, metrics=metrics, tags=[
+                metrics.append(Metric("se80", value, now_ms, 0))
+            self.client.log_batch(state.run_id, metrics=metrics, tags=[
                 RunTag("se80_reached", str(value is not None).lower()), RunTag("auxrl.scored", "true"),
-                RunTag("auxrl.score_metric", scored[0]),
+                RunTag("auxrl.score_metric", metric),
             ])
+            state.scored = True
         return row
 
     def write_summary(self, rows: list[dict[str, Any]]) -> None:
         buffer = io.StringIO()
-        writer = csv.DictWriter(buffer, fieldnames=list(rows[0]) if rows else ["env"])
+        writer = csv.DictWriter(buffer, fieldnames=list(rows[0]) if rows else ["key"])
         writer.writeheader()
         writer.writerows(rows)
         self.client.log_text(self.parent_run_id, buffer.getvalue(), "summary.csv")
