@@ -29,14 +29,24 @@ STEPS_PER_SEC: dict[tuple[str, str, bool], float] = {
 FALLBACK_ENV = "HalfCheetah-v5"
 
 
+def steps_per_sec(cfg: TrialConfig) -> tuple[float, bool]:
+    """Measured training rate for the trial's (env, algo, OFENet or not); False if assumed."""
+    rate = STEPS_PER_SEC.get((cfg.resolved_env, cfg.algo, cfg.uses_ofenet))
+    if rate is None:
+        return STEPS_PER_SEC[(FALLBACK_ENV, cfg.algo, cfg.uses_ofenet)], False
+    return rate, True
+
+
+def trial_seconds(cfg: TrialConfig) -> float:
+    return cfg.steps / steps_per_sec(cfg)[0]
+
+
 def estimate_cpu_hours(trials: Iterable[TrialConfig]) -> tuple[float, list[str]]:
     seconds, guessed = 0.0, set()
     for cfg in trials:
-        key = (cfg.resolved_env, cfg.algo, cfg.uses_ofenet)
-        rate = STEPS_PER_SEC.get(key)
-        if rate is None:
+        rate, measured = steps_per_sec(cfg)
+        if not measured:
             guessed.add(cfg.resolved_env)
-            rate = STEPS_PER_SEC[(FALLBACK_ENV, cfg.algo, cfg.uses_ofenet)]
         seconds += cfg.steps / rate
     notes = [f"{env}: not measured, assumed to train at {FALLBACK_ENV}'s rate" for env in sorted(guessed)]
     return seconds / 3600, notes

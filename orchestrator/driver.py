@@ -24,7 +24,7 @@ import ray
 from ray import tune
 from tqdm.auto import tqdm
 
-from orchestrator.costs import estimate_cpu_hours
+from orchestrator.costs import estimate_cpu_hours, trial_seconds
 from orchestrator.spec import GridSpec, trial_key
 from orchestrator.tracking import GridRecorder, resolve_tracking_uri
 from orchestrator.trainable import run_trial_on_tune
@@ -188,9 +188,12 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
         ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
                  configure_logging=True, **(ray_init_kwargs or {}))
     trainable = tune.with_resources(run_trial_on_tune, {"cpu": spec.resources.cpu, "gpu": spec.resources.gpu})
+    # Longest trials first (estimated from measured steps/s): a grid's makespan is then close to
+    # total work / workers instead of ending on one long trial while the other workers idle.
+    ordered = sorted(trials, key=lambda k: -trial_seconds(trials[k]))
     param_space = {"grid": tune.grid_search([
-        {"key": key, "trial": cfg.model_dump(mode="json"), "checkpoint_every": spec.execution.checkpoint_every}
-        for key, cfg in trials.items()
+        {"key": key, "trial": trials[key].model_dump(mode="json"), "checkpoint_every": spec.execution.checkpoint_every}
+        for key in ordered
     ])}
     callback = RecordingCallback(recorder, total_steps=sum(c.steps for c in trials.values()), progress=progress)
     concurrent = spec.execution.max_concurrent if max_concurrent is None else max_concurrent
