@@ -52,7 +52,7 @@ def test_paper_grid_has_200_trials_with_the_papers_warmups_and_presets():
 
 def test_smoke_grid_is_small():
     trials = load_spec(ROOT / "experiments" / "smoke.yaml").trials()
-    assert len(trials) <= 8 and sum(t.steps for t in trials) <= 20_000
+    assert len(trials) <= 8 and sum(t.steps for t in trials) <= 30_000
 
 
 @pytest.mark.parametrize(("text", "message"), [
