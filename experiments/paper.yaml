@@ -1,17 +1,24 @@
 # The paper's full grid (Lange et al., Sects. 4-5): five environments x {TD3, SAC} x
-# {baseline, rwp, fsp, fsdp} x 5 seeds = 200 trials. OFENet widths default to each env's
+# {baseline, rwp, fsp, fsdp} x 5 seeds = 200 trials, plus FetchSlideDense with HER x {TD3, SAC}
+# x the same tasks x 5 seeds = 40 more (240 in all). OFENet widths default to each env's
 # Table 1 preset; warm-ups follow Sect. 5 (1,000 steps for Pendulum, 10,000 otherwise).
 # Training lengths follow the original OFENet paper (1M steps; 3M for Humanoid); Pendulum is
-# solved long before, so it runs 50k. The HER part (FetchSlideDense with her: true) is added
-# by the HER issue. `auxrl submit experiments/paper.yaml --dry-run` prints the cost.
+# solved long before, so it runs 50k. Fetch is evaluated over 100 episodes (of 50 steps) and
+# scored by success rate. `auxrl submit experiments/paper.yaml --dry-run` prints the cost.
 name: paper
 grid:
-  env: [Pendulum-v1, Hopper-v2, HalfCheetah-v2, Humanoid-v2, FetchSlideDense-v1]
-  algo: [td3, sac]
-  aux: [none, rwp, fsp, fsdp]
-  seed: [0, 1, 2, 3, 4]
-  her: [false]
+  - env: [Pendulum-v1, Hopper-v2, HalfCheetah-v2, Humanoid-v2, FetchSlideDense-v1]
+    algo: [td3, sac]
+    aux: [none, rwp, fsp, fsdp]
+    seed: [0, 1, 2, 3, 4]
+    her: [false]
+  - env: [FetchSlideDense-v1]
+    algo: [td3, sac]
+    aux: [none, rwp, fsp, fsdp]
+    seed: [0, 1, 2, 3, 4]
+    her: [true]
 train: {steps: 1000000, eval_every: 10000, eval_episodes: 10}
+her_config: {n_sampled_goal: 4}   # 'future' strategy; HER runs' agent settings: workers/her.py
 overrides:
   Pendulum-v1: {train: {steps: 50000, eval_every: 1000}}
   Humanoid-v2: {train: {steps: 3000000}}

@@ -58,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--aux", required=True, metavar="{none,rwp,fsp,fsdp}",
                    help="auxiliary task; none = baseline on raw observations")
     t.add_argument("--seed", required=True, type=_non_negative, help="random seed")
+    t.add_argument("--her", action="store_true", help="hindsight experience replay (goal envs only)")
     t.add_argument("--steps", required=True, type=_positive, help="total environment steps, warm-up included")
     t.add_argument("--eval-every", type=_positive, default=10_000, help="steps between evaluations")
     t.add_argument("--eval-episodes", type=_positive, default=10, help="deterministic episodes per evaluation")
@@ -112,7 +113,7 @@ def trial_config_from_args(args: argparse.Namespace) -> TrialConfig:
         raise UsageError("--resume needs --checkpoint-dir (where the checkpoint is)")
     try:
         return TrialConfig(
-            env=args.env, algo=args.algo, aux=args.aux, seed=args.seed, steps=args.steps,
+            env=args.env, algo=args.algo, aux=args.aux, seed=args.seed, her=args.her, steps=args.steps,
             eval_every=args.eval_every, eval_episodes=args.eval_episodes, warmup_steps=args.warmup_steps,
             pretrain_steps=args.pretrain_steps, log_every=args.log_every, checkpoint_every=checkpoint_every,
             checkpoint_dir=args.checkpoint_dir, device=args.device, threads=args.threads, ofenet=ofenet,

@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from workers.auxiliary import check_task
 from workers.config import ALGOS, TrialConfig, describe_validation_error
 from workers.envs import make_env, resolve_env_id
+from workers.her import HERConfig
 from workers.ofenet import OFENetConfig
 from workers.sac import SACConfig
 from workers.td3 import TD3Config
@@ -116,7 +117,8 @@ class ExecutionSpec(_Strict):
 class GridSpec(_Strict):
     name: str = Field(min_length=1, description="MLflow experiment name and Tune run name")
     tracking: TrackingSpec = Field(default_factory=TrackingSpec)
-    grid: GridAxes
+    grid: list[GridAxes] = Field(description="the axes (or a list of axis blocks: their union)")
+    her_config: HERConfig = Field(default_factory=HERConfig, description="HER relabelling and agent settings")
     train: TrainSpec = Field(default_factory=TrainSpec)
     ofenet: OFENetConfig = Field(default_factory=OFENetConfig, description="default: the env's Table 1 preset")
     td3: TD3Config = Field(default_factory=TD3Config, description="TD3 hyperparameters (workers/td3.py)")
@@ -132,12 +134,27 @@ class GridSpec(_Strict):
             raise ValueError("use letters, digits, '-', '_' and '.' only (it names directories too)")
         return name
 
+    @field_validator("grid", mode="before")
+    @classmethod
+    def _one_block_or_many(cls, grid: Any) -> Any:
+        return [grid] if isinstance(grid, dict) else grid
+
+    @property
+    def blocks(self) -> list[GridAxes]:
+        return self.grid
+
+    @property
+    def envs(self) -> list[str]:
+        return list(dict.fromkeys(env for block in self.blocks for env in block.env))
+
     @model_validator(mode="after")
     def _complete(self) -> GridSpec:
+        if not self.blocks:
+            raise ValueError("grid: needs at least one block of axes")
         for env in self.overrides:
-            if env not in self.grid.env:
+            if env not in self.envs:
                 raise ValueError(f"overrides.{env}: {env!r} is not in grid.env")
-        for env in self.grid.env:
+        for env in self.envs:
             if self.train_values(env).get("steps") is None:
                 raise ValueError(f"train.steps: missing for {env} (set train.steps or overrides.{env}.train.steps)")
         return self
@@ -147,15 +164,17 @@ class GridSpec(_Strict):
         return {**self.train.values(), **(override.train.values() if override else {})}
 
     def trials(self) -> list[TrialConfig]:
-        """The grid in a stable order: env, algo, her, aux, seed."""
-        axes = self.grid
+        """The grid in a stable order: block, env, algo, her, aux, seed."""
         out = []
-        for env, algo, her, aux, seed in itertools.product(axes.env, axes.algo, axes.her, axes.aux, axes.seed):
+        cells = (cell for axes in self.blocks
+                 for cell in itertools.product(axes.env, axes.algo, axes.her, axes.aux, axes.seed))
+        for env, algo, her, aux, seed in cells:
             override = self.overrides.get(env) or Override()
             merged = {part: {**_set_fields(getattr(self, part)), **_set_fields(getattr(override, part))}
                       for part in ("ofenet", "td3", "sac")}
             out.append(TrialConfig(
                 env=env, algo=algo, aux=aux, seed=seed, her=her, **self.train_values(env), **merged,
+                her_config=self.her_config,
                 threads=max(1, int(self.resources.cpu)), device="auto" if self.resources.gpu > 0 else "cpu",
             ))
         return out
@@ -175,34 +194,35 @@ def trial_key(cfg: TrialConfig) -> str:
     return f"{cfg.env}/{cfg.algo}/{cfg.aux}/seed{cfg.seed}/her{int(cfg.her)}"
 
 
-def _line_of(node: yaml.Node | None, loc: tuple) -> int | None:
-    """Line (1-based) of the YAML node at ``loc``, as deep as the document goes."""
-    line = node.start_mark.line + 1 if node is not None else None
+def _locate(root: yaml.Node | None, loc: tuple) -> tuple[str, int | None]:
+    """Dotted path and line (1-based) of ``loc`` in the YAML document, as deep as it goes.
+
+    An index into a node that is a mapping in the document (``grid`` given as one block, which
+    the model holds as a list of one) is skipped, so paths read as the user wrote them.
+    """
+    node, path = root, ""
+    line = root.start_mark.line + 1 if root is not None else None
     for part in loc:
+        if isinstance(part, int) and not isinstance(node, yaml.SequenceNode) and node is not None:
+            continue
+        path += f"[{part}]" if isinstance(part, int) else (f".{part}" if path else str(part))
+        match = None
         if isinstance(node, yaml.MappingNode):
             match = next((v for k, v in node.value if k.value == str(part)), None)
         elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
             match = node.value[part]
-        else:
-            match = None
-        if match is None:
-            break
-        node, line = match, match.start_mark.line + 1
-    return line
+        if match is not None:
+            line = match.start_mark.line + 1
+        node = match
+    return path, line
 
 
 def _format_errors(err: ValidationError, root: yaml.Node | None) -> str:
     lines = []
     for e in err.errors():
-        loc = tuple(p for p in e["loc"] if p not in ("function-after",))
-        path = ""
-        for p in loc:
-            path += f"[{p}]" if isinstance(p, int) else (f".{p}" if path else str(p))
-        line = _line_of(root, loc)
+        path, line = _locate(root, tuple(e["loc"]))
         where = f"{path or 'spec'}" + (f" (line {line})" if line else "")
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key"
+        msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"].removeprefix("Value error, ")
         lines.append(f"{where}: {msg}")
     return "\n".join(lines)
 
@@ -210,12 +230,16 @@ def _format_errors(err: ValidationError, root: yaml.Node | None) -> str:
 def check_envs_build(spec: GridSpec) -> None:
     """Build each environment once, so that a registered but unusable id (e.g. a mujoco-py
     ``-v3``) fails at submission, not in every trial."""
-    for env_id in spec.grid.env:
+    her_envs = {env for block in spec.blocks if True in block.her for env in block.env}
+    for env_id in spec.envs:
         try:
-            env, _ = make_env(env_id)
+            env, info = make_env(env_id)
             env.close()
         except Exception as err:
             raise SpecError(f"grid.env: cannot build {env_id!r}: {err}") from None
+        if env_id in her_envs and not info.goal_env:
+            raise SpecError(f"grid.her: {env_id} has no goals; HER needs a goal env (dict observation with "
+                            "achieved_goal/desired_goal, e.g. FetchSlideDense-v4)")
 
 
 def load_spec(path: str | Path, *, check_envs: bool = True) -> GridSpec:
@@ -238,9 +262,13 @@ def load_spec(path: str | Path, *, check_envs: bool = True) -> GridSpec:
     except ValidationError as err:
         raise SpecError(f"{path}: invalid spec\n{_format_errors(err, root)}") from None
     try:
-        spec.trials()
+        trials = spec.trials()
     except ValidationError as err:
         raise SpecError(f"{path}: invalid trial\n{describe_validation_error(err)}") from None
+    keys = [trial_key(t) for t in trials]
+    if len(set(keys)) != len(keys):
+        twice = sorted({k for k in keys if keys.count(k) > 1})
+        raise SpecError(f"{path}: grid: the blocks repeat trials: {', '.join(twice[:5])}")
     if check_envs:
         check_envs_build(spec)
     return spec

@@ -39,10 +39,13 @@ def test_grid_is_the_product_of_its_axes_with_overrides_applied(tmp_path):
     assert len({trial_key(t) for t in trials}) == len(trials)
 
 
-def test_paper_grid_has_200_trials_with_the_papers_warmups_and_presets():
+def test_paper_grid_has_240_trials_with_the_papers_warmups_and_presets():
     spec = load_spec(ROOT / "experiments" / "paper.yaml", check_envs=False)
     trials = spec.trials()
-    assert len(trials) == 200
+    assert len(trials) == 240
+    her = [t for t in trials if t.her]
+    assert len(her) == 40 and {t.env for t in her} == {"FetchSlideDense-v1"}
+    assert {t.eval_episodes for t in trials if t.env == "FetchSlideDense-v1"} == {100}
     by_env = {t.env: t for t in trials}
     assert by_env["Pendulum-v1"].warmup == 1000 and by_env["Hopper-v2"].warmup == 10000
     assert (by_env["Hopper-v2"].ofenet_layers, by_env["Hopper-v2"].ofenet_units) == (6, 40)
@@ -73,6 +76,13 @@ def test_smoke_grid_is_small():
     (GOOD.replace("Pendulum-v1: {train", "Hopper-v5: {train"), "'Hopper-v5' is not in grid.env"),
     (GOOD.replace("seed: [0, 1]", "seed: [1, 1]"), "grid.seed (line 6): seed lists 1 more than once"),
     (GOOD.replace("Pendulum-v1, HalfCheetah-v2", "Pendulum-v1, Hopper-v3"), "grid.env: cannot build 'Hopper-v3'"),
+    (GOOD.replace("seed: [0, 1]", "seed: [0, 1]\n  her: [true]"), "grid.her: Pendulum-v1 has no goals"),
+    ("name: g\ngrid:\n  - {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0]}\n"
+     "  - {env: [Pendulum-v1], algo: [sac], aux: [none], seed: [0, one]}\ntrain: {steps: 10}\n",
+     "grid[1].seed[1] (line 4)"),
+    ("name: g\ngrid:\n  - {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0]}\n"
+     "  - {env: [Pendulum-v1], algo: [td3], aux: [none, fsp], seed: [0]}\ntrain: {steps: 10}\n",
+     "the blocks repeat trials: Pendulum-v1/td3/none/seed0/her0"),
 ])
 def test_bad_specs_fail_with_field_path_and_line(tmp_path, text, message):
     with pytest.raises(SpecError) as err:

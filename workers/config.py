@@ -8,6 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from workers.auxiliary import check_task
 from workers.envs import EnvPreset, preset_for, resolve_env_id
+from workers.her import HERConfig
 from workers.ofenet import OFENetConfig
 from workers.sac import SACConfig
 from workers.td3 import TD3Config
@@ -25,6 +26,7 @@ class TrialConfig(BaseModel):
     aux: str = Field(description="auxiliary task: none (baseline, raw observations), rwp, fsp, fsdp")
     seed: int = Field(ge=0, description="seeds torch, numpy, the envs and the replay buffer")
     her: bool = Field(False, description="hindsight experience replay (goal envs only)")
+    her_config: HERConfig = Field(default_factory=HERConfig, description="relabelling and agent settings of HER runs")
     steps: int = Field(gt=0, description="total environment steps, warm-up included")
     eval_every: int = Field(10_000, gt=0, description="environment steps between evaluations")
     eval_episodes: int = Field(10, gt=0, description="deterministic episodes per evaluation")
@@ -61,8 +63,6 @@ class TrialConfig(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> TrialConfig:
-        if self.her:
-            raise ValueError("her: hindsight experience replay is not available in this version yet")
         if self.checkpoint_every and not self.checkpoint_dir:
             raise ValueError("checkpoint_every needs a checkpoint_dir")
         return self
@@ -97,10 +97,17 @@ class TrialConfig(BaseModel):
 
     @property
     def run_name(self) -> str:
-        return f"{self.env}/{self.algo}/{self.aux}/seed{self.seed}"
+        algo = f"{self.algo}+her" if self.her else self.algo
+        return f"{self.env}/{algo}/{self.aux}/seed{self.seed}"
+
+    @property
+    def batch(self) -> int:
+        """Transitions per update: HER runs may use their own batch size."""
+        return (self.her_config.batch_size or self.batch_size) if self.her else self.batch_size
 
     def agent_config(self) -> TD3Config | SACConfig:
-        return self.td3 if self.algo == "td3" else self.sac
+        agent = self.td3 if self.algo == "td3" else self.sac
+        return agent.model_copy(update=self.her_config.agent_overrides()) if self.her else agent
 
     def resolved(self) -> dict[str, Any]:
         """The config with every default that depends on the env filled in (for tracking)."""

@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 from workers.auxiliary import aux_target, target_size
 from workers.config import TrialConfig
 from workers.envs import make_env
+from workers.her import HerReplayBuffer
 from workers.ofenet import AuxLearner, Features, OFENet
 from workers.replay import ReplayBuffer
 from workers.sac import SAC
@@ -61,12 +62,16 @@ class Evaluation:
     step: int
     ret: float
     success_rate: float | None
+    """Fraction of episodes whose last step reports is_success (goal envs)."""
     length: float
+    success_any: float | None = None
+    """Fraction of episodes with is_success at any step."""
 
     def metrics(self) -> dict[str, float]:
         out = {"eval/return": self.ret, "eval/episode_length": self.length}
         if self.success_rate is not None:
             out["eval/success_rate"] = self.success_rate
+            out["eval/success_any"] = self.success_any
         return out
 
 
@@ -104,9 +109,17 @@ class Trial:
         self.features = Features(self.ofenet, info.obs_dim, info.act_dim)
         agent_cls = TD3 if cfg.algo == "td3" else SAC
         self.agent: TD3 | SAC = agent_cls(self.features, info.act_dim, cfg.agent_config(), self.device)
-        self.buffer = ReplayBuffer(
-            info.obs_dim, info.act_dim, cfg.buffer_size or cfg.steps, seed=reset_seed(cfg.seed, 3), device=self.device
-        )
+        capacity = cfg.buffer_size or cfg.steps
+        if cfg.her:
+            if not info.goal_env:
+                raise ValueError(f"her: {cfg.env} has no goals (HER needs a dict observation with "
+                                 "observation/achieved_goal/desired_goal, e.g. FetchSlideDense-v4)")
+            self.buffer: ReplayBuffer | HerReplayBuffer = HerReplayBuffer(
+                info.obs_dim, info.act_dim, capacity, seed=reset_seed(cfg.seed, 3), key_dims=self.env.key_dims,
+                compute_reward=self.env.unwrapped.compute_reward, cfg=cfg.her_config, device=self.device)
+        else:
+            self.buffer = ReplayBuffer(info.obs_dim, info.act_dim, capacity, seed=reset_seed(cfg.seed, 3),
+                                       device=self.device)
 
         self.step = 0
         self.pretrained = False
@@ -139,7 +152,7 @@ class Trial:
 
     def _pretrain(self) -> dict[str, float]:
         """OFENet pre-training on the warm-up data (reference code: one update per warm-up step)."""
-        losses = [self._aux_update(self.buffer.sample(self.cfg.batch_size))["aux/loss"]
+        losses = [self._aux_update(self.buffer.sample(self.cfg.batch))["aux/loss"]
                   for _ in range(self.cfg.pretrain)]
         return {"aux/pretrain_loss": float(np.mean(losses))} if losses else {}
 
@@ -159,29 +172,32 @@ class Trial:
         self.obs = next_obs
 
     def _train_step(self) -> None:
-        batch = self.buffer.sample(self.cfg.batch_size)
+        batch = self.buffer.sample(self.cfg.batch)
         if self.aux is not None:
             self._accumulate(self._aux_update(batch))
         self._accumulate(self.agent.update(batch))
 
     def evaluate(self) -> Evaluation:
-        returns, lengths, successes = [], [], []
+        returns, lengths, successes, any_successes = [], [], [], []
         for ep in range(self.cfg.eval_episodes):
             obs, _ = self.eval_env.reset(seed=reset_seed(self.cfg.seed, EVAL_SEED_STREAM, ep))
-            done, ret, length, info = False, 0.0, 0, {}
+            done, ret, length, info, succeeded = False, 0.0, 0, {}, False
             while not done:
                 action = self.agent.act(obs, deterministic=True)
                 obs, reward, terminated, truncated, info = self.eval_env.step(self.to_env_action(action))
                 ret += float(reward)
                 length += 1
+                succeeded = succeeded or bool(info.get("is_success", False))
                 done = terminated or truncated
             returns.append(ret)
             lengths.append(length)
-            if "is_success" in info:
+            if "is_success" in info:  # scored at the episode's last step (paper Sect. 4.3)
                 successes.append(float(info["is_success"]))
+                any_successes.append(float(succeeded))
         return Evaluation(
             step=self.step, ret=float(np.mean(returns)), length=float(np.mean(lengths)),
             success_rate=float(np.mean(successes)) if successes else None,
+            success_any=float(np.mean(any_successes)) if any_successes else None,
         )
 
     def run(self, sink: MetricsSink | None = None, *, progress: bool = True,

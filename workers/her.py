@@ -1,0 +1,132 @@
+"""Hindsight Experience Replay (Andrychowicz et al., 2017) for flattened goal-env observations.
+
+Transitions are stored flat, as the agent and OFENet see them: ``[observation, achieved_goal,
+desired_goal]`` (workers/envs.py). At sample time a fraction k / (k + 1) of the batch (k =
+``n_sampled_goal``, 'future' strategy) gets its desired goal replaced by the achieved goal of a
+transition later in the same episode, in both o_t and o_{t+1}, and its reward recomputed with
+the environment's vectorised ``compute_reward``. The result is the same ``Batch`` as the plain
+buffer, so TD3, SAC and OFENet train on it unchanged (OFENet on the relabelled batch).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from workers.replay import Batch
+
+RewardFn = Callable[[np.ndarray, np.ndarray, dict | None], np.ndarray]
+
+
+class HERConfig(BaseModel):
+    """HER relabelling plus the agent settings HER runs use instead of the plain ones.
+
+    Agent defaults follow RL Zoo's Fetch settings where they matter for HER (gamma 0.95, tau
+    0.05, lr 1e-3) but keep 256-256 nets and batch 256, which a 2-core machine can train
+    (RL Zoo uses 3 x 512 and batch 2048 on a GPU). ``None`` keeps the agent's own value.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    n_sampled_goal: int = Field(4, ge=0, description="relabelled goals per real one ('future' strategy)")
+    gamma: float | None = Field(0.95, gt=0, le=1, description="discount of HER runs")
+    tau: float | None = Field(0.05, gt=0, le=1, description="Polyak rate of HER runs")
+    lr: float | None = Field(1e-3, gt=0, le=1, description="actor/critic learning rate of HER runs")
+    hidden: tuple[int, ...] | None = Field(None, description="actor/critic widths of HER runs")
+    batch_size: int | None = Field(None, gt=0, description="batch of HER runs (None: the trial's)")
+
+    @property
+    def relabel_fraction(self) -> float:
+        return self.n_sampled_goal / (self.n_sampled_goal + 1)
+
+    def agent_overrides(self) -> dict:
+        return {k: v for k, v in {"gamma": self.gamma, "tau": self.tau, "lr": self.lr,
+                                  "hidden": self.hidden}.items() if v is not None}
+
+
+class HerReplayBuffer:
+    """Episode-aware buffer over flat goal observations; relabels with the 'future' strategy."""
+
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int, *, seed: int, key_dims: dict[str, int],
+                 compute_reward: RewardFn, cfg: HERConfig, device: torch.device | str = "cpu"):
+        self.capacity = int(capacity)
+        self.device = torch.device(device)
+        self.rng = np.random.default_rng(seed)
+        self.compute_reward = compute_reward
+        self.relabel_fraction = cfg.relabel_fraction
+        n_obs = key_dims["observation"]
+        n_goal = key_dims["achieved_goal"]
+        self.achieved = slice(n_obs, n_obs + n_goal)
+        self.desired = slice(n_obs + n_goal, n_obs + 2 * n_goal)
+        self.obs = np.zeros((self.capacity, obs_dim), np.float32)
+        self.act = np.zeros((self.capacity, act_dim), np.float32)
+        self.rew = np.zeros(self.capacity, np.float32)
+        self.next_obs = np.zeros((self.capacity, obs_dim), np.float32)
+        self.terminated = np.zeros(self.capacity, np.float32)
+        self.truncated = np.zeros(self.capacity, np.float32)
+        # Absolute transition counts: where each transition's episode starts and ends (exclusive).
+        self.ep_start = np.zeros(self.capacity, np.int64)
+        self.ep_end = np.full(self.capacity, -1, np.int64)  # -1: episode still running
+        self.added = 0
+        self.episode_start = 0
+
+    @property
+    def size(self) -> int:
+        return min(self.added, self.capacity)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, obs: np.ndarray, act: np.ndarray, rew: float, next_obs: np.ndarray,
+            terminated: bool, truncated: bool) -> None:
+        i = self.added % self.capacity
+        self.obs[i], self.act[i], self.rew[i], self.next_obs[i] = obs, act, rew, next_obs
+        self.terminated[i], self.truncated[i] = terminated, truncated
+        self.ep_start[i], self.ep_end[i] = self.episode_start, -1
+        self.added += 1
+        if terminated or truncated:
+            idx = np.arange(self.episode_start, self.added) % self.capacity
+            self.ep_end[idx] = self.added
+            self.episode_start = self.added
+
+    def sample(self, batch_size: int) -> Batch:
+        if self.size == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        oldest = self.added - self.size
+        absolute = self.rng.integers(oldest, self.added, size=batch_size)
+        idx = absolute % self.capacity
+        obs, next_obs, rew = self.obs[idx].copy(), self.next_obs[idx].copy(), self.rew[idx].copy()
+
+        relabel = self.rng.random(batch_size) < self.relabel_fraction
+        if relabel.any():
+            t = absolute[relabel]
+            end = np.where(self.ep_end[idx[relabel]] < 0, self.added, self.ep_end[idx[relabel]])
+            future = self.rng.integers(t, end)  # a later (or the same) transition of the episode
+            goals = self.next_obs[future % self.capacity, self.achieved]
+            obs[relabel, self.desired] = goals
+            next_obs[relabel, self.desired] = goals
+            rew[relabel] = self.compute_reward(next_obs[relabel, self.achieved], goals, None)
+
+        def tensor(array: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(array).to(self.device)
+
+        return Batch(obs=tensor(obs), act=tensor(self.act[idx]), rew=tensor(rew.astype(np.float32)),
+                     next_obs=tensor(next_obs), terminated=tensor(self.terminated[idx]),
+                     truncated=tensor(self.truncated[idx]))
+
+    _FIELDS = ("obs", "act", "rew", "next_obs", "terminated", "truncated", "ep_start", "ep_end")
+
+    def state_dict(self) -> dict:
+        n = self.size
+        return {"added": self.added, "episode_start": self.episode_start, "rng": self.rng.bit_generator.state,
+                **{f: getattr(self, f)[:n].copy() for f in self._FIELDS}}
+
+    def load_state_dict(self, state: dict) -> None:
+        n = min(int(state["added"]), self.capacity)
+        for f in self._FIELDS:
+            getattr(self, f)[:n] = state[f]
+        self.added, self.episode_start = int(state["added"]), int(state["episode_start"])
+        self.rng.bit_generator.state = state["rng"]
