@@ -101,6 +101,24 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--no-progress", action="store_true", help="no live progress bar")
     sm.set_defaults(handler=cmd_submit)
 
+    rp = sub.add_parser(
+        "report", help="draw the paper's figures and tables from an experiment's MLflow runs",
+        description="Read EXPERIMENT's auxrl runs from MLflow (partial and running grids too) and write the "
+        "learning curves (Figs. 3, 4), the efficiency map (Fig. 5), per-group tables, an aggregate across "
+        "environments (IQM with stratified-bootstrap CIs, probability of improvement) and index.html; "
+        "everything is also attached to the grid's parent run under report/.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    rp.add_argument("experiment", help="MLflow experiment name (a grid spec's name:)")
+    rp.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, "
+                    "else sqlite:///mlflow.db)")
+    rp.add_argument("--out", default=None, help="output directory (default: reports/EXPERIMENT)")
+    rp.add_argument("--format", default="png", help="figure formats, comma-separated: png, svg, pdf")
+    rp.add_argument("--smooth", type=_positive, default=3,
+                    help="trailing moving average over K evaluations for the curves (1 = none)")
+    rp.add_argument("--no-attach", action="store_true", help="do not attach the report to the parent run")
+    rp.set_defaults(handler=cmd_report)
+
     envs = sub.add_parser("envs", help="list the environments: the paper's, their aliases, all registered ids")
     envs.set_defaults(handler=cmd_envs)
     return parser
@@ -190,6 +208,32 @@ def cmd_submit(args: argparse.Namespace) -> int:
     print(f"grid {spec.name}: {result.finished} trials finished, {result.failed} failed "
           f"(MLflow parent run {result.parent_run_id})")
     return 1 if result.failed else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from orchestrator.tracking import TrackingError, attach_artifacts, load_experiment
+
+    formats = [f.strip().lower() for f in args.format.split(",") if f.strip()]
+    bad = [f for f in formats if f not in ("png", "svg", "pdf")]
+    if bad or not formats:
+        raise UsageError(f"--format: choose from png, svg, pdf (got {args.format!r})")
+    try:
+        record = load_experiment(args.experiment, tracking_uri=args.tracking_uri)
+    except TrackingError as err:
+        raise UsageError(str(err)) from None
+    from dashboards.report import build, close, write
+
+    report = build(record, smooth_k=args.smooth)
+    out = Path(args.out or Path("reports") / args.experiment)
+    written = write(report, out, formats=formats, title=f"auxrl report: {args.experiment}")
+    close(report)
+    for note in report.notes:
+        print(f"note: {note}")
+    print(f"wrote {len(written)} files to {out} (open {out / 'index.html'})")
+    if record.parent_run_id and not args.no_attach:
+        attach_artifacts(record.parent_run_id, out, tracking_uri=args.tracking_uri)
+        print(f"attached to the grid's parent run {record.parent_run_id} under report/")
+    return 0
 
 
 def cmd_envs(args: argparse.Namespace) -> int:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import mlflow
 from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
@@ -355,3 +356,86 @@ def _groups(trials: Mapping[str, TrialConfig]) -> dict[tuple, list[str]]:
     for key, cfg in trials.items():
         groups.setdefault((cfg.env, cfg.algo, cfg.her), []).append(key)
     return groups
+
+
+class TrackingError(Exception):
+    """The tracking store cannot give what was asked (unknown experiment, unreachable server)."""
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """One trial run as read back from MLflow: its axes, status and scored curve."""
+
+    run_id: str
+    env: str
+    algo: str
+    aux: str
+    seed: int
+    her: bool
+    status: str
+    total_steps: int
+    metric: str
+    """eval/success_rate on goal envs, else eval/return."""
+    curve: Curve | None
+
+
+@dataclass(frozen=True)
+class ExperimentRecord:
+    experiment: str
+    runs: list[RunRecord]
+    parent_run_id: str | None
+    spec_text: str | None
+
+
+def load_experiment(experiment: str, *, tracking_uri: str | None = None) -> ExperimentRecord:
+    """Every auxrl trial run of ``experiment`` with its curve, and the grid's parent run and spec."""
+    uri = resolve_tracking_uri(tracking_uri)
+    if uri.startswith("http"):
+        # Fail in seconds, not after MLflow's default minutes of retries.
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+    elif uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).exists():
+        raise TrackingError(f"no MLflow store at {uri}")
+    client = MlflowClient(tracking_uri=uri)
+    try:
+        exp = client.get_experiment_by_name(experiment)
+    except Exception as err:  # connection refused, DNS, HTTP errors: the server is not there
+        raise TrackingError(f"cannot reach the tracking server {uri}: {type(err).__name__}: "
+                            f"{str(err).splitlines()[0][:300]}") from None
+    if exp is None:
+        names = sorted(e.name for e in client.search_experiments())
+        raise TrackingError(f"unknown experiment {experiment!r} in {uri}; experiments there: "
+                            f"{', '.join(names) or '(none)'}")
+    runs = client.search_runs([exp.experiment_id], max_results=50_000)
+    trials = [r for r in runs if r.data.tags.get("auxrl.kind") == "trial"]
+    if not trials:
+        raise TrackingError(f"experiment {experiment!r} holds no auxrl runs (runs tagged auxrl.kind=trial)")
+    parents = sorted((r for r in runs if r.data.tags.get("auxrl.kind") == "grid"), key=lambda r: r.info.start_time)
+    parent = parents[-1] if parents else None
+    spec_text = None
+    if parent is not None:
+        try:
+            spec_text = mlflow.artifacts.load_text(f"{parent.info.artifact_uri}/spec.yaml")
+        except Exception:  # an older or hand-made parent without the spec
+            spec_text = None
+    records = []
+    for run in trials:
+        metric = next((m for m in SCORE_METRICS if m in run.data.metrics), "eval/return")
+        curve = None
+        if metric in run.data.metrics:
+            history = sorted(client.get_metric_history(run.info.run_id, metric), key=lambda m: m.step)
+            curve = Curve.of([m.step for m in history], [m.value for m in history])
+        tags, params = run.data.tags, run.data.params
+        records.append(RunRecord(
+            run_id=run.info.run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
+            her=tags.get("her", "false") == "true", status=run.info.status,
+            total_steps=int(params.get("steps", curve.steps[-1] if curve else 0)), metric=metric, curve=curve,
+        ))
+    return ExperimentRecord(experiment=experiment, runs=records,
+                            parent_run_id=parent.info.run_id if parent else None, spec_text=spec_text)
+
+
+def attach_artifacts(parent_run_id: str, directory: str | os.PathLike, *, tracking_uri: str | None = None,
+                     artifact_path: str = "report") -> None:
+    MlflowClient(tracking_uri=resolve_tracking_uri(tracking_uri)).log_artifacts(
+        parent_run_id, str(directory), artifact_path)

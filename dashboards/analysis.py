@@ -1,0 +1,166 @@
+"""What the report computes from the runs read back from MLflow: pure functions, no I/O.
+
+Groups are env x algo x her (SE80's unit, Sect. 6); within a group, each auxiliary task has
+its seeds. Scores are recomputed from the curves with workers.metrics (the same functions the
+driver logs with), so a partial or running grid is scored from what exists.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from orchestrator.tracking import RunRecord
+from workers.metrics import Curve, Reference, baseline_reference, normalized_max_return, se80
+
+AUX_ORDER = ("none", "rwp", "fsp", "fsdp")
+
+
+@dataclass(frozen=True)
+class Group:
+    env: str
+    algo: str
+    her: bool
+
+    @property
+    def label(self) -> str:
+        return f"{self.env} / {self.algo}{' + HER' if self.her else ''}"
+
+
+@dataclass
+class Cell:
+    """One group x auxiliary task: its runs and their scores (None where undefined)."""
+
+    group: Group
+    aux: str
+    runs: list[RunRecord]
+    expected: int | None
+    se80: list[float | None] = field(default_factory=list)
+    norm: list[float | None] = field(default_factory=list)
+    note: str = ""
+
+    @property
+    def finals(self) -> list[float]:
+        return [float(r.curve.values[-1]) for r in self.runs if r.curve is not None]
+
+
+def smooth(values: np.ndarray, k: int) -> np.ndarray:
+    """Trailing moving average over k evaluations (k = 1: none); the first points average fewer."""
+    if k <= 1:
+        return values
+    cumsum = np.cumsum(np.insert(values, 0, 0.0))
+    idx = np.arange(1, len(values) + 1)
+    lo = np.maximum(idx - k, 0)
+    return (cumsum[idx] - cumsum[lo]) / (idx - lo)
+
+
+def seed_band(curves: Sequence[Curve], k: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, mean, min, max) over seeds on the evaluation steps all of them reached."""
+    common = curves[0].steps
+    for c in curves[1:]:
+        common = np.intersect1d(common, c.steps)
+    stacked = np.array([smooth(c.values[np.searchsorted(c.steps, common)], k) for c in curves])
+    return common, stacked.mean(0), stacked.min(0), stacked.max(0)
+
+
+def groups_of(runs: Sequence[RunRecord]) -> dict[Group, dict[str, list[RunRecord]]]:
+    out: dict[Group, dict[str, list[RunRecord]]] = {}
+    for run in sorted(runs, key=lambda r: (r.env, r.algo, r.her, r.seed)):
+        out.setdefault(Group(run.env, run.algo, run.her), {}).setdefault(run.aux, []).append(run)
+    return out
+
+
+def score_cells(runs: Sequence[RunRecord], expected: dict[tuple, int] | None = None) -> list[Cell]:
+    """Cells of every group, scored against the group's finished baseline runs."""
+    cells = []
+    for group, by_aux in groups_of(runs).items():
+        baseline = [r for r in by_aux.get("none", []) if r.status == "FINISHED" and r.curve is not None]
+        ref: Reference | None = None
+        note = ""
+        if not baseline:
+            note = "no finished baseline run: not scored"
+        else:
+            ref = baseline_reference([r.curve for r in baseline])
+            if ref.degenerate:
+                note, ref = "baseline never improved on its step-0 score: not scored", None
+        for aux in sorted(by_aux, key=lambda a: AUX_ORDER.index(a) if a in AUX_ORDER else 99):
+            runs_ = by_aux[aux]
+            key = (group.env, group.algo, group.her, aux)
+            cell = Cell(group, aux, runs_, (expected or {}).get(key), note=note)
+            for r in runs_:
+                scoreable = ref is not None and r.curve is not None
+                cell.se80.append(se80(r.curve, ref, r.total_steps) if scoreable else None)
+                cell.norm.append(normalized_max_return(r.curve, ref) if scoreable else None)
+            cells.append(cell)
+    return cells
+
+
+def iqm(values: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50% (rliable's aggregate)."""
+    values = np.sort(np.asarray(values, dtype=float))
+    n = len(values)
+    lo, hi = int(np.floor(0.25 * n)), int(np.ceil(0.75 * n))
+    return float(values[lo:hi].mean()) if hi > lo else float(values.mean())
+
+
+def _strata(cells: Sequence[Cell], aux: str) -> list[np.ndarray]:
+    return [np.array([v for v in c.norm if v is not None]) for c in cells
+            if c.aux == aux and any(v is not None for v in c.norm)]
+
+
+def stratified_bootstrap(strata: Sequence[np.ndarray], statistic, *, reps: int = 2000, seed: int = 0,
+                         alpha: float = 0.05) -> tuple[float, float, float]:
+    """Point estimate and percentile CI, resampling runs with replacement within each stratum."""
+    rng = np.random.default_rng(seed)
+    point = statistic(strata)
+    samples = [statistic([s[rng.integers(0, len(s), len(s))] for s in strata]) for _ in range(reps)]
+    lo, hi = np.quantile(samples, [alpha / 2, 1 - alpha / 2])
+    return point, float(lo), float(hi)
+
+
+def probability_of_improvement(x: Sequence[np.ndarray], y: Sequence[np.ndarray]) -> float:
+    """P(X > Y) averaged over strata (ties count one half), as in rliable."""
+    probs = []
+    for a, b in zip(x, y, strict=True):
+        greater = (a[:, None] > b[None, :]).mean()
+        ties = (a[:, None] == b[None, :]).mean()
+        probs.append(greater + 0.5 * ties)
+    return float(np.mean(probs))
+
+
+@dataclass(frozen=True)
+class Aggregate:
+    aux: str
+    runs: int
+    iqm: float
+    iqm_low: float
+    iqm_high: float
+    p_improve: float | None
+    p_low: float | None
+    p_high: float | None
+
+
+def aggregate(cells: Sequence[Cell], *, reps: int = 2000, seed: int = 0) -> list[Aggregate]:
+    """Across environments, per auxiliary task: IQM of normalised max return (stratified
+    bootstrap 95% CI) and the probability of improvement over the baseline in the same groups."""
+    out = []
+    for aux in [a for a in AUX_ORDER if any(c.aux == a for c in cells)]:
+        strata = _strata(cells, aux)
+        if not strata:
+            continue
+        point, lo, hi = stratified_bootstrap(strata, lambda s: iqm(np.concatenate(s)), reps=reps, seed=seed)
+        p = p_lo = p_hi = None
+        if aux != "none":
+            pairs = [(np.array([v for v in c.norm if v is not None]), np.array([v for v in b.norm if v is not None]))
+                     for c in cells if c.aux == aux
+                     for b in cells if b.aux == "none" and b.group == c.group]
+            pairs = [(a, b) for a, b in pairs if len(a) and len(b)]
+            if pairs:
+                xs, ys = [a for a, _ in pairs], [b for _, b in pairs]
+                n = len(xs)
+                p, p_lo, p_hi = stratified_bootstrap(
+                    xs + ys, lambda s, n=n: probability_of_improvement(s[:n], s[n:]), reps=reps, seed=seed)
+        out.append(Aggregate(aux, sum(len(s) for s in strata), point, lo, hi, p, p_lo, p_hi))
+    return out

@@ -1,0 +1,241 @@
+"""``auxrl report``: the paper's Figs. 3-5 and tables from what MLflow holds, bundled in index.html.
+
+Curves (Figs. 3, 4): one figure per algorithm (and HER setting), a panel per environment, a
+line per auxiliary task: seed mean of the smoothed curves with the min-max band across seeds.
+Efficiency map (Fig. 5): per environment, normalised max return against SE80 at the seed
+mean, error bars from the best to the worst seed, TD3 solid and SAC dotted. Tables per group
+and, beyond the paper, an aggregate across environments (IQM with stratified-bootstrap CIs and
+the probability of improvement over the baseline).
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from dashboards.analysis import AUX_ORDER, Aggregate, Cell, Group, aggregate, score_cells, seed_band
+from orchestrator.tracking import ExperimentRecord, RunRecord
+
+COLORS = {"none": "#444444", "rwp": "#d62728", "fsp": "#1f77b4", "fsdp": "#2ca02c"}
+LINESTYLES = {"td3": "-", "sac": ":"}
+LABELS = {"none": "baseline", "rwp": "rwp", "fsp": "fsp", "fsdp": "fsdp"}
+
+
+@dataclass
+class Report:
+    figures: dict[str, plt.Figure]
+    cells: list[Cell]
+    aggregates: list[Aggregate]
+    notes: list[str]
+    table_rows: list[dict]
+
+
+def _ylabel(runs: Sequence[RunRecord]) -> str:
+    return "success rate" if any(r.metric == "eval/success_rate" for r in runs) else "return"
+
+
+def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int) -> plt.Figure:
+    envs = sorted({r.env for r in runs})
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.4), squeeze=False)
+    for ax, env in zip(axes[0], envs, strict=True):
+        env_runs = [r for r in runs if r.env == env and r.curve is not None]
+        for aux in [a for a in AUX_ORDER if any(r.aux == a for r in env_runs)]:
+            curves = [r.curve for r in env_runs if r.aux == aux]
+            steps, mean, low, high = seed_band(curves, smooth_k)
+            ax.plot(steps, mean, color=COLORS.get(aux), label=f"{LABELS.get(aux, aux)} ({len(curves)})")
+            ax.fill_between(steps, low, high, color=COLORS.get(aux), alpha=0.2, linewidth=0)
+        ax.set_title(env)
+        ax.set_xlabel("training steps")
+        ax.set_ylabel(_ylabel(env_runs))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, title="task (seeds)", title_fontsize=8)
+    title = f"{algo.upper()}{' + HER' if her else ''}: seed mean, band = min-max across seeds"
+    fig.suptitle(title + (f", smoothed over {smooth_k} evaluations" if smooth_k > 1 else ""))
+    fig.tight_layout()
+    return fig
+
+
+def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
+    """Fig. 5: normalised max return (y) against SE80 (x); returns the figure and its notes."""
+    panels = sorted({(c.group.env, c.group.her) for c in cells})
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
+    notes = []
+    for ax, (env, her) in zip(axes[0], panels, strict=True):
+        for cell in [c for c in cells if (c.group.env, c.group.her) == (env, her)]:
+            reached = [(s, n) for s, n in zip(cell.se80, cell.norm, strict=True) if s is not None and n is not None]
+            label = f"{cell.group.algo}/{cell.aux}"
+            if not reached:
+                why = cell.note or "threshold never reached"
+                notes.append(f"{cell.group.label} / {cell.aux}: not drawn ({why})")
+                continue
+            if len(reached) < len(cell.runs):
+                notes.append(f"{cell.group.label} / {cell.aux}: {len(reached)} of {len(cell.runs)} seeds reached "
+                             "the threshold; the marker averages those")
+            se, nm = np.array(reached).T
+            x, y = se.mean(), nm.mean()
+            # Error bars from the best to the worst seed (SE80: lower is better; norm: higher is better).
+            bars = ax.errorbar([x], [y], xerr=[[x - se.min()], [se.max() - x]], yerr=[[y - nm.min()], [nm.max() - y]],
+                               fmt="o", color=COLORS.get(cell.aux), capsize=3, label=label)
+            for line in bars[2]:
+                line.set_linestyle(LINESTYLES.get(cell.group.algo, "-"))
+        ax.axhline(1.0, color="#999999", linewidth=0.8)
+        ax.set_title(f"{env}{' + HER' if her else ''}")
+        ax.set_xlabel("SE80 (fraction of training steps, lower is better)")
+        ax.set_ylabel("normalised max return")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, ncol=2)
+    fig.suptitle("Efficiency map: seed mean, bars best to worst seed; TD3 solid, SAC dotted")
+    fig.tight_layout()
+    return fig, notes
+
+
+def _fmt(values: Sequence[float | None], *, lower_is_better: bool) -> str:
+    defined = [v for v in values if v is not None]
+    if not defined:
+        return "never reached" if values else "-"
+    worst, best = (max(defined), min(defined)) if lower_is_better else (min(defined), max(defined))
+    missing = f" ({len(values) - len(defined)} never)" if len(defined) < len(values) else ""
+    return f"{np.mean(defined):.3f} [{worst:.3f}, {best:.3f}]{missing}"
+
+
+def table_rows(cells: Sequence[Cell]) -> list[dict]:
+    rows = []
+    for c in cells:
+        finals = c.finals
+        rows.append({
+            "env": c.group.env, "algo": c.group.algo, "her": c.group.her, "aux": c.aux,
+            "se80 mean [worst, best]": _fmt(c.se80, lower_is_better=True) if not c.note else c.note,
+            "norm max return mean [worst, best]": _fmt(c.norm, lower_is_better=False) if not c.note else c.note,
+            "final mean +- std": f"{np.mean(finals):.3f} +- {np.std(finals):.3f}" if finals else "-",
+            "runs / expected": f"{len(c.runs)} / {c.expected if c.expected is not None else '?'}",
+        })
+    return rows
+
+
+def expected_counts(spec_text: str | None) -> dict[tuple, int] | None:
+    """Trials per (env, algo, her, aux) in the grid's spec, or None without a readable spec."""
+    if not spec_text:
+        return None
+    import tempfile
+
+    from orchestrator.spec import SpecError, load_spec
+
+    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
+        f.write(spec_text)
+    try:
+        trials = load_spec(f.name, check_envs=False).trials()
+    except SpecError:
+        return None
+    finally:
+        Path(f.name).unlink(missing_ok=True)
+    counts: dict[tuple, int] = {}
+    for t in trials:
+        key = (t.env, t.algo, t.her, t.aux)
+        counts[key] = counts.get(key, 0) + 1
+    return counts
+
+
+def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000) -> Report:
+    expected = expected_counts(record.spec_text)
+    cells = score_cells(record.runs, expected)
+    figures: dict[str, plt.Figure] = {}
+    notes: list[str] = []
+    for algo, her in sorted({(r.algo, r.her) for r in record.runs}):
+        runs = [r for r in record.runs if (r.algo, r.her) == (algo, her)]
+        figures[f"curves_{algo}{'_her' if her else ''}"] = curves_figure(runs, algo, her, smooth_k)
+    figures["efficiency_map"], map_notes = efficiency_figure(cells)
+    notes += map_notes
+    if expected is not None:
+        seen = {(r.env, r.algo, r.her, r.aux): 0 for r in record.runs}
+        for r in record.runs:
+            seen[(r.env, r.algo, r.her, r.aux)] += 1
+        missing = sum(n - seen.get(k, 0) for k, n in expected.items() if n > seen.get(k, 0))
+        if missing:
+            notes.insert(0, f"{missing} of {sum(expected.values())} trials of the grid have no run yet")
+    else:
+        notes.insert(0, "no grid spec found on a parent run: expected run counts unknown")
+    unfinished = [r for r in record.runs if r.status != "FINISHED"]
+    if unfinished:
+        statuses = ", ".join(sorted({r.status for r in unfinished}))
+        notes.insert(0, f"{len(unfinished)} runs are not finished ({statuses}): drawn as far as they got, "
+                        "scored only where the baseline is finished")
+    return Report(figures, cells, aggregate(cells, reps=reps), notes, table_rows(cells))
+
+
+def _markdown(rows: Sequence[dict]) -> str:
+    if not rows:
+        return "(nothing to show)\n"
+    keys = list(rows[0])
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _csv(path: Path, rows: Sequence[dict]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["empty"])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def aggregate_rows(aggregates: Sequence[Aggregate]) -> list[dict]:
+    def fmt(x: float | None) -> str:
+        return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"
+
+    return [{"aux": a.aux, "runs": a.runs, "IQM norm max return": fmt(a.iqm),
+             "IQM 95% CI": f"[{fmt(a.iqm_low)}, {fmt(a.iqm_high)}]",
+             "P(improvement over baseline)": fmt(a.p_improve),
+             "P 95% CI": "-" if a.p_improve is None else f"[{fmt(a.p_low)}, {fmt(a.p_high)}]"} for a in aggregates]
+
+
+def write(report: Report, out: Path, *, formats: Sequence[str] = ("png",), title: str = "auxrl report") -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, fig in report.figures.items():
+        for fmt in formats:
+            path = out / f"{name}.{fmt}"
+            fig.savefig(path, dpi=110)
+            written.append(path)
+    agg = aggregate_rows(report.aggregates)
+    for stem, rows in (("table", report.table_rows), ("aggregate", agg)):
+        _csv(out / f"{stem}.csv", rows)
+        (out / f"{stem}.md").write_text(_markdown(rows))
+        written += [out / f"{stem}.csv", out / f"{stem}.md"]
+    image = formats[0]
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
+             "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
+             "td,th{border:1px solid #ccc;padding:3px 6px;font-size:13px}img{max-width:100%}</style></head><body>",
+             f"<h1>{html.escape(title)}</h1>"]
+    if report.notes:
+        parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in report.notes) + "</ul>")
+    for name in report.figures:
+        parts.append(f"<h2>{html.escape(name)}</h2><img src='{name}.{image}' alt='{html.escape(name)}'>")
+    for heading, rows in (("Per group", report.table_rows), ("Across environments (IQM, rliable method)", agg)):
+        parts.append(f"<h2>{heading}</h2><table>")
+        if rows:
+            parts.append("<tr>" + "".join(f"<th>{html.escape(k)}</th>" for k in rows[0]) + "</tr>")
+            parts += ["<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in r.values()) + "</tr>" for r in rows]
+        parts.append("</table>")
+    parts.append("</body></html>")
+    (out / "index.html").write_text("\n".join(parts))
+    written.append(out / "index.html")
+    return written
+
+
+def close(report: Report) -> None:
+    for fig in report.figures.values():
+        plt.close(fig)
+
+
+__all__ = ["Group", "Report", "build", "close", "write"]

@@ -1,0 +1,133 @@
+"""``auxrl report`` on a real MLflow store filled with synthetic curves of known SE80 / norm max."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from matplotlib.collections import PolyCollection
+from mlflow.entities import Metric
+from mlflow.tracking import MlflowClient
+
+from dashboards.analysis import iqm, probability_of_improvement
+from dashboards.report import build, close
+from orchestrator import cli
+from orchestrator.tracking import load_experiment
+
+SPEC = """\
+name: synth
+grid: {env: [Pendulum-v1, Hopper-v5], algo: [td3], aux: [none, fsp], seed: [0, 1]}
+train: {steps: 1000}
+"""
+STEPS = list(range(0, 1001, 100))
+BASE = np.linspace(0, 100, 11)  # R0 = 0, Rmax = 100, threshold 80 reached at step 800
+
+
+def log_run(client, exp_id, parent, env, aux, seed, values, status="FINISHED"):
+    tags = {"auxrl.kind": "trial", "env": env, "algo": "td3", "aux": aux, "seed": str(seed), "her": "false",
+            "mlflow.parentRunId": parent}
+    run = client.create_run(exp_id, run_name=f"{env}/td3/{aux}/seed{seed}", tags=tags)
+    client.log_param(run.info.run_id, "steps", "1000")
+    now = int(time.time() * 1000)
+    client.log_batch(run.info.run_id, metrics=[Metric("eval/return", float(v), now, s)
+                                               for s, v in zip(STEPS, values, strict=False)])
+    client.set_terminated(run.info.run_id, status=status)
+
+
+@pytest.fixture
+def store(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("synth")
+    parent = client.create_run(exp_id, run_name="synth", tags={"auxrl.kind": "grid"}).info.run_id
+    client.log_text(parent, SPEC, "spec.yaml")
+    log_run(client, exp_id, parent, "Pendulum-v1", "none", 0, BASE)
+    log_run(client, exp_id, parent, "Pendulum-v1", "none", 1, BASE)
+    log_run(client, exp_id, parent, "Pendulum-v1", "fsp", 0, 2 * BASE)  # SE80 0.4, norm 2.0
+    log_run(client, exp_id, parent, "Pendulum-v1", "fsp", 1, 0.5 * BASE)  # never reached, norm 0.5
+    log_run(client, exp_id, parent, "Hopper-v5", "fsp", 0, BASE[:6], status="RUNNING")  # no baseline, running
+    return uri, client, parent
+
+
+def test_tables_hold_exactly_the_constructed_scores(store, tmp_path):
+    uri, _, _ = store
+    report = build(load_experiment("synth", tracking_uri=uri), smooth_k=1, reps=200)
+    rows = {(r["env"], r["aux"]): r for r in report.table_rows}
+    assert rows[("Pendulum-v1", "none")]["se80 mean [worst, best]"] == "0.800 [0.800, 0.800]"
+    assert rows[("Pendulum-v1", "none")]["norm max return mean [worst, best]"] == "1.000 [1.000, 1.000]"
+    assert rows[("Pendulum-v1", "fsp")]["se80 mean [worst, best]"] == "0.400 [0.400, 0.400] (1 never)"
+    assert rows[("Pendulum-v1", "fsp")]["norm max return mean [worst, best]"] == "1.250 [0.500, 2.000]"
+    assert rows[("Pendulum-v1", "fsp")]["final mean +- std"] == "125.000 +- 75.000"
+    assert rows[("Pendulum-v1", "fsp")]["runs / expected"] == "2 / 2"
+    assert rows[("Hopper-v5", "fsp")]["se80 mean [worst, best]"] == "no finished baseline run: not scored"
+    assert rows[("Hopper-v5", "fsp")]["runs / expected"] == "1 / 2"
+    text = " ".join(report.notes)
+    assert "1 runs are not finished (RUNNING)" in text
+    assert "3 of 8 trials of the grid have no run yet" in text  # Hopper: 2 baselines + 1 fsp seed missing
+    assert "1 of 2 seeds reached the threshold" in text
+    close(report)
+
+
+def test_figures_have_the_expected_panels_lines_and_bands(store):
+    uri, _, _ = store
+    report = build(load_experiment("synth", tracking_uri=uri), smooth_k=1, reps=100)
+    assert set(report.figures) == {"curves_td3", "efficiency_map"}
+    curves = report.figures["curves_td3"]
+    panels = {ax.get_title(): ax for ax in curves.axes}
+    assert set(panels) == {"Pendulum-v1", "Hopper-v5"}
+    pendulum = panels["Pendulum-v1"]
+    assert [line.get_label() for line in pendulum.get_lines()] == ["baseline (2)", "fsp (2)"]
+    assert sum(isinstance(c, PolyCollection) for c in pendulum.collections) == 2  # min-max bands
+    fsp_line = pendulum.get_lines()[1]
+    np.testing.assert_allclose(fsp_line.get_ydata(), 1.25 * BASE)  # seed mean of 2x and 0.5x
+    band = [c for c in pendulum.collections if isinstance(c, PolyCollection)][1].get_paths()[0].vertices
+    assert band[:, 1].max() == pytest.approx(200) and band[:, 1].min() == pytest.approx(0)
+    assert [line.get_label() for line in panels["Hopper-v5"].get_lines()] == ["fsp (1)"]
+    emap = report.figures["efficiency_map"]
+    assert sorted(ax.get_title() for ax in emap.axes) == ["Hopper-v5", "Pendulum-v1"]
+    close(report)
+
+
+def test_smoothing_is_a_trailing_mean():
+    from dashboards.analysis import smooth
+
+    np.testing.assert_allclose(smooth(np.array([0.0, 3.0, 6.0, 9.0]), 2), [0.0, 1.5, 4.5, 7.5])
+    np.testing.assert_allclose(smooth(np.array([1.0, 2.0]), 1), [1.0, 2.0])
+
+
+def test_aggregates_by_hand():
+    assert iqm(np.array([0.0, 1.0, 2.0, 3.0, 100.0, -100.0, 1.5, 2.5])) == pytest.approx(np.mean([1.0, 1.5, 2.0, 2.5]))
+    assert probability_of_improvement([np.array([2.0, 3.0])], [np.array([1.0, 3.0])]) == pytest.approx(0.625)
+
+
+def test_cli_writes_files_and_attaches_them_to_the_parent_run(store, tmp_path, capsys):
+    uri, client, parent = store
+    out = tmp_path / "report"
+    assert cli.main(["report", "synth", "--tracking-uri", uri, "--out", str(out), "--format", "png,svg"]) == 0
+    for name in ("curves_td3.png", "curves_td3.svg", "efficiency_map.png", "table.csv", "table.md",
+                 "aggregate.csv", "aggregate.md", "index.html"):
+        assert (out / name).stat().st_size > 0, name
+    html = (out / "index.html").read_text()
+    assert "curves_td3.png" in html and "efficiency_map.png" in html and "not finished" in html
+    attached = {a.path for a in client.list_artifacts(parent, "report")}
+    assert {"report/index.html", "report/curves_td3.png", "report/table.csv"} <= attached
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["nope"], "unknown experiment 'nope'"),
+    (["empty"], "holds no auxrl runs"),
+    (["synth", "--format", "gif"], "--format: choose from png, svg, pdf"),
+])
+def test_clear_errors(store, capsys, args, message):
+    uri, client, _ = store
+    client.create_experiment("empty")
+    assert cli.main(["report", *args, "--tracking-uri", uri]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_unreachable_server_is_a_clear_error(capsys):
+    start = time.time()
+    assert cli.main(["report", "synth", "--tracking-uri", "http://127.0.0.1:9"]) == 2
+    assert "cannot reach the tracking server http://127.0.0.1:9" in capsys.readouterr().err
+    assert time.time() - start < 60
