@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import html
 import math
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +30,13 @@ from orchestrator.tracking import ExperimentRecord, RunRecord
 COLORS = {"none": "#444444", "rwp": "#d62728", "fsp": "#1f77b4", "fsdp": "#2ca02c"}
 LINESTYLES = {"td3": "-", "sac": ":"}
 LABELS = {"none": "baseline", "rwp": "rwp", "fsp": "fsp", "fsdp": "fsdp"}
+MARKERS = {"td3": "o", "sac": "s"}
+
+
+def _title(fig: plt.Figure, text: str) -> None:
+    """A suptitle wrapped to the figure's width (single-panel figures are narrow)."""
+    width_chars = max(30, int(fig.get_figwidth() * 11))
+    fig.suptitle(textwrap.fill(text, width_chars), fontsize=10)
 
 
 @dataclass
@@ -60,7 +68,7 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, title="task (seeds)", title_fontsize=8)
     title = f"{algo.upper()}{' + HER' if her else ''}: seed mean, band = min-max across seeds"
-    fig.suptitle(title + (f", smoothed over {smooth_k} evaluations" if smooth_k > 1 else ""))
+    _title(fig, title + (f", smoothed over {smooth_k} evaluations" if smooth_k > 1 else ""))
     fig.tight_layout()
     return fig
 
@@ -85,7 +93,8 @@ def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
             x, y = se.mean(), nm.mean()
             # Error bars from the best to the worst seed (SE80: lower is better; norm: higher is better).
             bars = ax.errorbar([x], [y], xerr=[[x - se.min()], [se.max() - x]], yerr=[[y - nm.min()], [nm.max() - y]],
-                               fmt="o", color=COLORS.get(cell.aux), capsize=3, label=label)
+                               fmt=MARKERS.get(cell.group.algo, "o"), color=COLORS.get(cell.aux), capsize=3,
+                               label=label, markerfacecolor="none" if cell.group.algo == "sac" else None)
             for line in bars[2]:
                 line.set_linestyle(LINESTYLES.get(cell.group.algo, "-"))
         ax.axhline(1.0, color="#999999", linewidth=0.8)
@@ -95,7 +104,7 @@ def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, ncol=2)
-    fig.suptitle("Efficiency map: seed mean, bars best to worst seed; TD3 solid, SAC dotted")
+    _title(fig, "Efficiency map: seed mean, bars from best to worst seed; TD3 solid (circles), SAC dotted (squares)")
     fig.tight_layout()
     return fig, notes
 
