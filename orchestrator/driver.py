@@ -145,7 +145,8 @@ def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
     return rows
 
 
-def print_dry_run(spec: GridSpec, out=sys.stdout) -> None:
+def print_dry_run(spec: GridSpec, out=None) -> None:
+    out = out or sys.stdout
     rows = trial_table(spec)
     header = f"{'env':<20} {'algo':<4} {'aux':<5} {'seed':>4} {'her':<5} {'steps':>9} {'warm-up':>8} {'ofenet':>6}"
     print(header, file=out)
