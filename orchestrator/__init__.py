@@ -1,0 +1,12 @@
+"""Schedules trials (Ray Tune) and records them (MLflow, tracking.py only)."""
+
+import logging
+import os
+
+# Set before any module of this package imports ray.
+os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # MLflow is our logger; no CSV/TB files
+os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1")
+# Trials checkpoint at every evaluation by design; Tune's warning about frequent snapshots is noise here.
+os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
+# With Tune's file loggers off, its result analysis warns that it found no result files.
+logging.getLogger("ray.tune.analysis.experiment_analysis").setLevel(logging.ERROR)

@@ -119,6 +119,19 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-attach", action="store_true", help="do not attach the report to the parent run")
     rp.set_defaults(handler=cmd_report)
 
+    tn = sub.add_parser(
+        "tune", help="search OFENet widths (and lr) with Optuna on Ray Tune, one study per grid cell",
+        description="For every env x algo x task cell (OFENet tasks) of SPEC's grid, run tune.n_trials Optuna "
+        "trials (each averaging tune.seeds) with ASHA early stopping on env steps; every trial is an MLflow run "
+        "under one parent run per study. Prints and writes the best settings as a spec snippet.",
+    )
+    tn.add_argument("spec", help="spec file with a tune: section (see experiments/tune_widths.yaml)")
+    tn.add_argument("--address", default=None, help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
+    tn.add_argument("--tracking-uri", default=None, help="MLflow tracking URI")
+    tn.add_argument("--resume", action="store_true", help="add tune.n_trials more trials to the same studies")
+    tn.add_argument("--out", default=None, help="where to write the snippet (default: SPEC_NAME.best.yaml)")
+    tn.set_defaults(handler=cmd_tune)
+
     envs = sub.add_parser("envs", help="list the environments: the paper's, their aliases, all registered ids")
     envs.set_defaults(handler=cmd_envs)
     return parser
@@ -233,6 +246,29 @@ def cmd_report(args: argparse.Namespace) -> int:
     if record.parent_run_id and not args.no_attach:
         attach_artifacts(record.parent_run_id, out, tracking_uri=args.tracking_uri)
         print(f"attached to the grid's parent run {record.parent_run_id} under report/")
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from orchestrator.spec import SpecError, load_spec
+
+    try:
+        spec = load_spec(args.spec)
+    except SpecError as err:
+        raise UsageError(str(err)) from None
+    if spec.tune is None:
+        raise UsageError(f"{args.spec}: no tune: section (see experiments/tune_widths.yaml)")
+    from orchestrator.tuning import cells, snippet, tune_spec
+
+    if not cells(spec):
+        raise UsageError(f"{args.spec}: grid.aux has no OFENet task (rwp, fsp, fsdp): nothing to tune")
+    results = tune_spec(spec, Path(args.spec).read_text(), address=args.address, tracking_uri=args.tracking_uri,
+                        resume=args.resume)
+    text = snippet(results)
+    out = Path(args.out or f"{spec.name}.best.yaml")
+    out.write_text(text)
+    print(text)
+    print(f"wrote {out}")
     return 0
 
 

@@ -15,11 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # MLflow is our logger; no CSV/TB files
-os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1")
-# Trials checkpoint at every evaluation by design; Tune's warning about frequent snapshots is noise here.
-os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
-
 import ray
 from ray import tune
 from tqdm.auto import tqdm
@@ -31,8 +26,6 @@ from orchestrator.trainable import run_trial_on_tune
 from workers.config import TrialConfig
 
 log = logging.getLogger("auxrl")
-# With Tune's file loggers off, its result analysis warns that it found no result files.
-logging.getLogger("ray.tune.analysis.experiment_analysis").setLevel(logging.ERROR)
 
 
 class SubmitError(Exception):

@@ -10,7 +10,7 @@ import hashlib
 import itertools
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -114,6 +114,63 @@ class ExecutionSpec(_Strict):
     storage_path: str | None = Field(None, description="Tune's storage (shared storage on multi-node clusters)")
 
 
+class Range(_Strict):
+    low: float
+    high: float
+    log: bool = False
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Range:
+        if not self.low < self.high:
+            raise ValueError(f"low ({self.low}) must be below high ({self.high})")
+        if self.log and self.low <= 0:
+            raise ValueError("a log range needs low > 0")
+        return self
+
+
+TUNABLE = {"layers": int, "units": int, "lr": float}
+
+
+class AshaSpec(_Strict):
+    grace_period: int | None = Field(None, gt=0, description="env steps before a trial may be stopped "
+                                     "(default: a quarter of the trial's steps)")
+    reduction_factor: float = Field(3.0, gt=1, description="ASHA's halving rate")
+
+
+class TuneSpec(_Strict):
+    """``auxrl tune``: Optuna search over OFENet widths per env x algo x task cell."""
+
+    n_trials: int = Field(gt=0, description="Optuna trials per study (per cell); --resume adds as many again")
+    seeds: list[int] = Field([0], min_length=1, description="seeds run inside each trial and averaged")
+    space: dict[str, list | Range] = Field(min_length=1, description="layers, units, lr: a list = choices, "
+                                           "a mapping {low, high, log} = a range")
+    objective: Literal["auc", "final"] = Field("auc", description="auc: area under the seed-mean curve, normalised "
+                                               "by the cell's baseline when MLflow has one; final: last evaluations")
+    last_k: int = Field(3, gt=0, description="evaluations averaged by the 'final' objective")
+    storage: str | None = Field(None, description="Optuna storage: an RDB URL, or None for a JournalStorage file "
+                                "under the Tune storage path")
+    asha: AshaSpec = Field(default_factory=AshaSpec)
+    max_concurrent: int = Field(0, ge=0, description="trials at once per study (0: as resources allow)")
+
+    @field_validator("space")
+    @classmethod
+    def _space(cls, space: dict) -> dict:
+        for name, dist in space.items():
+            if name not in TUNABLE:
+                raise ValueError(f"{name}: not tunable; choose from {', '.join(TUNABLE)}")
+            kind = TUNABLE[name]
+            if isinstance(dist, list):
+                if not dist:
+                    raise ValueError(f"{name}: an empty list of choices")
+                if any(not isinstance(v, int | float) or isinstance(v, bool) or v <= 0 for v in dist):
+                    raise ValueError(f"{name}: choices must be positive numbers")
+                if kind is int and any(float(v) != int(v) for v in dist):
+                    raise ValueError(f"{name}: choices must be whole numbers")
+            elif kind is int and (dist.low < 1 or dist.low != int(dist.low) or dist.high != int(dist.high)):
+                raise ValueError(f"{name}: an integer range needs whole bounds >= 1")
+        return space
+
+
 class GridSpec(_Strict):
     name: str = Field(min_length=1, description="MLflow experiment name and Tune run name")
     tracking: TrackingSpec = Field(default_factory=TrackingSpec)
@@ -126,6 +183,7 @@ class GridSpec(_Strict):
     overrides: dict[str, Override] = Field(default_factory=dict, description="per env id: train/ofenet fields")
     resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
     execution: ExecutionSpec = Field(default_factory=ExecutionSpec)
+    tune: TuneSpec | None = Field(None, description="search space for `auxrl tune`")
 
     @field_validator("name")
     @classmethod
@@ -220,7 +278,12 @@ def _locate(root: yaml.Node | None, loc: tuple) -> tuple[str, int | None]:
 def _format_errors(err: ValidationError, root: yaml.Node | None) -> str:
     lines = []
     for e in err.errors():
-        path, line = _locate(root, tuple(e["loc"]))
+        # pydantic names the member of a union (list | Range) in the location; keep the member the
+        # value was meant for (drop "should be a list" when a mapping was given) and hide the tag.
+        tags = [p for p in e["loc"] if isinstance(p, str) and ("[" in p or p == "Range")]
+        if tags and e["type"] in ("list_type", "model_type", "dict_type", "model_attributes_type"):
+            continue
+        path, line = _locate(root, tuple(p for p in e["loc"] if p not in tags))
         where = f"{path or 'spec'}" + (f" (line {line})" if line else "")
         msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"].removeprefix("Value error, ")
         lines.append(f"{where}: {msg}")

@@ -439,3 +439,106 @@ def attach_artifacts(parent_run_id: str, directory: str | os.PathLike, *, tracki
                      artifact_path: str = "report") -> None:
     MlflowClient(tracking_uri=resolve_tracking_uri(tracking_uri)).log_artifacts(
         parent_run_id, str(directory), artifact_path)
+
+
+def baseline_reference_for(experiment: str, cfg: TrialConfig, *, tracking_uri: str | None = None) -> Reference | None:
+    """R0/Rmax from finished baseline runs of cfg's env x algo x her in ``experiment``, if any."""
+    client = MlflowClient(tracking_uri=resolve_tracking_uri(tracking_uri))
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return None
+    her = str(cfg.her).lower()
+    runs = client.search_runs([exp.experiment_id], filter_string=(
+        f"tags.`auxrl.kind` = 'trial' and tags.env = '{cfg.env}' and tags.algo = '{cfg.algo}' "
+        f"and tags.aux = 'none' and tags.her = '{her}' and attributes.status = 'FINISHED'"))
+    curves = []
+    for run in runs:
+        metric = next((m for m in SCORE_METRICS if m in run.data.metrics), None)
+        if metric:
+            history = sorted(client.get_metric_history(run.info.run_id, metric), key=lambda m: m.step)
+            curves.append(Curve.of([m.step for m in history], [m.value for m in history]))
+    return baseline_reference(curves) if curves else None
+
+
+class StudyRecorder:
+    """MLflow side of one Optuna study: a parent run per study, a child run per Optuna trial."""
+
+    def __init__(self, *, tracking_uri: str, experiment: str, study: str, cell: TrialConfig):
+        self.tracking_uri, self.experiment, self.study, self.cell = tracking_uri, experiment, study, cell
+        self.client = MlflowClient(tracking_uri=tracking_uri)
+        self.experiment_id = get_or_create_experiment(self.client, experiment)
+        self.parent_run_id: str | None = None
+
+    def open(self, *, spec_text: str, resume: bool) -> str:
+        found = self.client.search_runs([self.experiment_id], filter_string=(
+            f"tags.`auxrl.kind` = 'study' and tags.`auxrl.study` = '{self.study}'"), max_results=1)
+        if found:
+            self.parent_run_id = found[0].info.run_id
+            self.client.update_run(self.parent_run_id, status="RUNNING")
+        else:
+            tags = {**trial_tags(self.cell), "auxrl.kind": "study", "auxrl.study": self.study}
+            tags.pop("seed")
+            self.parent_run_id = self.client.create_run(self.experiment_id, run_name=f"study {self.study}",
+                                                        tags=tags).info.run_id
+            self.client.log_text(self.parent_run_id, spec_text, "spec.yaml")
+        return self.parent_run_id
+
+    def start_trial(self, number: int, params: Mapping[str, Any], seeds: list[int]) -> str:
+        cfg = self.cell
+        tags = {**trial_tags(cfg), "seed": ",".join(map(str, seeds)), "auxrl.kind": "tuning-trial",
+                "study": self.study, "trial": str(number), "mlflow.parentRunId": self.parent_run_id}
+        run = self.client.create_run(self.experiment_id, run_name=f"{self.study}/trial{number}", tags=tags)
+        run_id = run.info.run_id
+        merged = {**cfg.resolved(), "tune_params": dict(params)}
+        _log_params(self.client, run_id, flatten(merged).items())
+        return run_id
+
+    def log_result(self, run_id: str, result: Mapping[str, Any], logged_steps: set[int]) -> None:
+        now = int(time.time() * 1000)
+        metrics = [Metric("objective", float(result["objective"]), now, int(result["env_step"]))]
+        metric_name = "eval/success_rate" if self.cell.her or "Fetch" in self.cell.env else "eval/return"
+        for step, value in result.get("curve", []):
+            if step not in logged_steps:
+                metrics.append(Metric(f"{metric_name}_seed_mean", float(value), now, int(step)))
+                logged_steps.add(step)
+        self.client.log_batch(run_id, metrics=metrics)
+
+    def finish(self, run_id: str, status: str, reason: str | None = None) -> None:
+        if reason:
+            self.client.set_tag(run_id, "failure_reason", reason[:5000])
+        self.client.set_terminated(run_id, status=status)
+
+    def close(self, study, *, normalised: bool) -> None:
+        """Best parameters as params of the study's parent, its history/importance figures as artifacts."""
+        best = study.best_trial
+        client, run_id = self.client, self.parent_run_id
+        # MLflow params are immutable: the first best stays as params; tags always hold the current best.
+        logged = client.get_run(run_id).data.params
+        params = [Param(f"best.{k}", str(v)) for k, v in best.params.items() if f"best.{k}" not in logged]
+        client.log_batch(run_id, params=params,
+                         metrics=[Metric("best_objective", float(best.value), int(time.time() * 1000),
+                                         len(study.trials))],
+                         tags=[RunTag("objective_normalised", str(normalised).lower()),
+                               RunTag("best_trial", str(best.number)),
+                               *(RunTag(f"best.{k}", str(v)) for k, v in best.params.items())])
+        import warnings
+
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from optuna.exceptions import ExperimentalWarning
+        from optuna.visualization import matplotlib as ovm
+
+        warnings.filterwarnings("ignore", category=ExperimentalWarning)
+
+        for name, draw in (("optimization_history", ovm.plot_optimization_history),
+                           ("param_importances", ovm.plot_param_importances)):
+            try:
+                ax = draw(study)
+            except Exception as err:  # importances need >= 2 complete trials with varying params
+                client.set_tag(run_id, f"{name}_skipped", str(err)[:500])
+                continue
+            client.log_figure(run_id, ax.figure, f"{name}.png")
+            plt.close(ax.figure)
+        client.set_terminated(run_id, status="FINISHED")

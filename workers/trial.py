@@ -201,9 +201,12 @@ class Trial:
         )
 
     def run(self, sink: MetricsSink | None = None, *, progress: bool = True,
-            on_evaluation: Callable[[Trial, Evaluation], None] | None = None) -> list[Evaluation]:
-        """Train until ``cfg.steps``; returns the evaluation curve (also of earlier, resumed parts)."""
+            on_evaluation: Callable[[Trial, Evaluation], None] | None = None,
+            until: int | None = None) -> list[Evaluation]:
+        """Train until ``cfg.steps`` (or ``until``, to advance several trials in lockstep); returns
+        the evaluation curve so far (also of earlier, resumed parts)."""
         cfg = self.cfg
+        stop = cfg.steps if until is None else min(until, cfg.steps)
         emit = sink or (lambda step, metrics: None)
 
         def record_evaluation() -> None:
@@ -220,7 +223,7 @@ class Trial:
             record_evaluation()
         start_training = max(cfg.warmup, 1)
         tick, tick_step = time.perf_counter(), self.step
-        while self.step < cfg.steps:
+        while self.step < stop:
             self._env_step()
             self.step += 1
             if self.step >= start_training:

@@ -1,0 +1,223 @@
+"""``auxrl tune``: Optuna searches over OFENet's widths (and lr) on Ray Tune, one study per cell.
+
+A cell is an env x algo x task (x her) of the spec's grid, OFENet cells only (``none`` has no
+widths). OptunaSearch cannot take grid axes, so each cell is its own Tune run with its own
+persistent Optuna study (JournalStorage file by default, or an RDB URL); ``--resume`` adds
+``n_trials`` more trials to the same studies. Each Tune trial runs every seed of
+``tune.seeds`` in lockstep, reporting the objective after each evaluation round, so ASHA can
+stop weak trials on env steps.
+
+Objective (maximised), documented in the spec's ``tune.objective``:
+- ``auc``: mean over evaluation points of the seed-mean curve, i.e. its area divided by its
+  length; normalised by the cell's baseline (R0, Rmax of finished ``aux: none`` runs of the
+  same env x algo x her in the spec's MLflow experiment) when one exists, so 1.0 means "as
+  good as the baseline's best throughout";
+- ``final``: mean of the seed-mean curve's last ``last_k`` evaluations.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import ray
+import yaml
+from ray import tune
+from ray.tune.schedulers import ASHAScheduler
+from ray.tune.search.optuna import OptunaSearch
+
+from orchestrator.spec import GridSpec, Range, TuneSpec
+from orchestrator.tracking import StudyRecorder, baseline_reference_for, resolve_tracking_uri
+from workers.config import TrialConfig
+from workers.metrics import Reference
+from workers.trial import Trial
+
+log = logging.getLogger("auxrl")
+
+
+def search_space(space: dict[str, list | Range]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, dist in space.items():
+        if isinstance(dist, list):
+            out[name] = tune.choice([int(v) if name != "lr" else float(v) for v in dist])
+        elif name == "lr":
+            out[name] = (tune.loguniform if dist.log else tune.uniform)(dist.low, dist.high)
+        else:
+            out[name] = (tune.lograndint if dist.log else tune.randint)(int(dist.low), int(dist.high) + 1)
+    return out
+
+
+def objective_of(curve_steps: np.ndarray, curve_mean: np.ndarray, spec: TuneSpec, ref: Reference | None) -> float:
+    if spec.objective == "final":
+        return float(curve_mean[-spec.last_k:].mean())
+    values = curve_mean if ref is None or ref.degenerate else (curve_mean - ref.r0) / (ref.rmax - ref.r0)
+    return float(values.mean())
+
+
+def run_tuning_trial(config: dict[str, Any]) -> None:
+    """One Optuna trial: every seed of the cell with the sampled widths, in lockstep."""
+    base = dict(config["base"])
+    tspec = TuneSpec.model_validate(config["tune"])
+    ref = Reference(**config["ref"]) if config.get("ref") else None
+    ofenet = {**base.get("ofenet", {}), **{k: config[k] for k in ("layers", "units", "lr") if k in config}}
+    trials = [Trial(TrialConfig.model_validate({**base, "seed": seed, "ofenet": ofenet})) for seed in tspec.seeds]
+    cfg = trials[0].cfg
+    try:
+        targets = [*range(cfg.eval_every, cfg.steps, cfg.eval_every), cfg.steps]
+        for target in [0, *targets]:
+            for trial in trials:
+                trial.run(progress=False, until=target)
+            steps = np.array([e.step for e in trials[0].curve])
+            mean = np.mean([[e.success_rate if e.success_rate is not None else e.ret for e in t.curve]
+                            for t in trials], axis=0)
+            tune.report({"objective": objective_of(steps, mean, tspec, ref), "env_step": int(target),
+                         "curve": [[int(s), float(v)] for s, v in zip(steps, mean, strict=True)]})
+    finally:
+        for trial in trials:
+            trial.close()
+
+
+class TuningCallback(tune.Callback):
+    """Sends each tuning trial's reports to its MLflow run (driver side)."""
+
+    def __init__(self, recorder: StudyRecorder, *, first_number: int, seeds: list[int]):
+        self.recorder, self.next_number, self.seeds = recorder, first_number, seeds
+        self._runs: dict[str, tuple[str, set[int]]] = {}
+
+    def on_trial_start(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        params = {k: trial.config[k] for k in ("layers", "units", "lr") if k in trial.config}
+        run_id = self.recorder.start_trial(self.next_number, params, self.seeds)
+        self._runs[trial.trial_id] = (run_id, set())
+        self.next_number += 1
+
+    def on_trial_result(self, iteration: int, trials: list, trial, result: dict, **info: Any) -> None:
+        run_id, logged = self._runs[trial.trial_id]
+        self.recorder.log_result(run_id, result, logged)
+
+    def on_trial_complete(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        run_id, _ = self._runs[trial.trial_id]
+        last = trial.last_result.get("env_step", 0)
+        self.recorder.finish(run_id, "FINISHED")
+        if last < self.recorder.cell.steps:
+            self.recorder.client.set_tag(run_id, "stopped_by", f"ASHA at env step {last}")
+
+    def on_trial_error(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        run_id, _ = self._runs[trial.trial_id]
+        self.recorder.finish(run_id, "FAILED", "see the Tune trial logs")
+
+
+@dataclass(frozen=True)
+class StudyResult:
+    study: str
+    cell: TrialConfig
+    best: dict[str, Any]
+    best_objective: float
+    trials: int
+
+
+def cells(spec: GridSpec) -> list[TrialConfig]:
+    """One representative trial config per OFENet cell (seed set per trial by tune.seeds)."""
+    seen: dict[tuple, TrialConfig] = {}
+    for cfg in spec.trials():
+        key = (cfg.env, cfg.algo, cfg.aux, cfg.her)
+        if cfg.uses_ofenet and key not in seen:
+            seen[key] = cfg
+    return list(seen.values())
+
+
+def study_name(spec: GridSpec, cfg: TrialConfig) -> str:
+    return f"{spec.name}.{cfg.env}.{cfg.algo}{'+her' if cfg.her else ''}.{cfg.aux}"
+
+
+def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tracking_uri: str | None = None,
+              resume: bool = False, progress: bool = True) -> list[StudyResult]:
+    if spec.tune is None:
+        raise ValueError("the spec has no tune: section (see experiments/tune_widths.yaml)")
+    tspec = spec.tune
+    storage_root = Path(spec.execution.storage_path or "ray_results").expanduser().resolve()
+    uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
+    if tspec.storage:
+        optuna_storage_url = tspec.storage
+    else:
+        journal = storage_root / "optuna" / f"{spec.name}.journal"
+        journal.parent.mkdir(parents=True, exist_ok=True)
+        optuna_storage_url = str(journal)
+    address = address or os.environ.get("RAY_ADDRESS")
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+    results = []
+    for cell in cells(spec):
+        name = study_name(spec, cell)
+        storage = _optuna_storage(optuna_storage_url)
+        ref = baseline_reference_for(spec.name, cell, tracking_uri=uri)
+        recorder = StudyRecorder(tracking_uri=uri, experiment=spec.name, study=name, cell=cell)
+        recorder.open(spec_text=spec_text, resume=resume)
+        done_before = _completed_trials(storage, name)
+        searcher = OptunaSearch(metric="objective", mode="max", study_name=name, storage=storage,
+                                seed=len(done_before))
+        grace = tspec.asha.grace_period or max(cell.eval_every, cell.steps // 4)
+        scheduler = ASHAScheduler(time_attr="env_step", max_t=cell.steps, grace_period=min(grace, cell.steps),
+                                  reduction_factor=tspec.asha.reduction_factor)
+        base = cell.model_dump(mode="json")
+        tuner = tune.Tuner(
+            tune.with_resources(run_tuning_trial, {"cpu": spec.resources.cpu, "gpu": spec.resources.gpu}),
+            param_space={"base": base, "tune": tspec.model_dump(mode="json"),
+                         "ref": {"r0": ref.r0, "rmax": ref.rmax} if ref else None, **search_space(tspec.space)},
+            tune_config=tune.TuneConfig(search_alg=searcher, scheduler=scheduler, metric="objective", mode="max",
+                                        num_samples=tspec.n_trials, max_concurrent_trials=tspec.max_concurrent or None,
+                                        reuse_actors=True, trial_dirname_creator=lambda t: t.trial_id),
+            run_config=tune.RunConfig(name=f"tune-{name}-{len(done_before)}", storage_path=str(storage_root),
+                                      verbose=0, callbacks=[TuningCallback(recorder, first_number=len(done_before),
+                                                                           seeds=tspec.seeds)]),
+        )
+        tuner.fit()
+        study = _load_study(storage, name)
+        best = study.best_trial
+        recorder.close(study, normalised=ref is not None and tspec.objective == "auc")
+        results.append(StudyResult(study=name, cell=cell, best=dict(best.params), best_objective=float(best.value),
+                                   trials=len(_completed_trials(storage, name))))
+    return results
+
+
+def _optuna_storage(url: str):
+    import optuna
+
+    if "://" in url:
+        return optuna.storages.RDBStorage(url)
+    from optuna.storages.journal import JournalFileBackend
+
+    return optuna.storages.JournalStorage(JournalFileBackend(url))
+
+
+def _load_study(storage, name: str):
+    import optuna
+
+    return optuna.load_study(study_name=name, storage=storage)
+
+
+def _completed_trials(storage, name: str) -> list:
+    import optuna
+
+    try:
+        study = optuna.load_study(study_name=name, storage=storage)
+    except KeyError:
+        return []
+    return [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+
+
+def snippet(results: list[StudyResult]) -> str:
+    """Best settings as YAML to paste into a grid spec: per env, the best of its studies."""
+    lines = ["# best OFENet settings found by auxrl tune (objective per study in the comments)"]
+    for r in results:
+        lines.append(f"#   {r.study}: {r.best} -> objective {r.best_objective:.4f} over {r.trials} trials")
+    per_env: dict[str, StudyResult] = {}
+    for r in results:
+        if r.cell.env not in per_env or r.best_objective > per_env[r.cell.env].best_objective:
+            per_env[r.cell.env] = r
+    overrides = {env: {"ofenet": {k: (int(v) if k != "lr" else float(v)) for k, v in r.best.items()}}
+                 for env, r in per_env.items()}
+    return "\n".join(lines) + "\n" + yaml.safe_dump({"overrides": overrides}, sort_keys=False)

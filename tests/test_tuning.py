@@ -1,0 +1,88 @@
+"""``auxrl tune`` with real Ray, Optuna (JournalStorage file) and MLflow stores."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import optuna
+import pytest
+from mlflow.tracking import MlflowClient
+from optuna.storages.journal import JournalFileBackend
+
+from orchestrator import cli
+from orchestrator.spec import SpecError, load_spec
+
+SPEC = """\
+name: tt
+grid: {{env: [Pendulum-v1], algo: [td3], aux: [fsp], seed: [0]}}
+train: {{steps: 300, eval_every: 150, eval_episodes: 1, warmup_steps: 100, pretrain_steps: 10, batch_size: 64}}
+td3: {{hidden: [32, 32]}}
+tune:
+  n_trials: 3
+  seeds: [0, 1]
+  space: {space}
+  asha: {{grace_period: 150}}
+execution: {{storage_path: {storage}}}
+"""
+GOOD_SPACE = "{layers: [1, 2], units: [4, 8], lr: {low: 1.0e-4, high: 1.0e-3, log: true}}"
+
+
+def test_study_runs_resumes_and_records(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(SPEC.format(space=GOOD_SPACE, storage=tmp_path / "ray"))
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert cli.main(["tune", str(spec), "--tracking-uri", uri]) == 0
+    journal = tmp_path / "ray" / "optuna" / "tt.journal"
+    storage = optuna.storages.JournalStorage(JournalFileBackend(str(journal)))
+    study = optuna.load_study(study_name="tt.Pendulum-v1.td3.fsp", storage=storage)
+    assert len(study.trials) == 3
+    assert set(study.best_params) == {"layers", "units", "lr"}
+    snippet = (tmp_path / "tt.best.yaml").read_text()
+    assert "overrides:" in snippet and "Pendulum-v1:" in snippet and "layers:" in snippet
+
+    assert cli.main(["tune", str(spec), "--tracking-uri", uri, "--resume"]) == 0
+    study = optuna.load_study(study_name="tt.Pendulum-v1.td3.fsp", storage=storage)
+    assert len(study.trials) == 6  # resume added trials to the same study
+
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name("tt")
+    runs = client.search_runs([exp.experiment_id])
+    parents = [r for r in runs if r.data.tags.get("auxrl.kind") == "study"]
+    trials = [r for r in runs if r.data.tags.get("auxrl.kind") == "tuning-trial"]
+    assert len(parents) == 1 and len(trials) == 6
+    assert sorted(int(r.data.tags["trial"]) for r in trials) == list(range(6))
+    for run in trials:
+        assert run.data.tags["study"] == "tt.Pendulum-v1.td3.fsp" and run.data.tags["env"] == "Pendulum-v1"
+        assert run.data.tags["mlflow.parentRunId"] == parents[0].info.run_id
+        assert "objective" in run.data.metrics and "tune_params.layers" in run.data.params
+    parent = parents[0]
+    assert {"best.layers", "best.units", "best.lr"} <= set(parent.data.params) & set(parent.data.tags)
+    artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
+    assert "optimization_history.png" in artifacts and "spec.yaml" in artifacts
+
+
+@pytest.mark.parametrize(("space", "message"), [
+    ("{depth: [1, 2]}", "tune.space (line 8): depth: not tunable"),
+    ("{layers: []}", "layers: an empty list of choices"),
+    ("{units: [4, 0]}", "units: choices must be positive numbers"),
+    ("{layers: [1.5, 2]}", "layers: choices must be whole numbers"),
+    ("{lr: {low: 1.0e-3, high: 1.0e-4}}", "tune.space.lr (line 8): low (0.001) must be below high (0.0001)"),
+    ("{lr: {low: 0, high: 1.0e-3, log: true}}", "a log range needs low > 0"),
+    ("{lr: {low: 1.0e-4, hi: 1.0e-3}}", "tune.space.lr.hi (line 8): unknown key"),
+])
+def test_invalid_search_spaces_fail_with_the_field_path(tmp_path, space, message):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(SPEC.format(space=space, storage=tmp_path / "ray"))
+    with pytest.raises(SpecError) as err:
+        load_spec(spec)
+    assert message in str(err.value)
+    assert "(line 8)" in str(err.value) and "list[" not in str(err.value)
+
+
+def test_spec_without_tune_section_is_refused(tmp_path, capsys):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(SPEC.format(space=GOOD_SPACE, storage=tmp_path).split("tune:")[0])
+    assert cli.main(["tune", str(spec)]) == 2
+    assert "no tune: section" in capsys.readouterr().err
+    assert Path(spec).exists()
