@@ -8,10 +8,11 @@ persistent Optuna study (JournalStorage file by default, or an RDB URL); ``--res
 stop weak trials on env steps.
 
 Objective (maximised), documented in the spec's ``tune.objective``:
-- ``auc``: mean over evaluation points of the seed-mean curve, i.e. its area divided by its
-  length; normalised by the cell's baseline (R0, Rmax of finished ``aux: none`` runs of the
-  same env x algo x her in the spec's MLflow experiment) when one exists, so 1.0 means "as
-  good as the baseline's best throughout";
+- ``auc``: mean over evaluation points of the seed-mean curve normalised by the cell's
+  baseline, (v - R0) / (Rmax - R0), i.e. the normalised area divided by the curve's length
+  (1.0: as good as the baseline's best throughout). R0 and Rmax come from finished
+  ``aux: none`` runs of the same env x algo x her in the spec's MLflow experiment; without
+  such a baseline (or with a degenerate one) it falls back to ``final``;
 - ``final``: mean of the seed-mean curve's last ``last_k`` evaluations.
 """
 
@@ -51,11 +52,11 @@ def search_space(space: dict[str, list | Range]) -> dict[str, Any]:
     return out
 
 
-def objective_of(curve_steps: np.ndarray, curve_mean: np.ndarray, spec: TuneSpec, ref: Reference | None) -> float:
-    if spec.objective == "final":
+def objective_of(curve_mean: np.ndarray, spec: TuneSpec, ref: Reference | None) -> float:
+    """The documented objective of a seed-mean curve (module docstring)."""
+    if spec.objective == "final" or ref is None or ref.degenerate:
         return float(curve_mean[-spec.last_k:].mean())
-    values = curve_mean if ref is None or ref.degenerate else (curve_mean - ref.r0) / (ref.rmax - ref.r0)
-    return float(values.mean())
+    return float(((curve_mean - ref.r0) / (ref.rmax - ref.r0)).mean())
 
 
 def run_tuning_trial(config: dict[str, Any]) -> None:
@@ -74,7 +75,7 @@ def run_tuning_trial(config: dict[str, Any]) -> None:
             steps = np.array([e.step for e in trials[0].curve])
             mean = np.mean([[e.success_rate if e.success_rate is not None else e.ret for e in t.curve]
                             for t in trials], axis=0)
-            tune.report({"objective": objective_of(steps, mean, tspec, ref), "env_step": int(target),
+            tune.report({"objective": objective_of(mean, tspec, ref), "env_step": int(target),
                          "curve": [[int(s), float(v)] for s, v in zip(steps, mean, strict=True)]})
     finally:
         for trial in trials:

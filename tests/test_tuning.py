@@ -86,3 +86,20 @@ def test_spec_without_tune_section_is_refused(tmp_path, capsys):
     assert cli.main(["tune", str(spec)]) == 2
     assert "no tune: section" in capsys.readouterr().err
     assert Path(spec).exists()
+
+
+def test_objective_is_normalised_auc_with_a_baseline_else_the_last_evaluations():
+    import numpy as np
+
+    from orchestrator.spec import TuneSpec
+    from orchestrator.tuning import objective_of
+    from workers.metrics import Reference
+
+    spec = TuneSpec(n_trials=1, space={"layers": [1]}, last_k=2)
+    curve = np.array([-1000.0, -600.0, -200.0, -200.0])
+    ref = Reference(r0=-1000.0, rmax=-200.0)
+    assert objective_of(curve, spec, ref) == pytest.approx(np.mean([0.0, 0.5, 1.0, 1.0]))
+    assert objective_of(curve, spec, None) == pytest.approx(-200.0)  # no baseline: last 2 evaluations
+    assert objective_of(curve, spec, Reference(r0=0.0, rmax=0.0)) == pytest.approx(-200.0)  # degenerate
+    final = TuneSpec(n_trials=1, space={"layers": [1]}, objective="final", last_k=3)
+    assert objective_of(curve, final, ref) == pytest.approx(np.mean([-600.0, -200.0, -200.0]))
