@@ -16,9 +16,10 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 from workers.config import TrialConfig
-from workers.trial import Trial, run_trial
+from workers.trial import run_trial
 
 
 def learn(algo: str, seed: int, steps: int, eval_every: int, episodes: int, warmup: int) -> dict:
@@ -31,17 +32,10 @@ def learn(algo: str, seed: int, steps: int, eval_every: int, episodes: int, warm
 
 
 def throughput(algo: str, aux: str, steps: int) -> float:
-    warmup = 1000
-    cfg = TrialConfig(env="FetchSlideDense-v4", algo=algo, aux=aux, seed=0, her=True, steps=warmup + steps,
-                      eval_every=10**9, eval_episodes=1, warmup_steps=warmup, pretrain_steps=0, log_every=warmup,
-                      device="cpu")
-    rates: list[tuple[int, float]] = []
-    trial = Trial(cfg)
-    trial.run(lambda s, m: rates.append((s, m["time/steps_per_sec"])) if "time/steps_per_sec" in m else None,
-              progress=False)
-    trial.close()
-    trained = [r for s, r in rates if s > warmup]
-    return len(trained) / sum(1 / r for r in trained)
+    sys.path.insert(0, str(Path(__file__).parent))
+    from throughput import training_rate
+
+    return training_rate("FetchSlideDense-v4", algo, aux, steps, her=True)
 
 
 def main() -> None:

@@ -21,12 +21,14 @@ ENV = "HalfCheetah-v5"
 WARMUP = 1_000
 
 
-def ours(algo: str, aux: str, steps: int, threads: int) -> float:
+def training_rate(env: str, algo: str, aux: str, steps: int, *, threads: int = 1, her: bool = False) -> float:
+    """Env steps/s over ``steps`` training steps after an untimed random warm-up (no pre-training)."""
     from workers.config import TrialConfig
     from workers.trial import Trial
 
-    cfg = TrialConfig(env=ENV, algo=algo, aux=aux, seed=0, steps=WARMUP + steps, eval_every=10**9, eval_episodes=1,
-                      warmup_steps=WARMUP, pretrain_steps=0, log_every=WARMUP, device="cpu", threads=threads)
+    cfg = TrialConfig(env=env, algo=algo, aux=aux, seed=0, her=her, steps=WARMUP + steps, eval_every=10**9,
+                      eval_episodes=1, warmup_steps=WARMUP, pretrain_steps=0, log_every=WARMUP, device="cpu",
+                      threads=threads)
     rates: list[tuple[int, float]] = []
     trial = Trial(cfg)
     trial.run(lambda step, m: rates.append((step, m["time/steps_per_sec"])) if "time/steps_per_sec" in m else None,
@@ -34,6 +36,10 @@ def ours(algo: str, aux: str, steps: int, threads: int) -> float:
     trial.close()
     trained = [r for step, r in rates if step > WARMUP]  # intervals made only of training steps
     return len(trained) / sum(1 / r for r in trained)  # steps / total time over equal-length intervals
+
+
+def ours(algo: str, aux: str, steps: int, threads: int) -> float:
+    return training_rate(ENV, algo, aux, steps, threads=threads)
 
 
 def sb3(algo: str, steps: int, threads: int) -> float:

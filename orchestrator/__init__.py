@@ -10,3 +10,12 @@ os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1")
 os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
 # With Tune's file loggers off, its result analysis warns that it found no result files.
 logging.getLogger("ray.tune.analysis.experiment_analysis").setLevel(logging.ERROR)
+
+
+def init_ray(address: str | None = None, **kwargs) -> None:
+    """Join ``address`` (else $RAY_ADDRESS, else start a local Ray) unless Ray is already up."""
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(address=address or os.environ.get("RAY_ADDRESS"), include_dashboard=False, log_to_driver=False,
+                 logging_level=logging.WARNING, **kwargs)

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import ray
 from ray import tune
 from tqdm.auto import tqdm
 
+from orchestrator import init_ray
 from orchestrator.costs import estimate_cpu_hours, trial_seconds
 from orchestrator.spec import GridSpec, trial_key
 from orchestrator.tracking import GridRecorder, resolve_tracking_uri
@@ -154,15 +154,11 @@ def print_dry_run(spec: GridSpec, out=None) -> None:
         print(f"  note: {note}", file=out)
 
 
-def _storage_path(spec: GridSpec) -> str:
-    return str(Path(spec.execution.storage_path or "ray_results").expanduser().resolve())
-
-
 def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracking_uri: str | None = None,
            resume: bool = False, max_concurrent: int | None = None, progress: bool = True,
            ray_init_kwargs: dict | None = None) -> SubmitResult:
     trials: dict[str, TrialConfig] = {trial_key(cfg): cfg for cfg in spec.trials()}
-    storage = _storage_path(spec)
+    storage = str(spec.storage_root)
     experiment_path = os.path.join(storage, spec.name)
     exists = os.path.exists(os.path.join(experiment_path, "tuner.pkl"))
     if resume and not exists:
@@ -177,10 +173,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     log.info("grid %s: %d trials, tracking %s (parent run %s), Tune storage %s", spec.name, len(trials), uri, parent,
              experiment_path)
 
-    address = address or os.environ.get("RAY_ADDRESS")
-    if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
-                 configure_logging=True, **(ray_init_kwargs or {}))
+    init_ray(address, **(ray_init_kwargs or {}))
     trainable = tune.with_resources(run_trial_on_tune, {"cpu": spec.resources.cpu, "gpu": spec.resources.gpu})
     # Longest trials first (estimated from measured steps/s): a grid's makespan is then close to
     # total work / workers instead of ending on one long trial while the other workers idle.

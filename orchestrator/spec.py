@@ -199,6 +199,11 @@ class GridSpec(_Strict):
         return [grid] if isinstance(grid, dict) else grid
 
     @property
+    def storage_root(self) -> Path:
+        """Tune's storage (and the Optuna journal's home): execution.storage_path, else ./ray_results."""
+        return Path(self.execution.storage_path or "ray_results").expanduser().resolve()
+
+    @property
     def blocks(self) -> list[GridAxes]:
         return self.grid
 

@@ -91,6 +91,12 @@ class TrialRun:
         self.client.set_terminated(self.run_id, status=status)
 
 
+def history_curve(client: MlflowClient, run_id: str, metric: str) -> Curve:
+    """A metric's logged history as a curve ordered by step."""
+    history = sorted(client.get_metric_history(run_id, metric), key=lambda m: m.step)
+    return Curve.of([m.step for m in history], [m.value for m in history])
+
+
 def get_or_create_experiment(client: MlflowClient, name: str) -> str:
     experiment = client.get_experiment_by_name(name)
     if experiment is not None:
@@ -423,8 +429,7 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None) -> Expe
         metric = next((m for m in SCORE_METRICS if m in run.data.metrics), "eval/return")
         curve = None
         if metric in run.data.metrics:
-            history = sorted(client.get_metric_history(run.info.run_id, metric), key=lambda m: m.step)
-            curve = Curve.of([m.step for m in history], [m.value for m in history])
+            curve = history_curve(client, run.info.run_id, metric)
         tags, params = run.data.tags, run.data.params
         records.append(RunRecord(
             run_id=run.info.run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
@@ -455,8 +460,7 @@ def baseline_reference_for(experiment: str, cfg: TrialConfig, *, tracking_uri: s
     for run in runs:
         metric = next((m for m in SCORE_METRICS if m in run.data.metrics), None)
         if metric:
-            history = sorted(client.get_metric_history(run.info.run_id, metric), key=lambda m: m.step)
-            curves.append(Curve.of([m.step for m in history], [m.value for m in history]))
+            curves.append(history_curve(client, run.info.run_id, metric))
     return baseline_reference(curves) if curves else None
 
 
@@ -496,7 +500,7 @@ class StudyRecorder:
     def log_result(self, run_id: str, result: Mapping[str, Any], logged_steps: set[int]) -> None:
         now = int(time.time() * 1000)
         metrics = [Metric("objective", float(result["objective"]), now, int(result["env_step"]))]
-        metric_name = "eval/success_rate" if self.cell.her or "Fetch" in self.cell.env else "eval/return"
+        metric_name = result.get("curve_metric", "eval/return")
         for step, value in result.get("curve", []):
             if step not in logged_steps:
                 metrics.append(Metric(f"{metric_name}_seed_mean", float(value), now, int(step)))

@@ -19,18 +19,16 @@ Objective (maximised), documented in the spec's ``tune.objective``:
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-import ray
 import yaml
 from ray import tune
 from ray.tune.schedulers import ASHAScheduler
 from ray.tune.search.optuna import OptunaSearch
 
+from orchestrator import init_ray
 from orchestrator.spec import GridSpec, Range, TuneSpec
 from orchestrator.tracking import StudyRecorder, baseline_reference_for, resolve_tracking_uri
 from workers.config import TrialConfig
@@ -73,9 +71,10 @@ def run_tuning_trial(config: dict[str, Any]) -> None:
             for trial in trials:
                 trial.run(progress=False, until=target)
             steps = np.array([e.step for e in trials[0].curve])
-            mean = np.mean([[e.success_rate if e.success_rate is not None else e.ret for e in t.curve]
-                            for t in trials], axis=0)
+            goal_env = trials[0].curve[0].success_rate is not None  # scored by success rate (Sect. 4.3)
+            mean = np.mean([[e.success_rate if goal_env else e.ret for e in t.curve] for t in trials], axis=0)
             tune.report({"objective": objective_of(mean, tspec, ref), "env_step": int(target),
+                         "curve_metric": "eval/success_rate" if goal_env else "eval/return",
                          "curve": [[int(s), float(v)] for s, v in zip(steps, mean, strict=True)]})
     finally:
         for trial in trials:
@@ -139,7 +138,7 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
     if spec.tune is None:
         raise ValueError("the spec has no tune: section (see experiments/tune_widths.yaml)")
     tspec = spec.tune
-    storage_root = Path(spec.execution.storage_path or "ray_results").expanduser().resolve()
+    storage_root = spec.storage_root
     uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
     if tspec.storage:
         optuna_storage_url = tspec.storage
@@ -147,9 +146,7 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         journal = storage_root / "optuna" / f"{spec.name}.journal"
         journal.parent.mkdir(parents=True, exist_ok=True)
         optuna_storage_url = str(journal)
-    address = address or os.environ.get("RAY_ADDRESS")
-    if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+    init_ray(address)
     results = []
     for cell in cells(spec):
         name = study_name(spec, cell)

@@ -24,6 +24,15 @@ tune:
   asha: {{grace_period: 150}}
 execution: {{storage_path: {storage}}}
 """
+@pytest.fixture(autouse=True)
+def _no_ray_left_behind():
+    """`auxrl tune` in-process starts a local Ray; later tests expect none."""
+    yield
+    import ray
+
+    ray.shutdown()
+
+
 GOOD_SPACE = "{layers: [1, 2], units: [4, 8], lr: {low: 1.0e-4, high: 1.0e-3, log: true}}"
 
 

@@ -91,19 +91,15 @@ class Features:
     def agent_view(self) -> Iterator[None]:
         """BatchNorm on running statistics while the agent reads features.
 
-        No OFENet parameter can change here: agents compute features under ``no_grad`` or call
+        OFENet rests in eval mode: only ``AuxLearner.update`` switches it to training mode, and
+        back, so this costs nothing on the per-step path (no module-tree walk per call). No OFENet
+        parameter can change here: agents compute features under ``no_grad`` or call
         ``backward(inputs=<their own parameters>)``, so autograd never computes an OFENet weight
         gradient (cheaper than toggling ``requires_grad`` twice per step).
         """
-        if self.net is None:
-            yield
-            return
-        was_training = self.net.training
-        self.net.eval()
-        try:
-            yield
-        finally:
-            self.net.train(was_training)
+        if self.net is not None and self.net.training:
+            self.net.eval()
+        yield
 
     def z_o(self, obs: torch.Tensor) -> torch.Tensor:
         return obs if self.net is None else self.net.z_o(obs)
@@ -118,15 +114,17 @@ class AuxLearner:
     """Trains OFENet on its auxiliary loss (MSE between prediction and target)."""
 
     def __init__(self, ofenet: OFENet, cfg: OFENetConfig):
-        self.net = ofenet
+        self.net = ofenet.eval()
         self.optimizer = adam(ofenet.parameters(), lr=cfg.lr)
 
     def update(self, obs: torch.Tensor, act: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+        """One auxiliary step with batch statistics (training-mode BatchNorm), then back to eval mode."""
         self.net.train()
         loss = F.mse_loss(self.net(obs, act), target)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
+        self.net.eval()
         return {"aux/loss": loss.item()}
 
     def state_dict(self) -> dict:
