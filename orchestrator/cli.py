@@ -132,6 +132,27 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--out", default=None, help="where to write the snippet (default: SPEC_NAME.best.yaml)")
     tn.set_defaults(handler=cmd_tune)
 
+    cl = sub.add_parser(
+        "cluster", help="the docker-compose topology as local processes: PostgreSQL, MLflow server, Ray head+worker",
+        description="Start (up), stop (down) or inspect the same services docker-compose.yml runs, as processes "
+        "on 127.0.0.1 with their data, logs and pids under --root. `up` prints the --address and --tracking-uri "
+        "to submit with; `env` prints them as shell exports (eval \"$(auxrl cluster env)\").",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    cl.add_argument("action", choices=["up", "down", "status", "env", "start", "stop", "restart", "kill"],
+                    help="start/stop/restart/kill take a SERVICE; kill is SIGKILL to its process tree (a crash)")
+    cl.add_argument("service", nargs="?", choices=["postgres", "mlflow", "ray-head", "ray-worker"],
+                    help="one service (for start, stop, restart, kill)")
+    cl.add_argument("--root", default=".cluster", help="data, logs and pids of the cluster")
+    cl.add_argument("--head-cpus", type=_non_negative, default=1, help="CPUs the Ray head offers to trials")
+    cl.add_argument("--worker-cpus", type=_positive, default=1, help="CPUs of the Ray worker")
+    ports = cl.add_argument_group("loopback ports (kept in ROOT/cluster.json after the first up)")
+    ports.add_argument("--postgres-port", type=_positive, default=None, help="PostgreSQL (default 25432)")
+    ports.add_argument("--mlflow-port", type=_positive, default=None, help="MLflow server (default 25000)")
+    ports.add_argument("--ray-port", type=_positive, default=None, help="Ray GCS (default 26379)")
+    ports.add_argument("--dashboard-port", type=_positive, default=None, help="Ray dashboard (default 28265)")
+    cl.set_defaults(handler=cmd_cluster)
+
     envs = sub.add_parser("envs", help="list the environments: the paper's, their aliases, all registered ids")
     envs.set_defaults(handler=cmd_envs)
     return parser
@@ -214,6 +235,10 @@ def cmd_submit(args: argparse.Namespace) -> int:
                         resume=args.resume, max_concurrent=args.max_concurrent, progress=not args.no_progress)
     except SubmitError as err:
         raise UsageError(str(err)) from None
+    if result.undelivered:
+        print(f"auxrl submit: the tracking server did not take {result.undelivered} writes (saved with the grid); "
+              f"once it answers, deliver them with:\n  auxrl submit {args.spec} --resume", file=sys.stderr)
+        return 75  # EX_TEMPFAIL
     if result.interrupted:
         print(f"auxrl submit: interrupted with {result.finished} trials finished; resume with:\n"
               f"  auxrl submit {args.spec} --resume", file=sys.stderr)
@@ -269,6 +294,42 @@ def cmd_tune(args: argparse.Namespace) -> int:
     out.write_text(text)
     print(text)
     print(f"wrote {out}")
+    return 0
+
+
+def cmd_cluster(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from orchestrator.cluster import ClusterError, LocalCluster
+
+    if args.action in ("start", "stop", "restart", "kill") and not args.service:
+        raise UsageError(f"cluster {args.action} needs a SERVICE (postgres, mlflow, ray-head, ray-worker)")
+    given = {k: getattr(args, f"{k}_port") for k in ("postgres", "mlflow", "ray", "dashboard")}
+    cluster = LocalCluster(args.root, head_cpus=args.head_cpus, worker_cpus=args.worker_cpus)
+    if any(v is not None for v in given.values()):
+        cluster.ports = replace(cluster.ports, **{k: v for k, v in given.items() if v is not None})
+    try:
+        if args.action == "up":
+            cluster.up()
+            print(f"MLflow UI and API  {cluster.tracking_uri}\nRay dashboard      {cluster.dashboard_url}\n"
+                  f"Ray address        {cluster.address}\nsubmit with:       auxrl submit SPEC --address "
+                  f"{cluster.address} --tracking-uri {cluster.tracking_uri}\nstop with:         "
+                  f"scripts/local-cluster down --root {args.root}")
+        elif args.action == "down":
+            cluster.down()
+        elif args.action == "env":
+            print(f"export RAY_ADDRESS={cluster.address}\nexport MLFLOW_TRACKING_URI={cluster.tracking_uri}")
+        elif args.action == "status":
+            for name, pid in cluster.status().items():
+                print(f"{name:<11} {'running (pid ' + str(pid) + ')' if pid else 'stopped'}")
+        elif args.action == "start":
+            cluster.start(args.service)
+        elif args.action == "restart":
+            cluster.restart(args.service)
+        else:
+            cluster.stop(args.service, kill=args.action == "kill")
+    except ClusterError as err:
+        raise UsageError(str(err)) from None
     return 0
 
 

@@ -21,11 +21,12 @@ from tqdm.auto import tqdm
 from orchestrator import init_ray
 from orchestrator.costs import estimate_cpu_hours, trial_seconds
 from orchestrator.spec import GridSpec, trial_key
-from orchestrator.tracking import GridRecorder, resolve_tracking_uri
+from orchestrator.tracking import GridRecorder, TrackingError, resolve_tracking_uri
 from orchestrator.trainable import run_trial_on_tune
 from workers.config import TrialConfig
 
 log = logging.getLogger("auxrl")
+SPILL_FILE = "tracking-outbox.pkl"  # tracking writes the server did not take, for the next --resume
 
 
 class SubmitError(Exception):
@@ -74,6 +75,9 @@ class RecordingCallback(tune.Callback):
                 refresh=False,
             )
         self._bar.refresh()
+
+    def on_step(self, iteration: int, trials: list, **info: Any) -> None:
+        self.recorder.flush()  # retries buffered writes once due (returns at once during an outage)
 
     def on_trial_start(self, iteration: int, trials: list, trial, **info: Any) -> None:
         self.recorder.start(self.key(trial))
@@ -127,6 +131,8 @@ class SubmitResult:
     interrupted: bool
     parent_run_id: str
     experiment_path: str
+    undelivered: int = 0
+    """Tracking writes the server never took (saved for the next --resume)."""
 
 
 def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
@@ -167,9 +173,19 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
         raise SubmitError(f"a grid named {spec.name!r} already exists at {experiment_path}: finish it with "
                           f"--resume, or rename the grid (name:) / remove that directory")
     uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
+    # A call into a down server blocks Tune's loop for MLflow's retries; keep them short, the
+    # recorder's outbox retries for as long as it takes.
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
     recorder = GridRecorder(tracking_uri=uri, experiment=spec.name, grid_name=spec.name, digest=spec.digest(),
-                            trials=trials)
-    parent = recorder.open_parent(spec_text=spec_text, resume=resume)
+                            trials=trials, spill_path=os.path.join(experiment_path, SPILL_FILE))
+    try:
+        parent = recorder.open_parent(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
+    except TrackingError as err:
+        raise SubmitError(str(err)) from None
+    except Exception as err:  # the store does not answer at all: nothing is started
+        raise SubmitError(f"cannot reach the tracking store {uri}: {type(err).__name__}: "
+                          f"{(str(err).splitlines() or [''])[0][:300]}") from None
     log.info("grid %s: %d trials, tracking %s (parent run %s), Tune storage %s", spec.name, len(trials), uri, parent,
              experiment_path)
 
@@ -212,6 +228,11 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     interrupted = interrupted or finished + failed < len(trials)
     if not interrupted:
         recorder.close(failed=failed)
+    undelivered = 0
+    if not recorder.flush(wait=0 if interrupted else spec.tracking.outage_wait):
+        undelivered = recorder.spill()
+        log.error("tracking server %s did not take %d writes; they are saved in %s and delivered by "
+                  "`auxrl submit SPEC --resume` once it answers", uri, undelivered, recorder.spill_path)
     log.info("grid %s: %d finished, %d failed in %.0f s", spec.name, finished, failed, time.perf_counter() - start)
-    return SubmitResult(finished=finished, failed=failed, interrupted=interrupted, parent_run_id=parent,
-                        experiment_path=experiment_path)
+    return SubmitResult(finished=finished, failed=failed, interrupted=interrupted or undelivered > 0,
+                        parent_run_id=parent, experiment_path=experiment_path, undelivered=undelivered)

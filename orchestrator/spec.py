@@ -34,6 +34,9 @@ class _Strict(BaseModel):
 
 class TrackingSpec(_Strict):
     uri: str | None = Field(None, description="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else ./mlflow.db)")
+    outage_wait: float = Field(300.0, ge=0, description="seconds the driver waits, once the grid is done, for a "
+                               "tracking server that does not answer before saving the undelivered writes for "
+                               "--resume (during the grid it buffers and retries without limit)")
 
 
 class GridAxes(_Strict):

@@ -10,8 +10,12 @@ from __future__ import annotations
 
 import csv
 import io
+import logging
 import os
+import pickle
 import time
+import urllib.request
+from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +28,7 @@ from mlflow.tracking import MlflowClient
 from workers.config import TrialConfig
 from workers.metrics import Curve, Reference, baseline_reference, normalized_max_return, se80
 
+log = logging.getLogger("auxrl")
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 DEFAULT_EXPERIMENT = "auxrl"
 MAX_BATCH = 1000  # MLflow's limit of metrics per log_batch request
@@ -124,6 +129,14 @@ def _log_params(client: MlflowClient, run_id: str, params: Iterable[tuple[str, s
 
 
 
+class TrackingError(Exception):
+    """The tracking store cannot give what was asked (unknown experiment, unreachable server)."""
+
+
+def _first_line(err: Exception) -> str:
+    return f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]}"
+
+
 SCORE_METRICS = ("eval/success_rate", "eval/return")  # goal envs are scored by success rate (Sect. 4.3)
 
 
@@ -131,7 +144,7 @@ SCORE_METRICS = ("eval/success_rate", "eval/return")  # goal envs are scored by 
 class _TrialState:
     """What the driver knows of one trial's run, kept in memory so that scoring needs no reads."""
 
-    run_id: str
+    run_id: str | None  # None until the run's creation reaches the store
     status: str = "RUNNING"
     scored: bool = False
     last_step: dict[str, int] = field(default_factory=dict)
@@ -145,23 +158,49 @@ class _TrialState:
         return None
 
 
+@dataclass
+class _Write:
+    """One tracking write, addressed by trial key (None: the grid's parent run), replayable."""
+
+    op: str  # create | update_run | log_batch | set_terminated | log_text
+    key: str | None
+    args: dict[str, Any] = field(default_factory=dict)
+    attempts: int = 0
+
+
+class Outage(Exception):
+    """The tracking store does not answer (connection refused, timeout, 5xx): retry later."""
+
+
 class GridRecorder:
     """Records a grid in MLflow from the driver: one parent run, one child run per trial key.
 
     A trial's run is found again by its deterministic key (tag ``auxrl.trial_key`` under the
     grid's parent run), so retries and resumes continue it instead of creating a second one,
     and metric points at steps already logged are dropped. State of runs from an earlier
-    session is read once (``sync``); afterwards everything is known in memory. Picklable (Tune
-    stores callbacks with the experiment): the client and the state are rebuilt after unpickling.
+    session is read once (``sync``); afterwards everything is known in memory.
+
+    Writes go through an outbox: they are queued in order and sent at once, and when the store
+    does not answer (a tracking server restarting, a network blip) they stay queued and are
+    retried with backoff while the grid goes on; nothing is lost and nothing is sent twice (a
+    run's creation is find-or-create, metric points carry their queue-time timestamp, which the
+    store de-duplicates). What is still undelivered when the grid ends is saved to
+    ``spill_path`` and delivered first by the next ``--resume``. Picklable (Tune stores
+    callbacks with the experiment): the client, the state and the outbox are rebuilt after
+    unpickling.
     """
 
+    MAX_ATTEMPTS = 3  # for writes the store answers but refuses (not an outage)
+    MAX_BACKOFF = 15.0
+
     def __init__(self, *, tracking_uri: str, experiment: str, grid_name: str, digest: str,
-                 trials: Mapping[str, TrialConfig]):
+                 trials: Mapping[str, TrialConfig], spill_path: str | os.PathLike | None = None):
         self.tracking_uri = tracking_uri
         self.experiment = experiment
         self.grid_name = grid_name
         self.digest = digest
         self.trials = dict(trials)
+        self.spill_path = None if spill_path is None else str(spill_path)
         self.parent_run_id: str | None = None
         self._reset_caches()
 
@@ -170,10 +209,16 @@ class GridRecorder:
         self._experiment_id: str | None = None
         self._state: dict[str, _TrialState] = {}
         self._synced = False
+        self._outbox: deque[_Write] = deque()
+        self._retry_at = 0.0
+        self._backoff = 1.0
+        self._outage_since: float | None = None
+        self.delivered = 0
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        for key in ("_client", "_experiment_id", "_state", "_synced"):
+        for key in ("_client", "_experiment_id", "_state", "_synced", "_outbox", "_retry_at", "_backoff",
+                    "_outage_since", "delivered"):
             state.pop(key, None)
         return state
 
@@ -193,8 +238,155 @@ class GridRecorder:
             self._experiment_id = get_or_create_experiment(self.client, self.experiment)
         return self._experiment_id
 
-    def open_parent(self, *, spec_text: str, resume: bool) -> str:
-        """Create the grid's parent run (or, on resume, find the latest one of this grid)."""
+    # -- the outbox
+    @property
+    def pending(self) -> int:
+        """Writes queued and not yet delivered."""
+        return len(self._outbox)
+
+    def _queue(self, op: str, key: str | None, **args: Any) -> None:
+        self._outbox.append(_Write(op, key, args))
+        self.flush()
+
+    def flush(self, wait: float = 0.0) -> bool:
+        """Send queued writes in order; True when none is left.
+
+        Without ``wait`` this never blocks on an outage: during one it returns at once until the
+        next retry is due. With ``wait`` it keeps retrying for up to that many seconds.
+        """
+        deadline = time.monotonic() + wait
+        while self._outbox:
+            now = time.monotonic()
+            if now < self._retry_at:
+                if now >= deadline:
+                    return False
+                time.sleep(min(self._retry_at, deadline) - now)
+                continue
+            if self._outage_since is not None and not self._reachable():
+                self._note_outage()
+                continue
+            write = self._outbox[0]
+            try:
+                self._send(write)
+            except Exception as err:
+                if self._is_outage(err):
+                    self._note_outage(err)
+                    continue
+                write.attempts += 1
+                if write.attempts >= self.MAX_ATTEMPTS:
+                    self._outbox.popleft()
+                    log.warning("tracking: dropped %s for %s after %d refusals: %s", write.op,
+                                write.key or "the grid", write.attempts, _first_line(err))
+                continue
+            self._outbox.popleft()
+            self.delivered += 1
+            if self._outage_since is not None:
+                log.warning("tracking server %s answers again after %.0f s; delivering %d buffered writes",
+                            self.tracking_uri, time.monotonic() - self._outage_since, len(self._outbox) + 1)
+                self._outage_since, self._backoff = None, 1.0
+        return True
+
+    def _note_outage(self, err: Exception | None = None) -> None:
+        if self._outage_since is None:
+            self._outage_since = time.monotonic()
+            log.warning("tracking server %s does not answer (%s); buffering writes and retrying, the grid goes on",
+                        self.tracking_uri, _first_line(err) if err else "unreachable")
+        self._retry_at = time.monotonic() + self._backoff
+        self._backoff = min(self._backoff * 2, self.MAX_BACKOFF)
+
+    def _reachable(self) -> bool:
+        """A quick probe (no retries) before resending into an outage."""
+        if not self.tracking_uri.startswith(("http://", "https://")):
+            return True
+        try:
+            with urllib.request.urlopen(f"{self.tracking_uri.rstrip('/')}/health", timeout=3) as response:
+                return response.status == 200
+        except OSError:
+            return False
+
+    def _is_outage(self, err: Exception) -> bool:
+        code = getattr(err, "error_code", None)
+        if code in ("TEMPORARILY_UNAVAILABLE", "REQUEST_LIMIT_EXCEEDED"):
+            return True
+        if self.tracking_uri.startswith(("http://", "https://")):
+            return not self._reachable()
+        return "database is locked" in str(err)
+
+    def _run_of(self, key: str | None) -> str:
+        if key is None:
+            return self.parent_run_id
+        run_id = self._state[key].run_id
+        if run_id is None:
+            raise RuntimeError(f"run of {key} not created yet")  # cannot happen: creation is queued first
+        return run_id
+
+    def _send(self, write: _Write) -> None:
+        client, args = self.client, write.args
+        if write.op == "create":
+            self._create_run(write.key)
+        elif write.op == "log_batch":
+            client.log_batch(self._run_of(write.key), metrics=args.get("metrics", ()), params=args.get("params", ()),
+                             tags=args.get("tags", ()))
+        elif write.op == "update_run":
+            client.update_run(self._run_of(write.key), status=args["status"])
+        elif write.op == "set_terminated":
+            client.set_terminated(self._run_of(write.key), status=args["status"])
+        elif write.op == "log_text":
+            client.log_text(self._run_of(write.key), args["text"], args["artifact_file"])
+        else:
+            raise ValueError(f"unknown tracking write {write.op!r}")
+
+    def _create_run(self, key: str) -> None:
+        """Find-or-create, so that a creation whose answer was lost is not repeated."""
+        state = self._state[key]
+        if state.run_id is not None:
+            return
+        found = self.client.search_runs(
+            [self.experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{self.parent_run_id}' "
+                                                f"and tags.`auxrl.trial_key` = '{key}'", max_results=1)
+        if found:
+            state.run_id = found[0].info.run_id
+            return
+        cfg = self.trials[key]
+        tags = {**trial_tags(cfg), "auxrl.trial_key": key, "mlflow.parentRunId": self.parent_run_id,
+                "auxrl.grid": self.grid_name}
+        run_id = self.client.create_run(self.experiment_id, run_name=cfg.run_name, tags=tags).info.run_id
+        _log_params(self.client, run_id, flatten(cfg.resolved()).items())
+        state.run_id = run_id
+
+    def spill(self) -> int:
+        """Save undelivered writes to ``spill_path`` (for the next --resume); returns how many."""
+        if not self._outbox or self.spill_path is None:
+            return len(self._outbox)
+        Path(self.spill_path).parent.mkdir(parents=True, exist_ok=True)
+        with open(self.spill_path, "wb") as f:
+            pickle.dump(list(self._outbox), f)
+        return len(self._outbox)
+
+    def _replay_spilled(self, wait: float) -> None:
+        if self.spill_path is None or not Path(self.spill_path).exists():
+            return
+        with open(self.spill_path, "rb") as f:
+            writes: list[_Write] = pickle.load(f)
+        log.info("tracking: delivering %d writes saved by the previous session", len(writes))
+        self.sync()
+        for write in writes:
+            if write.key is not None and write.key not in self._state:
+                self._state[write.key] = _TrialState(run_id=None)
+            self._outbox.append(write)
+        if not self.flush(wait=wait):
+            raise TrackingError(f"tracking server {self.tracking_uri} still unreachable: {self.pending} saved "
+                                f"writes kept in {self.spill_path}")
+        Path(self.spill_path).unlink()
+        self._synced = False  # read again, now with those writes
+        self._state.clear()
+
+    # -- the grid
+    def open_parent(self, *, spec_text: str, resume: bool, wait: float = 60.0) -> str:
+        """Create the grid's parent run (or, on resume, find the latest one of this grid).
+
+        Synchronous: a grid does not start against a store that does not answer.
+        """
         if resume:
             found = self.client.search_runs(
                 [self.experiment_id],
@@ -204,6 +396,7 @@ class GridRecorder:
             )
             if found:
                 self.parent_run_id = found[0].info.run_id
+                self._replay_spilled(wait)
                 self.client.update_run(self.parent_run_id, status="RUNNING")
                 return self.parent_run_id
         run = self.client.create_run(self.experiment_id, run_name=self.grid_name, tags={
@@ -237,18 +430,15 @@ class GridRecorder:
             self._state[key] = state
 
     def _trial(self, key: str) -> _TrialState:
-        """The trial's run state: known, else found under the parent, else a new run."""
+        """The trial's run state: known, else found under the parent, else a new run (queued)."""
         self.sync()
         if key not in self._state:
-            cfg = self.trials[key]
-            tags = {**trial_tags(cfg), "auxrl.trial_key": key, "mlflow.parentRunId": self.parent_run_id,
-                    "auxrl.grid": self.grid_name}
-            run_id = self.client.create_run(self.experiment_id, run_name=cfg.run_name, tags=tags).info.run_id
-            _log_params(self.client, run_id, flatten(cfg.resolved()).items())
-            self._state[key] = _TrialState(run_id=run_id)
+            self._state[key] = _TrialState(run_id=None)
+            self._queue("create", key)
         return self._state[key]
 
-    def run_id(self, key: str) -> str:
+    def run_id(self, key: str) -> str | None:
+        """The trial's MLflow run id (None while its creation waits in the outbox)."""
         return self._trial(key).run_id
 
     def status(self, key: str) -> str:
@@ -258,7 +448,7 @@ class GridRecorder:
     def start(self, key: str) -> None:
         state = self._trial(key)
         state.status = "RUNNING"
-        self.client.update_run(state.run_id, status="RUNNING")
+        self._queue("update_run", key, status="RUNNING")
 
     def log_records(self, key: str, records: Iterable[tuple[int, Mapping[str, float]]]) -> int:
         """Log (step, metrics) records in batches, dropping points at steps already logged."""
@@ -273,18 +463,19 @@ class GridRecorder:
                     if name in SCORE_METRICS:
                         state.curves.setdefault(name, []).append((int(step), float(value)))
         for i in range(0, len(fresh), MAX_BATCH):
-            self.client.log_batch(state.run_id, metrics=fresh[i:i + MAX_BATCH])
+            self._queue("log_batch", key, metrics=fresh[i:i + MAX_BATCH])
         return len(fresh)
 
     def finish(self, key: str, status: str, reason: str | None = None) -> None:
         state = self._trial(key)
         if reason:
-            self.client.set_tag(state.run_id, "failure_reason", reason[:5000])
-        self.client.set_terminated(state.run_id, status=status)
+            self._queue("log_batch", key, tags=[RunTag("failure_reason", reason[:5000])])
+        self._queue("set_terminated", key, status=status)
         state.status = status
 
     def tag(self, key: str, name: str, value: str) -> None:
-        self.client.set_tag(self.run_id(key), name, value)
+        self._trial(key)
+        self._queue("log_batch", key, tags=[RunTag(name, value)])
 
     def score(self, only_group_of: str | None = None) -> list[dict[str, Any]]:
         """SE80 and normalised max return for every finished run whose group's baseline is complete.
@@ -337,7 +528,7 @@ class GridRecorder:
             metrics = [Metric("norm_max_return", norm, now_ms, 0)]
             if value is not None:
                 metrics.append(Metric("se80", value, now_ms, 0))
-            self.client.log_batch(state.run_id, metrics=metrics, tags=[
+            self._queue("log_batch", key, metrics=metrics, tags=[
                 RunTag("se80_reached", str(value is not None).lower()), RunTag("auxrl.scored", "true"),
                 RunTag("auxrl.score_metric", metric),
             ])
@@ -349,11 +540,11 @@ class GridRecorder:
         writer = csv.DictWriter(buffer, fieldnames=list(rows[0]) if rows else ["key"])
         writer.writeheader()
         writer.writerows(rows)
-        self.client.log_text(self.parent_run_id, buffer.getvalue(), "summary.csv")
+        self._queue("log_text", None, text=buffer.getvalue(), artifact_file="summary.csv")
 
     def close(self, *, failed: int) -> None:
-        self.client.set_tag(self.parent_run_id, "auxrl.failed_trials", str(failed))
-        self.client.set_terminated(self.parent_run_id, status="FINISHED")
+        self._queue("log_batch", None, tags=[RunTag("auxrl.failed_trials", str(failed))])
+        self._queue("set_terminated", None, status="FINISHED")
 
 
 def _groups(trials: Mapping[str, TrialConfig]) -> dict[tuple, list[str]]:
@@ -362,10 +553,6 @@ def _groups(trials: Mapping[str, TrialConfig]) -> dict[tuple, list[str]]:
     for key, cfg in trials.items():
         groups.setdefault((cfg.env, cfg.algo, cfg.her), []).append(key)
     return groups
-
-
-class TrackingError(Exception):
-    """The tracking store cannot give what was asked (unknown experiment, unreachable server)."""
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,415 @@
+"""``auxrl cluster`` / ``scripts/local-cluster``: the docker-compose topology as processes on loopback.
+
+PostgreSQL -> ``mlflow server`` (backend on PostgreSQL, artifacts served by the server) ->
+``ray start --head`` -> ``ray start --address`` worker(s), each a process group of its own under
+``root`` (pids, logs, data), so that ``down`` stops every process it started and nothing else.
+The service commands are built here once; ``docker-compose.yml`` runs the same ones (a test
+checks that they agree). Credentials come from ``cluster.env`` (dev-only defaults), overridden by
+the environment.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+log = logging.getLogger("auxrl")
+
+REPO = Path(__file__).resolve().parents[1]
+ENV_FILE = REPO / "cluster.env"
+LOCAL_ENV_FILE = REPO / "cluster.local.env"  # the user's own values (git-ignored)
+DEFAULT_ROOT = ".cluster"
+CREDENTIALS = ("POSTGRES_USER", "POSTGRES_PASSWORD", "POSTGRES_DB")
+# Inside the compose network: the ports the services listen on in their containers.
+COMPOSE_PORTS = {"postgres": 5432, "mlflow": 5000, "ray": 6379, "dashboard": 8265}
+SERVICES = ("postgres", "mlflow", "ray-head", "ray-worker")  # start order; stopped in reverse
+STOP_SIGNALS = {"postgres": signal.SIGINT}  # PostgreSQL's fast shutdown (SIGTERM waits for clients)
+
+
+class ClusterError(Exception):
+    """A service that cannot be started or stopped (reported in one line)."""
+
+
+@dataclass(frozen=True)
+class Ports:
+    """Loopback ports of the local cluster: outside Ray's worker-port range (10002-19999)."""
+
+    postgres: int = 25432
+    mlflow: int = 25000
+    ray: int = 26379
+    dashboard: int = 28265
+
+
+# ---------------------------------------------------------------------------------------------
+# The service commands, shared with docker-compose.yml (tests/test_compose.py compares them).
+
+
+def mlflow_command(*, backend_uri: str, artifacts: str, host: str, port: int, allowed_hosts: str) -> list[str]:
+    return ["mlflow", "server", "--backend-store-uri", backend_uri, "--artifacts-destination", artifacts,
+            "--serve-artifacts", "--host", host, "--port", str(port), "--workers", "2",
+            "--allowed-hosts", allowed_hosts]
+
+
+def ray_head_command(*, port: int, dashboard_host: str, dashboard_port: int, num_cpus: int | str) -> list[str]:
+    return ["ray", "start", "--head", "--port", str(port), "--dashboard-host", dashboard_host,
+            "--dashboard-port", str(dashboard_port), "--num-cpus", str(num_cpus), "--disable-usage-stats", "--block"]
+
+
+def ray_worker_command(*, address: str, num_cpus: int | str) -> list[str]:
+    return ["ray", "start", "--address", address, "--num-cpus", str(num_cpus), "--disable-usage-stats", "--block"]
+
+
+def postgres_uri(creds: Mapping[str, str], host: str, port: int) -> str:
+    return (f"postgresql://{creds['POSTGRES_USER']}:{creds['POSTGRES_PASSWORD']}@{host}:{port}/"
+            f"{creds['POSTGRES_DB']}")
+
+
+def read_env_file(path: Path = ENV_FILE) -> dict[str, str]:
+    """KEY=VALUE lines (comments and blanks skipped), as docker compose reads an env_file."""
+    values: dict[str, str] = {}
+    for raw in path.read_text().splitlines():
+        line = raw.strip()
+        if not line or line.startswith("#") or "=" not in line:
+            continue
+        key, value = line.split("=", 1)
+        values[key.strip()] = value.strip().strip("'\"")
+    return values
+
+
+def credentials(env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """cluster.env's dev-only defaults < cluster.local.env < the environment (as compose reads them)."""
+    env = os.environ if env is None else env
+    defaults = read_env_file(ENV_FILE)
+    if LOCAL_ENV_FILE.exists():
+        defaults.update(read_env_file(LOCAL_ENV_FILE))
+    return {key: env.get(key) or defaults[key] for key in CREDENTIALS}
+
+
+# ---------------------------------------------------------------------------------------------
+# Processes.
+
+
+def _children(pid: int) -> list[int]:
+    """Every descendant of pid (Ray starts its workers in sessions of their own)."""
+    parents: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        parents.setdefault(ppid, []).append(int(entry.name))
+    out, todo = [], [pid]
+    while todo:
+        for child in parents.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has exited
+
+
+def _server_pids(pid: int) -> list[int]:
+    """The process to signal for a clean stop: the service itself, not runuser wrapped around it."""
+    try:
+        wrapped = Path(f"/proc/{pid}/comm").read_text().strip() == "runuser"
+    except OSError:
+        return [pid]
+    return [child for child in _children(pid) if _parent(child) == pid] if wrapped else [pid]
+
+
+def _parent(pid: int) -> int:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except OSError:
+        return 0
+
+
+def _signal_all(pids: list[int], sig: int) -> None:
+    for pid in pids:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, sig)
+
+
+def _which(name: str) -> str:
+    """A console script of this environment (mlflow, ray) before any other on PATH."""
+    local = Path(sys.executable).parent / name
+    return str(local) if local.exists() else (shutil.which(name) or name)
+
+
+def _postgres_bin() -> Path:
+    """The directory of initdb/postgres, installing Debian's postgresql package when missing."""
+    for candidate in (os.environ.get("AUXRL_PG_BIN"), *sorted(map(str, Path("/usr/lib/postgresql").glob("*/bin")),
+                                                                 reverse=True)):
+        if candidate and (Path(candidate) / "initdb").exists():
+            return Path(candidate)
+    found = shutil.which("initdb")
+    if found:
+        return Path(found).resolve().parent
+    if os.geteuid() == 0 and shutil.which("apt-get"):
+        log.info("PostgreSQL is not installed: installing Debian's postgresql package (a minute)")
+        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        for cmd in (["apt-get", "update", "-qq"], ["apt-get", "install", "-y", "-qq", "postgresql"]):
+            done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+            if done.returncode != 0:
+                raise ClusterError(f"{' '.join(cmd)} failed: {done.stderr.strip()[-500:]}")
+        return _postgres_bin()
+    raise ClusterError("PostgreSQL (initdb, postgres) not found: install it (Debian/Ubuntu: apt-get install "
+                       "postgresql; macOS: brew install postgresql) or set AUXRL_PG_BIN to its bin directory")
+
+
+@dataclass
+class Service:
+    name: str
+    argv: list[str]
+    ready: str  # how to tell it is up: "log:<text>" or "http:<url>" or "tcp:<port>"
+    env: dict[str, str] | None = None
+
+
+class LocalCluster:
+    """The compose topology on 127.0.0.1: start, stop, restart or kill one service or all."""
+
+    def __init__(self, root: str | os.PathLike = DEFAULT_ROOT, *, ports: Ports | None = None, head_cpus: int = 1,
+                 worker_cpus: int = 1):
+        self.root = Path(root).resolve()
+        self.state_file = self.root / "cluster.json"
+        if ports is None and self.state_file.exists():
+            ports = Ports(**json.loads(self.state_file.read_text())["ports"])
+        self.ports = ports or Ports()
+        self.head_cpus, self.worker_cpus = head_cpus, worker_cpus
+        self.creds = credentials()
+
+    # -- endpoints
+    @property
+    def tracking_uri(self) -> str:
+        return f"http://127.0.0.1:{self.ports.mlflow}"
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.ports.ray}"
+
+    @property
+    def dashboard_url(self) -> str:
+        return f"http://127.0.0.1:{self.ports.dashboard}"
+
+    @property
+    def ray_temp_dir(self) -> Path:
+        # Its own temp dir keeps `ray.init()` elsewhere on this machine from finding this cluster
+        # (it looks in /tmp/ray); short, because Ray puts unix sockets in it.
+        return Path("/tmp") / f"auxrl-ray-{self.ports.ray}"
+
+    # -- services
+    def services(self) -> dict[str, Service]:
+        services = {}
+        for name in SERVICES:
+            if name == "postgres":
+                pg_bin = _postgres_bin()
+                argv = [str(pg_bin / "postgres"), "-D", str(self.root / "pgdata"), "-p", str(self.ports.postgres),
+                        "-c", "listen_addresses=127.0.0.1", "-c", "unix_socket_directories="]
+                services[name] = Service(name, self._as_postgres_user(argv), f"tcp:{self.ports.postgres}")
+            elif name == "mlflow":
+                argv = mlflow_command(
+                    backend_uri=postgres_uri(self.creds, "127.0.0.1", self.ports.postgres),
+                    artifacts=str(self.root / "mlartifacts"), host="127.0.0.1", port=self.ports.mlflow,
+                    allowed_hosts=f"localhost:{self.ports.mlflow},127.0.0.1:{self.ports.mlflow}")
+                argv[0] = _which("mlflow")
+                services[name] = Service(name, argv, f"http:{self.tracking_uri}/health")
+            elif name == "ray-head":
+                argv = ray_head_command(port=self.ports.ray, dashboard_host="127.0.0.1",
+                                        dashboard_port=self.ports.dashboard, num_cpus=self.head_cpus)
+                argv[0] = _which("ray")
+                argv[-1:-1] = ["--node-ip-address", "127.0.0.1", "--temp-dir", str(self.ray_temp_dir)]
+                services[name] = Service(name, argv, "log:Ray runtime started", env=self._ray_env())
+            else:
+                argv = ray_worker_command(address=self.address, num_cpus=self.worker_cpus)
+                argv[0] = _which("ray")
+                argv[-1:-1] = ["--node-ip-address", "127.0.0.1"]
+                services[name] = Service(name, argv, "log:Ray runtime started", env=self._ray_env())
+        return services
+
+    def _ray_env(self) -> dict[str, str]:
+        return {"RAY_USAGE_STATS_ENABLED": "0", "RAY_ADDRESS": ""}
+
+    def _as_postgres_user(self, argv: list[str]) -> list[str]:
+        # PostgreSQL refuses to run as root; Debian's package creates the `postgres` user.
+        return ["runuser", "-u", "postgres", "--", *argv] if os.geteuid() == 0 else argv
+
+    def _pid_file(self, name: str) -> Path:
+        return self.root / "pids" / f"{name}.pid"
+
+    def _log_file(self, name: str) -> Path:
+        return self.root / "logs" / f"{name}.log"
+
+    def pid(self, name: str) -> int | None:
+        path = self._pid_file(name)
+        if not path.exists():
+            return None
+        pid = int(path.read_text())
+        return pid if _alive(pid) else None
+
+    def up(self) -> None:
+        """Start every service that is not running, in dependency order."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.state_file.write_text(json.dumps({"ports": asdict(self.ports), "tracking_uri": self.tracking_uri,
+                                               "address": self.address, "dashboard": self.dashboard_url}, indent=2))
+        for name in SERVICES:
+            self.start(name)
+
+    def down(self) -> None:
+        """Stop every service, last started first; leaves the data (runs, artifacts) in root."""
+        for name in reversed(SERVICES):
+            self.stop(name)
+        shutil.rmtree(self.ray_temp_dir, ignore_errors=True)
+
+    def start(self, name: str, *, timeout: float = 180.0) -> int:
+        if (pid := self.pid(name)) is not None:
+            return pid
+        if name == "postgres":
+            self._init_postgres()
+        service = self.services()[name]
+        for sub in ("pids", "logs"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+        logfile = self._log_file(name)
+        offset = logfile.stat().st_size if logfile.exists() else 0
+        with open(logfile, "ab") as out:
+            proc = subprocess.Popen(service.argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    start_new_session=True, env={**os.environ, **(service.env or {})})
+        self._pid_file(name).write_text(str(proc.pid))
+        self._wait_ready(service, proc, logfile, offset, timeout)
+        if name == "postgres":
+            self._create_database()
+        log.info("%-10s up (pid %d)", name, proc.pid)
+        return proc.pid
+
+    def stop(self, name: str, *, kill: bool = False, grace: float = 20.0) -> None:
+        """Stop the service's whole process tree (SIGKILL at once with kill=True, as a crash would)."""
+        pid = self.pid(name)
+        if pid is None:
+            self._pid_file(name).unlink(missing_ok=True)
+            return
+        tree = [pid, *_children(pid)]
+        if kill:
+            _signal_all(tree, signal.SIGKILL)
+        else:
+            _signal_all(_server_pids(pid), STOP_SIGNALS.get(name, signal.SIGTERM))
+            deadline = time.monotonic() + grace
+            while time.monotonic() < deadline and _alive(pid):
+                time.sleep(0.2)
+            tree += [p for p in _children(pid) if p not in tree]
+            _signal_all(tree, signal.SIGKILL)  # whatever did not stop in time, and strays
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(_alive(p) for p in tree):
+            time.sleep(0.1)
+        self._pid_file(name).unlink(missing_ok=True)
+        log.info("%-10s %s", name, "killed" if kill else "stopped")
+
+    def restart(self, name: str) -> None:
+        self.stop(name)
+        self.start(name)
+
+    def status(self) -> dict[str, int | None]:
+        return {name: self.pid(name) for name in SERVICES}
+
+    # -- readiness and PostgreSQL set-up
+    def _wait_ready(self, service: Service, proc: subprocess.Popen, logfile: Path, offset: int,
+                    timeout: float) -> None:
+        kind, _, target = service.ready.partition(":")
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                tail = logfile.read_text(errors="replace")[offset:].strip().splitlines()[-5:]
+                raise ClusterError(f"{service.name} exited with status {proc.returncode}: "
+                                   f"{' | '.join(tail) or '(no output)'} (log: {logfile})")
+            if kind == "log" and target in logfile.read_text(errors="replace")[offset:]:
+                return
+            if kind == "http" and _http_ok(target):
+                return
+            if kind == "tcp" and _tcp_open(int(target)):
+                return
+            time.sleep(0.5)
+        raise ClusterError(f"{service.name} not ready after {timeout:.0f} s (log: {logfile})")
+
+    def _init_postgres(self) -> None:
+        data = self.root / "pgdata"
+        if (data / "PG_VERSION").exists():
+            return
+        pg_bin = _postgres_bin()
+        data.mkdir(parents=True, exist_ok=True)
+        pwfile = self.root / "pgpass.tmp"
+        pwfile.write_text(self.creds["POSTGRES_PASSWORD"] + "\n")
+        if os.geteuid() == 0:
+            shutil.chown(data, "postgres", "postgres")
+            shutil.chown(pwfile, "postgres", "postgres")
+            _make_traversable(data.parent)
+        try:
+            done = subprocess.run(self._as_postgres_user([
+                str(pg_bin / "initdb"), "-D", str(data), "-U", self.creds["POSTGRES_USER"], f"--pwfile={pwfile}",
+                "--auth-host=scram-sha-256", "--auth-local=peer", "-E", "UTF8"]), capture_output=True, text=True)
+        finally:
+            pwfile.unlink(missing_ok=True)
+        if done.returncode != 0:
+            raise ClusterError(f"initdb failed: {done.stderr.strip()[-500:]}")
+
+    def _create_database(self) -> None:
+        import psycopg
+        from psycopg import sql
+
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                conn = psycopg.connect(host="127.0.0.1", port=self.ports.postgres, user=self.creds["POSTGRES_USER"],
+                                       password=self.creds["POSTGRES_PASSWORD"], dbname="postgres", autocommit=True)
+                break
+            except psycopg.OperationalError as err:  # listening, not yet accepting
+                if time.monotonic() > deadline:
+                    raise ClusterError(f"cannot connect to PostgreSQL: {err}") from None
+                time.sleep(0.5)
+        with conn.cursor() as cur:
+            cur.execute("SELECT 1 FROM pg_database WHERE datname = %s", (self.creds["POSTGRES_DB"],))
+            if cur.fetchone() is None:
+                cur.execute(sql.SQL("CREATE DATABASE {}").format(sql.Identifier(self.creds["POSTGRES_DB"])))
+        conn.close()
+
+
+def _make_traversable(path: Path) -> None:
+    """Let the postgres user reach its data dir (adds only the search bit, o+x, to ancestors)."""
+    for parent in [path, *path.parents]:
+        mode = parent.stat().st_mode
+        if not mode & 0o001:
+            log.info("adding o+x to %s so that the postgres user can reach its data directory", parent)
+            parent.chmod(mode | 0o001)
+
+
+def _http_ok(url: str) -> bool:
+    try:
+        with urllib.request.urlopen(url, timeout=2) as response:
+            return response.status == 200
+    except OSError:
+        return False
+
+
+def _tcp_open(port: int) -> bool:
+    import socket
+
+    with socket.socket() as sock:
+        sock.settimeout(1)
+        return sock.connect_ex(("127.0.0.1", port)) == 0
