@@ -8,6 +8,8 @@ os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # MLflow is ou
 os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1")
 # Trials checkpoint at every evaluation by design; Tune's warning about frequent snapshots is noise here.
 os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
+# MLflow prints a "View run ... at" line (and reads the run back) at every run's end on a server.
+os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
 # With Tune's file loggers off, its result analysis warns that it found no result files.
 logging.getLogger("ray.tune.analysis.experiment_analysis").setLevel(logging.ERROR)
 

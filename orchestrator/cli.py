@@ -350,8 +350,10 @@ def cmd_envs(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="auxrl: %(message)s")
-    for noisy in ("alembic", "mlflow", "urllib3"):
+    for noisy in ("alembic", "mlflow"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    # urllib3 warns at each retry of a request to a down tracking server; the recorder reports outages.
+    logging.getLogger("urllib3").setLevel(logging.ERROR)
     args = build_parser().parse_args(argv)
     try:
         return args.handler(args)

@@ -100,7 +100,7 @@ def credentials(env: Mapping[str, str] | None = None) -> dict[str, str]:
 # Processes.
 
 
-def _children(pid: int) -> list[int]:
+def descendants(pid: int) -> list[int]:
     """Every descendant of pid (Ray starts its workers in sessions of their own)."""
     parents: dict[int, list[int]] = {}
     for entry in Path("/proc").iterdir():
@@ -120,7 +120,7 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _alive(pid: int) -> bool:
+def is_running(pid: int) -> bool:
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
@@ -134,7 +134,7 @@ def _server_pids(pid: int) -> list[int]:
         wrapped = Path(f"/proc/{pid}/comm").read_text().strip() == "runuser"
     except OSError:
         return [pid]
-    return [child for child in _children(pid) if _parent(child) == pid] if wrapped else [pid]
+    return [child for child in descendants(pid) if _parent(child) == pid] if wrapped else [pid]
 
 
 def _parent(pid: int) -> int:
@@ -264,7 +264,7 @@ class LocalCluster:
         if not path.exists():
             return None
         pid = int(path.read_text())
-        return pid if _alive(pid) else None
+        return pid if is_running(pid) else None
 
     def up(self) -> None:
         """Start every service that is not running, in dependency order."""
@@ -306,18 +306,18 @@ class LocalCluster:
         if pid is None:
             self._pid_file(name).unlink(missing_ok=True)
             return
-        tree = [pid, *_children(pid)]
+        tree = [pid, *descendants(pid)]
         if kill:
             _signal_all(tree, signal.SIGKILL)
         else:
             _signal_all(_server_pids(pid), STOP_SIGNALS.get(name, signal.SIGTERM))
             deadline = time.monotonic() + grace
-            while time.monotonic() < deadline and _alive(pid):
+            while time.monotonic() < deadline and is_running(pid):
                 time.sleep(0.2)
-            tree += [p for p in _children(pid) if p not in tree]
+            tree += [p for p in descendants(pid) if p not in tree]
             _signal_all(tree, signal.SIGKILL)  # whatever did not stop in time, and strays
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and any(_alive(p) for p in tree):
+        while time.monotonic() < deadline and any(is_running(p) for p in tree):
             time.sleep(0.1)
         self._pid_file(name).unlink(missing_ok=True)
         log.info("%-10s %s", name, "killed" if kill else "stopped")

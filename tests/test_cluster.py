@@ -1,0 +1,170 @@
+"""Scaling out, on the local-cluster topology (the compose services as processes on loopback).
+
+A real PostgreSQL, a real ``mlflow server`` on it, a Ray head and a Ray worker started with
+``ray start``; the smoke grid submitted to them with ``--address`` and an ``http://`` tracking
+URI; everything checked through MLflow's REST API. Mid-grid the MLflow server is killed and
+started again (the driver must buffer and retry: no metric lost, none doubled) and the Ray worker
+is killed mid-trial (the trial must resume from its checkpoint and the grid complete).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+import requests
+
+from orchestrator.cluster import SERVICES, LocalCluster, Ports, descendants, is_running
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    root = Path(tempfile.mkdtemp(prefix="auxrl-cluster-", dir="/tmp"))
+    root.chmod(0o755)  # the postgres user (PostgreSQL refuses root) must reach its data dir
+    ports = Ports(postgres=free_port(), mlflow=free_port(), ray=free_port(), dashboard=free_port())
+    local = LocalCluster(root, ports=ports, head_cpus=1, worker_cpus=1)
+    try:
+        local.up()
+        yield local
+    finally:
+        pids = [p for name in SERVICES if (pid := local.pid(name)) for p in (pid, *descendants(pid))]
+        local.down()
+        left = [p for p in pids if is_running(p)]
+        assert not left, f"processes left behind by down: {left}"
+        assert all(v is None for v in local.status().values())
+
+
+class Rest:
+    """The few MLflow REST API calls the checks need (no MLflow client: what a user's tools see)."""
+
+    def __init__(self, uri: str):
+        self.uri = uri
+
+    def get(self, path: str, **params):
+        response = requests.get(f"{self.uri}/api/2.0/mlflow/{path}", params=params, timeout=10)
+        response.raise_for_status()
+        return response.json()
+
+    def experiment_id(self, name: str) -> str | None:
+        response = requests.get(f"{self.uri}/api/2.0/mlflow/experiments/get-by-name",
+                                params={"experiment_name": name}, timeout=10)
+        return response.json()["experiment"]["experiment_id"] if response.ok else None
+
+    def runs(self, experiment_id: str) -> list[dict]:
+        response = requests.post(f"{self.uri}/api/2.0/mlflow/runs/search",
+                                 json={"experiment_ids": [experiment_id], "max_results": 1000}, timeout=10)
+        response.raise_for_status()
+        return response.json().get("runs", [])
+
+    def history(self, run_id: str, key: str) -> list[int]:
+        return [m["step"] for m in self.get("metrics/get-history", run_id=run_id, metric_key=key).get("metrics", [])]
+
+    def artifact(self, run: dict, path: str) -> str:
+        base = run["info"]["artifact_uri"].removeprefix("mlflow-artifacts:")
+        response = requests.get(f"{self.uri}/api/2.0/mlflow-artifacts/artifacts{base}/{path}", timeout=10)
+        response.raise_for_status()
+        return response.text
+
+
+def tags(run: dict) -> dict[str, str]:
+    return {t["key"]: t["value"] for t in run["data"].get("tags", [])}
+
+
+def metrics(run: dict) -> dict[str, float]:
+    return {m["key"]: m["value"] for m in run["data"].get("metrics", [])}
+
+
+def wait_for(what: str, check, timeout: float, driver: subprocess.Popen, log: Path):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = check()
+        if value:
+            return value
+        if driver.poll() is not None:
+            pytest.fail(f"driver exited ({driver.returncode}) before {what}:\n{log.read_text()[-3000:]}")
+        time.sleep(1)
+    pytest.fail(f"timed out waiting for {what}:\n{log.read_text()[-3000:]}")
+
+
+def trial_runs(rest: Rest, experiment_id: str) -> list[dict]:
+    try:
+        return [r for r in rest.runs(experiment_id) if tags(r).get("auxrl.kind") == "trial"]
+    except requests.RequestException:  # the server is down right now (we restart it)
+        return []
+
+
+def test_smoke_grid_on_the_cluster_survives_a_tracking_restart_and_a_worker_loss(cluster, tmp_path):
+    spec = (ROOT / "experiments" / "smoke.yaml").read_text().replace("name: smoke", "name: cluster-smoke")
+    spec = spec.replace("execution: {", f"execution: {{storage_path: {tmp_path / 'ray'}, ")
+    spec_path = tmp_path / "smoke.yaml"
+    spec_path.write_text(spec)
+    log = tmp_path / "driver.log"
+    rest = Rest(cluster.tracking_uri)
+    with open(log, "w") as out:
+        driver = subprocess.Popen(
+            [sys.executable, "-m", "orchestrator.cli", "submit", str(spec_path), "--address", cluster.address,
+             "--tracking-uri", cluster.tracking_uri, "--no-progress"],
+            stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path, env={**os.environ, "RAY_ADDRESS": ""})
+    try:
+        exp = wait_for("the experiment", lambda: rest.experiment_id("cluster-smoke"), 120, driver, log)
+
+        # 1. The tracking server goes away while trials report, and comes back.
+        wait_for("a trial's first metrics", lambda: any(metrics(r) for r in trial_runs(rest, exp)), 240, driver, log)
+        cluster.stop("mlflow", kill=True)
+        time.sleep(10)  # trials keep reporting into the outage
+        cluster.start("mlflow")
+
+        # 2. The worker node dies while both nodes run a trial (1 CPU each) that has reported.
+        def two_running():
+            runs = trial_runs(rest, exp)
+            busy = [r for r in runs if r["info"]["status"] == "RUNNING" and metrics(r)]
+            return len(busy) >= 2
+        wait_for("two trials mid-run", two_running, 240, driver, log)
+        cluster.stop("ray-worker", kill=True)
+        time.sleep(5)
+        cluster.start("ray-worker")  # as compose's restart policy would
+
+        driver.wait(timeout=900)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    text = log.read_text()
+    assert driver.returncode == 0, text[-3000:]
+    assert "does not answer" in text and "answers again" in text, "the restart did not hit the driver mid-grid"
+
+    runs = rest.runs(exp)
+    parents = [r for r in runs if tags(r).get("auxrl.kind") == "grid"]
+    kids = [r for r in runs if tags(r).get("auxrl.kind") == "trial"]
+    assert len(parents) == 1 and len(kids) == 8, [r["info"]["run_name"] for r in runs]
+    parent = parents[0]
+    assert parent["info"]["status"] == "FINISHED"
+    assert {tags(r)["mlflow.parentRunId"] for r in kids} == {parent["info"]["run_id"]}
+    assert len({tags(r)["auxrl.trial_key"] for r in kids}) == 8
+    retried = [r for r in kids if int(tags(r).get("auxrl.retries", "0")) >= 1]
+    assert retried, "no trial was retried: the worker kill did not hit a running trial"
+    for run in kids:
+        assert run["info"]["status"] == "FINISHED", tags(run)
+        run_id = run["info"]["run_id"]
+        # Every point exactly once, through the outage and the retried trial.
+        assert sorted(rest.history(run_id, "eval/return")) == [0, 1000, 2000, 3000], run["info"]["run_name"]
+        assert sorted(rest.history(run_id, "train/critic_loss")) == [1000, 1500, 2000, 2500, 3000]
+        assert "norm_max_return" in metrics(run) or "degenerate" in rest.artifact(parent, "summary.csv")
+    assert "env: [Pendulum-v1]" in rest.artifact(parent, "spec.yaml")
+    summary = rest.artifact(parent, "summary.csv").strip().splitlines()
+    assert len(summary) == 1 + 8 and all(",FINISHED," in row for row in summary[1:])
+    # The artifacts live in the server's artifact store, not on the client.
+    assert list((cluster.root / "mlartifacts").rglob("summary.csv"))
