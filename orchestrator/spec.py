@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import os
 from pathlib import Path
 from typing import Any, Literal
 
@@ -203,8 +204,10 @@ class GridSpec(_Strict):
 
     @property
     def storage_root(self) -> Path:
-        """Tune's storage (and the Optuna journal's home): execution.storage_path, else ./ray_results."""
-        return Path(self.execution.storage_path or "ray_results").expanduser().resolve()
+        """Tune's storage (and the Optuna journal's home): execution.storage_path, else
+        $AUXRL_STORAGE_PATH (the cluster's shared volume, set by docker-compose.yml), else ./ray_results."""
+        path = self.execution.storage_path or os.environ.get("AUXRL_STORAGE_PATH") or "ray_results"
+        return Path(path).expanduser().resolve()
 
     @property
     def blocks(self) -> list[GridAxes]:

@@ -168,3 +168,22 @@ def test_smoke_grid_on_the_cluster_survives_a_tracking_restart_and_a_worker_loss
     assert len(summary) == 1 + 8 and all(",FINISHED," in row for row in summary[1:])
     # The artifacts live in the server's artifact store, not on the client.
     assert list((cluster.root / "mlartifacts").rglob("summary.csv"))
+
+
+def test_submit_to_a_tracking_server_that_does_not_answer_fails_fast_in_one_line(tmp_path):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("name: nowhere\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0]}\n"
+                    f"train: {{steps: 300}}\nexecution: {{storage_path: {tmp_path / 'ray'}}}\n")
+    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "submit", str(spec), "--tracking-uri",
+                           f"http://127.0.0.1:{free_port()}", "--no-progress"],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert done.returncode == 2
+    assert "cannot reach the tracking store http://127.0.0.1:" in done.stderr
+    assert "Traceback" not in done.stderr
+    assert not (tmp_path / "ray").exists()  # nothing started
+
+
+def test_cluster_command_errors_are_one_line(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "cluster", "restart", "--root", str(tmp_path)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "needs a SERVICE" in done.stderr and "Traceback" not in done.stderr

@@ -1,0 +1,125 @@
+"""The driver's tracking outbox against a real ``mlflow server`` that goes away and comes back."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from orchestrator.spec import load_spec, trial_key
+from orchestrator.tracking import GridRecorder
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class Server:
+    """``mlflow server`` on a SQLite file, started and killed as a real process."""
+
+    def __init__(self, root: Path):
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            self.port = sock.getsockname()[1]
+        self.root, self.proc = root, None
+        self.uri = f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> None:
+        mlflow = Path(sys.executable).parent / "mlflow"
+        self.proc = subprocess.Popen(
+            [str(mlflow), "server", "--backend-store-uri", f"sqlite:///{self.root}/mlflow.db",
+             "--artifacts-destination", str(self.root / "artifacts"), "--host", "127.0.0.1",
+             "--port", str(self.port), "--workers", "1"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            try:
+                with urllib.request.urlopen(f"{self.uri}/health", timeout=2):
+                    return
+            except OSError:
+                time.sleep(0.5)
+        raise RuntimeError("mlflow server did not start")
+
+    def kill(self) -> None:
+        os.killpg(self.proc.pid, 9)
+        self.proc.wait()
+
+
+@pytest.fixture
+def server(tmp_path):
+    srv = Server(tmp_path)
+    srv.start()
+    yield srv
+    if srv.proc.poll() is None:
+        srv.kill()
+
+
+def recorder_for(server: Server, tmp_path: Path) -> tuple[GridRecorder, list[str]]:
+    spec_path = tmp_path / "spec.yaml"
+    spec_path.write_text("name: outage\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0, 1]}\n"
+                         "train: {steps: 300, eval_every: 100, warmup_steps: 100}\n")
+    spec = load_spec(spec_path)
+    trials = {trial_key(cfg): cfg for cfg in spec.trials()}
+    recorder = GridRecorder(tracking_uri=server.uri, experiment="outage", grid_name="outage", digest=spec.digest(),
+                            trials=trials, spill_path=tmp_path / "outbox.pkl")
+    return recorder, sorted(trials)
+
+
+def history(client: MlflowClient, run_id: str) -> list[int]:
+    return sorted(m.step for m in client.get_metric_history(run_id, "eval/return"))
+
+
+def test_writes_survive_an_outage_and_a_new_session(server, tmp_path, monkeypatch):
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    recorder, (first, second) = recorder_for(server, tmp_path)
+    recorder.open_parent(spec_text="spec", resume=False)
+    recorder.start(first)
+    recorder.log_records(first, [(0, {"eval/return": -1500.0})])
+    assert recorder.pending == 0 and recorder.run_id(first) is not None
+
+    server.kill()
+    recorder.log_records(first, [(100, {"eval/return": -1200.0}), (200, {"eval/return": -900.0})])
+    recorder.start(second)  # its run's creation waits in the outbox too
+    recorder.log_records(second, [(0, {"eval/return": -1400.0})])
+    recorder.finish(first, "FINISHED")
+    assert recorder.run_id(second) is None
+    assert not recorder.flush()  # does not block and does not drop anything
+    queued = recorder.pending
+    assert queued == 5  # a metric batch; a creation, a status, a batch; a termination
+    assert recorder.spill() == queued and (tmp_path / "outbox.pkl").exists()
+
+    # The grid ended during the outage; the next `--resume` session delivers the saved writes first.
+    server.start()
+    resumed, _ = recorder_for(server, tmp_path)
+    resumed.open_parent(spec_text="spec", resume=True)
+    assert not (tmp_path / "outbox.pkl").exists()
+    client = MlflowClient(tracking_uri=server.uri)
+    exp = client.get_experiment_by_name("outage")
+    runs = client.search_runs([exp.experiment_id], filter_string="tags.`auxrl.kind` = 'trial'")
+    by_key = {r.data.tags["auxrl.trial_key"]: r for r in runs}
+    assert sorted(by_key) == [first, second]  # one run per trial: the queued creation was not doubled
+    assert history(client, by_key[first].info.run_id) == [0, 100, 200]
+    assert history(client, by_key[second].info.run_id) == [0]
+    assert by_key[first].info.status == "FINISHED"
+    assert resumed.status(first) == "FINISHED"
+
+
+def test_buffered_writes_are_delivered_once_the_server_is_back(server, tmp_path, monkeypatch):
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    recorder, (first, _) = recorder_for(server, tmp_path)
+    recorder.open_parent(spec_text="spec", resume=False)
+    recorder.log_records(first, [(0, {"eval/return": -1500.0})])
+    server.kill()
+    recorder.log_records(first, [(100, {"eval/return": -1200.0})])
+    recorder.log_records(first, [(100, {"eval/return": -1.0}), (200, {"eval/return": -800.0})])  # 100 again: dropped
+    assert recorder.pending == 2
+    server.start()
+    assert recorder.flush(wait=120)
+    client = MlflowClient(tracking_uri=server.uri)
+    steps = client.get_metric_history(recorder.run_id(first), "eval/return")
+    assert sorted((m.step, m.value) for m in steps) == [(0, -1500.0), (100, -1200.0), (200, -800.0)]
