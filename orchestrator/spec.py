@@ -115,7 +115,17 @@ class ExecutionSpec(_Strict):
     max_failures: int = Field(2, ge=0, description="retries of a crashed trial from its last checkpoint")
     checkpoint_every: int | None = Field(None, gt=0, description="env steps between trial checkpoints "
                                          "(taken at evaluations; default: every evaluation)")
-    storage_path: str | None = Field(None, description="Tune's storage (shared storage on multi-node clusters)")
+    storage_path: str | None = Field(None, description="Tune's storage: a directory, the same on every node of a "
+                                     "cluster (NFS, or an S3 bucket mounted as a filesystem)")
+
+    @field_validator("storage_path")
+    @classmethod
+    def _a_directory(cls, value: str | None) -> str | None:
+        if value is not None and "://" in value:
+            raise ValueError(f"{value!r}: storage_path must be a directory (the resume check and the Optuna journal "
+                             "read it as one); mount the bucket or share (NFS, mountpoint-s3, s3fs) at the same path "
+                             "on every node and give that path")
+        return value
 
 
 class Range(_Strict):

@@ -71,6 +71,9 @@ def test_smoke_grid_is_small():
     (GOOD.replace("{steps: 1000, eval_every: 500}", "{eval_every: 500}"), "train.steps: missing for HalfCheetah-v2"),
     (GOOD + "td3: {tau: 2}\n", "td3.tau (line 10): Input should be less than or equal to 1"),
     (GOOD + "resources: {cpu: 0}\n", "resources.cpu (line 10)"),
+    (GOOD + "execution: {storage_path: 's3://bucket/runs'}\n", "execution.storage_path (line 10): "
+     "'s3://bucket/runs': storage_path must be a directory"),
+    (GOOD + "tracking: {outage_wait: -1}\n", "tracking.outage_wait (line 10)"),
     (GOOD.replace("grid:", "grid: [\n"), "not valid YAML (line"),
     ("- a\n- b\n", "a spec is a YAML mapping"),
     (GOOD.replace("Pendulum-v1: {train", "Hopper-v5: {train"), "'Hopper-v5' is not in grid.env"),
