@@ -77,6 +77,7 @@ def main() -> None:
         cluster_dir = work / "on-cluster"
         cluster_dir.mkdir()
         log = cluster_dir / "driver.log"
+        restart_s = 0.0
         try:
             start = time.perf_counter()
             with open(log, "w") as out:
@@ -88,7 +89,9 @@ def main() -> None:
                     time.sleep(1)
                 cluster.stop("mlflow", kill=True)
                 time.sleep(args.outage)
+                restart = time.perf_counter()
                 cluster.start("mlflow")
+                restart_s = time.perf_counter() - restart
             driver.wait()
             cluster_wall = time.perf_counter() - start
         finally:
@@ -106,6 +109,8 @@ def main() -> None:
     what = f"local cluster, http tracking{f', {args.outage:.0f} s MLflow outage' if args.outage else ''}"
     print(f"{what:<58} {cluster_wall:>8.1f}")
     print(f"\ncluster up {up_s:.1f} s, down {down_s:.1f} s; cluster / local wall: {cluster_wall / local_wall:.2f}")
+    if args.outage:
+        print(f"MLflow server down {args.outage:.0f} s, then {restart_s:.1f} s from its start to /health answering")
     for seconds, writes in recovered:
         print(f"outage seen by the driver: {seconds} s, {writes} writes buffered and then delivered")
 

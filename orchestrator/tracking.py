@@ -191,7 +191,7 @@ class GridRecorder:
     """
 
     MAX_ATTEMPTS = 3  # for writes the store answers but refuses (not an outage)
-    MAX_BACKOFF = 15.0
+    MAX_BACKOFF = 5.0  # seconds between retries at most; a probe of /health is cheap
 
     def __init__(self, *, tracking_uri: str, experiment: str, grid_name: str, digest: str,
                  trials: Mapping[str, TrialConfig], spill_path: str | os.PathLike | None = None):
