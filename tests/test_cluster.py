@@ -187,3 +187,10 @@ def test_cluster_command_errors_are_one_line(tmp_path):
     done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "cluster", "restart", "--root", str(tmp_path)],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "needs a SERVICE" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_local_cluster_script_reports_status(tmp_path):
+    done = subprocess.run([str(ROOT / "scripts" / "local-cluster"), "status", "--root", str(tmp_path)],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert [line.split() for line in done.stdout.splitlines()] == [[name, "stopped"] for name in SERVICES]
