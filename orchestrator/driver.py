@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 from orchestrator import init_ray
 from orchestrator.costs import estimate_cpu_hours, trial_seconds
 from orchestrator.spec import GridSpec, trial_key
-from orchestrator.tracking import GridRecorder, TrackingError, resolve_tracking_uri
+from orchestrator.tracking import GridRecorder, TrackingError, limit_http_retries, resolve_tracking_uri
 from orchestrator.trainable import run_trial_on_tune
 from workers.config import TrialConfig
 
@@ -173,10 +173,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
         raise SubmitError(f"a grid named {spec.name!r} already exists at {experiment_path}: finish it with "
                           f"--resume, or rename the grid (name:) / remove that directory")
     uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
-    # A call into a down server blocks Tune's loop for MLflow's retries; keep them short, the
-    # recorder's outbox retries for as long as it takes.
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
+    limit_http_retries()
     recorder = GridRecorder(tracking_uri=uri, experiment=spec.name, grid_name=spec.name, digest=spec.digest(),
                             trials=trials, spill_path=os.path.join(experiment_path, SPILL_FILE))
     try:

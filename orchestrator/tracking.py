@@ -16,7 +16,7 @@ import pickle
 import time
 import urllib.request
 from collections import deque
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -160,7 +160,7 @@ class _TrialState:
 
 @dataclass
 class _Write:
-    """One tracking write, addressed by trial key (None: the grid's parent run), replayable."""
+    """One tracking write, addressed by the owner's key (a trial key; None: the parent run)."""
 
     op: str  # create | update_run | log_batch | set_terminated | log_text
     key: str | None
@@ -168,8 +168,134 @@ class _Write:
     attempts: int = 0
 
 
-class Outage(Exception):
-    """The tracking store does not answer (connection refused, timeout, 5xx): retry later."""
+def _send_write(client: MlflowClient, run_id: str, write: _Write) -> None:
+    """Send one write that addresses an existing run."""
+    args = write.args
+    if write.op == "log_batch":
+        client.log_batch(run_id, metrics=args.get("metrics", ()), params=args.get("params", ()),
+                         tags=args.get("tags", ()))
+    elif write.op == "update_run":
+        client.update_run(run_id, status=args["status"])
+    elif write.op == "set_terminated":
+        client.set_terminated(run_id, status=args["status"])
+    elif write.op == "log_text":
+        client.log_text(run_id, args["text"], args["artifact_file"])
+    else:
+        raise ValueError(f"unknown tracking write {write.op!r}")
+
+
+def limit_http_retries() -> None:
+    """Keep MLflow's own retries short in a driver: a call into a down server blocks Tune's loop
+    for as long as they last (7 retries by default, about 2 minutes); the Outbox retries instead."""
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
+
+
+class Outbox:
+    """Tracking writes queued in order and sent by ``send`` as soon as the store answers.
+
+    When the store does not answer (a tracking server restarting, a network blip) the writes
+    stay queued and are retried with backoff, each retry after a quick probe of ``/health``;
+    ``flush()`` never blocks on an outage unless asked to wait. A write the store answers but
+    refuses is dropped, with a warning, after ``MAX_ATTEMPTS``. Owners make their writes safe to
+    repeat (find-or-create for runs; metric points keep their queue-time timestamp, which the
+    store de-duplicates), because a write whose answer was lost is sent again.
+    """
+
+    MAX_ATTEMPTS = 3
+    MAX_BACKOFF = 5.0  # seconds between retries at most; a probe of /health is cheap
+
+    def __init__(self, tracking_uri: str, send: Callable[[_Write], None]):
+        self.tracking_uri, self._send = tracking_uri, send
+        self._writes: deque[_Write] = deque()
+        self._retry_at = 0.0
+        self._backoff = 1.0
+        self._outage_since: float | None = None
+        self.delivered = 0
+
+    def __len__(self) -> int:
+        return len(self._writes)
+
+    def put(self, write: _Write) -> None:
+        self._writes.append(write)
+        self.flush()
+
+    def extend(self, writes: Iterable[_Write]) -> None:
+        """Queue without sending (replaying writes saved by an earlier session)."""
+        self._writes.extend(writes)
+
+    def flush(self, wait: float = 0.0) -> bool:
+        """Send queued writes in order; True when none is left. Retries for up to ``wait`` s."""
+        deadline = time.monotonic() + wait
+        while self._writes:
+            now = time.monotonic()
+            if now < self._retry_at:
+                if now >= deadline:
+                    return False
+                time.sleep(min(self._retry_at, deadline) - now)
+                continue
+            if self._outage_since is not None and not self._reachable():
+                self._note_outage()
+                continue
+            write = self._writes[0]
+            try:
+                self._send(write)
+            except Exception as err:
+                if self._is_outage(err):
+                    self._note_outage(err)
+                    continue
+                write.attempts += 1
+                if write.attempts >= self.MAX_ATTEMPTS:
+                    self._writes.popleft()
+                    log.warning("tracking: dropped %s for %s after %d refusals: %s", write.op,
+                                write.key or "the parent run", write.attempts, _first_line(err))
+                continue
+            self._writes.popleft()
+            self.delivered += 1
+            if self._outage_since is not None:
+                log.warning("tracking server %s answers again after %.0f s; delivering %d buffered writes",
+                            self.tracking_uri, time.monotonic() - self._outage_since, len(self._writes) + 1)
+                self._outage_since, self._backoff = None, 1.0
+        return True
+
+    def spill(self, path: str | os.PathLike) -> int:
+        """Save the undelivered writes to ``path`` (for the next session); returns how many."""
+        if self._writes:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "wb") as f:
+                pickle.dump(list(self._writes), f)
+        return len(self._writes)
+
+    @staticmethod
+    def load(path: str | os.PathLike) -> list[_Write]:
+        with open(path, "rb") as f:
+            return pickle.load(f)
+
+    def _note_outage(self, err: Exception | None = None) -> None:
+        if self._outage_since is None:
+            self._outage_since = time.monotonic()
+            log.warning("tracking server %s does not answer (%s); buffering writes and retrying, the work goes on",
+                        self.tracking_uri, _first_line(err) if err else "unreachable")
+        self._retry_at = time.monotonic() + self._backoff
+        self._backoff = min(self._backoff * 2, self.MAX_BACKOFF)
+
+    def _reachable(self) -> bool:
+        """A quick probe (no retries) before resending into an outage."""
+        if not self.tracking_uri.startswith(("http://", "https://")):
+            return True
+        try:
+            with urllib.request.urlopen(f"{self.tracking_uri.rstrip('/')}/health", timeout=3) as response:
+                return response.status == 200
+        except OSError:
+            return False
+
+    def _is_outage(self, err: Exception) -> bool:
+        code = getattr(err, "error_code", None)
+        if code in ("TEMPORARILY_UNAVAILABLE", "REQUEST_LIMIT_EXCEEDED"):
+            return True
+        if self.tracking_uri.startswith(("http://", "https://")):
+            return not self._reachable()
+        return "database is locked" in str(err)
 
 
 class GridRecorder:
@@ -180,18 +306,12 @@ class GridRecorder:
     and metric points at steps already logged are dropped. State of runs from an earlier
     session is read once (``sync``); afterwards everything is known in memory.
 
-    Writes go through an outbox: they are queued in order and sent at once, and when the store
-    does not answer (a tracking server restarting, a network blip) they stay queued and are
-    retried with backoff while the grid goes on; nothing is lost and nothing is sent twice (a
-    run's creation is find-or-create, metric points carry their queue-time timestamp, which the
-    store de-duplicates). What is still undelivered when the grid ends is saved to
-    ``spill_path`` and delivered first by the next ``--resume``. Picklable (Tune stores
-    callbacks with the experiment): the client, the state and the outbox are rebuilt after
-    unpickling.
+    Every write during the grid goes through an ``Outbox``: a tracking server that restarts
+    or drops out loses nothing and doubles nothing while the grid goes on. What is still
+    undelivered when the grid ends is saved to ``spill_path`` and delivered first by the next
+    ``--resume``. Picklable (Tune stores callbacks with the experiment): the client, the state
+    and the outbox are rebuilt after unpickling.
     """
-
-    MAX_ATTEMPTS = 3  # for writes the store answers but refuses (not an outage)
-    MAX_BACKOFF = 5.0  # seconds between retries at most; a probe of /health is cheap
 
     def __init__(self, *, tracking_uri: str, experiment: str, grid_name: str, digest: str,
                  trials: Mapping[str, TrialConfig], spill_path: str | os.PathLike | None = None):
@@ -209,16 +329,11 @@ class GridRecorder:
         self._experiment_id: str | None = None
         self._state: dict[str, _TrialState] = {}
         self._synced = False
-        self._outbox: deque[_Write] = deque()
-        self._retry_at = 0.0
-        self._backoff = 1.0
-        self._outage_since: float | None = None
-        self.delivered = 0
+        self._outbox = Outbox(self.tracking_uri, self._send)
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        for key in ("_client", "_experiment_id", "_state", "_synced", "_outbox", "_retry_at", "_backoff",
-                    "_outage_since", "delivered"):
+        for key in ("_client", "_experiment_id", "_state", "_synced", "_outbox"):
             state.pop(key, None)
         return state
 
@@ -245,72 +360,11 @@ class GridRecorder:
         return len(self._outbox)
 
     def _queue(self, op: str, key: str | None, **args: Any) -> None:
-        self._outbox.append(_Write(op, key, args))
-        self.flush()
+        self._outbox.put(_Write(op, key, args))
 
     def flush(self, wait: float = 0.0) -> bool:
-        """Send queued writes in order; True when none is left.
-
-        Without ``wait`` this never blocks on an outage: during one it returns at once until the
-        next retry is due. With ``wait`` it keeps retrying for up to that many seconds.
-        """
-        deadline = time.monotonic() + wait
-        while self._outbox:
-            now = time.monotonic()
-            if now < self._retry_at:
-                if now >= deadline:
-                    return False
-                time.sleep(min(self._retry_at, deadline) - now)
-                continue
-            if self._outage_since is not None and not self._reachable():
-                self._note_outage()
-                continue
-            write = self._outbox[0]
-            try:
-                self._send(write)
-            except Exception as err:
-                if self._is_outage(err):
-                    self._note_outage(err)
-                    continue
-                write.attempts += 1
-                if write.attempts >= self.MAX_ATTEMPTS:
-                    self._outbox.popleft()
-                    log.warning("tracking: dropped %s for %s after %d refusals: %s", write.op,
-                                write.key or "the grid", write.attempts, _first_line(err))
-                continue
-            self._outbox.popleft()
-            self.delivered += 1
-            if self._outage_since is not None:
-                log.warning("tracking server %s answers again after %.0f s; delivering %d buffered writes",
-                            self.tracking_uri, time.monotonic() - self._outage_since, len(self._outbox) + 1)
-                self._outage_since, self._backoff = None, 1.0
-        return True
-
-    def _note_outage(self, err: Exception | None = None) -> None:
-        if self._outage_since is None:
-            self._outage_since = time.monotonic()
-            log.warning("tracking server %s does not answer (%s); buffering writes and retrying, the grid goes on",
-                        self.tracking_uri, _first_line(err) if err else "unreachable")
-        self._retry_at = time.monotonic() + self._backoff
-        self._backoff = min(self._backoff * 2, self.MAX_BACKOFF)
-
-    def _reachable(self) -> bool:
-        """A quick probe (no retries) before resending into an outage."""
-        if not self.tracking_uri.startswith(("http://", "https://")):
-            return True
-        try:
-            with urllib.request.urlopen(f"{self.tracking_uri.rstrip('/')}/health", timeout=3) as response:
-                return response.status == 200
-        except OSError:
-            return False
-
-    def _is_outage(self, err: Exception) -> bool:
-        code = getattr(err, "error_code", None)
-        if code in ("TEMPORARILY_UNAVAILABLE", "REQUEST_LIMIT_EXCEEDED"):
-            return True
-        if self.tracking_uri.startswith(("http://", "https://")):
-            return not self._reachable()
-        return "database is locked" in str(err)
+        """Send what is queued; during an outage return at once (or keep trying for ``wait`` s)."""
+        return self._outbox.flush(wait)
 
     def _run_of(self, key: str | None) -> str:
         if key is None:
@@ -321,20 +375,10 @@ class GridRecorder:
         return run_id
 
     def _send(self, write: _Write) -> None:
-        client, args = self.client, write.args
         if write.op == "create":
             self._create_run(write.key)
-        elif write.op == "log_batch":
-            client.log_batch(self._run_of(write.key), metrics=args.get("metrics", ()), params=args.get("params", ()),
-                             tags=args.get("tags", ()))
-        elif write.op == "update_run":
-            client.update_run(self._run_of(write.key), status=args["status"])
-        elif write.op == "set_terminated":
-            client.set_terminated(self._run_of(write.key), status=args["status"])
-        elif write.op == "log_text":
-            client.log_text(self._run_of(write.key), args["text"], args["artifact_file"])
         else:
-            raise ValueError(f"unknown tracking write {write.op!r}")
+            _send_write(self.client, self._run_of(write.key), write)
 
     def _create_run(self, key: str) -> None:
         """Find-or-create, so that a creation whose answer was lost is not repeated."""
@@ -356,24 +400,18 @@ class GridRecorder:
 
     def spill(self) -> int:
         """Save undelivered writes to ``spill_path`` (for the next --resume); returns how many."""
-        if not self._outbox or self.spill_path is None:
-            return len(self._outbox)
-        Path(self.spill_path).parent.mkdir(parents=True, exist_ok=True)
-        with open(self.spill_path, "wb") as f:
-            pickle.dump(list(self._outbox), f)
-        return len(self._outbox)
+        return self._outbox.spill(self.spill_path) if self.spill_path else self.pending
 
     def _replay_spilled(self, wait: float) -> None:
         if self.spill_path is None or not Path(self.spill_path).exists():
             return
-        with open(self.spill_path, "rb") as f:
-            writes: list[_Write] = pickle.load(f)
+        writes = Outbox.load(self.spill_path)
         log.info("tracking: delivering %d writes saved by the previous session", len(writes))
         self.sync()
         for write in writes:
             if write.key is not None and write.key not in self._state:
                 self._state[write.key] = _TrialState(run_id=None)
-            self._outbox.append(write)
+        self._outbox.extend(writes)
         if not self.flush(wait=wait):
             raise TrackingError(f"tracking server {self.tracking_uri} still unreachable: {self.pending} saved "
                                 f"writes kept in {self.spill_path}")
@@ -652,15 +690,35 @@ def baseline_reference_for(experiment: str, cfg: TrialConfig, *, tracking_uri: s
 
 
 class StudyRecorder:
-    """MLflow side of one Optuna study: a parent run per study, a child run per Optuna trial."""
+    """MLflow side of one Optuna study: a parent run per study, a child run per Optuna trial.
 
-    def __init__(self, *, tracking_uri: str, experiment: str, study: str, cell: TrialConfig):
+    Trial runs are addressed by key (``trial{number}``); their writes go through an ``Outbox``
+    like a grid's, so a tracking outage during tuning loses nothing. What is undelivered when
+    the study ends is saved to ``spill_path`` and delivered by the next ``auxrl tune --resume``.
+    """
+
+    def __init__(self, *, tracking_uri: str, experiment: str, study: str, cell: TrialConfig,
+                 spill_path: str | os.PathLike | None = None):
         self.tracking_uri, self.experiment, self.study, self.cell = tracking_uri, experiment, study, cell
+        self.spill_path = None if spill_path is None else str(spill_path)
         self.client = MlflowClient(tracking_uri=tracking_uri)
         self.experiment_id = get_or_create_experiment(self.client, experiment)
         self.parent_run_id: str | None = None
+        self._runs: dict[str, str] = {}
+        self._outbox = Outbox(tracking_uri, self._send)
 
-    def open(self, *, spec_text: str, resume: bool) -> str:
+    @property
+    def pending(self) -> int:
+        return len(self._outbox)
+
+    def flush(self, wait: float = 0.0) -> bool:
+        return self._outbox.flush(wait)
+
+    def spill(self) -> int:
+        """Save undelivered writes to ``spill_path`` (for the next --resume); returns how many."""
+        return self._outbox.spill(self.spill_path) if self.spill_path else self.pending
+
+    def open(self, *, spec_text: str, resume: bool, wait: float = 60.0) -> str:
         found = self.client.search_runs([self.experiment_id], filter_string=(
             f"tags.`auxrl.kind` = 'study' and tags.`auxrl.study` = '{self.study}'"), max_results=1)
         if found:
@@ -672,19 +730,23 @@ class StudyRecorder:
             self.parent_run_id = self.client.create_run(self.experiment_id, run_name=f"study {self.study}",
                                                         tags=tags).info.run_id
             self.client.log_text(self.parent_run_id, spec_text, "spec.yaml")
+        if self.spill_path and Path(self.spill_path).exists():
+            writes = Outbox.load(self.spill_path)
+            log.info("tracking: delivering %d writes saved by the previous session of %s", len(writes), self.study)
+            self._outbox.extend(writes)
+            if not self.flush(wait):
+                raise TrackingError(f"tracking server {self.tracking_uri} still unreachable: {self.pending} "
+                                    f"saved writes kept in {self.spill_path}")
+            Path(self.spill_path).unlink()
         return self.parent_run_id
 
     def start_trial(self, number: int, params: Mapping[str, Any], seeds: list[int]) -> str:
-        cfg = self.cell
-        tags = {**trial_tags(cfg), "seed": ",".join(map(str, seeds)), "auxrl.kind": "tuning-trial",
-                "study": self.study, "trial": str(number), "mlflow.parentRunId": self.parent_run_id}
-        run = self.client.create_run(self.experiment_id, run_name=f"{self.study}/trial{number}", tags=tags)
-        run_id = run.info.run_id
-        merged = {**cfg.resolved(), "tune_params": dict(params)}
-        _log_params(self.client, run_id, flatten(merged).items())
-        return run_id
+        """Queue the trial's run; returns the key its later writes use."""
+        key = f"trial{number}"
+        self._outbox.put(_Write("create", key, {"number": number, "params": dict(params), "seeds": list(seeds)}))
+        return key
 
-    def log_result(self, run_id: str, result: Mapping[str, Any], logged_steps: set[int]) -> None:
+    def log_result(self, key: str, result: Mapping[str, Any], logged_steps: set[int]) -> None:
         now = int(time.time() * 1000)
         metrics = [Metric("objective", float(result["objective"]), now, int(result["env_step"]))]
         metric_name = result.get("curve_metric", "eval/return")
@@ -692,15 +754,64 @@ class StudyRecorder:
             if step not in logged_steps:
                 metrics.append(Metric(f"{metric_name}_seed_mean", float(value), now, int(step)))
                 logged_steps.add(step)
-        self.client.log_batch(run_id, metrics=metrics)
+        self._outbox.put(_Write("log_batch", key, {"metrics": metrics}))
 
-    def finish(self, run_id: str, status: str, reason: str | None = None) -> None:
+    def tag(self, key: str, name: str, value: str) -> None:
+        self._outbox.put(_Write("log_batch", key, {"tags": [RunTag(name, value)]}))
+
+    def finish(self, key: str, status: str, reason: str | None = None) -> None:
         if reason:
-            self.client.set_tag(run_id, "failure_reason", reason[:5000])
-        self.client.set_terminated(run_id, status=status)
+            self.tag(key, "failure_reason", reason[:5000])
+        self._outbox.put(_Write("set_terminated", key, {"status": status}))
 
-    def close(self, study, *, normalised: bool) -> None:
-        """Best parameters as params of the study's parent, its history/importance figures as artifacts."""
+    def run_id(self, key: str) -> str | None:
+        return self._runs.get(key)
+
+    def _send(self, write: _Write) -> None:
+        if write.op == "create":
+            self._create_run(write.key, **write.args)
+            return
+        if write.key not in self._runs:  # a write saved by an earlier session
+            found = self._find(write.key)
+            if found is None:
+                raise ValueError(f"no MLflow run for {self.study}/{write.key}")
+            self._runs[write.key] = found
+        _send_write(self.client, self._runs[write.key], write)
+
+    def _find(self, key: str) -> str | None:
+        found = self.client.search_runs([self.experiment_id], filter_string=(
+            f"tags.`mlflow.parentRunId` = '{self.parent_run_id}' and tags.trial = '{key.removeprefix('trial')}'"),
+            max_results=1)
+        return found[0].info.run_id if found else None
+
+    def _create_run(self, key: str, *, number: int, params: Mapping[str, Any], seeds: list[int]) -> None:
+        """Find-or-create, so that a creation whose answer was lost is not repeated."""
+        if key in self._runs:
+            return
+        existing = self._find(key)
+        if existing is not None:
+            self._runs[key] = existing
+            return
+        cfg = self.cell
+        tags = {**trial_tags(cfg), "seed": ",".join(map(str, seeds)), "auxrl.kind": "tuning-trial",
+                "study": self.study, "trial": str(number), "mlflow.parentRunId": self.parent_run_id}
+        run_id = self.client.create_run(self.experiment_id, run_name=f"{self.study}/trial{number}",
+                                        tags=tags).info.run_id
+        _log_params(self.client, run_id, flatten({**cfg.resolved(), "tune_params": dict(params)}).items())
+        self._runs[key] = run_id
+
+    def close(self, study, *, normalised: bool, wait: float = 300.0) -> bool:
+        """Best parameters as params of the study's parent, its history/importance figures as artifacts.
+
+        First delivers what is queued (waiting up to ``wait`` s for a server that does not
+        answer); if that fails, saves it to ``spill_path`` and leaves the parent for the next
+        ``--resume``. Returns whether everything was recorded.
+        """
+        if not self.flush(wait):
+            count = self.spill()
+            log.error("tracking server %s did not take %d writes of study %s; saved in %s for `auxrl tune "
+                      "--resume`", self.tracking_uri, count, self.study, self.spill_path)
+            return False
         best = study.best_trial
         client, run_id = self.client, self.parent_run_id
         # MLflow params are immutable: the first best stays as params; tags always hold the current best.
@@ -733,3 +844,4 @@ class StudyRecorder:
             client.log_figure(run_id, ax.figure, f"{name}.png")
             plt.close(ax.figure)
         client.set_terminated(run_id, status="FINISHED")
+        return True

@@ -30,7 +30,7 @@ from ray.tune.search.optuna import OptunaSearch
 
 from orchestrator import init_ray
 from orchestrator.spec import GridSpec, Range, TuneSpec
-from orchestrator.tracking import StudyRecorder, baseline_reference_for, resolve_tracking_uri
+from orchestrator.tracking import StudyRecorder, baseline_reference_for, limit_http_retries, resolve_tracking_uri
 from workers.config import TrialConfig
 from workers.metrics import Reference
 from workers.trial import Trial
@@ -88,26 +88,29 @@ class TuningCallback(tune.Callback):
         self.recorder, self.next_number, self.seeds = recorder, first_number, seeds
         self._runs: dict[str, tuple[str, set[int]]] = {}
 
+    def on_step(self, iteration: int, trials: list, **info: Any) -> None:
+        self.recorder.flush()  # retries buffered writes once due (returns at once during an outage)
+
     def on_trial_start(self, iteration: int, trials: list, trial, **info: Any) -> None:
         params = {k: trial.config[k] for k in ("layers", "units", "lr") if k in trial.config}
-        run_id = self.recorder.start_trial(self.next_number, params, self.seeds)
-        self._runs[trial.trial_id] = (run_id, set())
+        key = self.recorder.start_trial(self.next_number, params, self.seeds)
+        self._runs[trial.trial_id] = (key, set())
         self.next_number += 1
 
     def on_trial_result(self, iteration: int, trials: list, trial, result: dict, **info: Any) -> None:
-        run_id, logged = self._runs[trial.trial_id]
-        self.recorder.log_result(run_id, result, logged)
+        key, logged = self._runs[trial.trial_id]
+        self.recorder.log_result(key, result, logged)
 
     def on_trial_complete(self, iteration: int, trials: list, trial, **info: Any) -> None:
-        run_id, _ = self._runs[trial.trial_id]
+        key, _ = self._runs[trial.trial_id]
         last = trial.last_result.get("env_step", 0)
-        self.recorder.finish(run_id, "FINISHED")
         if last < self.recorder.cell.steps:
-            self.recorder.client.set_tag(run_id, "stopped_by", f"ASHA at env step {last}")
+            self.recorder.tag(key, "stopped_by", f"ASHA at env step {last}")
+        self.recorder.finish(key, "FINISHED")
 
     def on_trial_error(self, iteration: int, trials: list, trial, **info: Any) -> None:
-        run_id, _ = self._runs[trial.trial_id]
-        self.recorder.finish(run_id, "FAILED", "see the Tune trial logs")
+        key, _ = self._runs[trial.trial_id]
+        self.recorder.finish(key, "FAILED", "see the Tune trial logs")
 
 
 @dataclass(frozen=True)
@@ -140,6 +143,7 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
     tspec = spec.tune
     storage_root = spec.storage_root
     uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
+    limit_http_retries()
     if tspec.storage:
         optuna_storage_url = tspec.storage
     else:
@@ -152,8 +156,9 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         name = study_name(spec, cell)
         storage = _optuna_storage(optuna_storage_url)
         ref = baseline_reference_for(spec.name, cell, tracking_uri=uri)
-        recorder = StudyRecorder(tracking_uri=uri, experiment=spec.name, study=name, cell=cell)
-        recorder.open(spec_text=spec_text, resume=resume)
+        recorder = StudyRecorder(tracking_uri=uri, experiment=spec.name, study=name, cell=cell,
+                                 spill_path=storage_root / "optuna" / f"{name}.outbox.pkl")
+        recorder.open(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
         done_before = _completed_trials(storage, name)
         searcher = OptunaSearch(metric="objective", mode="max", study_name=name, storage=storage,
                                 seed=len(done_before))
@@ -175,7 +180,7 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         tuner.fit()
         study = _load_study(storage, name)
         best = study.best_trial
-        recorder.close(study, normalised=ref is not None and tspec.objective == "auc")
+        recorder.close(study, normalised=ref is not None and tspec.objective == "auc", wait=spec.tracking.outage_wait)
         results.append(StudyResult(study=name, cell=cell, best=dict(best.params), best_objective=float(best.value),
                                    trials=len(_completed_trials(storage, name))))
     return results

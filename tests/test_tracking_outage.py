@@ -14,7 +14,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from orchestrator.spec import load_spec, trial_key
-from orchestrator.tracking import GridRecorder
+from orchestrator.tracking import GridRecorder, StudyRecorder
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -123,3 +123,38 @@ def test_buffered_writes_are_delivered_once_the_server_is_back(server, tmp_path,
     client = MlflowClient(tracking_uri=server.uri)
     steps = client.get_metric_history(recorder.run_id(first), "eval/return")
     assert sorted((m.step, m.value) for m in steps) == [(0, -1500.0), (100, -1200.0), (200, -800.0)]
+
+
+def test_tuning_trials_survive_an_outage_and_a_new_session(server, tmp_path, monkeypatch):
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    recorder, _ = recorder_for(server, tmp_path)
+    cell = next(iter(recorder.trials.values()))
+    spill = tmp_path / "study.outbox.pkl"
+    study = StudyRecorder(tracking_uri=server.uri, experiment="outage", study="s", cell=cell, spill_path=spill)
+    study.open(spec_text="spec", resume=False)
+    first = study.start_trial(0, {"units": 4}, [0, 1])
+    study.log_result(first, {"objective": 0.5, "env_step": 100, "curve": [[0, -1500.0], [100, -1000.0]]}, set())
+
+    server.kill()
+    second = study.start_trial(1, {"units": 8}, [0, 1])
+    study.log_result(second, {"objective": 0.7, "env_step": 100, "curve": [[0, -1400.0], [100, -900.0]]}, set())
+    study.tag(first, "stopped_by", "ASHA at env step 100")
+    study.finish(first, "FINISHED")
+    study.finish(second, "FINISHED")
+    assert not study.flush() and study.pending == 5
+    assert study.spill() == 5
+
+    server.start()
+    again = StudyRecorder(tracking_uri=server.uri, experiment="outage", study="s", cell=cell, spill_path=spill)
+    again.open(spec_text="spec", resume=True)  # delivers the saved writes first
+    assert not spill.exists()
+    client = MlflowClient(tracking_uri=server.uri)
+    exp = client.get_experiment_by_name("outage")
+    runs = client.search_runs([exp.experiment_id], filter_string="tags.`auxrl.kind` = 'tuning-trial'")
+    by_trial = {r.data.tags["trial"]: r for r in runs}
+    assert sorted(by_trial) == ["0", "1"]
+    assert all(r.info.status == "FINISHED" for r in runs)
+    assert by_trial["0"].data.tags["stopped_by"] == "ASHA at env step 100"
+    steps = client.get_metric_history(by_trial["1"].info.run_id, "eval/return_seed_mean")
+    assert sorted((m.step, m.value) for m in steps) == [(0, -1400.0), (100, -900.0)]
+    assert by_trial["1"].data.params["tune_params.units"] == "8"
