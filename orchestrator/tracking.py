@@ -200,13 +200,20 @@ class Outbox:
     refuses is dropped, with a warning, after ``MAX_ATTEMPTS``. Owners make their writes safe to
     repeat (find-or-create for runs; metric points keep their queue-time timestamp, which the
     store de-duplicates), because a write whose answer was lost is sent again.
+
+    With a ``journal`` path, writes that wait for the store are also on disk: at the start of
+    an outage the queue is written there, and every write queued after it is appended, so a
+    driver that dies during an outage loses nothing either (``load`` reads them back). The
+    file is removed once the queue is empty.
     """
 
     MAX_ATTEMPTS = 3
     MAX_BACKOFF = 5.0  # seconds between retries at most; a probe of /health is cheap
 
-    def __init__(self, tracking_uri: str, send: Callable[[_Write], None]):
+    def __init__(self, tracking_uri: str, send: Callable[[_Write], None], journal: str | os.PathLike | None = None):
         self.tracking_uri, self._send = tracking_uri, send
+        self.journal = None if journal is None else Path(journal)
+        self._journal_file = None
         self._writes: deque[_Write] = deque()
         self._retry_at = 0.0
         self._backoff = 1.0
@@ -218,6 +225,9 @@ class Outbox:
 
     def put(self, write: _Write) -> None:
         self._writes.append(write)
+        if self._journal_file is not None:
+            pickle.dump(write, self._journal_file)
+            self._journal_file.flush()
         self.flush()
 
     def extend(self, writes: Iterable[_Write]) -> None:
@@ -256,26 +266,51 @@ class Outbox:
                 log.warning("tracking server %s answers again after %.0f s; delivering %d buffered writes",
                             self.tracking_uri, time.monotonic() - self._outage_since, len(self._writes) + 1)
                 self._outage_since, self._backoff = None, 1.0
+        self._close_journal(remove=True)
         return True
 
-    def spill(self, path: str | os.PathLike) -> int:
-        """Save the undelivered writes to ``path`` (for the next session); returns how many."""
-        if self._writes:
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-            with open(path, "wb") as f:
-                pickle.dump(list(self._writes), f)
+    def spill(self, path: str | os.PathLike | None = None) -> int:
+        """Save the undelivered writes to ``path`` (default: the journal) for the next session."""
+        path = Path(path) if path is not None else self.journal
+        self._close_journal(remove=False)
+        if self._writes and path is not None:
+            self._write_all(path)
+            self._close_journal(remove=False)
         return len(self._writes)
 
     @staticmethod
     def load(path: str | os.PathLike) -> list[_Write]:
+        """The writes saved at ``path``; a record cut short by a crash ends the list."""
+        writes = []
         with open(path, "rb") as f:
-            return pickle.load(f)
+            while True:
+                try:
+                    writes.append(pickle.load(f))
+                except (EOFError, pickle.UnpicklingError):
+                    return writes
+
+    def _write_all(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._journal_file = open(path, "wb")  # noqa: SIM115 (kept open: later writes are appended)
+        for write in self._writes:
+            pickle.dump(write, self._journal_file)
+        self._journal_file.flush()
+
+    def _close_journal(self, *, remove: bool) -> None:
+        if self._journal_file is not None:
+            self._journal_file.close()
+            self._journal_file = None
+            if remove and self.journal is not None:
+                self.journal.unlink(missing_ok=True)
 
     def _note_outage(self, err: Exception | None = None) -> None:
         if self._outage_since is None:
             self._outage_since = time.monotonic()
             log.warning("tracking server %s does not answer (%s); buffering writes and retrying, the work goes on",
                         self.tracking_uri, _first_line(err) if err else "unreachable")
+            if self.journal is not None:
+                self._close_journal(remove=False)
+                self._write_all(self.journal)
         self._retry_at = time.monotonic() + self._backoff
         self._backoff = min(self._backoff * 2, self.MAX_BACKOFF)
 
@@ -329,7 +364,7 @@ class GridRecorder:
         self._experiment_id: str | None = None
         self._state: dict[str, _TrialState] = {}
         self._synced = False
-        self._outbox = Outbox(self.tracking_uri, self._send)
+        self._outbox = Outbox(self.tracking_uri, self._send, journal=self.spill_path)
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
@@ -400,7 +435,7 @@ class GridRecorder:
 
     def spill(self) -> int:
         """Save undelivered writes to ``spill_path`` (for the next --resume); returns how many."""
-        return self._outbox.spill(self.spill_path) if self.spill_path else self.pending
+        return self._outbox.spill()
 
     def _replay_spilled(self, wait: float) -> None:
         if self.spill_path is None or not Path(self.spill_path).exists():
@@ -415,7 +450,7 @@ class GridRecorder:
         if not self.flush(wait=wait):
             raise TrackingError(f"tracking server {self.tracking_uri} still unreachable: {self.pending} saved "
                                 f"writes kept in {self.spill_path}")
-        Path(self.spill_path).unlink()
+        Path(self.spill_path).unlink(missing_ok=True)
         self._synced = False  # read again, now with those writes
         self._state.clear()
 
@@ -705,7 +740,7 @@ class StudyRecorder:
         self.experiment_id = get_or_create_experiment(self.client, experiment)
         self.parent_run_id: str | None = None
         self._runs: dict[str, str] = {}
-        self._outbox = Outbox(tracking_uri, self._send)
+        self._outbox = Outbox(tracking_uri, self._send, journal=self.spill_path)
 
     @property
     def pending(self) -> int:
@@ -716,7 +751,7 @@ class StudyRecorder:
 
     def spill(self) -> int:
         """Save undelivered writes to ``spill_path`` (for the next --resume); returns how many."""
-        return self._outbox.spill(self.spill_path) if self.spill_path else self.pending
+        return self._outbox.spill()
 
     def open(self, *, spec_text: str, resume: bool, wait: float = 60.0) -> str:
         found = self.client.search_runs([self.experiment_id], filter_string=(
@@ -737,7 +772,7 @@ class StudyRecorder:
             if not self.flush(wait):
                 raise TrackingError(f"tracking server {self.tracking_uri} still unreachable: {self.pending} "
                                     f"saved writes kept in {self.spill_path}")
-            Path(self.spill_path).unlink()
+            Path(self.spill_path).unlink(missing_ok=True)
         return self.parent_run_id
 
     def start_trial(self, number: int, params: Mapping[str, Any], seeds: list[int]) -> str:

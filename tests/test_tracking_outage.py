@@ -14,7 +14,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from orchestrator.spec import load_spec, trial_key
-from orchestrator.tracking import GridRecorder, StudyRecorder
+from orchestrator.tracking import GridRecorder, Outbox, StudyRecorder
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -89,11 +89,12 @@ def test_writes_survive_an_outage_and_a_new_session(server, tmp_path, monkeypatc
     recorder.finish(first, "FINISHED")
     assert recorder.run_id(second) is None
     assert not recorder.flush()  # does not block and does not drop anything
-    queued = recorder.pending
-    assert queued == 5  # a metric batch; a creation, a status, a batch; a termination
-    assert recorder.spill() == queued and (tmp_path / "outbox.pkl").exists()
+    assert recorder.pending == 5  # a metric batch; a creation, a status, a batch; a termination
+    # The waiting writes are on disk as they are queued: the driver dies here, mid-outage.
+    assert len(Outbox.load(tmp_path / "outbox.pkl")) == 5
+    del recorder
 
-    # The grid ended during the outage; the next `--resume` session delivers the saved writes first.
+    # The next `--resume` session delivers the saved writes first.
     server.start()
     resumed, _ = recorder_for(server, tmp_path)
     resumed.open_parent(spec_text="spec", resume=True)
@@ -117,9 +118,10 @@ def test_buffered_writes_are_delivered_once_the_server_is_back(server, tmp_path,
     server.kill()
     recorder.log_records(first, [(100, {"eval/return": -1200.0})])
     recorder.log_records(first, [(100, {"eval/return": -1.0}), (200, {"eval/return": -800.0})])  # 100 again: dropped
-    assert recorder.pending == 2
+    assert recorder.pending == 2 and (tmp_path / "outbox.pkl").exists()
     server.start()
     assert recorder.flush(wait=120)
+    assert not (tmp_path / "outbox.pkl").exists()  # the journal goes once everything is delivered
     client = MlflowClient(tracking_uri=server.uri)
     steps = client.get_metric_history(recorder.run_id(first), "eval/return")
     assert sorted((m.step, m.value) for m in steps) == [(0, -1500.0), (100, -1200.0), (200, -800.0)]
