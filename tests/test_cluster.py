@@ -10,6 +10,7 @@ is killed mid-trial (the trial must resume from its checkpoint and the grid comp
 from __future__ import annotations
 
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -32,7 +33,8 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def cluster():
+def cluster(request):
+    failed_before = request.session.testsfailed
     root = Path(tempfile.mkdtemp(prefix="auxrl-cluster-", dir="/tmp"))
     root.chmod(0o755)  # the postgres user (PostgreSQL refuses root) must reach its data dir
     ports = Ports(postgres=free_port(), mlflow=free_port(), ray=free_port(), dashboard=free_port())
@@ -46,6 +48,8 @@ def cluster():
         left = [p for p in pids if is_running(p)]
         assert not left, f"processes left behind by down: {left}"
         assert all(v is None for v in local.status().values())
+        if request.session.testsfailed == failed_before:  # keep the logs and data of a failure
+            shutil.rmtree(root, ignore_errors=True)
 
 
 class Rest:
