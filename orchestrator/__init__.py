@@ -14,6 +14,17 @@ os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
 logging.getLogger("ray.tune.analysis.experiment_analysis").setLevel(logging.ERROR)
 
 
+def http_ok(url: str, timeout: float = 2.0) -> bool:
+    """Whether ``url`` answers 200 right now (one try, no retries): a service's health probe."""
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(url, timeout=timeout) as response:
+            return response.status == 200
+    except OSError:
+        return False
+
+
 def init_ray(address: str | None = None, **kwargs) -> None:
     """Join ``address`` (else $RAY_ADDRESS, else start a local Ray) unless Ray is already up."""
     import ray

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from orchestrator.cluster import SERVICES
 from workers.config import ALGOS, TrialConfig, describe_validation_error
 
 log = logging.getLogger("auxrl")
@@ -141,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cl.add_argument("action", choices=["up", "down", "status", "env", "start", "stop", "restart", "kill"],
                     help="start/stop/restart/kill take a SERVICE; kill is SIGKILL to its process tree (a crash)")
-    cl.add_argument("service", nargs="?", choices=["postgres", "mlflow", "ray-head", "ray-worker"],
+    cl.add_argument("service", nargs="?", choices=SERVICES,
                     help="one service (for start, stop, restart, kill)")
     cl.add_argument("--root", default=".cluster", help="data, logs and pids of the cluster")
     cl.add_argument("--head-cpus", type=_non_negative, default=1, help="CPUs the Ray head offers to trials")
@@ -303,7 +304,7 @@ def cmd_cluster(args: argparse.Namespace) -> int:
     from orchestrator.cluster import ClusterError, LocalCluster
 
     if args.action in ("start", "stop", "restart", "kill") and not args.service:
-        raise UsageError(f"cluster {args.action} needs a SERVICE (postgres, mlflow, ray-head, ray-worker)")
+        raise UsageError(f"cluster {args.action} needs a SERVICE ({', '.join(SERVICES)})")
     given = {k: getattr(args, f"{k}_port") for k in ("postgres", "mlflow", "ray", "dashboard")}
     cluster = LocalCluster(args.root, head_cpus=args.head_cpus, worker_cpus=args.worker_cpus)
     if any(v is not None for v in given.values()):

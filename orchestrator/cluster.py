@@ -19,10 +19,11 @@ import signal
 import subprocess
 import sys
 import time
-import urllib.request
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from orchestrator import http_ok
 
 log = logging.getLogger("auxrl")
 
@@ -100,21 +101,25 @@ def credentials(env: Mapping[str, str] | None = None) -> dict[str, str]:
 # Processes.
 
 
+def _proc_table() -> dict[int, tuple[str, int]]:
+    """pid -> (state, parent pid) of every process, from /proc."""
+    table = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            with contextlib.suppress(OSError):
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+                table[int(entry.name)] = (fields[0], int(fields[1]))
+    return table
+
+
 def descendants(pid: int) -> list[int]:
     """Every descendant of pid (Ray starts its workers in sessions of their own)."""
-    parents: dict[int, list[int]] = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        parents.setdefault(ppid, []).append(int(entry.name))
+    children: dict[int, list[int]] = {}
+    for child, (_, parent) in _proc_table().items():
+        children.setdefault(parent, []).append(child)
     out, todo = [], [pid]
     while todo:
-        for child in parents.get(todo.pop(), []):
+        for child in children.get(todo.pop(), []):
             out.append(child)
             todo.append(child)
     return out
@@ -122,10 +127,10 @@ def descendants(pid: int) -> list[int]:
 
 def is_running(pid: int) -> bool:
     try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
     except OSError:
         return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has exited
+    return state != "Z"  # a zombie has exited
 
 
 def _server_pids(pid: int) -> list[int]:
@@ -134,14 +139,7 @@ def _server_pids(pid: int) -> list[int]:
         wrapped = Path(f"/proc/{pid}/comm").read_text().strip() == "runuser"
     except OSError:
         return [pid]
-    return [child for child in descendants(pid) if _parent(child) == pid] if wrapped else [pid]
-
-
-def _parent(pid: int) -> int:
-    try:
-        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
-    except OSError:
-        return 0
+    return [child for child, (_, parent) in _proc_table().items() if parent == pid] if wrapped else [pid]
 
 
 def _signal_all(pids: list[int], sig: int) -> None:
@@ -219,35 +217,32 @@ class LocalCluster:
 
     # -- services
     def services(self) -> dict[str, Service]:
-        services = {}
-        for name in SERVICES:
-            if name == "postgres":
-                pg_bin = _postgres_bin()
-                argv = [str(pg_bin / "postgres"), "-D", str(self.root / "pgdata"), "-p", str(self.ports.postgres),
-                        "-c", "listen_addresses=127.0.0.1", "-c", "unix_socket_directories="]
-                services[name] = Service(name, self._as_postgres_user(argv), f"tcp:{self.ports.postgres}")
-            elif name == "mlflow":
-                argv = mlflow_command(
-                    backend_uri=postgres_uri(self.creds, "127.0.0.1", self.ports.postgres),
-                    artifacts=str(self.root / "mlartifacts"), host="127.0.0.1", port=self.ports.mlflow,
-                    allowed_hosts=f"localhost:{self.ports.mlflow},127.0.0.1:{self.ports.mlflow}")
-                argv[0] = _which("mlflow")
-                services[name] = Service(name, argv, f"http:{self.tracking_uri}/health")
-            elif name == "ray-head":
-                argv = ray_head_command(port=self.ports.ray, dashboard_host="127.0.0.1",
-                                        dashboard_port=self.ports.dashboard, num_cpus=self.head_cpus)
-                argv[0] = _which("ray")
-                argv[-1:-1] = ["--node-ip-address", "127.0.0.1", "--temp-dir", str(self.ray_temp_dir)]
-                services[name] = Service(name, argv, "log:Ray runtime started", env=self._ray_env())
-            else:
-                argv = ray_worker_command(address=self.address, num_cpus=self.worker_cpus)
-                argv[0] = _which("ray")
-                argv[-1:-1] = ["--node-ip-address", "127.0.0.1"]
-                services[name] = Service(name, argv, "log:Ray runtime started", env=self._ray_env())
-        return services
+        return {name: self.service(name) for name in SERVICES}
 
-    def _ray_env(self) -> dict[str, str]:
-        return {"RAY_USAGE_STATS_ENABLED": "0", "RAY_ADDRESS": ""}
+    def service(self, name: str) -> Service:
+        """The command that runs ``name`` here: the compose command with loopback hosts, ports and paths."""
+        if name == "postgres":
+            argv = [str(_postgres_bin() / "postgres"), "-D", str(self.root / "pgdata"), "-p", str(self.ports.postgres),
+                    "-c", "listen_addresses=127.0.0.1", "-c", "unix_socket_directories="]
+            return Service(name, self._as_postgres_user(argv), f"tcp:{self.ports.postgres}")
+        if name == "mlflow":
+            argv = mlflow_command(
+                backend_uri=postgres_uri(self.creds, "127.0.0.1", self.ports.postgres),
+                artifacts=str(self.root / "mlartifacts"), host="127.0.0.1", port=self.ports.mlflow,
+                allowed_hosts=f"localhost:{self.ports.mlflow},127.0.0.1:{self.ports.mlflow}")
+            return Service(name, [_which("mlflow"), *argv[1:]], f"http:{self.tracking_uri}/health")
+        if name == "ray-head":
+            argv = ray_head_command(port=self.ports.ray, dashboard_host="127.0.0.1",
+                                    dashboard_port=self.ports.dashboard, num_cpus=self.head_cpus)
+            local = ["--node-ip-address", "127.0.0.1", "--temp-dir", str(self.ray_temp_dir)]
+        elif name == "ray-worker":
+            argv = ray_worker_command(address=self.address, num_cpus=self.worker_cpus)
+            local = ["--node-ip-address", "127.0.0.1"]
+        else:
+            raise ClusterError(f"unknown service {name!r} (one of {', '.join(SERVICES)})")
+        # --block stays last; the local-only flags go before it.
+        return Service(name, [_which("ray"), *argv[1:-1], *local, argv[-1]], "log:Ray runtime started",
+                       env={"RAY_USAGE_STATS_ENABLED": "0", "RAY_ADDRESS": ""})
 
     def _as_postgres_user(self, argv: list[str]) -> list[str]:
         # PostgreSQL refuses to run as root; Debian's package creates the `postgres` user.
@@ -285,7 +280,7 @@ class LocalCluster:
             return pid
         if name == "postgres":
             self._init_postgres()
-        service = self.services()[name]
+        service = self.service(name)
         for sub in ("pids", "logs"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
         logfile = self._log_file(name)
@@ -341,7 +336,7 @@ class LocalCluster:
                                    f"{' | '.join(tail) or '(no output)'} (log: {logfile})")
             if kind == "log" and target in logfile.read_text(errors="replace")[offset:]:
                 return
-            if kind == "http" and _http_ok(target):
+            if kind == "http" and http_ok(target):
                 return
             if kind == "tcp" and _tcp_open(int(target)):
                 return
@@ -397,14 +392,6 @@ def _make_traversable(path: Path) -> None:
         if not mode & 0o001:
             log.info("adding o+x to %s so that the postgres user can reach its data directory", parent)
             parent.chmod(mode | 0o001)
-
-
-def _http_ok(url: str) -> bool:
-    try:
-        with urllib.request.urlopen(url, timeout=2) as response:
-            return response.status == 200
-    except OSError:
-        return False
 
 
 def _tcp_open(port: int) -> bool:

@@ -178,11 +178,8 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
                             trials=trials, spill_path=os.path.join(experiment_path, SPILL_FILE))
     try:
         parent = recorder.open_parent(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
-    except TrackingError as err:
+    except TrackingError as err:  # the store does not answer: nothing is started
         raise SubmitError(str(err)) from None
-    except Exception as err:  # the store does not answer at all: nothing is started
-        raise SubmitError(f"cannot reach the tracking store {uri}: {type(err).__name__}: "
-                          f"{(str(err).splitlines() or [''])[0][:300]}") from None
     log.info("grid %s: %d trials, tracking %s (parent run %s), Tune storage %s", spec.name, len(trials), uri, parent,
              experiment_path)
 

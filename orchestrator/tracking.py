@@ -14,7 +14,6 @@ import logging
 import os
 import pickle
 import time
-import urllib.request
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -25,6 +24,7 @@ import mlflow
 from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
+from orchestrator import http_ok
 from workers.config import TrialConfig
 from workers.metrics import Curve, Reference, baseline_reference, normalized_max_return, se80
 
@@ -133,8 +133,9 @@ class TrackingError(Exception):
     """The tracking store cannot give what was asked (unknown experiment, unreachable server)."""
 
 
-def _first_line(err: Exception) -> str:
-    return f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]}"
+def first_line(err: Exception, limit: int = 300) -> str:
+    """An exception as one short line: its type and the first line of its message."""
+    return f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:limit]}"
 
 
 SCORE_METRICS = ("eval/success_rate", "eval/return")  # goal envs are scored by success rate (Sect. 4.3)
@@ -230,9 +231,18 @@ class Outbox:
             self._journal_file.flush()
         self.flush()
 
-    def extend(self, writes: Iterable[_Write]) -> None:
-        """Queue without sending (replaying writes saved by an earlier session)."""
+    def saved(self) -> list[_Write]:
+        """The writes an earlier session left in the journal (none without one)."""
+        return self.load(self.journal) if self.journal is not None and self.journal.exists() else []
+
+    def deliver_saved(self, writes: list[_Write], wait: float) -> None:
+        """Send an earlier session's writes before anything else, then drop its journal."""
+        log.info("tracking: delivering %d writes saved by the previous session", len(writes))
         self._writes.extend(writes)
+        if not self.flush(wait):
+            raise TrackingError(f"tracking server {self.tracking_uri} still unreachable: {len(self)} saved "
+                                f"writes kept in {self.journal}")
+        self.journal.unlink(missing_ok=True)
 
     def flush(self, wait: float = 0.0) -> bool:
         """Send queued writes in order; True when none is left. Retries for up to ``wait`` s."""
@@ -258,7 +268,7 @@ class Outbox:
                 if write.attempts >= self.MAX_ATTEMPTS:
                     self._writes.popleft()
                     log.warning("tracking: dropped %s for %s after %d refusals: %s", write.op,
-                                write.key or "the parent run", write.attempts, _first_line(err))
+                                write.key or "the parent run", write.attempts, first_line(err))
                 continue
             self._writes.popleft()
             self.delivered += 1
@@ -307,7 +317,7 @@ class Outbox:
         if self._outage_since is None:
             self._outage_since = time.monotonic()
             log.warning("tracking server %s does not answer (%s); buffering writes and retrying, the work goes on",
-                        self.tracking_uri, _first_line(err) if err else "unreachable")
+                        self.tracking_uri, first_line(err) if err else "unreachable")
             if self.journal is not None:
                 self._close_journal(remove=False)
                 self._write_all(self.journal)
@@ -318,11 +328,7 @@ class Outbox:
         """A quick probe (no retries) before resending into an outage."""
         if not self.tracking_uri.startswith(("http://", "https://")):
             return True
-        try:
-            with urllib.request.urlopen(f"{self.tracking_uri.rstrip('/')}/health", timeout=3) as response:
-                return response.status == 200
-        except OSError:
-            return False
+        return http_ok(f"{self.tracking_uri.rstrip('/')}/health", timeout=3)
 
     def _is_outage(self, err: Exception) -> bool:
         code = getattr(err, "error_code", None)
@@ -438,19 +444,14 @@ class GridRecorder:
         return self._outbox.spill()
 
     def _replay_spilled(self, wait: float) -> None:
-        if self.spill_path is None or not Path(self.spill_path).exists():
+        writes = self._outbox.saved()
+        if not writes:
             return
-        writes = Outbox.load(self.spill_path)
-        log.info("tracking: delivering %d writes saved by the previous session", len(writes))
         self.sync()
         for write in writes:
             if write.key is not None and write.key not in self._state:
                 self._state[write.key] = _TrialState(run_id=None)
-        self._outbox.extend(writes)
-        if not self.flush(wait=wait):
-            raise TrackingError(f"tracking server {self.tracking_uri} still unreachable: {self.pending} saved "
-                                f"writes kept in {self.spill_path}")
-        Path(self.spill_path).unlink(missing_ok=True)
+        self._outbox.deliver_saved(writes, wait)
         self._synced = False  # read again, now with those writes
         self._state.clear()
 
@@ -458,8 +459,16 @@ class GridRecorder:
     def open_parent(self, *, spec_text: str, resume: bool, wait: float = 60.0) -> str:
         """Create the grid's parent run (or, on resume, find the latest one of this grid).
 
-        Synchronous: a grid does not start against a store that does not answer.
+        Synchronous: a grid does not start against a store that does not answer (TrackingError).
         """
+        try:
+            return self._open_parent(spec_text=spec_text, resume=resume, wait=wait)
+        except TrackingError:
+            raise
+        except Exception as err:
+            raise TrackingError(f"cannot reach the tracking store {self.tracking_uri}: {first_line(err)}") from None
+
+    def _open_parent(self, *, spec_text: str, resume: bool, wait: float) -> str:
         if resume:
             found = self.client.search_runs(
                 [self.experiment_id],
@@ -666,8 +675,7 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None) -> Expe
     try:
         exp = client.get_experiment_by_name(experiment)
     except Exception as err:  # connection refused, DNS, HTTP errors: the server is not there
-        raise TrackingError(f"cannot reach the tracking server {uri}: {type(err).__name__}: "
-                            f"{str(err).splitlines()[0][:300]}") from None
+        raise TrackingError(f"cannot reach the tracking server {uri}: {first_line(err)}") from None
     if exp is None:
         names = sorted(e.name for e in client.search_experiments())
         raise TrackingError(f"unknown experiment {experiment!r} in {uri}; experiments there: "
@@ -765,14 +773,8 @@ class StudyRecorder:
             self.parent_run_id = self.client.create_run(self.experiment_id, run_name=f"study {self.study}",
                                                         tags=tags).info.run_id
             self.client.log_text(self.parent_run_id, spec_text, "spec.yaml")
-        if self.spill_path and Path(self.spill_path).exists():
-            writes = Outbox.load(self.spill_path)
-            log.info("tracking: delivering %d writes saved by the previous session of %s", len(writes), self.study)
-            self._outbox.extend(writes)
-            if not self.flush(wait):
-                raise TrackingError(f"tracking server {self.tracking_uri} still unreachable: {self.pending} "
-                                    f"saved writes kept in {self.spill_path}")
-            Path(self.spill_path).unlink(missing_ok=True)
+        if writes := self._outbox.saved():
+            self._outbox.deliver_saved(writes, wait)
         return self.parent_run_id
 
     def start_trial(self, number: int, params: Mapping[str, Any], seeds: list[int]) -> str:
