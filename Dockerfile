@@ -21,11 +21,12 @@ COPY pyproject.toml README.md ./
 COPY workers ./workers
 COPY orchestrator ./orchestrator
 COPY dashboards ./dashboards
-# [cluster]: Ray's dashboard and the PostgreSQL driver of the MLflow server.
+# [cluster]: Ray's dashboard, the PostgreSQL driver and the basic-auth app of the MLflow server.
 RUN pip install -e ".[cluster]"
 COPY experiments ./experiments
 COPY cluster.env ./
 
 # Unprivileged at run time; /shared is the volume Tune's storage_path lives on (every node).
-RUN useradd --create-home --uid 1000 auxrl && mkdir -p /shared /mlartifacts && chown auxrl /shared /mlartifacts
+RUN useradd --create-home --uid 1000 auxrl && mkdir -p /shared /mlartifacts /mlflow-auth \
+    && chown auxrl /shared /mlartifacts /mlflow-auth
 USER auxrl

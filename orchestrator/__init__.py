@@ -26,9 +26,25 @@ def http_ok(url: str, timeout: float = 2.0) -> bool:
 
 
 def init_ray(address: str | None = None, **kwargs) -> None:
-    """Join ``address`` (else $RAY_ADDRESS, else start a local Ray) unless Ray is already up."""
+    """Join ``address`` (else $RAY_ADDRESS, else start a local Ray) unless Ray is already up.
+
+    A cluster that refuses this driver (token authentication, nothing listening) is a UserError.
+    """
     import ray
 
-    if not ray.is_initialized():
-        ray.init(address=address or os.environ.get("RAY_ADDRESS"), include_dashboard=False, log_to_driver=False,
-                 logging_level=logging.WARNING, **kwargs)
+    from orchestrator.errors import UserError, first_line
+
+    if ray.is_initialized():
+        return
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    try:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
+                 **kwargs)
+    except ray.exceptions.AuthenticationError as err:
+        token = os.environ.get("RAY_AUTH_TOKEN_PATH") or ("$RAY_AUTH_TOKEN" if os.environ.get("RAY_AUTH_TOKEN")
+                                                          else "~/.ray/auth_token")
+        raise UserError(f"the Ray cluster at {address} refused this driver's token ({token}): use the cluster's "
+                        f"token (for the local cluster: eval \"$(scripts/local-cluster env)\"); "
+                        f"{first_line(err, 120)}") from None
+    except ConnectionError as err:
+        raise UserError(f"cannot join the Ray cluster at {address}: {first_line(err)}") from None

@@ -11,12 +11,13 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from orchestrator.cluster import SERVICES
+from orchestrator.errors import UserError
 from workers.config import ALGOS, TrialConfig, describe_validation_error
 
 log = logging.getLogger("auxrl")
 
 
-class UsageError(Exception):
+class UsageError(UserError):
     """Bad input: reported as one line, exit status 2, nothing started."""
 
 
@@ -136,11 +137,13 @@ def build_parser() -> argparse.ArgumentParser:
     cl = sub.add_parser(
         "cluster", help="the docker-compose topology as local processes: PostgreSQL, MLflow server, Ray head+worker",
         description="Start (up), stop (down) or inspect the same services docker-compose.yml runs, as processes "
-        "on 127.0.0.1 with their data, logs and pids under --root. `up` prints the --address and --tracking-uri "
-        "to submit with; `env` prints them as shell exports (eval \"$(auxrl cluster env)\").",
+        "on 127.0.0.1 with their data, logs and pids under --root. Ray runs with token authentication and MLflow "
+        "with its basic-auth app; `secrets` writes the missing secrets to cluster.local.env (`up` does it too, "
+        "and docker compose reads that file). `env` prints what a driver needs as shell exports "
+        "(eval \"$(auxrl cluster env)\"; then auxrl submit SPEC).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    cl.add_argument("action", choices=["up", "down", "status", "env", "start", "stop", "restart", "kill"],
+    cl.add_argument("action", choices=["up", "down", "status", "env", "secrets", "start", "stop", "restart", "kill"],
                     help="start/stop/restart/kill take a SERVICE; kill is SIGKILL to its process tree (a crash)")
     cl.add_argument("service", nargs="?", choices=SERVICES,
                     help="one service (for start, stop, restart, kill)")
@@ -153,6 +156,19 @@ def build_parser() -> argparse.ArgumentParser:
     ports.add_argument("--ray-port", type=_positive, default=None, help="Ray GCS (default 26379)")
     ports.add_argument("--dashboard-port", type=_positive, default=None, help="Ray dashboard (default 28265)")
     cl.set_defaults(handler=cmd_cluster)
+
+    ui = sub.add_parser(
+        "ui", help="browse the runs in MLflow's UI (starts `mlflow ui` on a SQLite store)",
+        description="Open the tracking store in MLflow's UI: on a SQLite store this starts `mlflow ui` (creating the "
+        "store first, safely beside other auxrl processes); a tracking server already serves its UI, so for an "
+        "http:// URI this prints its address. Prints a link to each auxrl experiment's runs table.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ui.add_argument("--tracking-uri", default=None,
+                    help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)")
+    ui.add_argument("--host", default="127.0.0.1", help="address to serve the UI on")
+    ui.add_argument("--port", type=_positive, default=5000, help="port to serve the UI on")
+    ui.set_defaults(handler=cmd_ui)
 
     envs = sub.add_parser("envs", help="list the environments: the paper's, their aliases, all registered ids")
     envs.set_defaults(handler=cmd_envs)
@@ -176,10 +192,14 @@ def trial_config_from_args(args: argparse.Namespace) -> TrialConfig:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from orchestrator.errors import writable_dir_problem
     from orchestrator.tracking import resolve_tracking_uri, start_trial_run
     from workers.trial import CHECKPOINT_FILE, Trial
 
     cfg = trial_config_from_args(args)
+    uri = resolve_tracking_uri(args.tracking_uri)
+    if not args.resume and (problem := writable_dir_problem(cfg.checkpoint_dir)):
+        raise UsageError(f"--checkpoint-dir {cfg.checkpoint_dir}: {problem}")
     try:
         trial = Trial(cfg)
     except Exception as err:  # env construction, device selection: bad input, nothing recorded
@@ -192,7 +212,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             except FileNotFoundError:
                 raise UsageError(f"--resume: no checkpoint at {path}") from None
             log.info("resumed from %s at step %d", path, trial.step)
-        uri = resolve_tracking_uri(args.tracking_uri)
+            if problem := writable_dir_problem(cfg.checkpoint_dir):
+                raise UsageError(f"--checkpoint-dir {cfg.checkpoint_dir}: {problem}")
         log.info("%s on %s, tracking in %s (experiment %r)", cfg.run_name, trial.device, uri, args.experiment)
         run = start_trial_run(cfg, tracking_uri=uri, experiment=args.experiment)
         try:
@@ -229,13 +250,10 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
         print_dry_run(spec)
         return 0
-    from orchestrator.driver import SubmitError, submit
+    from orchestrator.driver import submit
 
-    try:
-        result = submit(spec, Path(args.spec).read_text(), address=args.address, tracking_uri=args.tracking_uri,
-                        resume=args.resume, max_concurrent=args.max_concurrent, progress=not args.no_progress)
-    except SubmitError as err:
-        raise UsageError(str(err)) from None
+    result = submit(spec, Path(args.spec).read_text(), address=args.address, tracking_uri=args.tracking_uri,
+                    resume=args.resume, max_concurrent=args.max_concurrent, progress=not args.no_progress)
     if result.undelivered:
         print(f"auxrl submit: the tracking server did not take {result.undelivered} writes (saved with the grid); "
               f"once it answers, deliver them with:\n  auxrl submit {args.spec} --resume", file=sys.stderr)
@@ -244,8 +262,14 @@ def cmd_submit(args: argparse.Namespace) -> int:
         print(f"auxrl submit: interrupted with {result.finished} trials finished; resume with:\n"
               f"  auxrl submit {args.spec} --resume", file=sys.stderr)
         return 130
-    print(f"grid {spec.name}: {result.finished} trials finished, {result.failed} failed "
-          f"(MLflow parent run {result.parent_run_id})")
+    already = " (finished earlier)" if result.already_finished else ""
+    print(f"grid {spec.name}{already}: {result.finished} trials finished, {result.failed} failed "
+          f"(MLflow parent run {result.parent_run_id} in {result.tracking_uri})")
+    if result.already_finished:
+        print(f"nothing to run; to run it afresh, remove {result.experiment_path} (its MLflow runs stay)")
+    uri = f" --tracking-uri {result.tracking_uri}" if args.tracking_uri else ""
+    print(f"figures and tables:  auxrl report {spec.name}{uri}\n"
+          f"browse the runs:     auxrl ui{uri}")
     return 1 if result.failed else 0
 
 
@@ -312,14 +336,24 @@ def cmd_cluster(args: argparse.Namespace) -> int:
     try:
         if args.action == "up":
             cluster.up()
-            print(f"MLflow UI and API  {cluster.tracking_uri}\nRay dashboard      {cluster.dashboard_url}\n"
-                  f"Ray address        {cluster.address}\nsubmit with:       auxrl submit SPEC --address "
-                  f"{cluster.address} --tracking-uri {cluster.tracking_uri}\nstop with:         "
-                  f"scripts/local-cluster down --root {args.root}")
+            print(f"MLflow UI and API  {cluster.tracking_uri} (user {cluster.secrets['MLFLOW_TRACKING_USERNAME']}, "
+                  f"password in {cluster.local_env})\nRay dashboard      {cluster.dashboard_url}\n"
+                  f"Ray address        {cluster.address} (token in {cluster.token_file})\n"
+                  f"submit with:       eval \"$(scripts/local-cluster env --root {args.root})\"; auxrl submit SPEC\n"
+                  f"stop with:         scripts/local-cluster down --root {args.root}")
         elif args.action == "down":
             cluster.down()
+        elif args.action == "secrets":
+            names = ", ".join(cluster.secrets)  # generates the missing ones
+            print(f"the cluster's secrets ({names}) are in {cluster.local_env}")
         elif args.action == "env":
-            print(f"export RAY_ADDRESS={cluster.address}\nexport MLFLOW_TRACKING_URI={cluster.tracking_uri}")
+            import shlex
+
+            stopped = [name for name, pid in cluster.status().items() if pid is None]
+            if stopped:
+                print(f"# note: not running: {', '.join(stopped)} (start with: scripts/local-cluster up)")
+            for key, value in cluster.driver_env().items():
+                print(f"export {key}={shlex.quote(value)}")
         elif args.action == "status":
             for name, pid in cluster.status().items():
                 print(f"{name:<11} {'running (pid ' + str(pid) + ')' if pid else 'stopped'}")
@@ -332,6 +366,29 @@ def cmd_cluster(args: argparse.Namespace) -> int:
     except ClusterError as err:
         raise UsageError(str(err)) from None
     return 0
+
+
+def cmd_ui(args: argparse.Namespace) -> int:
+    import os
+
+    from orchestrator.tracking import client_for, resolve_tracking_uri, store_error
+
+    uri = resolve_tracking_uri(args.tracking_uri)
+    served = uri.startswith(("http://", "https://"))
+    base = uri.rstrip("/") if served else f"http://{args.host}:{args.port}"
+    try:
+        experiments = [e for e in client_for(uri).search_experiments() if e.name != "Default"]
+    except Exception as err:
+        raise store_error(uri, err) from None
+    for exp in experiments:  # MLflow 3's UI opens an experiment on its GenAI view; this lands on the runs
+        print(f"{exp.name:<24} {base}/#/experiments/{exp.experiment_id}/runs?workflowType=machine_learning")
+    if served:
+        print(f"the tracking server {uri} serves its own UI")
+        return 0
+    mlflow = Path(sys.executable).parent / "mlflow"
+    argv = [str(mlflow), "ui", "--backend-store-uri", uri, "--host", args.host, "--port", str(args.port)]
+    print(f"starting MLflow's UI on {base} (Ctrl-C stops it)", flush=True)
+    os.execv(argv[0], argv)
 
 
 def cmd_envs(args: argparse.Namespace) -> int:
@@ -358,7 +415,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.handler(args)
-    except UsageError as err:
+    except UserError as err:
         print(f"auxrl {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -5,7 +5,13 @@ PostgreSQL -> ``mlflow server`` (backend on PostgreSQL, artifacts served by the 
 ``root`` (pids, logs, data), so that ``down`` stops every process it started and nothing else.
 The service commands are built here once; ``docker-compose.yml`` runs the same ones (a test
 checks that they agree). Credentials come from ``cluster.env`` (dev-only defaults), overridden by
-the environment.
+``cluster.local.env`` and the environment.
+
+Both services that take commands are authenticated: Ray with token authentication (every node
+and driver shares ``RAY_AUTH_TOKEN``), MLflow with its basic-auth app (an admin user whose
+credentials drivers send as ``MLFLOW_TRACKING_USERNAME`` / ``MLFLOW_TRACKING_PASSWORD``). These
+secrets are never committed: ``ensure_secrets`` generates the missing ones into the git-ignored
+``cluster.local.env`` on the first ``up`` (docker compose reads the same file).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import contextlib
 import json
 import logging
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -24,6 +31,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from orchestrator import http_ok
+from orchestrator.errors import UserError
 
 log = logging.getLogger("auxrl")
 
@@ -32,13 +40,20 @@ ENV_FILE = REPO / "cluster.env"
 LOCAL_ENV_FILE = REPO / "cluster.local.env"  # the user's own values (git-ignored)
 DEFAULT_ROOT = ".cluster"
 CREDENTIALS = ("POSTGRES_USER", "POSTGRES_PASSWORD", "POSTGRES_DB")
+# Secrets of the cluster, generated when absent (never committed): what each one is made of.
+SECRETS = {
+    "MLFLOW_TRACKING_USERNAME": lambda: "auxrl-admin",
+    "MLFLOW_TRACKING_PASSWORD": lambda: secrets.token_urlsafe(24),
+    "MLFLOW_FLASK_SERVER_SECRET_KEY": lambda: secrets.token_hex(32),  # the basic-auth app's CSRF key
+    "RAY_AUTH_TOKEN": lambda: secrets.token_hex(32),
+}
 # Inside the compose network: the ports the services listen on in their containers.
 COMPOSE_PORTS = {"postgres": 5432, "mlflow": 5000, "ray": 6379, "dashboard": 8265}
 SERVICES = ("postgres", "mlflow", "ray-head", "ray-worker")  # start order; stopped in reverse
 STOP_SIGNALS = {"postgres": signal.SIGINT}  # PostgreSQL's fast shutdown (SIGTERM waits for clients)
 
 
-class ClusterError(Exception):
+class ClusterError(UserError):
     """A service that cannot be started or stopped (reported in one line)."""
 
 
@@ -57,9 +72,20 @@ class Ports:
 
 
 def mlflow_command(*, backend_uri: str, artifacts: str, host: str, port: int, allowed_hosts: str) -> list[str]:
-    return ["mlflow", "server", "--backend-store-uri", backend_uri, "--artifacts-destination", artifacts,
-            "--serve-artifacts", "--host", host, "--port", str(port), "--workers", "2",
-            "--allowed-hosts", allowed_hosts]
+    # --app-name basic-auth: every API call needs the admin's (or a user's) credentials; /health stays open.
+    return ["mlflow", "server", "--app-name", "basic-auth", "--backend-store-uri", backend_uri,
+            "--artifacts-destination", artifacts, "--serve-artifacts", "--host", host, "--port", str(port),
+            "--workers", "2", "--allowed-hosts", allowed_hosts]
+
+
+def auth_ini(database_uri: str) -> str:
+    """The MLflow basic-auth app's config: its user store at ``database_uri``; the admin user is
+    created on the first start from MLFLOW_AUTH_ADMIN_USERNAME / MLFLOW_AUTH_ADMIN_PASSWORD.
+    Logged-in users may read every experiment (a research team's shared store)."""
+    return ("[mlflow]\n"
+            "default_permission = READ\n"
+            f"database_uri = {database_uri}\n"
+            "authorization_function = mlflow.server.auth:authenticate_request_basic_auth\n")
 
 
 def ray_head_command(*, port: int, dashboard_host: str, dashboard_port: int, num_cpus: int | str) -> list[str]:
@@ -88,13 +114,33 @@ def read_env_file(path: Path = ENV_FILE) -> dict[str, str]:
     return values
 
 
-def credentials(env: Mapping[str, str] | None = None) -> dict[str, str]:
+def credentials(env: Mapping[str, str] | None = None, local_env: Path = LOCAL_ENV_FILE) -> dict[str, str]:
     """cluster.env's dev-only defaults < cluster.local.env < the environment (as compose reads them)."""
     env = os.environ if env is None else env
     defaults = read_env_file(ENV_FILE)
-    if LOCAL_ENV_FILE.exists():
-        defaults.update(read_env_file(LOCAL_ENV_FILE))
+    if local_env.exists():
+        defaults.update(read_env_file(local_env))
     return {key: env.get(key) or defaults[key] for key in CREDENTIALS}
+
+
+def ensure_secrets(local_env: Path = LOCAL_ENV_FILE, env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The cluster's secrets: the environment < cluster.local.env; each one missing from both is
+    generated and appended to ``local_env`` (created readable by its owner only)."""
+    env = os.environ if env is None else env
+    known = read_env_file(local_env) if local_env.exists() else {}
+    missing = [key for key in SECRETS if not (env.get(key) or known.get(key))]
+    if missing:
+        new = not local_env.exists()
+        with open(local_env, "a") as out:
+            if new:
+                local_env.chmod(0o600)
+                out.write("# Secrets of this machine's auxrl cluster (git-ignored; read by docker compose and\n"
+                          "# scripts/local-cluster). Generated where absent; edit them before the first `up`.\n")
+            for key in missing:
+                known[key] = SECRETS[key]()
+                out.write(f"{key}={known[key]}\n")
+        log.info("generated %s in %s", ", ".join(missing), local_env)
+    return {key: env.get(key) or known[key] for key in SECRETS}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -181,20 +227,23 @@ class Service:
     argv: list[str]
     ready: str  # how to tell it is up: "log:<text>" or "http:<url>" or "tcp:<port>"
     env: dict[str, str] | None = None
+    unset: tuple[str, ...] = ()  # variables of the caller's environment the service must not see
 
 
 class LocalCluster:
     """The compose topology on 127.0.0.1: start, stop, restart or kill one service or all."""
 
     def __init__(self, root: str | os.PathLike = DEFAULT_ROOT, *, ports: Ports | None = None, head_cpus: int = 1,
-                 worker_cpus: int = 1):
+                 worker_cpus: int = 1, local_env: str | os.PathLike | None = None):
         self.root = Path(root).resolve()
         self.state_file = self.root / "cluster.json"
-        if ports is None and self.state_file.exists():
-            ports = Ports(**json.loads(self.state_file.read_text())["ports"])
-        self.ports = ports or Ports()
+        saved = json.loads(self.state_file.read_text()) if self.state_file.exists() else {}
+        self.ports = ports or (Ports(**saved["ports"]) if "ports" in saved else Ports())
+        # The secrets file the cluster was brought up with, so that `env --root` prints its secrets.
+        self.local_env = Path(local_env or saved.get("local_env") or LOCAL_ENV_FILE).resolve()
         self.head_cpus, self.worker_cpus = head_cpus, worker_cpus
-        self.creds = credentials()
+        self.creds = credentials(local_env=self.local_env)
+        self._secrets: dict[str, str] | None = None
 
     # -- endpoints
     @property
@@ -208,6 +257,32 @@ class LocalCluster:
     @property
     def dashboard_url(self) -> str:
         return f"http://127.0.0.1:{self.ports.dashboard}"
+
+    @property
+    def secrets(self) -> dict[str, str]:
+        """The cluster's secrets (generated into ``local_env`` on first use when absent)."""
+        if self._secrets is None:
+            self._secrets = ensure_secrets(self.local_env)
+        return self._secrets
+
+    @property
+    def token_file(self) -> Path:
+        return self.root / "ray_auth_token"
+
+    def driver_env(self) -> dict[str, str]:
+        """What a driver (``auxrl submit``, ``ray job submit``, a notebook) needs to use this cluster."""
+        return {"RAY_ADDRESS": self.address, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(self.token_file),
+                "MLFLOW_TRACKING_URI": self.tracking_uri,
+                "MLFLOW_TRACKING_USERNAME": self.secrets["MLFLOW_TRACKING_USERNAME"],
+                "MLFLOW_TRACKING_PASSWORD": self.secrets["MLFLOW_TRACKING_PASSWORD"]}
+
+    def _write_secret_files(self) -> None:
+        """The Ray token as a file for RAY_AUTH_TOKEN_PATH, and the basic-auth app's config."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        for path, text in ((self.token_file, self.secrets["RAY_AUTH_TOKEN"] + "\n"),
+                           (self.root / "basic_auth.ini", auth_ini(f"sqlite:///{self.root / 'basic_auth.db'}"))):
+            path.touch(mode=0o600)
+            path.write_text(text)
 
     @property
     def ray_temp_dir(self) -> Path:
@@ -230,7 +305,11 @@ class LocalCluster:
                 backend_uri=postgres_uri(self.creds, "127.0.0.1", self.ports.postgres),
                 artifacts=str(self.root / "mlartifacts"), host="127.0.0.1", port=self.ports.mlflow,
                 allowed_hosts=f"localhost:{self.ports.mlflow},127.0.0.1:{self.ports.mlflow}")
-            return Service(name, [_which("mlflow"), *argv[1:]], f"http:{self.tracking_uri}/health")
+            env = {"MLFLOW_AUTH_CONFIG_PATH": str(self.root / "basic_auth.ini"),
+                   "MLFLOW_AUTH_ADMIN_USERNAME": self.secrets["MLFLOW_TRACKING_USERNAME"],
+                   "MLFLOW_AUTH_ADMIN_PASSWORD": self.secrets["MLFLOW_TRACKING_PASSWORD"],
+                   "MLFLOW_FLASK_SERVER_SECRET_KEY": self.secrets["MLFLOW_FLASK_SERVER_SECRET_KEY"]}
+            return Service(name, [_which("mlflow"), *argv[1:]], f"http:{self.tracking_uri}/health", env=env)
         if name == "ray-head":
             argv = ray_head_command(port=self.ports.ray, dashboard_host="127.0.0.1",
                                     dashboard_port=self.ports.dashboard, num_cpus=self.head_cpus)
@@ -241,8 +320,10 @@ class LocalCluster:
         else:
             raise ClusterError(f"unknown service {name!r} (one of {', '.join(SERVICES)})")
         # --block stays last; the local-only flags go before it.
+        # RAY_AUTH_TOKEN would win over the token file: every node reads the one file.
         return Service(name, [_which("ray"), *argv[1:-1], *local, argv[-1]], "log:Ray runtime started",
-                       env={"RAY_USAGE_STATS_ENABLED": "0", "RAY_ADDRESS": ""})
+                       env={"RAY_USAGE_STATS_ENABLED": "0", "RAY_ADDRESS": "", "RAY_AUTH_MODE": "token",
+                            "RAY_AUTH_TOKEN_PATH": str(self.token_file)}, unset=("RAY_AUTH_TOKEN",))
 
     def _as_postgres_user(self, argv: list[str]) -> list[str]:
         # PostgreSQL refuses to run as root; Debian's package creates the `postgres` user.
@@ -265,7 +346,8 @@ class LocalCluster:
         """Start every service that is not running, in dependency order."""
         self.root.mkdir(parents=True, exist_ok=True)
         self.state_file.write_text(json.dumps({"ports": asdict(self.ports), "tracking_uri": self.tracking_uri,
-                                               "address": self.address, "dashboard": self.dashboard_url}, indent=2))
+                                               "address": self.address, "dashboard": self.dashboard_url,
+                                               "local_env": str(self.local_env)}, indent=2))
         for name in SERVICES:
             self.start(name)
 
@@ -280,14 +362,16 @@ class LocalCluster:
             return pid
         if name == "postgres":
             self._init_postgres()
+        self._write_secret_files()
         service = self.service(name)
         for sub in ("pids", "logs"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
         logfile = self._log_file(name)
         offset = logfile.stat().st_size if logfile.exists() else 0
+        env = {k: v for k, v in os.environ.items() if k not in service.unset}
         with open(logfile, "ab") as out:
             proc = subprocess.Popen(service.argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    start_new_session=True, env={**os.environ, **(service.env or {})})
+                                    start_new_session=True, env={**env, **(service.env or {})})
         self._pid_file(name).write_text(str(proc.pid))
         self._wait_ready(service, proc, logfile, offset, timeout)
         if name == "postgres":

@@ -3,15 +3,22 @@
 Data flows one way: spec -> TrialConfigs -> Tune trials (workers, no MLflow) -> reports ->
 this driver's callback -> MLflow. Crashed trials are re-run from their last checkpoint
 (``FailureConfig``); an interrupted grid resumes with Tune's restore and the same MLflow runs.
+
+What outlives a session is plain, versioned data: Tune pickles the callbacks into ``tuner.pkl``,
+so the callback pickles as a small handle (format, grid name, spec digest) that finds this
+session's live recorder; and ``auxrl-grid.json`` beside Tune's files says which spec the grid
+runs, where it is recorded and whether it finished. A directory of another format or spec is
+refused in one line before Tune reads anything.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,41 +27,110 @@ from tqdm.auto import tqdm
 
 from orchestrator import init_ray
 from orchestrator.costs import estimate_cpu_hours, trial_seconds
+from orchestrator.errors import UserError, writable_dir_problem
 from orchestrator.spec import GridSpec, trial_key
-from orchestrator.tracking import GridRecorder, TrackingError, limit_http_retries, resolve_tracking_uri
+from orchestrator.tracking import GridRecorder, check_store, limit_http_retries, resolve_tracking_uri
 from orchestrator.trainable import run_trial_on_tune
 from workers.config import TrialConfig
 
 log = logging.getLogger("auxrl")
 SPILL_FILE = "tracking-outbox.pkl"  # tracking writes the server did not take, for the next --resume
+GRID_FILE = "auxrl-grid.json"  # the grid's own record in its Tune directory (GridState)
+GRID_FORMAT = 1  # of GRID_FILE and of the callback handle in tuner.pkl; bump when either changes
 
 
-class SubmitError(Exception):
+class SubmitError(UserError):
     """A grid that cannot be submitted as asked (reported in one line, nothing started)."""
 
 
-class RecordingCallback(tune.Callback):
-    """Sends every trial report to MLflow (via GridRecorder) and draws the live progress bar."""
+@dataclass(frozen=True)
+class GridState:
+    """``auxrl-grid.json``: what a later ``--resume`` must know before it lets Tune restore."""
 
-    def __init__(self, recorder: GridRecorder, total_steps: int, progress: bool = True):
-        self.recorder = recorder
-        self.total_steps = total_steps
-        self.progress = progress
+    format: int
+    grid: str
+    digest: str
+    tracking_uri: str
+    parent_run_id: str
+    finished: bool = False
+    trials_finished: int = 0
+    trials_failed: int = 0
+
+    def write(self, experiment_path: str) -> None:
+        path = Path(experiment_path) / GRID_FILE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(asdict(self), indent=2) + "\n")
+
+    @classmethod
+    def read(cls, experiment_path: str) -> GridState | None:
+        path = Path(experiment_path) / GRID_FILE
+        if not path.exists():
+            return None
+        try:
+            data = json.loads(path.read_text())
+            return cls(**data) if data.get("format") == GRID_FORMAT else None
+        except (ValueError, TypeError):
+            return None
+
+
+def _incompatible(experiment_path: str, why: str) -> SubmitError:
+    return SubmitError(f"{experiment_path} {why}: resume it with the auxrl version that started it, or rename the "
+                       f"grid (name:) / remove that directory to run it afresh")
+
+
+class IncompatibleGrid(Exception):
+    """A pickled callback handle of another format (raised while Tune unpickles tuner.pkl)."""
+
+
+@dataclass
+class _LiveGrid:
+    recorder: GridRecorder
+    total_steps: int
+    progress: bool
+
+
+_LIVE: dict[tuple[str, str], _LiveGrid] = {}  # (grid, digest) -> this session's recorder
+
+
+class RecordingCallback(tune.Callback):
+    """Sends every trial report to MLflow (via GridRecorder) and draws the live progress bar.
+
+    Tune pickles it into tuner.pkl: it pickles as a handle (format, grid, digest) and, restored in
+    a later session, drives that session's recorder (its tracking URI, its outbox).
+    """
+
+    def __init__(self, grid: str, digest: str):
+        self.grid, self.digest = grid, digest
         self._steps: dict[str, int] = {}
         self._bar = None
 
     def __getstate__(self) -> dict:
-        return {"recorder": self.recorder, "total_steps": self.total_steps, "progress": self.progress}
+        return {"format": GRID_FORMAT, "grid": self.grid, "digest": self.digest}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(**state)
+        if not isinstance(state, dict) or state.get("format") != GRID_FORMAT:
+            raise IncompatibleGrid(f"callback state of format {state.get('format') if isinstance(state, dict) else '?'}"
+                                   f" (this auxrl reads {GRID_FORMAT})")
+        self.__init__(state["grid"], state["digest"])
+
+    @property
+    def _live(self) -> _LiveGrid:
+        return _LIVE[(self.grid, self.digest)]
+
+    @property
+    def recorder(self) -> GridRecorder:
+        return self._live.recorder
+
+    @property
+    def total_steps(self) -> int:
+        return self._live.total_steps
 
     @staticmethod
     def key(trial) -> str:
         return trial.config["grid"]["key"]
 
     def setup(self, **info: Any) -> None:
-        self._bar = tqdm(total=self.total_steps, desc="grid", unit="step", disable=not self.progress,
+        self._bar = tqdm(total=self.total_steps, desc="grid", unit="step", disable=not self._live.progress,
                          dynamic_ncols=True, mininterval=1.0, smoothing=0.1)
         for row in self.recorder.score():  # trials finished in an earlier session
             if row["status"] == "FINISHED":
@@ -133,6 +209,9 @@ class SubmitResult:
     experiment_path: str
     undelivered: int = 0
     """Tracking writes the server never took (saved for the next --resume)."""
+    already_finished: bool = False
+    """--resume of a grid that had finished: nothing was run."""
+    tracking_uri: str = ""
 
 
 def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
@@ -160,30 +239,56 @@ def print_dry_run(spec: GridSpec, out=None) -> None:
         print(f"  note: {note}", file=out)
 
 
+def _check_resumable(experiment_path: str, spec: GridSpec) -> GridState:
+    """The grid's record, if Tune can restore the directory and it runs this spec; else one line."""
+    state = GridState.read(experiment_path)
+    if state is None:
+        raise _incompatible(experiment_path, f"was written by another auxrl version (no {GRID_FILE} of format "
+                                             f"{GRID_FORMAT})")
+    if state.digest != spec.digest():
+        raise SubmitError(f"{experiment_path} holds grid {state.grid!r} of another spec (digest {state.digest}, "
+                          f"this spec {spec.digest()}): rename the grid (name:) or remove that directory to run "
+                          f"this spec")
+    if not state.finished and not tune.Tuner.can_restore(experiment_path):
+        raise _incompatible(experiment_path, "holds no Tune state that can be restored")
+    return state
+
+
 def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracking_uri: str | None = None,
            resume: bool = False, max_concurrent: int | None = None, progress: bool = True,
            ray_init_kwargs: dict | None = None) -> SubmitResult:
+    """Run (or, with ``resume``, finish) the spec's grid. Everything that can be checked before a
+    trial starts is checked first (tracking URI and store, storage, the resumed directory, the Ray
+    cluster): each failure is a SubmitError with nothing started and nothing recorded."""
     trials: dict[str, TrialConfig] = {trial_key(cfg): cfg for cfg in spec.trials()}
     storage = str(spec.storage_root)
     experiment_path = os.path.join(storage, spec.name)
+    uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
+    if problem := writable_dir_problem(storage):
+        raise SubmitError(f"execution.storage_path {storage}: {problem}")
     exists = os.path.exists(os.path.join(experiment_path, "tuner.pkl"))
     if resume and not exists:
         raise SubmitError(f"--resume: no interrupted grid {spec.name!r} under {storage}")
     if not resume and exists:
         raise SubmitError(f"a grid named {spec.name!r} already exists at {experiment_path}: finish it with "
                           f"--resume, or rename the grid (name:) / remove that directory")
-    uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
+    previous = _check_resumable(experiment_path, spec) if resume else None
+    if previous is not None and previous.finished:
+        return SubmitResult(finished=previous.trials_finished, failed=previous.trials_failed, interrupted=False,
+                            parent_run_id=previous.parent_run_id, experiment_path=experiment_path,
+                            already_finished=True, tracking_uri=previous.tracking_uri)
     limit_http_retries()
+    check_store(uri)
+    init_ray(address, **(ray_init_kwargs or {}))
     recorder = GridRecorder(tracking_uri=uri, experiment=spec.name, grid_name=spec.name, digest=spec.digest(),
                             trials=trials, spill_path=os.path.join(experiment_path, SPILL_FILE))
-    try:
-        parent = recorder.open_parent(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
-    except TrackingError as err:  # the store does not answer: nothing is started
-        raise SubmitError(str(err)) from None
+    parent = recorder.open_parent(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
+    state = GridState(format=GRID_FORMAT, grid=spec.name, digest=spec.digest(), tracking_uri=uri,
+                      parent_run_id=parent)
+    state.write(experiment_path)
     log.info("grid %s: %d trials, tracking %s (parent run %s), Tune storage %s", spec.name, len(trials), uri, parent,
              experiment_path)
 
-    init_ray(address, **(ray_init_kwargs or {}))
     trainable = tune.with_resources(run_trial_on_tune, {"cpu": spec.resources.cpu, "gpu": spec.resources.gpu})
     # Longest trials first (estimated from measured steps/s): a grid's makespan is then close to
     # total work / workers instead of ending on one long trial while the other workers idle.
@@ -192,10 +297,16 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
         {"key": key, "trial": trials[key].model_dump(mode="json"), "checkpoint_every": spec.execution.checkpoint_every}
         for key in ordered
     ])}
-    callback = RecordingCallback(recorder, total_steps=sum(c.steps for c in trials.values()), progress=progress)
+    _LIVE[(spec.name, spec.digest())] = _LiveGrid(recorder, total_steps=sum(c.steps for c in trials.values()),
+                                                  progress=progress)
     concurrent = spec.execution.max_concurrent if max_concurrent is None else max_concurrent
     if resume:
-        tuner = tune.Tuner.restore(experiment_path, trainable=trainable, resume_errored=True, param_space=param_space)
+        try:
+            tuner = tune.Tuner.restore(experiment_path, trainable=trainable, resume_errored=True,
+                                       param_space=param_space)
+        except Exception as err:  # IncompatibleGrid, or Tune state of another Ray version
+            raise _incompatible(experiment_path, f"cannot be restored ({type(err).__name__}: "
+                                                 f"{str(err).splitlines()[0][:200] if str(err) else ''})") from None
     else:
         tuner = tune.Tuner(
             trainable,
@@ -205,7 +316,8 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
             tune_config=tune.TuneConfig(max_concurrent_trials=concurrent or None, reuse_actors=True,
                                         trial_dirname_creator=lambda t: t.trial_id),
             run_config=tune.RunConfig(
-                name=spec.name, storage_path=storage, verbose=0, callbacks=[callback],
+                name=spec.name, storage_path=storage, verbose=0, callbacks=[RecordingCallback(spec.name,
+                                                                                              spec.digest())],
                 failure_config=tune.FailureConfig(max_failures=spec.execution.max_failures),
                 checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
             ),
@@ -216,6 +328,8 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
         tuner.fit()
     except KeyboardInterrupt:
         interrupted = True
+    finally:
+        _LIVE.pop((spec.name, spec.digest()), None)
     rows = recorder.score()
     finished = sum(r["status"] == "FINISHED" for r in rows)
     failed = sum(r["status"] == "FAILED" for r in rows)
@@ -227,6 +341,10 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
         undelivered = recorder.spill()
         log.error("tracking server %s did not take %d writes; they are saved in %s and delivered by "
                   "`auxrl submit SPEC --resume` once it answers", uri, undelivered, recorder.spill_path)
+    if not interrupted and not undelivered:
+        GridState(format=GRID_FORMAT, grid=spec.name, digest=spec.digest(), tracking_uri=uri, parent_run_id=parent,
+                  finished=True, trials_finished=finished, trials_failed=failed).write(experiment_path)
     log.info("grid %s: %d finished, %d failed in %.0f s", spec.name, finished, failed, time.perf_counter() - start)
     return SubmitResult(finished=finished, failed=failed, interrupted=interrupted or undelivered > 0,
-                        parent_run_id=parent, experiment_path=experiment_path, undelivered=undelivered)
+                        parent_run_id=parent, experiment_path=experiment_path, undelivered=undelivered,
+                        tracking_uri=uri)

@@ -9,6 +9,7 @@ dotted params. Metrics are buffered and sent with
 from __future__ import annotations
 
 import csv
+import fcntl
 import io
 import logging
 import os
@@ -25,6 +26,7 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
 from orchestrator import http_ok
+from orchestrator.errors import UserError, first_line
 from workers.config import TrialConfig
 from workers.metrics import Curve, Reference, baseline_reference, normalized_max_return, se80
 
@@ -36,13 +38,74 @@ MAX_PARAMS_PER_BATCH = 100  # MLflow's limit of params per log_batch request
 AXIS_TAGS = ("env", "algo", "aux", "seed", "her")
 
 
+class TrackingError(UserError):
+    """The tracking store cannot give what was asked (bad URI, unreachable server, refused login)."""
+
+
 def resolve_tracking_uri(uri: str | None = None) -> str:
-    """``--tracking-uri`` wins over ``MLFLOW_TRACKING_URI``, which wins over ./mlflow.db."""
+    """``--tracking-uri`` wins over ``MLFLOW_TRACKING_URI``, which wins over ./mlflow.db.
+
+    A bare ``*.db`` path is taken as SQLite; another bare path or a ``file:`` URI (MLflow's file
+    store, which MLflow 3 keeps in maintenance mode and refuses to create) is refused in one line.
+    """
     uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    if "://" not in uri or uri.startswith("file:"):
+        if "://" not in uri and uri.endswith(".db"):
+            return "sqlite:///" + str(Path(uri).expanduser().resolve())
+        raise TrackingError(f"tracking URI {uri!r}: a directory is MLflow's file store, which MLflow 3 no longer "
+                            f"creates; write sqlite:///PATH.db for a SQLite file (a bare PATH.db works too) or "
+                            f"http://HOST:PORT for a tracking server")
     if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
         # Make the relative sqlite path absolute so that workers in other directories agree.
         uri = "sqlite:///" + str(Path(uri.removeprefix("sqlite:///")).resolve())
     return uri
+
+
+_READY_STORES: set[str] = set()
+
+
+def client_for(uri: str) -> MlflowClient:
+    """A client of ``uri`` (resolved); a SQLite store is created and migrated first, once, under a
+    lock on its directory.
+
+    Two processes that open a brand-new SQLite store at the same moment (two ``auxrl run`` in two
+    terminals, a ``submit`` and a ``report``) would otherwise both run MLflow's schema migrations
+    and one of them dies ("duplicate column name", alembic errors, half-made tables).
+    """
+    if not uri.startswith("sqlite:///") or uri in _READY_STORES:
+        return MlflowClient(tracking_uri=uri)
+    directory = Path(uri.removeprefix("sqlite:///")).parent
+    directory.mkdir(parents=True, exist_ok=True)
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        client = MlflowClient(tracking_uri=uri)
+        client.search_experiments(max_results=1)  # the store (schema, migrations) is made on first use
+    finally:
+        os.close(fd)  # releases the lock
+    _READY_STORES.add(uri)
+    return client
+
+
+def check_store(uri: str) -> None:
+    """One read from the store, so that a store that cannot be used fails now, in one line."""
+    try:
+        client_for(uri).search_experiments(max_results=1)
+    except Exception as err:
+        raise store_error(uri, err) from None
+
+
+def store_error(uri: str, err: Exception) -> TrackingError:
+    """What went wrong with the store, said as such: unreachable, refused login, or an error it answered."""
+    code = getattr(err, "error_code", None)
+    if code in ("UNAUTHENTICATED", "PERMISSION_DENIED"):
+        return TrackingError(f"the tracking server {uri} refused this client's login ({code}): set "
+                             f"MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD (for the local cluster: "
+                             f"eval \"$(scripts/local-cluster env)\")")
+    if uri.startswith(("http://", "https://")) and not http_ok(f"{uri.rstrip('/')}/health", timeout=3):
+        return TrackingError(f"cannot reach the tracking store {uri}: {first_line(err)} (is the server running? "
+                             f"for the local cluster: scripts/local-cluster up)")
+    return TrackingError(f"the tracking store {uri} answered with an error: {first_line(err)}")
 
 
 def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
@@ -103,17 +166,24 @@ def history_curve(client: MlflowClient, run_id: str, metric: str) -> Curve:
 
 
 def get_or_create_experiment(client: MlflowClient, name: str) -> str:
+    """The experiment's id, created if missing (and restored if deleted); safe when several
+    processes create it at once (the loser of the race reads the winner's)."""
     experiment = client.get_experiment_by_name(name)
-    if experiment is not None:
-        if experiment.lifecycle_stage == "deleted":
-            client.restore_experiment(experiment.experiment_id)
-        return experiment.experiment_id
-    return client.create_experiment(name)
+    if experiment is None:
+        try:
+            return client.create_experiment(name)
+        except mlflow.exceptions.MlflowException:
+            experiment = client.get_experiment_by_name(name)
+            if experiment is None:
+                raise
+    if experiment.lifecycle_stage == "deleted":
+        client.restore_experiment(experiment.experiment_id)
+    return experiment.experiment_id
 
 
 def start_trial_run(cfg: TrialConfig, *, tracking_uri: str | None = None, experiment: str = DEFAULT_EXPERIMENT,
                     extra_tags: Mapping[str, str] | None = None) -> TrialRun:
-    client = MlflowClient(tracking_uri=resolve_tracking_uri(tracking_uri))
+    client = client_for(resolve_tracking_uri(tracking_uri))
     experiment_id = get_or_create_experiment(client, experiment)
     tags = {**trial_tags(cfg), **(extra_tags or {})}
     run = client.create_run(experiment_id, run_name=cfg.run_name, tags=tags)
@@ -127,15 +197,6 @@ def _log_params(client: MlflowClient, run_id: str, params: Iterable[tuple[str, s
     for i in range(0, len(items), MAX_PARAMS_PER_BATCH):
         client.log_batch(run_id, params=items[i:i + MAX_PARAMS_PER_BATCH])
 
-
-
-class TrackingError(Exception):
-    """The tracking store cannot give what was asked (unknown experiment, unreachable server)."""
-
-
-def first_line(err: Exception, limit: int = 300) -> str:
-    """An exception as one short line: its type and the first line of its message."""
-    return f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:limit]}"
 
 
 SCORE_METRICS = ("eval/success_rate", "eval/return")  # goal envs are scored by success rate (Sect. 4.3)
@@ -350,8 +411,7 @@ class GridRecorder:
     Every write during the grid goes through an ``Outbox``: a tracking server that restarts
     or drops out loses nothing and doubles nothing while the grid goes on. What is still
     undelivered when the grid ends is saved to ``spill_path`` and delivered first by the next
-    ``--resume``. Picklable (Tune stores callbacks with the experiment): the client, the state
-    and the outbox are rebuilt after unpickling.
+    ``--resume``. It lives in the driver only: Tune pickles a handle to it, never the recorder.
     """
 
     def __init__(self, *, tracking_uri: str, experiment: str, grid_name: str, digest: str,
@@ -372,20 +432,10 @@ class GridRecorder:
         self._synced = False
         self._outbox = Outbox(self.tracking_uri, self._send, journal=self.spill_path)
 
-    def __getstate__(self) -> dict:
-        state = dict(self.__dict__)
-        for key in ("_client", "_experiment_id", "_state", "_synced", "_outbox"):
-            state.pop(key, None)
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        self._reset_caches()
-
     @property
     def client(self) -> MlflowClient:
         if self._client is None:
-            self._client = MlflowClient(tracking_uri=self.tracking_uri)
+            self._client = client_for(self.tracking_uri)
         return self._client
 
     @property
@@ -466,7 +516,7 @@ class GridRecorder:
         except TrackingError:
             raise
         except Exception as err:
-            raise TrackingError(f"cannot reach the tracking store {self.tracking_uri}: {first_line(err)}") from None
+            raise store_error(self.tracking_uri, err) from None
 
     def _open_parent(self, *, spec_text: str, resume: bool, wait: float) -> str:
         if resume:
@@ -476,11 +526,15 @@ class GridRecorder:
                               f"and tags.`auxrl.spec_digest` = '{self.digest}'",
                 order_by=["attributes.start_time DESC"], max_results=1,
             )
-            if found:
-                self.parent_run_id = found[0].info.run_id
-                self._replay_spilled(wait)
-                self.client.update_run(self.parent_run_id, status="RUNNING")
-                return self.parent_run_id
+            if not found:
+                # The trials Tune finished earlier would be missing from this store: refuse.
+                raise TrackingError(f"--resume: {self.tracking_uri} holds no parent run of grid {self.grid_name!r} "
+                                    f"(spec digest {self.digest}): resume with the --tracking-uri it was started "
+                                    f"with, or remove its Tune directory to run it afresh here")
+            self.parent_run_id = found[0].info.run_id
+            self._replay_spilled(wait)
+            self.client.update_run(self.parent_run_id, status="RUNNING")
+            return self.parent_run_id
         run = self.client.create_run(self.experiment_id, run_name=self.grid_name, tags={
             "auxrl.kind": "grid", "auxrl.grid": self.grid_name, "auxrl.spec_digest": self.digest,
             "auxrl.trials": str(len(self.trials)),
@@ -671,11 +725,11 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None) -> Expe
         os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
     elif uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).exists():
         raise TrackingError(f"no MLflow store at {uri}")
-    client = MlflowClient(tracking_uri=uri)
     try:
+        client = client_for(uri)
         exp = client.get_experiment_by_name(experiment)
-    except Exception as err:  # connection refused, DNS, HTTP errors: the server is not there
-        raise TrackingError(f"cannot reach the tracking server {uri}: {first_line(err)}") from None
+    except Exception as err:  # connection refused, DNS, HTTP errors, a refused login
+        raise store_error(uri, err) from None
     if exp is None:
         names = sorted(e.name for e in client.search_experiments())
         raise TrackingError(f"unknown experiment {experiment!r} in {uri}; experiments there: "
@@ -710,13 +764,13 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None) -> Expe
 
 def attach_artifacts(parent_run_id: str, directory: str | os.PathLike, *, tracking_uri: str | None = None,
                      artifact_path: str = "report") -> None:
-    MlflowClient(tracking_uri=resolve_tracking_uri(tracking_uri)).log_artifacts(
+    client_for(resolve_tracking_uri(tracking_uri)).log_artifacts(
         parent_run_id, str(directory), artifact_path)
 
 
 def baseline_reference_for(experiment: str, cfg: TrialConfig, *, tracking_uri: str | None = None) -> Reference | None:
     """R0/Rmax from finished baseline runs of cfg's env x algo x her in ``experiment``, if any."""
-    client = MlflowClient(tracking_uri=resolve_tracking_uri(tracking_uri))
+    client = client_for(resolve_tracking_uri(tracking_uri))
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         return None
@@ -744,7 +798,7 @@ class StudyRecorder:
                  spill_path: str | os.PathLike | None = None):
         self.tracking_uri, self.experiment, self.study, self.cell = tracking_uri, experiment, study, cell
         self.spill_path = None if spill_path is None else str(spill_path)
-        self.client = MlflowClient(tracking_uri=tracking_uri)
+        self.client = client_for(tracking_uri)
         self.experiment_id = get_or_create_experiment(self.client, experiment)
         self.parent_run_id: str | None = None
         self._runs: dict[str, str] = {}

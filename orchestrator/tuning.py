@@ -29,8 +29,15 @@ from ray.tune.schedulers import ASHAScheduler
 from ray.tune.search.optuna import OptunaSearch
 
 from orchestrator import init_ray
+from orchestrator.errors import UserError, writable_dir_problem
 from orchestrator.spec import GridSpec, Range, TuneSpec
-from orchestrator.tracking import StudyRecorder, baseline_reference_for, limit_http_retries, resolve_tracking_uri
+from orchestrator.tracking import (
+    StudyRecorder,
+    baseline_reference_for,
+    check_store,
+    limit_http_retries,
+    resolve_tracking_uri,
+)
 from workers.config import TrialConfig
 from workers.metrics import Reference
 from workers.trial import Trial
@@ -143,7 +150,10 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
     tspec = spec.tune
     storage_root = spec.storage_root
     uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
+    if problem := writable_dir_problem(str(storage_root)):
+        raise UserError(f"execution.storage_path {storage_root}: {problem}")
     limit_http_retries()
+    check_store(uri)
     if tspec.storage:
         optuna_storage_url = tspec.storage
     else:

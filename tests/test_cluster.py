@@ -4,12 +4,15 @@ A real PostgreSQL, a real ``mlflow server`` on it, a Ray head and a Ray worker s
 ``ray start``; the smoke grid submitted to them with ``--address`` and an ``http://`` tracking
 URI; everything checked through MLflow's REST API. Mid-grid the MLflow server is killed and
 started again (the driver must buffer and retry: no metric lost, none doubled) and the Ray worker
-is killed mid-trial (the trial must resume from its checkpoint and the grid complete).
+is killed mid-trial (the trial must resume from its checkpoint and the grid complete). Both
+services authenticate (Ray's token, MLflow's basic-auth app): the driver uses what
+``auxrl cluster env`` prints, and a wrong token or an anonymous client is refused.
 """
 
 from __future__ import annotations
 
 import os
+import shlex
 import shutil
 import socket
 import subprocess
@@ -38,7 +41,7 @@ def cluster(request):
     root = Path(tempfile.mkdtemp(prefix="auxrl-cluster-", dir="/tmp"))
     root.chmod(0o755)  # the postgres user (PostgreSQL refuses root) must reach its data dir
     ports = Ports(postgres=free_port(), mlflow=free_port(), ray=free_port(), dashboard=free_port())
-    local = LocalCluster(root, ports=ports, head_cpus=1, worker_cpus=1)
+    local = LocalCluster(root, ports=ports, head_cpus=1, worker_cpus=1, local_env=root / "cluster.local.env")
     try:
         local.up()
         yield local
@@ -55,22 +58,23 @@ def cluster(request):
 class Rest:
     """The few MLflow REST API calls the checks need (no MLflow client: what a user's tools see)."""
 
-    def __init__(self, uri: str):
-        self.uri = uri
+    def __init__(self, uri: str, auth: tuple[str, str] | None):
+        self.uri, self.auth = uri, auth
 
     def get(self, path: str, **params):
-        response = requests.get(f"{self.uri}/api/2.0/mlflow/{path}", params=params, timeout=10)
+        response = requests.get(f"{self.uri}/api/2.0/mlflow/{path}", params=params, auth=self.auth, timeout=10)
         response.raise_for_status()
         return response.json()
 
     def experiment_id(self, name: str) -> str | None:
         response = requests.get(f"{self.uri}/api/2.0/mlflow/experiments/get-by-name",
-                                params={"experiment_name": name}, timeout=10)
+                                params={"experiment_name": name}, auth=self.auth, timeout=10)
         return response.json()["experiment"]["experiment_id"] if response.ok else None
 
     def runs(self, experiment_id: str) -> list[dict]:
         response = requests.post(f"{self.uri}/api/2.0/mlflow/runs/search",
-                                 json={"experiment_ids": [experiment_id], "max_results": 1000}, timeout=10)
+                                 json={"experiment_ids": [experiment_id], "max_results": 1000}, auth=self.auth,
+                                 timeout=10)
         response.raise_for_status()
         return response.json().get("runs", [])
 
@@ -79,7 +83,8 @@ class Rest:
 
     def artifact(self, run: dict, path: str) -> str:
         base = run["info"]["artifact_uri"].removeprefix("mlflow-artifacts:")
-        response = requests.get(f"{self.uri}/api/2.0/mlflow-artifacts/artifacts{base}/{path}", timeout=10)
+        response = requests.get(f"{self.uri}/api/2.0/mlflow-artifacts/artifacts{base}/{path}", auth=self.auth,
+                                timeout=10)
         response.raise_for_status()
         return response.text
 
@@ -104,6 +109,24 @@ def wait_for(what: str, check, timeout: float, driver: subprocess.Popen, log: Pa
     pytest.fail(f"timed out waiting for {what}:\n{log.read_text()[-3000:]}")
 
 
+def admin(cluster: LocalCluster) -> tuple[str, str]:
+    return cluster.secrets["MLFLOW_TRACKING_USERNAME"], cluster.secrets["MLFLOW_TRACKING_PASSWORD"]
+
+
+def driver_env(cluster: LocalCluster) -> dict[str, str]:
+    """This process's environment plus what `auxrl cluster env` prints (RAY_ADDRESS, token, MLflow login)."""
+    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "cluster", "env", "--root", str(cluster.root)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    exports = dict(shlex.split(line.removeprefix("export "))[0].split("=", 1) for line in done.stdout.splitlines()
+                   if line.startswith("export "))
+    assert set(exports) >= {"RAY_ADDRESS", "RAY_AUTH_TOKEN_PATH", "MLFLOW_TRACKING_URI", "MLFLOW_TRACKING_USERNAME",
+                            "MLFLOW_TRACKING_PASSWORD"}
+    assert exports == cluster.driver_env()
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("RAY_", "MLFLOW_TRACKING"))}
+    return {**env, **exports}
+
+
 def trial_runs(rest: Rest, experiment_id: str) -> list[dict]:
     try:
         return [r for r in rest.runs(experiment_id) if tags(r).get("auxrl.kind") == "trial"]
@@ -117,12 +140,11 @@ def test_smoke_grid_on_the_cluster_survives_a_tracking_restart_and_a_worker_loss
     spec_path = tmp_path / "smoke.yaml"
     spec_path.write_text(spec)
     log = tmp_path / "driver.log"
-    rest = Rest(cluster.tracking_uri)
+    rest = Rest(cluster.tracking_uri, admin(cluster))
     with open(log, "w") as out:
         driver = subprocess.Popen(
-            [sys.executable, "-m", "orchestrator.cli", "submit", str(spec_path), "--address", cluster.address,
-             "--tracking-uri", cluster.tracking_uri, "--no-progress"],
-            stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path, env={**os.environ, "RAY_ADDRESS": ""})
+            [sys.executable, "-m", "orchestrator.cli", "submit", str(spec_path), "--no-progress"],
+            stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path, env=driver_env(cluster))
     try:
         exp = wait_for("the experiment", lambda: rest.experiment_id("cluster-smoke"), 120, driver, log)
 
@@ -172,6 +194,32 @@ def test_smoke_grid_on_the_cluster_survives_a_tracking_restart_and_a_worker_loss
     assert len(summary) == 1 + 8 and all(",FINISHED," in row for row in summary[1:])
     # The artifacts live in the server's artifact store, not on the client.
     assert list((cluster.root / "mlartifacts").rglob("summary.csv"))
+
+
+def test_a_driver_with_a_wrong_token_or_no_login_is_refused_in_one_line(cluster, tmp_path):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("name: intruder\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0]}\n"
+                    f"train: {{steps: 300}}\nexecution: {{storage_path: {tmp_path / 'ray'}}}\n")
+    wrong = tmp_path / "wrong_token"
+    wrong.write_text("0" * 64 + "\n")
+    cmd = [sys.executable, "-m", "orchestrator.cli", "submit", str(spec), "--no-progress"]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=300,
+                          env={**driver_env(cluster), "RAY_AUTH_TOKEN_PATH": str(wrong)})
+    assert done.returncode == 2, done.stderr[-2000:]
+    lines = done.stderr.strip().splitlines()
+    assert lines[-1].startswith("auxrl submit: error: the Ray cluster at")
+    assert "refused this driver's token" in lines[-1]
+    assert "Traceback" not in done.stderr
+    assert Rest(cluster.tracking_uri, admin(cluster)).experiment_id("intruder") is None  # nothing recorded
+
+    anonymous = requests.post(f"{cluster.tracking_uri}/api/2.0/mlflow/runs/search", json={"experiment_ids": ["0"]},
+                              timeout=10)
+    assert anonymous.status_code == 401
+    assert requests.get(f"{cluster.tracking_uri}/health", timeout=10).status_code == 200  # probes need no login
+    env = {**driver_env(cluster), "MLFLOW_TRACKING_PASSWORD": "not-the-password"}
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=300, env=env)
+    assert done.returncode == 2 and "refused this client's login" in done.stderr, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr
 
 
 def test_submit_to_a_tracking_server_that_does_not_answer_fails_fast_in_one_line(tmp_path):

@@ -2,7 +2,8 @@
 
 No Docker engine runs here, so the compose file is checked against the one place the service
 commands are built (orchestrator.cluster): same services, same commands and flags, same ports,
-ports published on localhost only, credentials from cluster.env, one shared storage volume.
+ports published on localhost only, credentials from cluster.env, secrets (Ray's token, MLflow's
+basic-auth admin) from the git-ignored cluster.local.env only, one shared storage volume.
 """
 
 from __future__ import annotations
@@ -19,9 +20,12 @@ import yaml
 from orchestrator.cluster import (
     COMPOSE_PORTS,
     CREDENTIALS,
+    SECRETS,
     SERVICES,
     LocalCluster,
     Ports,
+    auth_ini,
+    ensure_secrets,
     mlflow_command,
     postgres_uri,
     ray_head_command,
@@ -38,12 +42,17 @@ def compose() -> dict:
     return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 
 
-def shell_command(service: dict) -> list[str]:
-    """The argv a `sh -c "exec ..."` command runs, with compose's $$ escapes undone."""
+def shell_command(service: dict) -> tuple[dict[str, str], list[str]]:
+    """The exports and the argv of a `sh -c "export ... && exec ..."` command, with compose's $$ escapes undone."""
     assert service["command"][:2] == ["sh", "-c"]
-    argv = shlex.split(service["command"][2].replace("$$", "$"))
+    script = service["command"][2].replace("$$", "$")
+    exports: dict[str, str] = {}
+    if script.startswith("export "):
+        head, script = script.split(" && ", 1)
+        exports = dict(item.split("=", 1) for item in shlex.split(head)[1:])
+    argv = shlex.split(script)
     assert argv[0] == "exec"
-    return argv[1:]
+    return exports, argv[1:]
 
 
 def test_same_services(compose):
@@ -56,7 +65,17 @@ def test_mlflow_command_and_port(compose):
     expected = mlflow_command(backend_uri=postgres_uri(creds, "postgres", COMPOSE_PORTS["postgres"]),
                               artifacts="/mlartifacts", host="0.0.0.0", port=COMPOSE_PORTS["mlflow"],
                               allowed_hosts="${MLFLOW_ALLOWED_HOSTS}")
-    assert shell_command(service) == expected
+    exports, argv = shell_command(service)
+    assert argv == expected
+    assert argv[argv.index("--app-name") + 1] == "basic-auth"
+    # The basic-auth admin is the user drivers log in as (MLFLOW_TRACKING_* from cluster.local.env).
+    assert exports == {"MLFLOW_AUTH_ADMIN_USERNAME": "${MLFLOW_TRACKING_USERNAME}",
+                       "MLFLOW_AUTH_ADMIN_PASSWORD": "${MLFLOW_TRACKING_PASSWORD}"}
+    config = service["environment"]["MLFLOW_AUTH_CONFIG_PATH"]
+    assert f"./mlflow-auth.ini:{config}:ro" in service["volumes"]
+    ini = (ROOT / "mlflow-auth.ini").read_text()
+    assert ini.split("[mlflow]", 1)[1] == auth_ini("sqlite:////mlflow-auth/basic_auth.db").split("[mlflow]", 1)[1]
+    assert "mlflow-auth:/mlflow-auth" in service["volumes"] and "mlflow-auth" in compose["volumes"]
     assert service["ports"] == [f"{BIND}:{COMPOSE_PORTS['mlflow']}:{COMPOSE_PORTS['mlflow']}"]
     assert {"mlartifacts:/mlartifacts"} <= set(service["volumes"])
     allowed = service["environment"]["MLFLOW_ALLOWED_HOSTS"].split(",")
@@ -101,10 +120,38 @@ def test_credentials_come_from_the_env_file(compose):
         assert not re.search(rf"{key}\s*[:=]\s*\w", text), key
 
 
-def test_local_cluster_starts_the_same_commands():
+def test_secrets_come_only_from_the_local_env_file(compose):
+    """Ray's token and the MLflow admin are never committed: cluster.local.env (git-ignored) is required."""
+    anchor = compose["x-auxrl"]["env_file"]
+    assert {"path": "cluster.local.env", "required": True} in anchor
+    for name in ("mlflow", "ray-head", "ray-worker"):
+        assert [e["path"] for e in compose["services"][name]["env_file"]] == ["cluster.env", "cluster.local.env"]
+    for name in ("ray-head", "ray-worker"):
+        assert compose["services"][name]["environment"]["RAY_AUTH_MODE"] == "token"
+    committed = (ROOT / "docker-compose.yml").read_text() + (ROOT / "cluster.env").read_text()
+    for key in SECRETS:
+        assert not re.search(rf"{key}\s*[:=]\s*\w", committed), key
+    ignored = subprocess.run(["git", "check-ignore", "-q", "cluster.local.env"], cwd=ROOT)
+    assert ignored.returncode == 0, "cluster.local.env is not git-ignored"
+
+
+def test_missing_secrets_are_generated_once_and_kept(tmp_path):
+    path = tmp_path / "cluster.local.env"
+    path.write_text("MLFLOW_TRACKING_USERNAME=alice\n")
+    first = ensure_secrets(path, env={})
+    assert first["MLFLOW_TRACKING_USERNAME"] == "alice"  # the user's own value stays
+    assert len(first["RAY_AUTH_TOKEN"]) == 64 and len(first["MLFLOW_TRACKING_PASSWORD"]) >= 24
+    assert ensure_secrets(path, env={}) == first  # generated once, then read back
+    assert ensure_secrets(path, env={"RAY_AUTH_TOKEN": "from-env"})["RAY_AUTH_TOKEN"] == "from-env"
+    fresh = tmp_path / "new.env"
+    ensure_secrets(fresh, env={})
+    assert fresh.stat().st_mode & 0o077 == 0  # readable by its owner only
+
+
+def test_local_cluster_starts_the_same_commands(tmp_path):
     """The local processes are the compose commands with loopback hosts and ports (plus local-only flags)."""
     ports = Ports(postgres=31001, mlflow=31002, ray=31003, dashboard=31004)
-    local = LocalCluster("/tmp/auxrl-compose-check", ports=ports)
+    local = LocalCluster(tmp_path / "cluster", ports=ports, local_env=tmp_path / "cluster.local.env")
     services = local.services()
     assert list(services) == list(SERVICES)
     mlflow = services["mlflow"].argv
@@ -131,6 +178,17 @@ def test_local_cluster_starts_the_same_commands():
     assert worker[1:] == ray_worker_command(address=f"127.0.0.1:{ports.ray}", num_cpus=1)[1:]
     postgres = services["postgres"].argv
     assert "listen_addresses=127.0.0.1" in postgres and str(ports.postgres) in postgres
+    # Authentication as in compose: every Ray node reads one token; MLflow runs its basic-auth app.
+    for name in ("ray-head", "ray-worker"):
+        env = services[name].env
+        assert env["RAY_AUTH_MODE"] == "token" and env["RAY_AUTH_TOKEN_PATH"] == str(local.token_file)
+        assert "RAY_AUTH_TOKEN" in services[name].unset
+    env = services["mlflow"].env
+    assert env["MLFLOW_AUTH_ADMIN_PASSWORD"] == local.secrets["MLFLOW_TRACKING_PASSWORD"]
+    assert env["MLFLOW_AUTH_CONFIG_PATH"] == str(local.root / "basic_auth.ini")
+    driver = local.driver_env()
+    assert driver["RAY_AUTH_TOKEN_PATH"] == str(local.token_file)
+    assert driver["MLFLOW_TRACKING_USERNAME"] == local.secrets["MLFLOW_TRACKING_USERNAME"]
 
 
 @pytest.mark.skipif(shutil.which("docker") is None, reason="no docker CLI")

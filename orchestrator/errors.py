@@ -1,0 +1,40 @@
+"""The one kind of error the command line reports as a single line (exit status 2, no traceback):
+bad input, or a service that cannot be used as asked. Nothing has been started when it is raised."""
+
+
+class UserError(Exception):
+    """Reported as ``auxrl COMMAND: error: MESSAGE``; the message names the input and what to do."""
+
+
+def first_line(err: BaseException, limit: int = 300) -> str:
+    """An exception as one short line: its type and the first line of its message."""
+    return f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:limit]}"
+
+
+def writable_dir_problem(path: str | None) -> str | None:
+    """Why files cannot be written under directory ``path`` (created later if missing), else None.
+
+    Checked by creating (and removing) a temporary file in the nearest directory that exists, so
+    that nothing is left behind and a read-only mount, a file in the way or a missing permission
+    shows before any work is done, not at the first checkpoint.
+    """
+    import os
+    import tempfile
+    from pathlib import Path
+
+    if path is None:
+        return None
+    target = Path(path).expanduser().absolute()
+    existing = target
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is not a directory"
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as err:
+        return f"cannot write in {existing}: {err.strerror or err}"
+    if existing != target and not os.access(existing, os.W_OK | os.X_OK):
+        return f"cannot create directories in {existing}"
+    return None
