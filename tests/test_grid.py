@@ -159,8 +159,23 @@ def test_interrupted_grid_resumes_to_exactly_one_run_per_trial(tmp_path):
     assert proc.returncode == 130, err
     assert "--resume" in err
 
+    # The grid's trials are recorded in `uri`: a store that holds none of them is refused, not half-filled.
+    elsewhere = f"sqlite:///{tmp_path}/elsewhere.db"
+    moved = subprocess.run([*cmd, "--resume", "--tracking-uri", elsewhere], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=600)
+    assert moved.returncode == 2, moved.stderr[-3000:]
+    assert "holds no parent run of grid 'resumable'" in moved.stderr.strip().splitlines()[-1]
+    assert "Traceback" not in moved.stderr
+
     again = subprocess.run([*cmd, "--resume"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
+    assert "(finished earlier)" not in again.stdout
+
+    # Once finished, --resume (what a second scripts/quickstart does) runs nothing and says so.
+    done = subprocess.run([*cmd, "--resume"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "grid resumable (finished earlier): 4 trials finished, 0 failed" in done.stdout
+    assert "auxrl report resumable" in done.stdout
     parents, kids = children(client, "resumable")
     assert len(parents) == 1
     assert sorted(r.data.tags["auxrl.trial_key"] for r in kids) == sorted(
