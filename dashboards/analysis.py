@@ -1,8 +1,8 @@
 """What the report computes from the runs read back from MLflow: pure functions, no I/O.
 
 Groups are env x algo x her (SE80's unit, Sect. 6); within a group, each auxiliary task has
-its seeds. Scores are recomputed from the curves with workers.metrics (the same functions the
-driver logs with), so a partial or running grid is scored from what exists.
+its seeds. Scores come from the one scorer (orchestrator.scoring), the same the driver logs
+with, so the report and MLflow agree on every run, a partial grid included.
 """
 
 from __future__ import annotations
@@ -12,8 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from orchestrator.tracking import RunRecord
-from workers.metrics import Curve, Reference, baseline_reference, normalized_max_return, se80
+from orchestrator.scoring import RunData, score_runs
+from orchestrator.tracking.readback import RunRecord
+from workers.metrics import Curve
 
 AUX_ORDER = ("none", "rwp", "fsp", "fsdp")
 
@@ -73,26 +74,27 @@ def groups_of(runs: Sequence[RunRecord]) -> dict[Group, dict[str, list[RunRecord
 
 
 def score_cells(runs: Sequence[RunRecord], expected: dict[tuple, int] | None = None) -> list[Cell]:
-    """Cells of every group, scored against the group's finished baseline runs."""
+    """Cells of every group, each run scored by orchestrator.scoring against its group's baseline."""
+    data = [r.data() for r in runs]
+    # Trials of the spec with no run yet are pending for the scorer: a baseline still to come
+    # leaves its group unscored, as in the driver.
+    present: dict[tuple, int] = {}
+    for r in runs:
+        present[(r.env, r.algo, r.her, r.aux)] = present.get((r.env, r.algo, r.her, r.aux), 0) + 1
+    for (env, algo, her, aux), count in (expected or {}).items():
+        data += [RunData(key=f"pending:{env}/{algo}/{her}/{aux}/{i}", env=env, algo=algo, her=her, aux=aux, seed=-1,
+                         status="PENDING", total_steps=0, curve=None)
+                 for i in range(count - present.get((env, algo, her, aux), 0))]
+    scores = {s.run.key: s for s in score_runs(data)}
     cells = []
     for group, by_aux in groups_of(runs).items():
-        baseline = [r for r in by_aux.get("none", []) if r.status == "FINISHED" and r.curve is not None]
-        ref: Reference | None = None
-        note = ""
-        if not baseline:
-            note = "no finished baseline run: not scored"
-        else:
-            ref = baseline_reference([r.curve for r in baseline])
-            if ref.degenerate:
-                note, ref = "baseline never improved on its step-0 score: not scored", None
         for aux in sorted(by_aux, key=lambda a: AUX_ORDER.index(a) if a in AUX_ORDER else 99):
             runs_ = by_aux[aux]
             key = (group.env, group.algo, group.her, aux)
-            cell = Cell(group, aux, runs_, (expected or {}).get(key), note=note)
+            cell = Cell(group, aux, runs_, (expected or {}).get(key), note=scores[runs_[0].run_id].note)
             for r in runs_:
-                scoreable = ref is not None and r.curve is not None
-                cell.se80.append(se80(r.curve, ref, r.total_steps) if scoreable else None)
-                cell.norm.append(normalized_max_return(r.curve, ref) if scoreable else None)
+                cell.se80.append(scores[r.run_id].se80)
+                cell.norm.append(scores[r.run_id].norm_max_return)
             cells.append(cell)
     return cells
 

@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from dashboards.analysis import AUX_ORDER, Aggregate, Cell, Group, aggregate, score_cells, seed_band
-from orchestrator.tracking import ExperimentRecord, RunRecord
+from orchestrator.tracking.readback import ExperimentRecord, RunRecord
 
 COLORS = {"none": "#444444", "rwp": "#d62728", "fsp": "#1f77b4", "fsdp": "#2ca02c"}
 LINESTYLES = {"td3": "-", "sac": ":"}
@@ -132,31 +132,8 @@ def table_rows(cells: Sequence[Cell]) -> list[dict]:
     return rows
 
 
-def expected_counts(spec_text: str | None) -> dict[tuple, int] | None:
-    """Trials per (env, algo, her, aux) in the grid's spec, or None without a readable spec."""
-    if not spec_text:
-        return None
-    import tempfile
-
-    from orchestrator.spec import SpecError, load_spec
-
-    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
-        f.write(spec_text)
-    try:
-        trials = load_spec(f.name, check_envs=False).trials()
-    except SpecError:
-        return None
-    finally:
-        Path(f.name).unlink(missing_ok=True)
-    counts: dict[tuple, int] = {}
-    for t in trials:
-        key = (t.env, t.algo, t.her, t.aux)
-        counts[key] = counts.get(key, 0) + 1
-    return counts
-
-
 def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000) -> Report:
-    expected = expected_counts(record.spec_text)
+    expected = record.expected
     cells = score_cells(record.runs, expected)
     figures: dict[str, plt.Figure] = {}
     notes: list[str] = []

@@ -193,7 +193,8 @@ def trial_config_from_args(args: argparse.Namespace) -> TrialConfig:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.errors import writable_dir_problem
-    from orchestrator.tracking import resolve_tracking_uri, start_trial_run
+    from orchestrator.tracking.recorders import RunRecorder
+    from orchestrator.tracking.store import check_store, resolve_tracking_uri
     from workers.trial import CHECKPOINT_FILE, Trial
 
     cfg = trial_config_from_args(args)
@@ -215,7 +216,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             if problem := writable_dir_problem(cfg.checkpoint_dir):
                 raise UsageError(f"--checkpoint-dir {cfg.checkpoint_dir}: {problem}")
         log.info("%s on %s, tracking in %s (experiment %r)", cfg.run_name, trial.device, uri, args.experiment)
-        run = start_trial_run(cfg, tracking_uri=uri, experiment=args.experiment)
+        check_store(uri)
+        run = RunRecorder(cfg, tracking_uri=uri, experiment=args.experiment)
         try:
             curve = trial.run(run.log, progress=not args.no_progress,
                               on_evaluation=lambda _trial, _evaluation: run.flush())
@@ -274,16 +276,13 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from orchestrator.tracking import TrackingError, attach_artifacts, load_experiment
+    from orchestrator.tracking.readback import attach_artifacts, load_experiment
 
     formats = [f.strip().lower() for f in args.format.split(",") if f.strip()]
     bad = [f for f in formats if f not in ("png", "svg", "pdf")]
     if bad or not formats:
         raise UsageError(f"--format: choose from png, svg, pdf (got {args.format!r})")
-    try:
-        record = load_experiment(args.experiment, tracking_uri=args.tracking_uri)
-    except TrackingError as err:
-        raise UsageError(str(err)) from None
+    record = load_experiment(args.experiment, tracking_uri=args.tracking_uri)
     from dashboards.report import build, close, write
 
     report = build(record, smooth_k=args.smooth)
@@ -314,6 +313,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.spec}: grid.aux has no OFENet task (rwp, fsp, fsdp): nothing to tune")
     results = tune_spec(spec, Path(args.spec).read_text(), address=args.address, tracking_uri=args.tracking_uri,
                         resume=args.resume)
+    from dashboards.tuning import study_figures
+    from orchestrator.tracking.readback import log_figures
+
+    for result in results:  # history and importances of each study, attached to its parent run
+        log_figures(result.parent_run_id, study_figures(result.optuna_study), tracking_uri=args.tracking_uri)
     text = snippet(results)
     out = Path(args.out or f"{spec.name}.best.yaml")
     out.write_text(text)
@@ -371,7 +375,7 @@ def cmd_cluster(args: argparse.Namespace) -> int:
 def cmd_ui(args: argparse.Namespace) -> int:
     import os
 
-    from orchestrator.tracking import client_for, resolve_tracking_uri, store_error
+    from orchestrator.tracking.store import client_for, resolve_tracking_uri, store_error
 
     uri = resolve_tracking_uri(args.tracking_uri)
     served = uri.startswith(("http://", "https://"))

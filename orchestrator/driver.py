@@ -29,12 +29,13 @@ from orchestrator import init_ray
 from orchestrator.costs import estimate_cpu_hours, trial_seconds
 from orchestrator.errors import UserError, writable_dir_problem
 from orchestrator.spec import GridSpec, trial_key
-from orchestrator.tracking import GridRecorder, check_store, limit_http_retries, resolve_tracking_uri
+from orchestrator.tracking.grid import GridRecorder
+from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri
 from orchestrator.trainable import run_trial_on_tune
 from workers.config import TrialConfig
 
 log = logging.getLogger("auxrl")
-SPILL_FILE = "tracking-outbox.pkl"  # tracking writes the server did not take, for the next --resume
+SPILL_FILE = "tracking-outbox.jsonl"  # tracking writes the server did not take, for the next --resume
 GRID_FILE = "auxrl-grid.json"  # the grid's own record in its Tune directory (GridState)
 GRID_FORMAT = 1  # of GRID_FILE and of the callback handle in tuner.pkl; bump when either changes
 

@@ -328,10 +328,15 @@ def check_envs_build(spec: GridSpec) -> None:
 
 
 def load_spec(path: str | Path, *, check_envs: bool = True) -> GridSpec:
+    """The spec in file ``path``, validated (and its environments built, unless check_envs=False)."""
     path = Path(path)
     if not path.is_file():
         raise SpecError(f"{path}: no such spec file")
-    text = path.read_text()
+    return parse_spec(path.read_text(), path, check_envs=check_envs)
+
+
+def parse_spec(text: str, path: str | Path = "<spec>", *, check_envs: bool = True) -> GridSpec:
+    """The spec in ``text`` (errors are reported against ``path``)."""
     try:
         root = yaml.compose(text)
         data = yaml.safe_load(text)

@@ -30,14 +30,11 @@ from ray.tune.search.optuna import OptunaSearch
 
 from orchestrator import init_ray
 from orchestrator.errors import UserError, writable_dir_problem
+from orchestrator.scoring import group_reference, score_metric
 from orchestrator.spec import GridSpec, Range, TuneSpec
-from orchestrator.tracking import (
-    StudyRecorder,
-    baseline_reference_for,
-    check_store,
-    limit_http_retries,
-    resolve_tracking_uri,
-)
+from orchestrator.tracking.readback import baseline_runs
+from orchestrator.tracking.recorders import StudyRecorder
+from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri
 from workers.config import TrialConfig
 from workers.metrics import Reference
 from workers.trial import Trial
@@ -78,10 +75,9 @@ def run_tuning_trial(config: dict[str, Any]) -> None:
             for trial in trials:
                 trial.run(progress=False, until=target)
             steps = np.array([e.step for e in trials[0].curve])
-            goal_env = trials[0].curve[0].success_rate is not None  # scored by success rate (Sect. 4.3)
-            mean = np.mean([[e.success_rate if goal_env else e.ret for e in t.curve] for t in trials], axis=0)
-            tune.report({"objective": objective_of(mean, tspec, ref), "env_step": int(target),
-                         "curve_metric": "eval/success_rate" if goal_env else "eval/return",
+            metric = score_metric(trials[0].curve[0].metrics())
+            mean = np.mean([[e.metrics()[metric] for e in t.curve] for t in trials], axis=0)
+            tune.report({"objective": objective_of(mean, tspec, ref), "env_step": int(target), "curve_metric": metric,
                          "curve": [[int(s), float(v)] for s, v in zip(steps, mean, strict=True)]})
     finally:
         for trial in trials:
@@ -127,6 +123,8 @@ class StudyResult:
     best: dict[str, Any]
     best_objective: float
     trials: int
+    parent_run_id: str
+    optuna_study: Any  # the optuna.Study, for the dashboards' figures
 
 
 def cells(spec: GridSpec) -> list[TrialConfig]:
@@ -165,9 +163,9 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
     for cell in cells(spec):
         name = study_name(spec, cell)
         storage = _optuna_storage(optuna_storage_url)
-        ref = baseline_reference_for(spec.name, cell, tracking_uri=uri)
+        ref, _ = group_reference(baseline_runs(spec.name, cell, tracking_uri=uri))
         recorder = StudyRecorder(tracking_uri=uri, experiment=spec.name, study=name, cell=cell,
-                                 spill_path=storage_root / "optuna" / f"{name}.outbox.pkl")
+                                 spill_path=storage_root / "optuna" / f"{name}.outbox.jsonl")
         recorder.open(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
         done_before = _completed_trials(storage, name)
         searcher = OptunaSearch(metric="objective", mode="max", study_name=name, storage=storage,
@@ -192,7 +190,8 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         best = study.best_trial
         recorder.close(study, normalised=ref is not None and tspec.objective == "auc", wait=spec.tracking.outage_wait)
         results.append(StudyResult(study=name, cell=cell, best=dict(best.params), best_objective=float(best.value),
-                                   trials=len(_completed_trials(storage, name))))
+                                   trials=len(_completed_trials(storage, name)),
+                                   parent_run_id=recorder.parent_run_id, optuna_study=study))
     return results
 
 

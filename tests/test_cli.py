@@ -7,7 +7,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from orchestrator import cli
-from orchestrator.tracking import flatten, resolve_tracking_uri
+from orchestrator.tracking.store import flatten, resolve_tracking_uri
 
 SMALL = ["--env", "Pendulum-v1", "--algo", "sac", "--aux", "fsdp", "--seed", "3", "--steps", "300",
          "--eval-every", "150", "--eval-episodes", "1", "--warmup-steps", "100", "--pretrain-steps", "10",

@@ -16,7 +16,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from orchestrator.driver import GRID_FILE, GRID_FORMAT, IncompatibleGrid, RecordingCallback
-from orchestrator.tracking import TrackingError, resolve_tracking_uri
+from orchestrator.tracking.store import TrackingError, resolve_tracking_uri
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_RUN = ["--env", "Pendulum-v1", "--algo", "td3", "--aux", "none", "--steps", "200", "--eval-every", "100",

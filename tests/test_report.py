@@ -13,7 +13,7 @@ from mlflow.tracking import MlflowClient
 from dashboards.analysis import iqm, probability_of_improvement
 from dashboards.report import build, close
 from orchestrator import cli
-from orchestrator.tracking import load_experiment
+from orchestrator.tracking.readback import load_experiment
 
 SPEC = """\
 name: synth
@@ -60,7 +60,8 @@ def test_tables_hold_exactly_the_constructed_scores(store, tmp_path):
     assert rows[("Pendulum-v1", "fsp")]["norm max return mean [worst, best]"] == "1.250 [0.500, 2.000]"
     assert rows[("Pendulum-v1", "fsp")]["final mean +- std"] == "125.000 +- 75.000"
     assert rows[("Pendulum-v1", "fsp")]["runs / expected"] == "2 / 2"
-    assert rows[("Hopper-v5", "fsp")]["se80 mean [worst, best]"] == "no finished baseline run: not scored"
+    # Hopper's two baseline seeds have no run yet: the one scorer leaves the group unscored until they end.
+    assert rows[("Hopper-v5", "fsp")]["se80 mean [worst, best]"] == "baseline not finished yet: not scored"
     assert rows[("Hopper-v5", "fsp")]["runs / expected"] == "1 / 2"
     text = " ".join(report.notes)
     assert "1 runs are not finished (RUNNING)" in text
@@ -129,5 +130,5 @@ def test_clear_errors(store, capsys, args, message):
 def test_unreachable_server_is_a_clear_error(capsys):
     start = time.time()
     assert cli.main(["report", "synth", "--tracking-uri", "http://127.0.0.1:9"]) == 2
-    assert "cannot reach the tracking server http://127.0.0.1:9" in capsys.readouterr().err
+    assert "cannot reach the tracking store http://127.0.0.1:9" in capsys.readouterr().err
     assert time.time() - start < 60

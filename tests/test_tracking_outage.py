@@ -14,7 +14,9 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from orchestrator.spec import load_spec, trial_key
-from orchestrator.tracking import GridRecorder, Outbox, StudyRecorder
+from orchestrator.tracking.grid import GridRecorder
+from orchestrator.tracking.outbox import Outbox
+from orchestrator.tracking.recorders import StudyRecorder
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,0 +1,100 @@
+"""The one scorer: SE80 and normalised maximum return of each run within its env x algo x her
+group (paper Sect. 6), from plain run data. No MLflow, no Ray.
+
+The driver (``summary.csv`` and the ``se80`` / ``norm_max_return`` metrics), ``auxrl report`` and
+``auxrl tune`` (its baseline reference) all call it, so one grid gets one answer everywhere.
+
+One rule for the baseline: a group is scored once none of its baseline runs (aux ``none``) is still
+to come (pending or running). The reference R0 / Rmax is made from the baseline runs that finished;
+failed seeds are left out and the note says how many. No finished baseline run, or one that never
+improved on its step-0 score (degenerate), and the group is not scored. Only finished runs are
+scored: a failed run's curve stops early and has no SE80 over the whole training.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+from workers.metrics import Curve, Reference, baseline_reference, normalized_max_return, se80
+
+# What a run is scored by: success rate on goal environments (Sect. 4.3), else return.
+SCORE_METRICS = ("eval/success_rate", "eval/return")
+ENDED = ("FINISHED", "FAILED", "KILLED")
+
+
+def score_metric(available: Iterable[str]) -> str:
+    """The metric a run is scored by, among the metric names it has logged."""
+    names = set(available)
+    return next((m for m in SCORE_METRICS if m in names), SCORE_METRICS[-1])
+
+
+@dataclass(frozen=True)
+class RunData:
+    """What the scorer needs of one run: its grid axes, status, length and scored curve."""
+
+    key: str
+    env: str
+    algo: str
+    her: bool
+    aux: str
+    seed: int
+    status: str  # PENDING, RUNNING, FINISHED, FAILED, KILLED
+    total_steps: int
+    curve: Curve | None
+    metric: str = SCORE_METRICS[-1]
+
+    @property
+    def group(self) -> tuple[str, str, bool]:
+        return self.env, self.algo, self.her
+
+
+@dataclass(frozen=True)
+class RunScore:
+    run: RunData
+    se80: float | None
+    """None: not scored, or never reached the threshold (see ``reached``)."""
+    reached: bool
+    norm_max_return: float | None
+    """None: not scored."""
+    reference: Reference | None
+    note: str
+    """About the group's reference (the same for every run of the group); "" when all is well."""
+
+    @property
+    def scored(self) -> bool:
+        return self.norm_max_return is not None
+
+
+def group_reference(baseline: Sequence[RunData]) -> tuple[Reference | None, str]:
+    """R0 / Rmax of a group from its baseline runs, or None with the reason."""
+    if not baseline:
+        return None, "no baseline (aux: none) in this group: not scored"
+    if any(r.status not in ENDED for r in baseline):
+        return None, "baseline not finished yet: not scored"
+    finished = [r for r in baseline if r.status == "FINISHED" and r.curve is not None]
+    if not finished:
+        return None, "no finished baseline run: not scored"
+    ref = baseline_reference([r.curve for r in finished])
+    if ref.degenerate:
+        return None, "baseline never improved on its step-0 score (degenerate): not scored"
+    left_out = len(baseline) - len(finished)
+    note = f"reference from {len(finished)} of {len(baseline)} baseline seeds ({left_out} did not finish)" \
+        if left_out else ""
+    return ref, note
+
+
+def score_runs(runs: Sequence[RunData]) -> list[RunScore]:
+    """Every run's score (in the order given), each against its group's baseline reference."""
+    refs: dict[tuple, tuple[Reference | None, str]] = {}
+    for group in dict.fromkeys(r.group for r in runs):
+        refs[group] = group_reference([r for r in runs if r.group == group and r.aux == "none"])
+    out = []
+    for run in runs:
+        ref, note = refs[run.group]
+        if ref is None or run.status != "FINISHED" or run.curve is None:
+            out.append(RunScore(run, None, False, None, ref, note))
+            continue
+        value = se80(run.curve, ref, run.total_steps)
+        out.append(RunScore(run, value, value is not None, normalized_max_return(run.curve, ref), ref, note))
+    return out

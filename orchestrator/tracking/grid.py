@@ -1,0 +1,321 @@
+"""``GridRecorder``: a grid in MLflow, written from the driver (one parent run, a child run per
+trial), scored with the one scorer and summarised in the parent's ``summary.csv``."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from mlflow.tracking import MlflowClient
+
+from orchestrator.scoring import SCORE_METRICS, RunData, RunScore, score_runs
+from orchestrator.tracking.outbox import Outbox, Write, metric, send_write
+from orchestrator.tracking.store import (
+    MAX_BATCH,
+    TrackingError,
+    client_for,
+    flatten,
+    get_or_create_experiment,
+    log_params,
+    store_error,
+    trial_tags,
+)
+from workers.config import TrialConfig
+from workers.metrics import Curve
+
+
+@dataclass
+class _TrialState:
+    """What the driver knows of one trial's run, kept in memory so that scoring needs no reads."""
+
+    run_id: str | None  # None until the run's creation reaches the store
+    status: str = "RUNNING"
+    scored: bool = False
+    last_step: dict[str, int] = field(default_factory=dict)
+    curves: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
+
+    def curve(self) -> tuple[str, Curve] | None:
+        for name in SCORE_METRICS:
+            points = sorted(self.curves.get(name, []))
+            if points:
+                return name, Curve.of([s for s, _ in points], [v for _, v in points])
+        return None
+
+
+
+
+class GridRecorder:
+    """Records a grid in MLflow from the driver: one parent run, one child run per trial key.
+
+    A trial's run is found again by its deterministic key (tag ``auxrl.trial_key`` under the
+    grid's parent run), so retries and resumes continue it instead of creating a second one,
+    and metric points at steps already logged are dropped. State of runs from an earlier
+    session is read once (``sync``); afterwards everything is known in memory.
+
+    Every write during the grid goes through an ``Outbox``: a tracking server that restarts
+    or drops out loses nothing and doubles nothing while the grid goes on. What is still
+    undelivered when the grid ends is saved to ``spill_path`` and delivered first by the next
+    ``--resume``. It lives in the driver only: Tune pickles a handle to it, never the recorder.
+    """
+
+    def __init__(self, *, tracking_uri: str, experiment: str, grid_name: str, digest: str,
+                 trials: Mapping[str, TrialConfig], spill_path: str | os.PathLike | None = None):
+        self.tracking_uri = tracking_uri
+        self.experiment = experiment
+        self.grid_name = grid_name
+        self.digest = digest
+        self.trials = dict(trials)
+        self.spill_path = None if spill_path is None else str(spill_path)
+        self.parent_run_id: str | None = None
+        self._reset_caches()
+
+    def _reset_caches(self) -> None:
+        self._client: MlflowClient | None = None
+        self._experiment_id: str | None = None
+        self._state: dict[str, _TrialState] = {}
+        self._synced = False
+        self._outbox = Outbox(self.tracking_uri, self._send, journal=self.spill_path)
+
+    @property
+    def client(self) -> MlflowClient:
+        if self._client is None:
+            self._client = client_for(self.tracking_uri)
+        return self._client
+
+    @property
+    def experiment_id(self) -> str:
+        if self._experiment_id is None:
+            self._experiment_id = get_or_create_experiment(self.client, self.experiment)
+        return self._experiment_id
+
+    # -- the outbox
+    @property
+    def pending(self) -> int:
+        """Writes queued and not yet delivered."""
+        return len(self._outbox)
+
+    def _queue(self, op: str, key: str | None, **args: Any) -> None:
+        self._outbox.put(Write(op, key, args))
+
+    def flush(self, wait: float = 0.0) -> bool:
+        """Send what is queued; during an outage return at once (or keep trying for ``wait`` s)."""
+        return self._outbox.flush(wait)
+
+    def _run_of(self, key: str | None) -> str:
+        if key is None:
+            return self.parent_run_id
+        run_id = self._state[key].run_id
+        if run_id is None:
+            raise RuntimeError(f"run of {key} not created yet")  # cannot happen: creation is queued first
+        return run_id
+
+    def _send(self, write: Write) -> None:
+        if write.op == "create":
+            self._create_run(write.key)
+        else:
+            send_write(self.client, self._run_of(write.key), write)
+
+    def _create_run(self, key: str) -> None:
+        """Find-or-create, so that a creation whose answer was lost is not repeated."""
+        state = self._state[key]
+        if state.run_id is not None:
+            return
+        found = self.client.search_runs(
+            [self.experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{self.parent_run_id}' "
+                                                f"and tags.`auxrl.trial_key` = '{key}'", max_results=1)
+        if found:
+            state.run_id = found[0].info.run_id
+            return
+        cfg = self.trials[key]
+        tags = {**trial_tags(cfg), "auxrl.trial_key": key, "mlflow.parentRunId": self.parent_run_id,
+                "auxrl.grid": self.grid_name}
+        run_id = self.client.create_run(self.experiment_id, run_name=cfg.run_name, tags=tags).info.run_id
+        log_params(self.client, run_id, flatten(cfg.resolved()).items())
+        state.run_id = run_id
+
+    def spill(self) -> int:
+        """Save undelivered writes to ``spill_path`` (for the next --resume); returns how many."""
+        return self._outbox.spill()
+
+    def _replay_spilled(self, wait: float) -> None:
+        writes = self._outbox.saved()
+        if not writes:
+            return
+        self.sync()
+        for write in writes:
+            if write.key is not None and write.key not in self._state:
+                self._state[write.key] = _TrialState(run_id=None)
+        self._outbox.deliver_saved(writes, wait)
+        self._synced = False  # read again, now with those writes
+        self._state.clear()
+
+    # -- the grid
+    def open_parent(self, *, spec_text: str, resume: bool, wait: float = 60.0) -> str:
+        """Create the grid's parent run (or, on resume, find the latest one of this grid).
+
+        Synchronous: a grid does not start against a store that does not answer (TrackingError).
+        """
+        try:
+            return self._open_parent(spec_text=spec_text, resume=resume, wait=wait)
+        except TrackingError:
+            raise
+        except Exception as err:
+            raise store_error(self.tracking_uri, err) from None
+
+    def _open_parent(self, *, spec_text: str, resume: bool, wait: float) -> str:
+        if resume:
+            found = self.client.search_runs(
+                [self.experiment_id],
+                filter_string=f"tags.`auxrl.kind` = 'grid' and tags.`auxrl.grid` = '{self.grid_name}' "
+                              f"and tags.`auxrl.spec_digest` = '{self.digest}'",
+                order_by=["attributes.start_time DESC"], max_results=1,
+            )
+            if not found:
+                # The trials Tune finished earlier would be missing from this store: refuse.
+                raise TrackingError(f"--resume: {self.tracking_uri} holds no parent run of grid {self.grid_name!r} "
+                                    f"(spec digest {self.digest}): resume with the --tracking-uri it was started "
+                                    f"with, or remove its Tune directory to run it afresh here")
+            self.parent_run_id = found[0].info.run_id
+            self._replay_spilled(wait)
+            self.client.update_run(self.parent_run_id, status="RUNNING")
+            return self.parent_run_id
+        run = self.client.create_run(self.experiment_id, run_name=self.grid_name, tags={
+            "auxrl.kind": "grid", "auxrl.grid": self.grid_name, "auxrl.spec_digest": self.digest,
+            "auxrl.trials": str(len(self.trials)),
+        })
+        self.parent_run_id = run.info.run_id
+        self.client.log_text(self.parent_run_id, spec_text, "spec.yaml")
+        return self.parent_run_id
+
+    def sync(self) -> None:
+        """Read the runs an earlier session left under the parent (once per session)."""
+        if self._synced:
+            return
+        self._synced = True
+        runs = self.client.search_runs(
+            [self.experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{self.parent_run_id}'",
+            max_results=10_000,
+        )
+        for run in runs:
+            key = run.data.tags.get("auxrl.trial_key")
+            if key not in self.trials or key in self._state:
+                continue
+            state = _TrialState(run_id=run.info.run_id, status=run.info.status,
+                                scored=run.data.tags.get("auxrl.scored") == "true")
+            for name in run.data.metrics:
+                history = self.client.get_metric_history(run.info.run_id, name)
+                state.last_step[name] = max(m.step for m in history)
+                if name in SCORE_METRICS:
+                    state.curves[name] = [(m.step, m.value) for m in history]
+            self._state[key] = state
+
+    def _trial(self, key: str) -> _TrialState:
+        """The trial's run state: known, else found under the parent, else a new run (queued)."""
+        self.sync()
+        if key not in self._state:
+            self._state[key] = _TrialState(run_id=None)
+            self._queue("create", key)
+        return self._state[key]
+
+    def run_id(self, key: str) -> str | None:
+        """The trial's MLflow run id (None while its creation waits in the outbox)."""
+        return self._trial(key).run_id
+
+    def status(self, key: str) -> str:
+        self.sync()
+        return self._state[key].status if key in self._state else "PENDING"
+
+    def start(self, key: str) -> None:
+        state = self._trial(key)
+        state.status = "RUNNING"
+        self._queue("update_run", key, status="RUNNING")
+
+    def log_records(self, key: str, records: Iterable[tuple[int, Mapping[str, float]]]) -> int:
+        """Log (step, metrics) records in batches, dropping points at steps already logged."""
+        state = self._trial(key)
+        now_ms = int(time.time() * 1000)
+        fresh: list[list] = []
+        for step, metrics in records:
+            for name, value in metrics.items():
+                if step > state.last_step.get(name, -1):
+                    fresh.append(metric(name, value, step, now_ms))
+                    state.last_step[name] = int(step)
+                    if name in SCORE_METRICS:
+                        state.curves.setdefault(name, []).append((int(step), float(value)))
+        for i in range(0, len(fresh), MAX_BATCH):
+            self._queue("log_batch", key, metrics=fresh[i:i + MAX_BATCH])
+        return len(fresh)
+
+    def finish(self, key: str, status: str, reason: str | None = None) -> None:
+        state = self._trial(key)
+        if reason:
+            self._queue("log_batch", key, tags=[["failure_reason", reason[:5000]]])
+        self._queue("set_terminated", key, status=status)
+        state.status = status
+
+    def tag(self, key: str, name: str, value: str) -> None:
+        self._trial(key)
+        self._queue("log_batch", key, tags=[[name, value]])
+
+    def run_data(self) -> list[RunData]:
+        """Every trial of the grid as the scorer sees it (PENDING: not started in any session)."""
+        self.sync()
+        out = []
+        for key, cfg in self.trials.items():
+            state = self._state.get(key)
+            metric, curve = state.curve() if state and state.curve() else (SCORE_METRICS[-1], None)
+            out.append(RunData(key=key, env=cfg.env, algo=cfg.algo, her=cfg.her, aux=cfg.aux, seed=cfg.seed,
+                               status=state.status if state else "PENDING", total_steps=cfg.steps, curve=curve,
+                               metric=metric))
+        return out
+
+    def score(self, only_group_of: str | None = None) -> list[dict[str, Any]]:
+        """Score the grid with the one scorer (orchestrator.scoring) and log ``se80`` /
+        ``norm_max_return`` once per scored run; returns one summary row per trial of the grid
+        (or of one trial's group), scored or not, for the parent's summary CSV."""
+        runs = self.run_data()
+        if only_group_of is not None:
+            group = next(r.group for r in runs if r.key == only_group_of)
+            runs = [r for r in runs if r.group == group]
+        return [self._summary_row(score) for score in score_runs(runs)]
+
+    def _summary_row(self, score: RunScore) -> dict[str, Any]:
+        run = score.run
+        state = self._state.get(run.key)
+        row: dict[str, Any] = {
+            "key": run.key, "env": run.env, "algo": run.algo, "her": run.her, "aux": run.aux, "seed": run.seed,
+            "status": run.status, "run_id": state.run_id if state else "", "final": "", "max": "", "se80": "",
+            "se80_reached": "", "norm_max_return": "", "note": score.note,
+        }
+        if run.curve is not None:
+            row["final"], row["max"] = float(run.curve.values[-1]), float(run.curve.values.max())
+        if not score.scored:
+            return row
+        row.update(se80="" if score.se80 is None else score.se80, se80_reached=score.reached,
+                   norm_max_return=score.norm_max_return)
+        if not state.scored:
+            metrics = [metric("norm_max_return", score.norm_max_return, 0)]
+            if score.se80 is not None:
+                metrics.append(metric("se80", score.se80, 0))
+            self._queue("log_batch", run.key, metrics=metrics, tags=[
+                ["se80_reached", str(score.reached).lower()], ["auxrl.scored", "true"],
+                ["auxrl.score_metric", run.metric],
+            ])
+            state.scored = True
+        return row
+
+    def write_summary(self, rows: list[dict[str, Any]]) -> None:
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=list(rows[0]) if rows else ["key"])
+        writer.writeheader()
+        writer.writerows(rows)
+        self._queue("log_text", None, text=buffer.getvalue(), artifact_file="summary.csv")
+
+    def close(self, *, failed: int) -> None:
+        self._queue("log_batch", None, tags=[["auxrl.failed_trials", str(failed)]])
+        self._queue("set_terminated", None, status="FINISHED")

@@ -1,0 +1,156 @@
+"""Read-back: what the dashboards (and the tuner) see of an experiment in MLflow, as plain records,
+and the artifacts they attach to it. The only door from dashboards/ into the tracking store."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import mlflow
+
+from orchestrator.scoring import RunData, score_metric
+from orchestrator.spec import SpecError, parse_spec
+from orchestrator.tracking.store import (
+    TrackingError,
+    client_for,
+    history_curve,
+    resolve_tracking_uri,
+    store_error,
+)
+from workers.config import TrialConfig
+from workers.metrics import Curve
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """One trial run as read back from MLflow: its axes, status and scored curve."""
+
+    run_id: str
+    env: str
+    algo: str
+    aux: str
+    seed: int
+    her: bool
+    status: str
+    total_steps: int
+    metric: str
+    """eval/success_rate on goal envs, else eval/return."""
+    curve: Curve | None
+
+    def data(self) -> RunData:
+        """The run as the scorer sees it (orchestrator.scoring)."""
+        return RunData(key=self.run_id, env=self.env, algo=self.algo, her=self.her, aux=self.aux, seed=self.seed,
+                       status=self.status, total_steps=self.total_steps, curve=self.curve, metric=self.metric)
+
+
+@dataclass(frozen=True)
+class ExperimentRecord:
+    experiment: str
+    runs: list[RunRecord]
+    parent_run_id: str | None
+    spec_text: str | None
+    expected: dict[tuple, int] | None = None
+    """Trials per (env, algo, her, aux) in the grid's spec; None without a readable spec."""
+
+
+def load_experiment(experiment: str, *, tracking_uri: str | None = None) -> ExperimentRecord:
+    """Every auxrl trial run of ``experiment`` with its curve, and the grid's parent run and spec."""
+    uri = resolve_tracking_uri(tracking_uri)
+    if uri.startswith("http"):
+        # Fail in seconds, not after MLflow's default minutes of retries.
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+    elif uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).exists():
+        raise TrackingError(f"no MLflow store at {uri}")
+    try:
+        client = client_for(uri)
+        exp = client.get_experiment_by_name(experiment)
+    except Exception as err:  # connection refused, DNS, HTTP errors, a refused login
+        raise store_error(uri, err) from None
+    if exp is None:
+        names = sorted(e.name for e in client.search_experiments())
+        raise TrackingError(f"unknown experiment {experiment!r} in {uri}; experiments there: "
+                            f"{', '.join(names) or '(none)'}")
+    runs = client.search_runs([exp.experiment_id], max_results=50_000)
+    trials = [r for r in runs if r.data.tags.get("auxrl.kind") == "trial"]
+    if not trials:
+        raise TrackingError(f"experiment {experiment!r} holds no auxrl runs (runs tagged auxrl.kind=trial)")
+    parents = sorted((r for r in runs if r.data.tags.get("auxrl.kind") == "grid"), key=lambda r: r.info.start_time)
+    parent = parents[-1] if parents else None
+    spec_text = None
+    if parent is not None:
+        try:
+            spec_text = mlflow.artifacts.load_text(f"{parent.info.artifact_uri}/spec.yaml")
+        except Exception:  # an older or hand-made parent without the spec
+            spec_text = None
+    records = []
+    for run in trials:
+        metric = score_metric(run.data.metrics)
+        curve = None
+        if metric in run.data.metrics:
+            curve = history_curve(client, run.info.run_id, metric)
+        tags, params = run.data.tags, run.data.params
+        records.append(RunRecord(
+            run_id=run.info.run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
+            her=tags.get("her", "false") == "true", status=run.info.status,
+            total_steps=int(params.get("steps", curve.steps[-1] if curve else 0)), metric=metric, curve=curve,
+        ))
+    return ExperimentRecord(experiment=experiment, runs=records, parent_run_id=parent.info.run_id if parent else None,
+                            spec_text=spec_text, expected=expected_counts(spec_text))
+
+
+def expected_counts(spec_text: str | None) -> dict[tuple, int] | None:
+    """Trials per (env, algo, her, aux) in a grid's spec text, or None without a readable spec."""
+    if not spec_text:
+        return None
+    try:
+        trials = parse_spec(spec_text, "spec.yaml of the parent run", check_envs=False).trials()
+    except SpecError:
+        return None
+    counts: dict[tuple, int] = {}
+    for t in trials:
+        key = (t.env, t.algo, t.her, t.aux)
+        counts[key] = counts.get(key, 0) + 1
+    return counts
+
+
+def attach_artifacts(parent_run_id: str, directory: str | os.PathLike, *, tracking_uri: str | None = None,
+                     artifact_path: str = "report") -> None:
+    client_for(resolve_tracking_uri(tracking_uri)).log_artifacts(
+        parent_run_id, str(directory), artifact_path)
+
+
+def baseline_runs(experiment: str, cfg: TrialConfig, *, tracking_uri: str | None = None) -> list[RunData]:
+    """The baseline (aux none) runs of cfg's env x algo x her group in ``experiment``, for the
+    scorer's reference (``auxrl tune`` normalises its objective by it)."""
+    client = client_for(resolve_tracking_uri(tracking_uri))
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return []
+    her = str(cfg.her).lower()
+    runs = client.search_runs([exp.experiment_id], filter_string=(
+        f"tags.`auxrl.kind` = 'trial' and tags.env = '{cfg.env}' and tags.algo = '{cfg.algo}' "
+        f"and tags.aux = 'none' and tags.her = '{her}'"))
+    out = []
+    for run in runs:
+        metric = score_metric(run.data.metrics)
+        curve = history_curve(client, run.info.run_id, metric) if metric in run.data.metrics else None
+        out.append(RunData(key=run.info.run_id, env=cfg.env, algo=cfg.algo, her=cfg.her, aux="none",
+                           seed=int(run.data.tags.get("seed", 0)), status=run.info.status,
+                           total_steps=int(run.data.params.get("steps", 0)), curve=curve, metric=metric))
+    return out
+
+
+def log_figures(run_id: str, figures: dict[str, Any], *, tracking_uri: str | None = None) -> None:
+    """Attach matplotlib figures (name -> figure, or name -> the reason it was not drawn) to a run."""
+    client = client_for(resolve_tracking_uri(tracking_uri))
+    for name, figure in figures.items():
+        if isinstance(figure, str):
+            client.set_tag(run_id, f"{name}_skipped", figure[:500])
+        else:
+            import matplotlib.pyplot as plt
+
+            client.log_figure(run_id, figure, f"{name}.png")
+            plt.close(figure)

@@ -1,0 +1,211 @@
+"""The recorders besides the grid's: ``StudyRecorder`` (an Optuna study: a parent run, a child run
+per Optuna trial) and ``RunRecorder`` (``auxrl run``'s one run). Both write through an ``Outbox``
+like ``GridRecorder``, so an outage of the tracking server is met the same way everywhere."""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Mapping
+from typing import Any
+
+from mlflow.entities import Metric, Param, RunTag
+
+from orchestrator.tracking.outbox import Outbox, Write, metric, send_write
+from orchestrator.tracking.store import (
+    DEFAULT_EXPERIMENT,
+    MAX_BATCH,
+    client_for,
+    flatten,
+    get_or_create_experiment,
+    log_params,
+    resolve_tracking_uri,
+    trial_tags,
+)
+from workers.config import TrialConfig
+
+log = logging.getLogger("auxrl")
+
+
+class RunRecorder:
+    """``auxrl run``'s MLflow run: metrics buffered into batches of at most ``MAX_BATCH``, sent
+    through an outbox every ``flush_seconds`` (and at each evaluation and at the end)."""
+
+    def __init__(self, cfg: TrialConfig, *, tracking_uri: str | None = None, experiment: str = DEFAULT_EXPERIMENT,
+                 flush_seconds: float = 10.0):
+        self.tracking_uri = resolve_tracking_uri(tracking_uri)
+        self.client = client_for(self.tracking_uri)
+        self.cfg, self.flush_seconds = cfg, flush_seconds
+        self.experiment_id = get_or_create_experiment(self.client, experiment)
+        self.run_id: str | None = None
+        self._pending: list[list] = []
+        self._last_flush = time.monotonic()
+        self._outbox = Outbox(self.tracking_uri, self._send)
+        self._outbox.put(Write("create", None))
+        if self.run_id is None:  # the store does not take even the run: say so now, not after training
+            self._outbox.flush(wait=30)
+
+    def log(self, step: int, metrics: Mapping[str, float]) -> None:
+        now_ms = int(time.time() * 1000)
+        self._pending.extend(metric(key, value, step, now_ms) for key, value in metrics.items())
+        if len(self._pending) >= MAX_BATCH or time.monotonic() - self._last_flush > self.flush_seconds:
+            self.flush()
+
+    def flush(self, wait: float = 0.0) -> bool:
+        while self._pending:
+            chunk, self._pending = self._pending[:MAX_BATCH], self._pending[MAX_BATCH:]
+            self._outbox.put(Write("log_batch", None, {"metrics": chunk}))
+        self._last_flush = time.monotonic()
+        return self._outbox.flush(wait)
+
+    def finish(self, status: str = "FINISHED", reason: str | None = None, *, wait: float = 60.0) -> bool:
+        """End the run as FINISHED, FAILED or KILLED (a failure's reason becomes a tag); True once
+        everything reached the store within ``wait`` seconds."""
+        if reason:
+            self._outbox.put(Write("log_batch", None, {"tags": [["failure_reason", reason[:5000]]]}))
+        self.flush()
+        self._outbox.put(Write("set_terminated", None, {"status": status}))
+        return self._outbox.flush(wait)
+
+    def _send(self, write: Write) -> None:
+        if write.op == "create":
+            if self.run_id is None:
+                cfg = self.cfg
+                self.run_id = self.client.create_run(self.experiment_id, run_name=cfg.run_name,
+                                                     tags=trial_tags(cfg)).info.run_id
+                log_params(self.client, self.run_id, flatten(cfg.resolved()).items())
+            return
+        send_write(self.client, self.run_id, write)
+
+
+class StudyRecorder:
+    """MLflow side of one Optuna study: a parent run per study, a child run per Optuna trial.
+
+    Trial runs are addressed by key (``trial{number}``); their writes go through an ``Outbox``
+    like a grid's, so a tracking outage during tuning loses nothing. What is undelivered when
+    the study ends is saved to ``spill_path`` and delivered by the next ``auxrl tune --resume``.
+    """
+
+    def __init__(self, *, tracking_uri: str, experiment: str, study: str, cell: TrialConfig,
+                 spill_path: str | os.PathLike | None = None):
+        self.tracking_uri, self.experiment, self.study, self.cell = tracking_uri, experiment, study, cell
+        self.spill_path = None if spill_path is None else str(spill_path)
+        self.client = client_for(tracking_uri)
+        self.experiment_id = get_or_create_experiment(self.client, experiment)
+        self.parent_run_id: str | None = None
+        self._runs: dict[str, str] = {}
+        self._outbox = Outbox(tracking_uri, self._send, journal=self.spill_path)
+
+    @property
+    def pending(self) -> int:
+        return len(self._outbox)
+
+    def flush(self, wait: float = 0.0) -> bool:
+        return self._outbox.flush(wait)
+
+    def spill(self) -> int:
+        """Save undelivered writes to ``spill_path`` (for the next --resume); returns how many."""
+        return self._outbox.spill()
+
+    def open(self, *, spec_text: str, resume: bool, wait: float = 60.0) -> str:
+        found = self.client.search_runs([self.experiment_id], filter_string=(
+            f"tags.`auxrl.kind` = 'study' and tags.`auxrl.study` = '{self.study}'"), max_results=1)
+        if found:
+            self.parent_run_id = found[0].info.run_id
+            self.client.update_run(self.parent_run_id, status="RUNNING")
+        else:
+            tags = {**trial_tags(self.cell), "auxrl.kind": "study", "auxrl.study": self.study}
+            tags.pop("seed")
+            self.parent_run_id = self.client.create_run(self.experiment_id, run_name=f"study {self.study}",
+                                                        tags=tags).info.run_id
+            self.client.log_text(self.parent_run_id, spec_text, "spec.yaml")
+        if writes := self._outbox.saved():
+            self._outbox.deliver_saved(writes, wait)
+        return self.parent_run_id
+
+    def start_trial(self, number: int, params: Mapping[str, Any], seeds: list[int]) -> str:
+        """Queue the trial's run; returns the key its later writes use."""
+        key = f"trial{number}"
+        self._outbox.put(Write("create", key, {"number": number, "params": dict(params), "seeds": list(seeds)}))
+        return key
+
+    def log_result(self, key: str, result: Mapping[str, Any], logged_steps: set[int]) -> None:
+        now = int(time.time() * 1000)
+        metrics = [metric("objective", result["objective"], result["env_step"], now)]
+        metric_name = result.get("curve_metric", "eval/return")
+        for step, value in result.get("curve", []):
+            if step not in logged_steps:
+                metrics.append(metric(f"{metric_name}_seed_mean", value, step, now))
+                logged_steps.add(step)
+        self._outbox.put(Write("log_batch", key, {"metrics": metrics}))
+
+    def tag(self, key: str, name: str, value: str) -> None:
+        self._outbox.put(Write("log_batch", key, {"tags": [[name, value]]}))
+
+    def finish(self, key: str, status: str, reason: str | None = None) -> None:
+        if reason:
+            self.tag(key, "failure_reason", reason[:5000])
+        self._outbox.put(Write("set_terminated", key, {"status": status}))
+
+    def run_id(self, key: str) -> str | None:
+        return self._runs.get(key)
+
+    def _send(self, write: Write) -> None:
+        if write.op == "create":
+            self._create_run(write.key, **write.args)
+            return
+        if write.key not in self._runs:  # a write saved by an earlier session
+            found = self._find(write.key)
+            if found is None:
+                raise ValueError(f"no MLflow run for {self.study}/{write.key}")
+            self._runs[write.key] = found
+        send_write(self.client, self._runs[write.key], write)
+
+    def _find(self, key: str) -> str | None:
+        found = self.client.search_runs([self.experiment_id], filter_string=(
+            f"tags.`mlflow.parentRunId` = '{self.parent_run_id}' and tags.trial = '{key.removeprefix('trial')}'"),
+            max_results=1)
+        return found[0].info.run_id if found else None
+
+    def _create_run(self, key: str, *, number: int, params: Mapping[str, Any], seeds: list[int]) -> None:
+        """Find-or-create, so that a creation whose answer was lost is not repeated."""
+        if key in self._runs:
+            return
+        existing = self._find(key)
+        if existing is not None:
+            self._runs[key] = existing
+            return
+        cfg = self.cell
+        tags = {**trial_tags(cfg), "seed": ",".join(map(str, seeds)), "auxrl.kind": "tuning-trial",
+                "study": self.study, "trial": str(number), "mlflow.parentRunId": self.parent_run_id}
+        run_id = self.client.create_run(self.experiment_id, run_name=f"{self.study}/trial{number}",
+                                        tags=tags).info.run_id
+        log_params(self.client, run_id, flatten({**cfg.resolved(), "tune_params": dict(params)}).items())
+        self._runs[key] = run_id
+
+    def close(self, study, *, normalised: bool, wait: float = 300.0) -> bool:
+        """Best parameters as params of the study's parent (its figures are drawn by dashboards/).
+
+        First delivers what is queued (waiting up to ``wait`` s for a server that does not
+        answer); if that fails, saves it to ``spill_path`` and leaves the parent for the next
+        ``--resume``. Returns whether everything was recorded.
+        """
+        if not self.flush(wait):
+            count = self.spill()
+            log.error("tracking server %s did not take %d writes of study %s; saved in %s for `auxrl tune "
+                      "--resume`", self.tracking_uri, count, self.study, self.spill_path)
+            return False
+        best = study.best_trial
+        client, run_id = self.client, self.parent_run_id
+        # MLflow params are immutable: the first best stays as params; tags always hold the current best.
+        logged = client.get_run(run_id).data.params
+        params = [Param(f"best.{k}", str(v)) for k, v in best.params.items() if f"best.{k}" not in logged]
+        client.log_batch(run_id, params=params,
+                         metrics=[Metric("best_objective", float(best.value), int(time.time() * 1000),
+                                         len(study.trials))],
+                         tags=[RunTag("objective_normalised", str(normalised).lower()),
+                               RunTag("best_trial", str(best.number)),
+                               *(RunTag(f"best.{k}", str(v)) for k, v in best.params.items())])
+        client.set_terminated(run_id, status="FINISHED")
+        return True

@@ -1,0 +1,149 @@
+"""Where runs are recorded: the tracking URI, the MLflow client of a store, the shape of a
+trial's run (tags, dotted params) and the store's errors said in one line."""
+
+from __future__ import annotations
+
+import fcntl
+import os
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import mlflow
+from mlflow.entities import Param
+from mlflow.tracking import MlflowClient
+
+from orchestrator import http_ok
+from orchestrator.errors import UserError, first_line
+from workers.config import TrialConfig
+from workers.metrics import Curve
+
+DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+DEFAULT_EXPERIMENT = "auxrl"
+MAX_BATCH = 1000  # MLflow's limit of metrics per log_batch request
+MAX_PARAMS_PER_BATCH = 100  # MLflow's limit of params per log_batch request
+
+
+class TrackingError(UserError):
+    """The tracking store cannot give what was asked (bad URI, unreachable server, refused login)."""
+
+
+def resolve_tracking_uri(uri: str | None = None) -> str:
+    """``--tracking-uri`` wins over ``MLFLOW_TRACKING_URI``, which wins over ./mlflow.db.
+
+    A bare ``*.db`` path is taken as SQLite; another bare path or a ``file:`` URI (MLflow's file
+    store, which MLflow 3 keeps in maintenance mode and refuses to create) is refused in one line.
+    """
+    uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    if "://" not in uri or uri.startswith("file:"):
+        if "://" not in uri and uri.endswith(".db"):
+            return "sqlite:///" + str(Path(uri).expanduser().resolve())
+        raise TrackingError(f"tracking URI {uri!r}: a directory is MLflow's file store, which MLflow 3 no longer "
+                            f"creates; write sqlite:///PATH.db for a SQLite file (a bare PATH.db works too) or "
+                            f"http://HOST:PORT for a tracking server")
+    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
+        # Make the relative sqlite path absolute so that workers in other directories agree.
+        uri = "sqlite:///" + str(Path(uri.removeprefix("sqlite:///")).resolve())
+    return uri
+
+
+_READY_STORES: set[str] = set()
+
+
+def client_for(uri: str) -> MlflowClient:
+    """A client of ``uri`` (resolved); a SQLite store is created and migrated first, once, under a
+    lock on its directory.
+
+    Two processes that open a brand-new SQLite store at the same moment (two ``auxrl run`` in two
+    terminals, a ``submit`` and a ``report``) would otherwise both run MLflow's schema migrations
+    and one of them dies ("duplicate column name", alembic errors, half-made tables).
+    """
+    if not uri.startswith("sqlite:///") or uri in _READY_STORES:
+        return MlflowClient(tracking_uri=uri)
+    directory = Path(uri.removeprefix("sqlite:///")).parent
+    directory.mkdir(parents=True, exist_ok=True)
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        client = MlflowClient(tracking_uri=uri)
+        client.search_experiments(max_results=1)  # the store (schema, migrations) is made on first use
+    finally:
+        os.close(fd)  # releases the lock
+    _READY_STORES.add(uri)
+    return client
+
+
+def check_store(uri: str) -> None:
+    """One read from the store, so that a store that cannot be used fails now, in one line."""
+    try:
+        client_for(uri).search_experiments(max_results=1)
+    except Exception as err:
+        raise store_error(uri, err) from None
+
+
+def store_error(uri: str, err: Exception) -> TrackingError:
+    """What went wrong with the store, said as such: unreachable, refused login, or an error it answered."""
+    code = getattr(err, "error_code", None)
+    if code in ("UNAUTHENTICATED", "PERMISSION_DENIED"):
+        return TrackingError(f"the tracking server {uri} refused this client's login ({code}): set "
+                             f"MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD (for the local cluster: "
+                             f"eval \"$(scripts/local-cluster env)\")")
+    if uri.startswith(("http://", "https://")) and not http_ok(f"{uri.rstrip('/')}/health", timeout=3):
+        return TrackingError(f"cannot reach the tracking store {uri}: {first_line(err)} (is the server running? "
+                             f"for the local cluster: scripts/local-cluster up)")
+    return TrackingError(f"the tracking store {uri} answered with an error: {first_line(err)}")
+
+
+def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
+    """{'ofenet': {'layers': 8}} -> {'ofenet.layers': '8'}."""
+    out: dict[str, str] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten(value, f"{name}."))
+        else:
+            out[name] = str(value)
+    return out
+
+
+def trial_tags(cfg: TrialConfig) -> dict[str, str]:
+    return {
+        "env": cfg.env, "algo": cfg.algo, "aux": cfg.aux, "seed": str(cfg.seed), "her": str(cfg.her).lower(),
+        "env_resolved": cfg.resolved_env, "auxrl.kind": "trial",
+    }
+
+
+
+def history_curve(client: MlflowClient, run_id: str, metric: str) -> Curve:
+    """A metric's logged history as a curve ordered by step."""
+    history = sorted(client.get_metric_history(run_id, metric), key=lambda m: m.step)
+    return Curve.of([m.step for m in history], [m.value for m in history])
+
+
+def get_or_create_experiment(client: MlflowClient, name: str) -> str:
+    """The experiment's id, created if missing (and restored if deleted); safe when several
+    processes create it at once (the loser of the race reads the winner's)."""
+    experiment = client.get_experiment_by_name(name)
+    if experiment is None:
+        try:
+            return client.create_experiment(name)
+        except mlflow.exceptions.MlflowException:
+            experiment = client.get_experiment_by_name(name)
+            if experiment is None:
+                raise
+    if experiment.lifecycle_stage == "deleted":
+        client.restore_experiment(experiment.experiment_id)
+    return experiment.experiment_id
+
+
+def log_params(client: MlflowClient, run_id: str, params: Iterable[tuple[str, str]]) -> None:
+    items = [Param(k, v) for k, v in params]
+    for i in range(0, len(items), MAX_PARAMS_PER_BATCH):
+        client.log_batch(run_id, params=items[i:i + MAX_PARAMS_PER_BATCH])
+
+
+def limit_http_retries() -> None:
+    """Keep MLflow's own retries short in a driver: a call into a down server blocks Tune's loop
+    for as long as they last (7 retries by default, about 2 minutes); the Outbox retries instead."""
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
