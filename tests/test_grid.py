@@ -118,7 +118,7 @@ def test_group_without_baseline_is_reported_not_guessed(tmp_path, local_ray):
     parents, kids = children(client, "nobase")
     assert "norm_max_return" not in kids[0].data.metrics and "se80_reached" not in kids[0].data.tags
     summary = Path(client.download_artifacts(parents[0].info.run_id, "summary.csv", str(tmp_path))).read_text()
-    assert "no baseline (aux: none) in this grid" in summary
+    assert "no baseline (aux: none) in this group" in summary
 
 
 def test_failing_trial_is_recorded_failed_while_the_rest_of_the_grid_goes_on(tmp_path, local_ray):
