@@ -8,11 +8,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from pydantic import ValidationError
-
 from orchestrator.cluster import SERVICES
 from orchestrator.errors import UserError
-from workers.config import ALGOS, TrialConfig, describe_validation_error
+from orchestrator.run_flags import add_trial_flags, non_negative, positive, trial_config_from_args
 
 log = logging.getLogger("auxrl")
 
@@ -21,24 +19,7 @@ class UsageError(UserError):
     """Bad input: reported as one line, exit status 2, nothing started."""
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
-def _non_negative(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
-    return value
+_positive, _non_negative = positive, non_negative
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,39 +32,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser(
         "run", help="run one trial (env x algo x aux x seed) and record it in MLflow",
-        description="Run one trial and record it as one MLflow run named {env}/{algo}/{aux}/seed{seed}.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description="Run one trial and record it as one MLflow run named {env}/{algo}/{aux}/seed{seed}. Every field "
+        "of the trial's config is a flag; unset ones keep the defaults shown (OFENet's widths: Table 1's preset).",
     )
-    t = run.add_argument_group("trial")
-    t.add_argument("--env", required=True, help="gymnasium id; the paper's ids (Hopper-v2, ...) are aliases")
-    t.add_argument("--algo", required=True, choices=ALGOS, help="the agent")
-    t.add_argument("--aux", required=True, metavar="{none,rwp,fsp,fsdp}",
-                   help="auxiliary task; none = baseline on raw observations")
-    t.add_argument("--seed", required=True, type=_non_negative, help="random seed")
-    t.add_argument("--her", action="store_true", help="hindsight experience replay (goal envs only)")
-    t.add_argument("--steps", required=True, type=_positive, help="total environment steps, warm-up included")
-    t.add_argument("--eval-every", type=_positive, default=10_000, help="steps between evaluations")
-    t.add_argument("--eval-episodes", type=_positive, default=10, help="deterministic episodes per evaluation")
-    t.add_argument("--warmup-steps", type=_non_negative, default=None,
-                   help="random-policy steps (default: 1,000 for Pendulum, 10,000 otherwise)")
-    t.add_argument("--pretrain-steps", type=_non_negative, default=None,
-                   help="OFENet updates on the warm-up data (default: the warm-up steps)")
-    t.add_argument("--log-every", type=_positive, default=1_000, help="steps between train/aux metric reports")
-    o = run.add_argument_group("OFENet (default: the env's Table 1 preset)")
-    o.add_argument("--layers", type=_positive, default=None, help="DenseNet blocks per OFENet part")
-    o.add_argument("--units", type=_positive, default=None, help="width of each block")
-    x = run.add_argument_group("execution")
-    x.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda or cuda:N")
-    x.add_argument("--threads", type=_positive, default=1, help="torch intra-op threads")
-    x.add_argument("--checkpoint-dir", default=None, help="directory for the trial's checkpoint")
-    x.add_argument("--checkpoint-every", type=_positive, default=None,
-                   help="steps between checkpoints (default: every evaluation when --checkpoint-dir is set)")
+    add_trial_flags(run)
+    x = run.add_argument_group("this command")
     x.add_argument("--resume", action="store_true", help="continue from the checkpoint in --checkpoint-dir")
     x.add_argument("--no-progress", action="store_true", help="no progress bar")
-    tr = run.add_argument_group("tracking")
-    tr.add_argument("--tracking-uri", default=None,
-                    help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)")
-    tr.add_argument("--experiment", default="auxrl", help="MLflow experiment name")
+    x.add_argument("--tracking-uri", default=None,
+                   help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)")
+    x.add_argument("--experiment", default="auxrl", help="MLflow experiment name (default: auxrl)")
     run.set_defaults(handler=cmd_run)
 
     sm = sub.add_parser(
@@ -175,28 +133,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def trial_config_from_args(args: argparse.Namespace) -> TrialConfig:
-    ofenet = {k: v for k, v in (("layers", args.layers), ("units", args.units)) if v is not None}
-    checkpoint_every = args.checkpoint_every or (args.eval_every if args.checkpoint_dir else None)
-    if args.resume and not args.checkpoint_dir:
-        raise UsageError("--resume needs --checkpoint-dir (where the checkpoint is)")
-    try:
-        return TrialConfig(
-            env=args.env, algo=args.algo, aux=args.aux, seed=args.seed, her=args.her, steps=args.steps,
-            eval_every=args.eval_every, eval_episodes=args.eval_episodes, warmup_steps=args.warmup_steps,
-            pretrain_steps=args.pretrain_steps, log_every=args.log_every, checkpoint_every=checkpoint_every,
-            checkpoint_dir=args.checkpoint_dir, device=args.device, threads=args.threads, ofenet=ofenet,
-        )
-    except ValidationError as err:
-        raise UsageError(describe_validation_error(err)) from None
-
-
 def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.errors import writable_dir_problem
     from orchestrator.tracking.recorders import RunRecorder
     from orchestrator.tracking.store import check_store, resolve_tracking_uri
     from workers.trial import CHECKPOINT_FILE, Trial
 
+    if args.resume and not args.checkpoint_dir:
+        raise UsageError("--resume needs --checkpoint-dir (where the checkpoint is)")
     cfg = trial_config_from_args(args)
     uri = resolve_tracking_uri(args.tracking_uri)
     if not args.resume and (problem := writable_dir_problem(cfg.checkpoint_dir)):

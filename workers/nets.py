@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
@@ -26,6 +27,18 @@ class TwinQ(nn.Module):
 
     def forward(self, z_oa: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.q1(z_oa).squeeze(-1), self.q2(z_oa).squeeze(-1)
+
+
+def critic_step(critic: TwinQ, optimizer: torch.optim.Optimizer, z_oa: torch.Tensor,
+                target_q: torch.Tensor) -> dict[str, float]:
+    """One clipped-double-Q critic update (both heads regress the same target), shared by TD3
+    and SAC; returns its metrics."""
+    q1, q2 = critic(z_oa)
+    loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return {"train/critic_loss": loss.item(), "train/q": q1.mean().item()}
 
 
 def adam(params, lr: float) -> torch.optim.Adam:

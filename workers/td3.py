@@ -13,9 +13,8 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
-from torch.nn import functional as F
 
-from workers.nets import TwinQ, adam, mlp, soft_update
+from workers.nets import TwinQ, adam, critic_step, mlp, soft_update
 from workers.ofenet import Features
 from workers.replay import Batch
 
@@ -79,13 +78,7 @@ class TD3:
                 target_q = torch.min(*self.critic_target(z_oa_next))
                 target_q = batch.rew + batch.not_done * cfg.gamma * target_q
 
-            q1, q2 = self.critic(z_oa)
-            critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
-            self.critic_optimizer.zero_grad(set_to_none=True)
-            critic_loss.backward()
-            self.critic_optimizer.step()
-            metrics["train/critic_loss"] = critic_loss.item()
-            metrics["train/q"] = q1.mean().item()
+            metrics.update(critic_step(self.critic, self.critic_optimizer, z_oa, target_q))
 
             self.updates += 1
             if self.updates % cfg.policy_freq == 0:

@@ -1,0 +1,122 @@
+"""``auxrl run``'s flags, generated from the config models' fields (name, type, default,
+description), so that a new field of ``TrialConfig`` or of its OFENet / TD3 / SAC parts is on the
+command line and in ``--help`` without a second edit, and its default is written only once."""
+
+from __future__ import annotations
+
+import argparse
+import types
+import typing
+from typing import Any, Literal
+
+from pydantic import BaseModel, ValidationError
+from pydantic.fields import FieldInfo
+
+from orchestrator.errors import UserError
+from workers.config import TrialConfig, describe_validation_error
+
+EXECUTION = ("device", "threads", "checkpoint_dir", "checkpoint_every")  # where it runs, not what it computes
+PARTS = ("ofenet", "td3", "sac")  # nested models whose scalar fields become --PART-FIELD
+ALIASES = {"ofenet.layers": "--layers", "ofenet.units": "--units"}  # the short names the README uses
+SKIPPED = ("her_config",)  # HER's settings are a spec's business (grid blocks), not single flags
+
+
+def positive(text: str) -> int:
+    return _integer(text, 1)
+
+
+def non_negative(text: str) -> int:
+    return _integer(text, 0)
+
+
+def _integer(text: str, low: int) -> int:
+    kind = "positive" if low else "non-negative"
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a {kind} integer, got {text!r}") from None
+    if value < low:
+        raise argparse.ArgumentTypeError(f"expected a {kind} integer, got {value}")
+    return value
+
+
+def _scalar(annotation: Any) -> Any:
+    """The field's type without None (int | None -> int), or None for a non-scalar field."""
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if isinstance(annotation, types.UnionType) or typing.get_origin(annotation) is typing.Union:
+        return _scalar(args[0]) if len(args) == 1 else None
+    if typing.get_origin(annotation) is Literal or annotation in (int, float, str, bool):
+        return annotation
+    return None
+
+
+def _lower_bound(info: FieldInfo) -> float | None:
+    for meta in info.metadata:
+        if getattr(meta, "gt", None) is not None:
+            return meta.gt + 1
+        if getattr(meta, "ge", None) is not None:
+            return meta.ge
+    return None
+
+
+def _add(group: argparse._ArgumentGroup, dest: str, info: FieldInfo, flags: list[str]) -> None:
+    kind = _scalar(info.annotation)
+    required = info.is_required()
+    default = None if required else info.get_default(call_default_factory=True)
+    text = (info.description or dest).replace("%", "%%")
+    shown = "" if required or default is None else f" (default: {default})"
+    if kind is bool:  # --her / --no-her: a default of True can be turned off too
+        group.add_argument(*flags, dest=dest, action=argparse.BooleanOptionalAction, default=None,
+                           help=text + shown)
+        return
+    kwargs: dict[str, Any] = {"dest": dest, "default": None, "required": required, "help": text + shown,
+                              "metavar": dest.rsplit(".", 1)[-1].upper()}
+    if typing.get_origin(kind) is Literal:
+        kwargs["choices"] = list(typing.get_args(kind))
+        del kwargs["metavar"]
+    elif kind is int:
+        low = _lower_bound(info)
+        kwargs["type"] = positive if low == 1 else non_negative if low == 0 else int
+    elif kind is float:
+        kwargs["type"] = float
+    group.add_argument(*flags, **kwargs)
+
+
+def add_trial_flags(parser: argparse.ArgumentParser) -> None:
+    """Every scalar field of TrialConfig (``--eval-every``) and of its parts (``--sac-tau``)."""
+    trial = parser.add_argument_group("trial")
+    execution = parser.add_argument_group("execution")
+    for name, info in TrialConfig.model_fields.items():
+        if name in SKIPPED or name in PARTS:
+            continue
+        _add(execution if name in EXECUTION else trial, name, info, [f"--{name.replace('_', '-')}"])
+    for part in PARTS:
+        model: type[BaseModel] = TrialConfig.model_fields[part].annotation
+        group = parser.add_argument_group(f"{part} ({(model.__doc__ or '').strip().splitlines()[0]})"
+                                          if model.__doc__ else part)
+        for name, info in model.model_fields.items():
+            if _scalar(info.annotation) is None:
+                continue
+            flags = [f"--{part}-{name.replace('_', '-')}"]
+            if f"{part}.{name}" in ALIASES:
+                flags.insert(0, ALIASES[f"{part}.{name}"])
+            _add(group, f"{part}.{name}", info, flags)
+
+
+def trial_config_from_args(args: argparse.Namespace) -> TrialConfig:
+    """The TrialConfig the flags describe: flags not given keep the models' defaults."""
+    given = {k: v for k, v in vars(args).items() if v is not None}
+    data: dict[str, Any] = {}
+    for name in TrialConfig.model_fields:
+        if name in PARTS:
+            part = {k.split(".", 1)[1]: v for k, v in given.items() if k.startswith(f"{name}.")}
+            if part:
+                data[name] = part
+        elif name in given:
+            data[name] = given[name]
+    if data.get("checkpoint_dir") and "checkpoint_every" not in data:
+        data["checkpoint_every"] = data.get("eval_every", TrialConfig.model_fields["eval_every"].default)
+    try:
+        return TrialConfig(**data)
+    except ValidationError as err:
+        raise UserError(describe_validation_error(err)) from None
