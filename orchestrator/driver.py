@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 from orchestrator import init_ray
 from orchestrator.costs import estimate_cpu_hours, trial_seconds
 from orchestrator.errors import UserError, writable_dir_problem
-from orchestrator.spec import GridSpec, trial_key
+from orchestrator.spec import GridSpec
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri
 from orchestrator.trainable import run_trial_on_tune
@@ -218,7 +218,7 @@ class SubmitResult:
 def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
     rows = []
     for cfg in spec.trials():
-        rows.append({"key": trial_key(cfg), "env": cfg.env, "algo": cfg.algo, "aux": cfg.aux, "seed": cfg.seed,
+        rows.append({"key": cfg.key, "env": cfg.env, "algo": cfg.algo, "aux": cfg.aux, "seed": cfg.seed,
                      "her": cfg.her, "steps": cfg.steps, "warmup": cfg.warmup,
                      "ofenet": f"{cfg.ofenet_layers}x{cfg.ofenet_units}" if cfg.uses_ofenet else "-"})
     return rows
@@ -261,7 +261,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     """Run (or, with ``resume``, finish) the spec's grid. Everything that can be checked before a
     trial starts is checked first (tracking URI and store, storage, the resumed directory, the Ray
     cluster): each failure is a SubmitError with nothing started and nothing recorded."""
-    trials: dict[str, TrialConfig] = {trial_key(cfg): cfg for cfg in spec.trials()}
+    trials: dict[str, TrialConfig] = {cfg.key: cfg for cfg in spec.trials()}
     storage = str(spec.storage_root)
     experiment_path = os.path.join(storage, spec.name)
     uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)

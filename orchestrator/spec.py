@@ -14,10 +14,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from workers.auxiliary import check_task
-from workers.config import ALGOS, TrialConfig, describe_validation_error
+from workers.config import TrialConfig, check_algo, describe_validation_error
 from workers.envs import make_env, resolve_env_id
 from workers.her import HERConfig
 from workers.ofenet import OFENetConfig
@@ -47,27 +47,14 @@ class GridAxes(_Strict):
     seed: list[int] = Field(min_length=1, description="random seeds")
     her: list[bool] = Field([False], min_length=1, description="hindsight experience replay on/off")
 
-    @field_validator("env")
+    @field_validator("env", "algo", "aux")
     @classmethod
-    def _envs(cls, envs: list[str]) -> list[str]:
-        for env in envs:
-            resolve_env_id(env)
-        return _unique(envs, "env")
-
-    @field_validator("algo")
-    @classmethod
-    def _algos(cls, algos: list[str]) -> list[str]:
-        for algo in algos:
-            if algo not in ALGOS:
-                raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}")
-        return _unique(algos, "algo")
-
-    @field_validator("aux")
-    @classmethod
-    def _tasks(cls, tasks: list[str]) -> list[str]:
-        for task in tasks:
-            check_task(task)
-        return _unique(tasks, "aux")
+    def _known(cls, values: list[str], info: ValidationInfo) -> list[str]:
+        # The same checks TrialConfig makes, here so that the error names the spec's line.
+        check = {"env": resolve_env_id, "algo": check_algo, "aux": check_task}[info.field_name]
+        for value in values:
+            check(value)
+        return _unique(values, info.field_name)
 
     @field_validator("seed")
     @classmethod
@@ -269,11 +256,6 @@ def _set_fields(model: BaseModel) -> dict[str, Any]:
     return model.model_dump(exclude_unset=True)
 
 
-def trial_key(cfg: TrialConfig) -> str:
-    """Deterministic identity of a trial inside its grid: retries and resumes map to the same run."""
-    return f"{cfg.env}/{cfg.algo}/{cfg.aux}/seed{cfg.seed}/her{int(cfg.her)}"
-
-
 def _locate(root: yaml.Node | None, loc: tuple) -> tuple[str, int | None]:
     """Dotted path and line (1-based) of ``loc`` in the YAML document, as deep as it goes.
 
@@ -355,7 +337,7 @@ def parse_spec(text: str, path: str | Path = "<spec>", *, check_envs: bool = Tru
         trials = spec.trials()
     except ValidationError as err:
         raise SpecError(f"{path}: invalid trial\n{describe_validation_error(err)}") from None
-    keys = [trial_key(t) for t in trials]
+    keys = [t.key for t in trials]
     if len(set(keys)) != len(keys):
         twice = sorted({k for k in keys if keys.count(k) > 1})
         raise SpecError(f"{path}: grid: the blocks repeat trials: {', '.join(twice[:5])}")

@@ -142,7 +142,7 @@ def study_name(spec: GridSpec, cfg: TrialConfig) -> str:
 
 
 def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tracking_uri: str | None = None,
-              resume: bool = False, progress: bool = True) -> list[StudyResult]:
+              resume: bool = False) -> list[StudyResult]:
     if spec.tune is None:
         raise ValueError("the spec has no tune: section (see experiments/tune_widths.yaml)")
     tspec = spec.tune
@@ -166,7 +166,7 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         ref, _ = group_reference(baseline_runs(spec.name, cell, tracking_uri=uri))
         recorder = StudyRecorder(tracking_uri=uri, experiment=spec.name, study=name, cell=cell,
                                  spill_path=storage_root / "optuna" / f"{name}.outbox.jsonl")
-        recorder.open(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
+        recorder.open(spec_text=spec_text, wait=spec.tracking.outage_wait)
         done_before = _completed_trials(storage, name)
         searcher = OptunaSearch(metric="objective", mode="max", study_name=name, storage=storage,
                                 seed=len(done_before))

@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from orchestrator import cli
-from orchestrator.spec import SpecError, load_spec, trial_key
+from orchestrator.spec import SpecError, load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 GOOD = """\
@@ -36,7 +36,7 @@ def test_grid_is_the_product_of_its_axes_with_overrides_applied(tmp_path):
     assert {t.ofenet_units for t in pendulum} == {4} and {t.ofenet_layers for t in pendulum} == {2}  # Table 1 layers
     cheetah = [t for t in trials if t.env == "HalfCheetah-v2"]
     assert {t.steps for t in cheetah} == {1000} and {(t.ofenet_layers, t.ofenet_units) for t in cheetah} == {(8, 30)}
-    assert len({trial_key(t) for t in trials}) == len(trials)
+    assert len({t.key for t in trials}) == len(trials)
 
 
 def test_paper_grid_has_240_trials_with_the_papers_warmups_and_presets():

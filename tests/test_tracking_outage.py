@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from orchestrator.spec import load_spec, trial_key
+from orchestrator.spec import load_spec
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.outbox import Outbox
 from orchestrator.tracking.recorders import StudyRecorder
@@ -66,7 +66,7 @@ def recorder_for(server: Server, tmp_path: Path) -> tuple[GridRecorder, list[str
     spec_path.write_text("name: outage\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0, 1]}\n"
                          "train: {steps: 300, eval_every: 100, warmup_steps: 100}\n")
     spec = load_spec(spec_path)
-    trials = {trial_key(cfg): cfg for cfg in spec.trials()}
+    trials = {cfg.key: cfg for cfg in spec.trials()}
     recorder = GridRecorder(tracking_uri=server.uri, experiment="outage", grid_name="outage", digest=spec.digest(),
                             trials=trials, spill_path=tmp_path / "outbox.pkl")
     return recorder, sorted(trials)
@@ -135,7 +135,7 @@ def test_tuning_trials_survive_an_outage_and_a_new_session(server, tmp_path, mon
     cell = next(iter(recorder.trials.values()))
     spill = tmp_path / "study.outbox.pkl"
     study = StudyRecorder(tracking_uri=server.uri, experiment="outage", study="s", cell=cell, spill_path=spill)
-    study.open(spec_text="spec", resume=False)
+    study.open(spec_text="spec")
     first = study.start_trial(0, {"units": 4}, [0, 1])
     study.log_result(first, {"objective": 0.5, "env_step": 100, "curve": [[0, -1500.0], [100, -1000.0]]}, set())
 
@@ -150,7 +150,7 @@ def test_tuning_trials_survive_an_outage_and_a_new_session(server, tmp_path, mon
 
     server.start()
     again = StudyRecorder(tracking_uri=server.uri, experiment="outage", study="s", cell=cell, spill_path=spill)
-    again.open(spec_text="spec", resume=True)  # delivers the saved writes first
+    again.open(spec_text="spec")  # delivers the saved writes first
     assert not spill.exists()
     client = MlflowClient(tracking_uri=server.uri)
     exp = client.get_experiment_by_name("outage")

@@ -84,7 +84,7 @@ def test_checkpoint_holds_the_whole_state(tmp_path):
             "alpha_optimizer", "updates"} <= set(state["agent"])
     assert {"net", "optimizer"} <= set(state["aux"])
     assert state["buffer"]["size"] == 200 and state["buffer"]["obs"].shape == (200, 3)
-    assert {"numpy", "torch", "action_space"} <= set(state["rng"])
+    assert {"numpy", "torch"} <= set(state["rng"])
     assert len(state["curve"]) == 3
 
 

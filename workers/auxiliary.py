@@ -5,13 +5,10 @@
 
 from __future__ import annotations
 
-from typing import Literal
-
 import torch
 
 from workers.replay import Batch
 
-AuxTask = Literal["none", "rwp", "fsp", "fsdp"]
 AUX_TASKS: tuple[str, ...] = ("none", "rwp", "fsp", "fsdp")
 
 # Sect. 3 gives the reason each of these cannot work with OFENet feeding an actor-critic agent.

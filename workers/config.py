@@ -16,6 +16,12 @@ from workers.td3 import TD3Config
 ALGOS = ("td3", "sac")
 
 
+def check_algo(algo: str) -> str:
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}")
+    return algo
+
+
 class TrialConfig(BaseModel):
     """One (env, algo, aux, seed) trial with everything it needs to run."""
 
@@ -96,7 +102,13 @@ class TrialConfig(BaseModel):
         return self.aux != "none"
 
     @property
+    def key(self) -> str:
+        """The trial's identity in its grid (tag ``auxrl.trial_key``): retries and resumes find its run by it."""
+        return f"{self.env}/{self.algo}/{self.aux}/seed{self.seed}/her{int(self.her)}"
+
+    @property
     def run_name(self) -> str:
+        """The name people read in MLflow: the key's fields, HER shown on the algorithm."""
         algo = f"{self.algo}+her" if self.her else self.algo
         return f"{self.env}/{algo}/{self.aux}/seed{self.seed}"
 

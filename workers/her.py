@@ -68,7 +68,6 @@ class HerReplayBuffer:
         self.terminated = np.zeros(self.capacity, np.float32)
         self.truncated = np.zeros(self.capacity, np.float32)
         # Absolute transition counts: where each transition's episode starts and ends (exclusive).
-        self.ep_start = np.zeros(self.capacity, np.int64)
         self.ep_end = np.full(self.capacity, -1, np.int64)  # -1: episode still running
         self.added = 0
         self.episode_start = 0
@@ -85,7 +84,7 @@ class HerReplayBuffer:
         i = self.added % self.capacity
         self.obs[i], self.act[i], self.rew[i], self.next_obs[i] = obs, act, rew, next_obs
         self.terminated[i], self.truncated[i] = terminated, truncated
-        self.ep_start[i], self.ep_end[i] = self.episode_start, -1
+        self.ep_end[i] = -1
         self.added += 1
         if terminated or truncated:
             idx = np.arange(self.episode_start, self.added) % self.capacity
@@ -117,7 +116,7 @@ class HerReplayBuffer:
                      next_obs=tensor(next_obs), terminated=tensor(self.terminated[idx]),
                      truncated=tensor(self.truncated[idx]))
 
-    _FIELDS = ("obs", "act", "rew", "next_obs", "terminated", "truncated", "ep_start", "ep_end")
+    _FIELDS = ("obs", "act", "rew", "next_obs", "terminated", "truncated", "ep_end")
 
     def state_dict(self) -> dict:
         n = self.size

@@ -15,6 +15,7 @@ environment is back in the same state without pickling simulator internals.
 
 from __future__ import annotations
 
+import enum
 import logging
 import os
 import time
@@ -38,7 +39,15 @@ from workers.td3 import TD3
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FILE = "checkpoint.pt"
-EVAL_SEED_STREAM = 1  # evaluation resets draw from a seed stream apart from training resets
+
+
+class SeedStream(enum.IntEnum):
+    """The independent random streams one ``seed`` feeds (``reset_seed(seed, stream, ...)``)."""
+
+    TRAIN_RESET = 0  # training episode resets (and the episode index)
+    EVAL_RESET = 1  # evaluation resets: apart from training, so evaluation never shifts training
+    WARMUP_ACTIONS = 2  # the random policy of the warm-up
+    REPLAY = 3  # replay sampling (and HER's relabelling)
 
 MetricsSink = Callable[[int, dict[str, float]], None]
 """Receives (env step, metrics) for every train/aux/time report and every evaluation."""
@@ -92,8 +101,7 @@ class Trial:
         torch.manual_seed(cfg.seed)
         self.env, self.info = make_env(cfg.env)
         self.eval_env, _ = make_env(cfg.env)
-        self.rng = np.random.default_rng(reset_seed(cfg.seed, 2))
-        self.env.action_space.seed(cfg.seed)
+        self.rng = np.random.default_rng(reset_seed(cfg.seed, SeedStream.WARMUP_ACTIONS))
         space = self.env.action_space
         self.act_low, self.act_scale = space.low.astype(np.float32), ((space.high - space.low) / 2).astype(np.float32)
 
@@ -110,16 +118,16 @@ class Trial:
         agent_cls = TD3 if cfg.algo == "td3" else SAC
         self.agent: TD3 | SAC = agent_cls(self.features, info.act_dim, cfg.agent_config(), self.device)
         capacity = cfg.buffer_size or cfg.steps
+        replay_seed = reset_seed(cfg.seed, SeedStream.REPLAY)
         if cfg.her:
             if not info.goal_env:
                 raise ValueError(f"her: {cfg.env} has no goals (HER needs a dict observation with "
                                  "observation/achieved_goal/desired_goal, e.g. FetchSlideDense-v4)")
             self.buffer: ReplayBuffer | HerReplayBuffer = HerReplayBuffer(
-                info.obs_dim, info.act_dim, capacity, seed=reset_seed(cfg.seed, 3), key_dims=self.env.key_dims,
+                info.obs_dim, info.act_dim, capacity, seed=replay_seed, key_dims=self.env.key_dims,
                 compute_reward=self.env.unwrapped.compute_reward, cfg=cfg.her_config, device=self.device)
         else:
-            self.buffer = ReplayBuffer(info.obs_dim, info.act_dim, capacity, seed=reset_seed(cfg.seed, 3),
-                                       device=self.device)
+            self.buffer = ReplayBuffer(info.obs_dim, info.act_dim, capacity, seed=replay_seed, device=self.device)
 
         self.step = 0
         self.pretrained = False
@@ -130,7 +138,7 @@ class Trial:
         self.obs = self._reset_episode()
 
     def _reset_episode(self) -> np.ndarray:
-        obs, _ = self.env.reset(seed=reset_seed(self.cfg.seed, 0, self.episode.index))
+        obs, _ = self.env.reset(seed=reset_seed(self.cfg.seed, SeedStream.TRAIN_RESET, self.episode.index))
         return obs
 
     def to_env_action(self, action: np.ndarray) -> np.ndarray:
@@ -180,7 +188,7 @@ class Trial:
     def evaluate(self) -> Evaluation:
         returns, lengths, successes, any_successes = [], [], [], []
         for ep in range(self.cfg.eval_episodes):
-            obs, _ = self.eval_env.reset(seed=reset_seed(self.cfg.seed, EVAL_SEED_STREAM, ep))
+            obs, _ = self.eval_env.reset(seed=reset_seed(self.cfg.seed, SeedStream.EVAL_RESET, ep))
             done, ret, length, info, succeeded = False, 0.0, 0, {}, False
             while not done:
                 action = self.agent.act(obs, deterministic=True)
@@ -262,8 +270,7 @@ class Trial:
             "aux": self.aux.state_dict() if self.aux else None,
             "buffer": self.buffer.state_dict(),
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
-                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-                    "action_space": self.env.action_space.np_random.bit_generator.state},
+                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -281,7 +288,6 @@ class Trial:
         self.buffer.load_state_dict(state["buffer"])
         rng = state["rng"]
         self.rng.bit_generator.state = rng["numpy"]
-        self.env.action_space.np_random.bit_generator.state = rng["action_space"]
         torch.set_rng_state(rng["torch"])
         if rng["cuda"] is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(rng["cuda"])
@@ -314,18 +320,10 @@ class Trial:
         self.eval_env.close()
 
 
-def run_trial(cfg: TrialConfig, sink: MetricsSink | None = None, *, resume: bool = False,
-              progress: bool = True) -> list[Evaluation]:
-    """Build, optionally resume from ``cfg.checkpoint_dir``, run and close one trial."""
+def run_trial(cfg: TrialConfig, sink: MetricsSink | None = None, *, progress: bool = True) -> list[Evaluation]:
+    """Build, run and close one trial (no tracking: for tests and benchmarks)."""
     trial = Trial(cfg)
     try:
-        ckpt = Path(cfg.checkpoint_dir) / CHECKPOINT_FILE if cfg.checkpoint_dir else None
-        if resume:
-            if ckpt is None or not ckpt.exists():
-                raise FileNotFoundError(f"--resume: no checkpoint at {ckpt or '(no checkpoint dir given)'}")
-            trial.load(ckpt)
-            log.info("resumed %s from %s at step %d", cfg.run_name, ckpt, trial.step)
         return trial.run(sink, progress=progress)
     finally:
         trial.close()
-

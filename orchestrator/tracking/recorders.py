@@ -108,7 +108,7 @@ class StudyRecorder:
         """Save undelivered writes to ``spill_path`` (for the next --resume); returns how many."""
         return self._outbox.spill()
 
-    def open(self, *, spec_text: str, resume: bool, wait: float = 60.0) -> str:
+    def open(self, *, spec_text: str, wait: float = 60.0) -> str:
         found = self.client.search_runs([self.experiment_id], filter_string=(
             f"tags.`auxrl.kind` = 'study' and tags.`auxrl.study` = '{self.study}'"), max_results=1)
         if found:
