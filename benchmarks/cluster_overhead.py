@@ -27,7 +27,8 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from orchestrator.cluster import LocalCluster, Ports  # noqa: E402
+from orchestrator.cluster.local import LocalCluster  # noqa: E402
+from orchestrator.cluster.services import Ports  # noqa: E402
 
 
 def spec_in(directory: Path, name: str) -> Path:

@@ -1,17 +1,10 @@
-"""Schedules trials (Ray Tune) and records them (MLflow, tracking.py only)."""
+"""Schedules trials (Ray Tune) and records them (MLflow: the tracking package only).
 
-import logging
-import os
-
-# Set before any module of this package imports ray.
-os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # MLflow is our logger; no CSV/TB files
-os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1")
-# Trials checkpoint at every evaluation by design; Tune's warning about frequent snapshots is noise here.
-os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
-# MLflow prints a "View run ... at" line (and reads the run back) at every run's end on a server.
-os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
-# With Tune's file loggers off, its result analysis warns that it found no result files.
-logging.getLogger("ray.tune.analysis.experiment_analysis").setLevel(logging.ERROR)
+Packages and modules: ``spec`` (grid specs), ``driver`` (``auxrl submit``), ``tuning``
+(``auxrl tune``), ``scoring`` (the one scorer), ``tracking/`` (MLflow), ``cluster/`` (the local
+cluster), ``ray_runtime`` (joining Ray), ``run_flags`` and ``cli`` (the command line),
+``costs`` (cost estimates), ``errors`` (one-line errors), ``trainable`` (the Tune trainable).
+"""
 
 
 def http_ok(url: str, timeout: float = 2.0) -> bool:
@@ -23,28 +16,3 @@ def http_ok(url: str, timeout: float = 2.0) -> bool:
             return response.status == 200
     except OSError:
         return False
-
-
-def init_ray(address: str | None = None, **kwargs) -> None:
-    """Join ``address`` (else $RAY_ADDRESS, else start a local Ray) unless Ray is already up.
-
-    A cluster that refuses this driver (token authentication, nothing listening) is a UserError.
-    """
-    import ray
-
-    from orchestrator.errors import UserError, first_line
-
-    if ray.is_initialized():
-        return
-    address = address or os.environ.get("RAY_ADDRESS") or None
-    try:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
-                 **kwargs)
-    except ray.exceptions.AuthenticationError as err:
-        token = os.environ.get("RAY_AUTH_TOKEN_PATH") or ("$RAY_AUTH_TOKEN" if os.environ.get("RAY_AUTH_TOKEN")
-                                                          else "~/.ray/auth_token")
-        raise UserError(f"the Ray cluster at {address} refused this driver's token ({token}): use the cluster's "
-                        f"token (for the local cluster: eval \"$(scripts/local-cluster env)\"); "
-                        f"{first_line(err, 120)}") from None
-    except ConnectionError as err:
-        raise UserError(f"cannot join the Ray cluster at {address}: {first_line(err)}") from None

@@ -8,7 +8,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from orchestrator.cluster import SERVICES
+from orchestrator.cluster.services import SERVICES
 from orchestrator.errors import UserError
 from orchestrator.run_flags import add_trial_flags, non_negative, positive, trial_config_from_args
 
@@ -20,6 +20,16 @@ class UsageError(UserError):
 
 
 _positive, _non_negative = positive, non_negative
+
+
+def _add_tracking_uri(parser, *, spec: bool = False) -> None:
+    first = "the spec's tracking.uri, then " if spec else ""
+    parser.add_argument("--tracking-uri", default=None,
+                        help=f"MLflow tracking URI (default: {first}$MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)")
+
+
+def _add_address(parser) -> None:
+    parser.add_argument("--address", default=None, help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,8 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     x = run.add_argument_group("this command")
     x.add_argument("--resume", action="store_true", help="continue from the checkpoint in --checkpoint-dir")
     x.add_argument("--no-progress", action="store_true", help="no progress bar")
-    x.add_argument("--tracking-uri", default=None,
-                   help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)")
+    _add_tracking_uri(x)
     x.add_argument("--experiment", default="auxrl", help="MLflow experiment name (default: auxrl)")
     run.set_defaults(handler=cmd_run)
 
@@ -51,9 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
         "under one parent run for the grid. Ctrl-C stops cleanly; --resume finishes what is missing.",
     )
     sm.add_argument("spec", help="grid spec file (see experiments/)")
-    sm.add_argument("--address", default=None, help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
-    sm.add_argument("--tracking-uri", default=None,
-                    help="MLflow tracking URI (default: the spec's tracking.uri, $MLFLOW_TRACKING_URI, ./mlflow.db)")
+    _add_address(sm)
+    _add_tracking_uri(sm, spec=True)
     sm.add_argument("--dry-run", action="store_true", help="print the trials and a cost estimate; start nothing")
     sm.add_argument("--resume", action="store_true", help="finish an interrupted grid (same MLflow runs)")
     sm.add_argument("--max-concurrent", type=_non_negative, default=None,
@@ -70,8 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     rp.add_argument("experiment", help="MLflow experiment name (a grid spec's name:)")
-    rp.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, "
-                    "else sqlite:///mlflow.db)")
+    _add_tracking_uri(rp)
     rp.add_argument("--out", default=None, help="output directory (default: reports/EXPERIMENT)")
     rp.add_argument("--format", default="png", help="figure formats, comma-separated: png, svg, pdf")
     rp.add_argument("--smooth", type=_positive, default=3,
@@ -86,8 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
         "under one parent run per study. Prints and writes the best settings as a spec snippet.",
     )
     tn.add_argument("spec", help="spec file with a tune: section (see experiments/tune_widths.yaml)")
-    tn.add_argument("--address", default=None, help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
-    tn.add_argument("--tracking-uri", default=None, help="MLflow tracking URI")
+    _add_address(tn)
+    _add_tracking_uri(tn, spec=True)
     tn.add_argument("--resume", action="store_true", help="add tune.n_trials more trials to the same studies")
     tn.add_argument("--out", default=None, help="where to write the snippet (default: SPEC_NAME.best.yaml)")
     tn.set_defaults(handler=cmd_tune)
@@ -122,8 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
         "http:// URI this prints its address. Prints a link to each auxrl experiment's runs table.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    ui.add_argument("--tracking-uri", default=None,
-                    help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)")
+    _add_tracking_uri(ui)
     ui.add_argument("--host", default="127.0.0.1", help="address to serve the UI on")
     ui.add_argument("--port", type=_positive, default=5000, help="port to serve the UI on")
     ui.set_defaults(handler=cmd_ui)
@@ -273,7 +279,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
 def cmd_cluster(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from orchestrator.cluster import ClusterError, LocalCluster
+    from orchestrator.cluster.local import LocalCluster
+    from orchestrator.cluster.services import ClusterError
 
     if args.action in ("start", "stop", "restart", "kill") and not args.service:
         raise UsageError(f"cluster {args.action} needs a SERVICE ({', '.join(SERVICES)})")
@@ -355,6 +362,9 @@ def cmd_envs(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from orchestrator.ray_runtime import configure_environment
+
+    configure_environment()
     logging.basicConfig(level=logging.INFO, format="auxrl: %(message)s")
     for noisy in ("alembic", "mlflow"):
         logging.getLogger(noisy).setLevel(logging.WARNING)

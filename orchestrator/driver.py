@@ -25,9 +25,9 @@ from typing import Any
 from ray import tune
 from tqdm.auto import tqdm
 
-from orchestrator import init_ray
 from orchestrator.costs import estimate_cpu_hours, trial_seconds
 from orchestrator.errors import UserError, writable_dir_problem
+from orchestrator.ray_runtime import init_ray
 from orchestrator.spec import GridSpec
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri

@@ -28,8 +28,8 @@ from ray import tune
 from ray.tune.schedulers import ASHAScheduler
 from ray.tune.search.optuna import OptunaSearch
 
-from orchestrator import init_ray
 from orchestrator.errors import UserError, writable_dir_problem
+from orchestrator.ray_runtime import init_ray
 from orchestrator.scoring import group_reference, score_metric
 from orchestrator.spec import GridSpec, Range, TuneSpec
 from orchestrator.tracking.readback import baseline_runs

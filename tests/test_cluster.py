@@ -24,7 +24,9 @@ from pathlib import Path
 import pytest
 import requests
 
-from orchestrator.cluster import SERVICES, LocalCluster, Ports, descendants, is_running
+from orchestrator.cluster.local import LocalCluster
+from orchestrator.cluster.processes import descendants, is_running
+from orchestrator.cluster.services import SERVICES, Ports
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,6 +40,9 @@ def free_port() -> int:
 @pytest.fixture(scope="module")
 def cluster(request):
     failed_before = request.session.testsfailed
+    installed = subprocess.run([str(ROOT / "scripts" / "install-postgres")], capture_output=True, text=True)
+    if installed.returncode != 0:
+        pytest.fail(f"PostgreSQL is needed for the cluster tests: {installed.stderr.strip()}")
     root = Path(tempfile.mkdtemp(prefix="auxrl-cluster-", dir="/tmp"))
     root.chmod(0o755)  # the postgres user (PostgreSQL refuses root) must reach its data dir
     ports = Ports(postgres=free_port(), mlflow=free_port(), ray=free_port(), dashboard=free_port())

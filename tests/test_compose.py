@@ -17,12 +17,12 @@ from pathlib import Path
 import pytest
 import yaml
 
-from orchestrator.cluster import (
+from orchestrator.cluster.local import LocalCluster
+from orchestrator.cluster.services import (
     COMPOSE_PORTS,
     CREDENTIALS,
     SECRETS,
     SERVICES,
-    LocalCluster,
     Ports,
     auth_ini,
     ensure_secrets,

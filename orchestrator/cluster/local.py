@@ -1,224 +1,45 @@
-"""``auxrl cluster`` / ``scripts/local-cluster``: the docker-compose topology as processes on loopback.
-
-PostgreSQL -> ``mlflow server`` (backend on PostgreSQL, artifacts served by the server) ->
-``ray start --head`` -> ``ray start --address`` worker(s), each a process group of its own under
-``root`` (pids, logs, data), so that ``down`` stops every process it started and nothing else.
-The service commands are built here once; ``docker-compose.yml`` runs the same ones (a test
-checks that they agree). Credentials come from ``cluster.env`` (dev-only defaults), overridden by
-``cluster.local.env`` and the environment.
-
-Both services that take commands are authenticated: Ray with token authentication (every node
-and driver shares ``RAY_AUTH_TOKEN``), MLflow with its basic-auth app (an admin user whose
-credentials drivers send as ``MLFLOW_TRACKING_USERNAME`` / ``MLFLOW_TRACKING_PASSWORD``). These
-secrets are never committed: ``ensure_secrets`` generates the missing ones into the git-ignored
-``cluster.local.env`` on the first ``up`` (docker compose reads the same file).
-"""
+"""``LocalCluster``: the compose services as process groups on 127.0.0.1 under one root (pids,
+logs, data, secrets files), started in dependency order, stopped in reverse, one by one or all."""
 
 from __future__ import annotations
 
-import contextlib
 import json
-import logging
 import os
-import secrets
 import shutil
 import signal
 import subprocess
-import sys
 import time
-from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from orchestrator import http_ok
-from orchestrator.errors import UserError
+from orchestrator.cluster.processes import (
+    descendants,
+    is_running,
+    make_traversable,
+    postgres_bin,
+    server_pids,
+    signal_all,
+    tcp_open,
+    which,
+)
+from orchestrator.cluster.services import (
+    DEFAULT_ROOT,
+    LOCAL_ENV_FILE,
+    SERVICES,
+    ClusterError,
+    Ports,
+    auth_ini,
+    credentials,
+    ensure_secrets,
+    log,
+    mlflow_command,
+    postgres_uri,
+    ray_head_command,
+    ray_worker_command,
+)
 
-log = logging.getLogger("auxrl")
-
-REPO = Path(__file__).resolve().parents[1]
-ENV_FILE = REPO / "cluster.env"
-LOCAL_ENV_FILE = REPO / "cluster.local.env"  # the user's own values (git-ignored)
-DEFAULT_ROOT = ".cluster"
-CREDENTIALS = ("POSTGRES_USER", "POSTGRES_PASSWORD", "POSTGRES_DB")
-# Secrets of the cluster, generated when absent (never committed): what each one is made of.
-SECRETS = {
-    "MLFLOW_TRACKING_USERNAME": lambda: "auxrl-admin",
-    "MLFLOW_TRACKING_PASSWORD": lambda: secrets.token_urlsafe(24),
-    "MLFLOW_FLASK_SERVER_SECRET_KEY": lambda: secrets.token_hex(32),  # the basic-auth app's CSRF key
-    "RAY_AUTH_TOKEN": lambda: secrets.token_hex(32),
-}
-# Inside the compose network: the ports the services listen on in their containers.
-COMPOSE_PORTS = {"postgres": 5432, "mlflow": 5000, "ray": 6379, "dashboard": 8265}
-SERVICES = ("postgres", "mlflow", "ray-head", "ray-worker")  # start order; stopped in reverse
 STOP_SIGNALS = {"postgres": signal.SIGINT}  # PostgreSQL's fast shutdown (SIGTERM waits for clients)
-
-
-class ClusterError(UserError):
-    """A service that cannot be started or stopped (reported in one line)."""
-
-
-@dataclass(frozen=True)
-class Ports:
-    """Loopback ports of the local cluster: outside Ray's worker-port range (10002-19999)."""
-
-    postgres: int = 25432
-    mlflow: int = 25000
-    ray: int = 26379
-    dashboard: int = 28265
-
-
-# ---------------------------------------------------------------------------------------------
-# The service commands, shared with docker-compose.yml (tests/test_compose.py compares them).
-
-
-def mlflow_command(*, backend_uri: str, artifacts: str, host: str, port: int, allowed_hosts: str) -> list[str]:
-    # --app-name basic-auth: every API call needs the admin's (or a user's) credentials; /health stays open.
-    return ["mlflow", "server", "--app-name", "basic-auth", "--backend-store-uri", backend_uri,
-            "--artifacts-destination", artifacts, "--serve-artifacts", "--host", host, "--port", str(port),
-            "--workers", "2", "--allowed-hosts", allowed_hosts]
-
-
-def auth_ini(database_uri: str) -> str:
-    """The MLflow basic-auth app's config: its user store at ``database_uri``; the admin user is
-    created on the first start from MLFLOW_AUTH_ADMIN_USERNAME / MLFLOW_AUTH_ADMIN_PASSWORD.
-    Logged-in users may read every experiment (a research team's shared store)."""
-    return ("[mlflow]\n"
-            "default_permission = READ\n"
-            f"database_uri = {database_uri}\n"
-            "authorization_function = mlflow.server.auth:authenticate_request_basic_auth\n")
-
-
-def ray_head_command(*, port: int, dashboard_host: str, dashboard_port: int, num_cpus: int | str) -> list[str]:
-    return ["ray", "start", "--head", "--port", str(port), "--dashboard-host", dashboard_host,
-            "--dashboard-port", str(dashboard_port), "--num-cpus", str(num_cpus), "--disable-usage-stats", "--block"]
-
-
-def ray_worker_command(*, address: str, num_cpus: int | str) -> list[str]:
-    return ["ray", "start", "--address", address, "--num-cpus", str(num_cpus), "--disable-usage-stats", "--block"]
-
-
-def postgres_uri(creds: Mapping[str, str], host: str, port: int) -> str:
-    return (f"postgresql://{creds['POSTGRES_USER']}:{creds['POSTGRES_PASSWORD']}@{host}:{port}/"
-            f"{creds['POSTGRES_DB']}")
-
-
-def read_env_file(path: Path = ENV_FILE) -> dict[str, str]:
-    """KEY=VALUE lines (comments and blanks skipped), as docker compose reads an env_file."""
-    values: dict[str, str] = {}
-    for raw in path.read_text().splitlines():
-        line = raw.strip()
-        if not line or line.startswith("#") or "=" not in line:
-            continue
-        key, value = line.split("=", 1)
-        values[key.strip()] = value.strip().strip("'\"")
-    return values
-
-
-def credentials(env: Mapping[str, str] | None = None, local_env: Path = LOCAL_ENV_FILE) -> dict[str, str]:
-    """cluster.env's dev-only defaults < cluster.local.env < the environment (as compose reads them)."""
-    env = os.environ if env is None else env
-    defaults = read_env_file(ENV_FILE)
-    if local_env.exists():
-        defaults.update(read_env_file(local_env))
-    return {key: env.get(key) or defaults[key] for key in CREDENTIALS}
-
-
-def ensure_secrets(local_env: Path = LOCAL_ENV_FILE, env: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The cluster's secrets: the environment < cluster.local.env; each one missing from both is
-    generated and appended to ``local_env`` (created readable by its owner only)."""
-    env = os.environ if env is None else env
-    known = read_env_file(local_env) if local_env.exists() else {}
-    missing = [key for key in SECRETS if not (env.get(key) or known.get(key))]
-    if missing:
-        new = not local_env.exists()
-        with open(local_env, "a") as out:
-            if new:
-                local_env.chmod(0o600)
-                out.write("# Secrets of this machine's auxrl cluster (git-ignored; read by docker compose and\n"
-                          "# scripts/local-cluster). Generated where absent; edit them before the first `up`.\n")
-            for key in missing:
-                known[key] = SECRETS[key]()
-                out.write(f"{key}={known[key]}\n")
-        log.info("generated %s in %s", ", ".join(missing), local_env)
-    return {key: env.get(key) or known[key] for key in SECRETS}
-
-
-# ---------------------------------------------------------------------------------------------
-# Processes.
-
-
-def _proc_table() -> dict[int, tuple[str, int]]:
-    """pid -> (state, parent pid) of every process, from /proc."""
-    table = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            with contextlib.suppress(OSError):
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-                table[int(entry.name)] = (fields[0], int(fields[1]))
-    return table
-
-
-def descendants(pid: int) -> list[int]:
-    """Every descendant of pid (Ray starts its workers in sessions of their own)."""
-    children: dict[int, list[int]] = {}
-    for child, (_, parent) in _proc_table().items():
-        children.setdefault(parent, []).append(child)
-    out, todo = [], [pid]
-    while todo:
-        for child in children.get(todo.pop(), []):
-            out.append(child)
-            todo.append(child)
-    return out
-
-
-def is_running(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"  # a zombie has exited
-
-
-def _server_pids(pid: int) -> list[int]:
-    """The process to signal for a clean stop: the service itself, not runuser wrapped around it."""
-    try:
-        wrapped = Path(f"/proc/{pid}/comm").read_text().strip() == "runuser"
-    except OSError:
-        return [pid]
-    return [child for child, (_, parent) in _proc_table().items() if parent == pid] if wrapped else [pid]
-
-
-def _signal_all(pids: list[int], sig: int) -> None:
-    for pid in pids:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, sig)
-
-
-def _which(name: str) -> str:
-    """A console script of this environment (mlflow, ray) before any other on PATH."""
-    local = Path(sys.executable).parent / name
-    return str(local) if local.exists() else (shutil.which(name) or name)
-
-
-def _postgres_bin() -> Path:
-    """The directory of initdb/postgres, installing Debian's postgresql package when missing."""
-    for candidate in (os.environ.get("AUXRL_PG_BIN"), *sorted(map(str, Path("/usr/lib/postgresql").glob("*/bin")),
-                                                                 reverse=True)):
-        if candidate and (Path(candidate) / "initdb").exists():
-            return Path(candidate)
-    found = shutil.which("initdb")
-    if found:
-        return Path(found).resolve().parent
-    if os.geteuid() == 0 and shutil.which("apt-get"):
-        log.info("PostgreSQL is not installed: installing Debian's postgresql package (a minute)")
-        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-        for cmd in (["apt-get", "update", "-qq"], ["apt-get", "install", "-y", "-qq", "postgresql"]):
-            done = subprocess.run(cmd, env=env, capture_output=True, text=True)
-            if done.returncode != 0:
-                raise ClusterError(f"{' '.join(cmd)} failed: {done.stderr.strip()[-500:]}")
-        return _postgres_bin()
-    raise ClusterError("PostgreSQL (initdb, postgres) not found: install it (Debian/Ubuntu: apt-get install "
-                       "postgresql; macOS: brew install postgresql) or set AUXRL_PG_BIN to its bin directory")
 
 
 @dataclass
@@ -297,7 +118,7 @@ class LocalCluster:
     def service(self, name: str) -> Service:
         """The command that runs ``name`` here: the compose command with loopback hosts, ports and paths."""
         if name == "postgres":
-            argv = [str(_postgres_bin() / "postgres"), "-D", str(self.root / "pgdata"), "-p", str(self.ports.postgres),
+            argv = [str(postgres_bin() / "postgres"), "-D", str(self.root / "pgdata"), "-p", str(self.ports.postgres),
                     "-c", "listen_addresses=127.0.0.1", "-c", "unix_socket_directories="]
             return Service(name, self._as_postgres_user(argv), f"tcp:{self.ports.postgres}")
         if name == "mlflow":
@@ -309,7 +130,7 @@ class LocalCluster:
                    "MLFLOW_AUTH_ADMIN_USERNAME": self.secrets["MLFLOW_TRACKING_USERNAME"],
                    "MLFLOW_AUTH_ADMIN_PASSWORD": self.secrets["MLFLOW_TRACKING_PASSWORD"],
                    "MLFLOW_FLASK_SERVER_SECRET_KEY": self.secrets["MLFLOW_FLASK_SERVER_SECRET_KEY"]}
-            return Service(name, [_which("mlflow"), *argv[1:]], f"http:{self.tracking_uri}/health", env=env)
+            return Service(name, [which("mlflow"), *argv[1:]], f"http:{self.tracking_uri}/health", env=env)
         if name == "ray-head":
             argv = ray_head_command(port=self.ports.ray, dashboard_host="127.0.0.1",
                                     dashboard_port=self.ports.dashboard, num_cpus=self.head_cpus)
@@ -321,7 +142,7 @@ class LocalCluster:
             raise ClusterError(f"unknown service {name!r} (one of {', '.join(SERVICES)})")
         # --block stays last; the local-only flags go before it.
         # RAY_AUTH_TOKEN would win over the token file: every node reads the one file.
-        return Service(name, [_which("ray"), *argv[1:-1], *local, argv[-1]], "log:Ray runtime started",
+        return Service(name, [which("ray"), *argv[1:-1], *local, argv[-1]], "log:Ray runtime started",
                        env={"RAY_USAGE_STATS_ENABLED": "0", "RAY_ADDRESS": "", "RAY_AUTH_MODE": "token",
                             "RAY_AUTH_TOKEN_PATH": str(self.token_file)}, unset=("RAY_AUTH_TOKEN",))
 
@@ -387,14 +208,14 @@ class LocalCluster:
             return
         tree = [pid, *descendants(pid)]
         if kill:
-            _signal_all(tree, signal.SIGKILL)
+            signal_all(tree, signal.SIGKILL)
         else:
-            _signal_all(_server_pids(pid), STOP_SIGNALS.get(name, signal.SIGTERM))
+            signal_all(server_pids(pid), STOP_SIGNALS.get(name, signal.SIGTERM))
             deadline = time.monotonic() + grace
             while time.monotonic() < deadline and is_running(pid):
                 time.sleep(0.2)
             tree += [p for p in descendants(pid) if p not in tree]
-            _signal_all(tree, signal.SIGKILL)  # whatever did not stop in time, and strays
+            signal_all(tree, signal.SIGKILL)  # whatever did not stop in time, and strays
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and any(is_running(p) for p in tree):
             time.sleep(0.1)
@@ -422,7 +243,7 @@ class LocalCluster:
                 return
             if kind == "http" and http_ok(target):
                 return
-            if kind == "tcp" and _tcp_open(int(target)):
+            if kind == "tcp" and tcp_open(int(target)):
                 return
             time.sleep(0.5)
         raise ClusterError(f"{service.name} not ready after {timeout:.0f} s (log: {logfile})")
@@ -431,14 +252,14 @@ class LocalCluster:
         data = self.root / "pgdata"
         if (data / "PG_VERSION").exists():
             return
-        pg_bin = _postgres_bin()
+        pg_bin = postgres_bin()
         data.mkdir(parents=True, exist_ok=True)
         pwfile = self.root / "pgpass.tmp"
         pwfile.write_text(self.creds["POSTGRES_PASSWORD"] + "\n")
         if os.geteuid() == 0:
             shutil.chown(data, "postgres", "postgres")
             shutil.chown(pwfile, "postgres", "postgres")
-            _make_traversable(data.parent)
+            make_traversable(data.parent)
         try:
             done = subprocess.run(self._as_postgres_user([
                 str(pg_bin / "initdb"), "-D", str(data), "-U", self.creds["POSTGRES_USER"], f"--pwfile={pwfile}",
@@ -468,19 +289,3 @@ class LocalCluster:
                 cur.execute(sql.SQL("CREATE DATABASE {}").format(sql.Identifier(self.creds["POSTGRES_DB"])))
         conn.close()
 
-
-def _make_traversable(path: Path) -> None:
-    """Let the postgres user reach its data dir (adds only the search bit, o+x, to ancestors)."""
-    for parent in [path, *path.parents]:
-        mode = parent.stat().st_mode
-        if not mode & 0o001:
-            log.info("adding o+x to %s so that the postgres user can reach its data directory", parent)
-            parent.chmod(mode | 0o001)
-
-
-def _tcp_open(port: int) -> bool:
-    import socket
-
-    with socket.socket() as sock:
-        sock.settimeout(1)
-        return sock.connect_ex(("127.0.0.1", port)) == 0
