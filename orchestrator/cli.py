@@ -28,8 +28,15 @@ def _add_tracking_uri(parser, *, spec: bool = False) -> None:
                         help=f"MLflow tracking URI (default: {first}$MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)")
 
 
-def _add_address(parser) -> None:
+def _spec_command(sub, name: str, *, help: str, description: str, spec_help: str, resume_help: str, handler):
+    """A command that runs a spec's trials on Ray: SPEC, --address, --tracking-uri and --resume."""
+    parser = sub.add_parser(name, help=help, description=description)
+    parser.add_argument("spec", help=spec_help)
     parser.add_argument("--address", default=None, help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
+    _add_tracking_uri(parser, spec=True)
+    parser.add_argument("--resume", action="store_true", help=resume_help)
+    parser.set_defaults(handler=handler)
+    return parser
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,21 +60,17 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--experiment", default="auxrl", help="MLflow experiment name (default: auxrl)")
     run.set_defaults(handler=cmd_run)
 
-    sm = sub.add_parser(
-        "submit", help="run every trial of a grid spec on Ray Tune, recorded in MLflow",
+    sm = _spec_command(
+        sub, "submit", help="run every trial of a grid spec on Ray Tune, recorded in MLflow",
         description="Expand SPEC (YAML) into its env x algo x aux x seed (x her) trials, schedule them with Ray "
         "Tune (a local Ray unless --address / $RAY_ADDRESS names a cluster) and record each as an MLflow run "
         "under one parent run for the grid. Ctrl-C stops cleanly; --resume finishes what is missing.",
-    )
-    sm.add_argument("spec", help="grid spec file (see experiments/)")
-    _add_address(sm)
-    _add_tracking_uri(sm, spec=True)
+        spec_help="grid spec file (see experiments/)", resume_help="finish an interrupted grid (same MLflow runs)",
+        handler=cmd_submit)
     sm.add_argument("--dry-run", action="store_true", help="print the trials and a cost estimate; start nothing")
-    sm.add_argument("--resume", action="store_true", help="finish an interrupted grid (same MLflow runs)")
     sm.add_argument("--max-concurrent", type=_non_negative, default=None,
                     help="trials at once (default: the spec's execution.max_concurrent; 0 = as resources allow)")
     sm.add_argument("--no-progress", action="store_true", help="no live progress bar")
-    sm.set_defaults(handler=cmd_submit)
 
     rp = sub.add_parser(
         "report", help="draw the paper's figures and tables from an experiment's MLflow runs",
@@ -86,18 +89,14 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-attach", action="store_true", help="do not attach the report to the parent run")
     rp.set_defaults(handler=cmd_report)
 
-    tn = sub.add_parser(
-        "tune", help="search OFENet widths (and lr) with Optuna on Ray Tune, one study per grid cell",
+    tn = _spec_command(
+        sub, "tune", help="search OFENet widths (and lr) with Optuna on Ray Tune, one study per grid cell",
         description="For every env x algo x task cell (OFENet tasks) of SPEC's grid, run tune.n_trials Optuna "
         "trials (each averaging tune.seeds) with ASHA early stopping on env steps; every trial is an MLflow run "
         "under one parent run per study. Prints and writes the best settings as a spec snippet.",
-    )
-    tn.add_argument("spec", help="spec file with a tune: section (see experiments/tune_widths.yaml)")
-    _add_address(tn)
-    _add_tracking_uri(tn, spec=True)
-    tn.add_argument("--resume", action="store_true", help="add tune.n_trials more trials to the same studies")
+        spec_help="spec file with a tune: section (see experiments/tune_widths.yaml)",
+        resume_help="add tune.n_trials more trials to the same studies", handler=cmd_tune)
     tn.add_argument("--out", default=None, help="where to write the snippet (default: SPEC_NAME.best.yaml)")
-    tn.set_defaults(handler=cmd_tune)
 
     cl = sub.add_parser(
         "cluster", help="the docker-compose topology as local processes: PostgreSQL, MLflow server, Ray head+worker",
@@ -191,12 +190,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
-    from orchestrator.spec import SpecError, load_spec
+    from orchestrator.spec import load_spec
 
-    try:
-        spec = load_spec(args.spec)
-    except SpecError as err:
-        raise UsageError(str(err)) from None
+    spec = load_spec(args.spec)  # a SpecError is a UserError: one line, exit 2
     if args.dry_run:
         from orchestrator.driver import print_dry_run
 
@@ -249,12 +245,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from orchestrator.spec import SpecError, load_spec
+    from orchestrator.spec import load_spec
 
-    try:
-        spec = load_spec(args.spec)
-    except SpecError as err:
-        raise UsageError(str(err)) from None
+    spec = load_spec(args.spec)  # a SpecError is a UserError: one line, exit 2
     if spec.tune is None:
         raise UsageError(f"{args.spec}: no tune: section (see experiments/tune_widths.yaml)")
     from orchestrator.tuning import cells, snippet, tune_spec

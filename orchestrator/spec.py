@@ -16,6 +16,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
+from orchestrator.errors import UserError
 from workers.auxiliary import check_task
 from workers.config import TrialConfig, check_algo, describe_validation_error
 from workers.envs import make_env, resolve_env_id
@@ -25,7 +26,7 @@ from workers.sac import SACConfig
 from workers.td3 import TD3Config
 
 
-class SpecError(ValueError):
+class SpecError(UserError, ValueError):
     """A spec that cannot be run; the message names the field (and line) and the reason."""
 
 
