@@ -73,18 +73,22 @@ def groups_of(runs: Sequence[RunRecord]) -> dict[Group, dict[str, list[RunRecord
     return out
 
 
+def missing_runs(runs: Sequence[RunRecord], expected: dict[tuple, int] | None) -> dict[tuple, int]:
+    """(env, algo, her, aux) -> how many of the spec's trials have no run yet (none without a spec)."""
+    present: dict[tuple, int] = {}
+    for r in runs:
+        present[(r.env, r.algo, r.her, r.aux)] = present.get((r.env, r.algo, r.her, r.aux), 0) + 1
+    return {k: n - present.get(k, 0) for k, n in (expected or {}).items() if n > present.get(k, 0)}
+
+
 def score_cells(runs: Sequence[RunRecord], expected: dict[tuple, int] | None = None) -> list[Cell]:
     """Cells of every group, each run scored by orchestrator.scoring against its group's baseline."""
     data = [r.data() for r in runs]
     # Trials of the spec with no run yet are pending for the scorer: a baseline still to come
     # leaves its group unscored, as in the driver.
-    present: dict[tuple, int] = {}
-    for r in runs:
-        present[(r.env, r.algo, r.her, r.aux)] = present.get((r.env, r.algo, r.her, r.aux), 0) + 1
-    for (env, algo, her, aux), count in (expected or {}).items():
+    for (env, algo, her, aux), count in missing_runs(runs, expected).items():
         data += [RunData(key=f"pending:{env}/{algo}/{her}/{aux}/{i}", env=env, algo=algo, her=her, aux=aux, seed=-1,
-                         status="PENDING", total_steps=0, curve=None)
-                 for i in range(count - present.get((env, algo, her, aux), 0))]
+                         status="PENDING", total_steps=0, curve=None) for i in range(count)]
     scores = {s.run.key: s for s in score_runs(data)}
     cells = []
     for group, by_aux in groups_of(runs).items():

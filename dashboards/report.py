@@ -24,7 +24,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from dashboards.analysis import AUX_ORDER, Aggregate, Cell, Group, aggregate, score_cells, seed_band
+from dashboards.analysis import (
+    AUX_ORDER,
+    Aggregate,
+    Cell,
+    Group,
+    aggregate,
+    missing_runs,
+    score_cells,
+    seed_band,
+)
 from orchestrator.tracking.readback import ExperimentRecord, RunRecord
 
 COLORS = {"none": "#444444", "rwp": "#d62728", "fsp": "#1f77b4", "fsdp": "#2ca02c"}
@@ -143,10 +152,7 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000) -> R
     figures["efficiency_map"], map_notes = efficiency_figure(cells)
     notes += map_notes
     if expected is not None:
-        seen = {(r.env, r.algo, r.her, r.aux): 0 for r in record.runs}
-        for r in record.runs:
-            seen[(r.env, r.algo, r.her, r.aux)] += 1
-        missing = sum(n - seen.get(k, 0) for k, n in expected.items() if n > seen.get(k, 0))
+        missing = sum(missing_runs(record.runs, expected).values())
         if missing:
             notes.insert(0, f"{missing} of {sum(expected.values())} trials of the grid have no run yet")
     else:

@@ -19,9 +19,6 @@ class UsageError(UserError):
     """Bad input: reported as one line, exit status 2, nothing started."""
 
 
-_positive, _non_negative = positive, non_negative
-
-
 def _add_tracking_uri(parser, *, spec: bool = False) -> None:
     first = "the spec's tracking.uri, then " if spec else ""
     parser.add_argument("--tracking-uri", default=None,
@@ -68,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
         spec_help="grid spec file (see experiments/)", resume_help="finish an interrupted grid (same MLflow runs)",
         handler=cmd_submit)
     sm.add_argument("--dry-run", action="store_true", help="print the trials and a cost estimate; start nothing")
-    sm.add_argument("--max-concurrent", type=_non_negative, default=None,
+    sm.add_argument("--max-concurrent", type=non_negative, default=None,
                     help="trials at once (default: the spec's execution.max_concurrent; 0 = as resources allow)")
     sm.add_argument("--no-progress", action="store_true", help="no live progress bar")
 
@@ -84,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_tracking_uri(rp)
     rp.add_argument("--out", default=None, help="output directory (default: reports/EXPERIMENT)")
     rp.add_argument("--format", default="png", help="figure formats, comma-separated: png, svg, pdf")
-    rp.add_argument("--smooth", type=_positive, default=3,
+    rp.add_argument("--smooth", type=positive, default=3,
                     help="trailing moving average over K evaluations for the curves (1 = none)")
     rp.add_argument("--no-attach", action="store_true", help="do not attach the report to the parent run")
     rp.set_defaults(handler=cmd_report)
@@ -112,13 +109,13 @@ def build_parser() -> argparse.ArgumentParser:
     cl.add_argument("service", nargs="?", choices=SERVICES,
                     help="one service (for start, stop, restart, kill)")
     cl.add_argument("--root", default=".cluster", help="data, logs and pids of the cluster")
-    cl.add_argument("--head-cpus", type=_non_negative, default=1, help="CPUs the Ray head offers to trials")
-    cl.add_argument("--worker-cpus", type=_positive, default=1, help="CPUs of the Ray worker")
+    cl.add_argument("--head-cpus", type=non_negative, default=1, help="CPUs the Ray head offers to trials")
+    cl.add_argument("--worker-cpus", type=positive, default=1, help="CPUs of the Ray worker")
     ports = cl.add_argument_group("loopback ports (kept in ROOT/cluster.json after the first up)")
-    ports.add_argument("--postgres-port", type=_positive, default=None, help="PostgreSQL (default 25432)")
-    ports.add_argument("--mlflow-port", type=_positive, default=None, help="MLflow server (default 25000)")
-    ports.add_argument("--ray-port", type=_positive, default=None, help="Ray GCS (default 26379)")
-    ports.add_argument("--dashboard-port", type=_positive, default=None, help="Ray dashboard (default 28265)")
+    ports.add_argument("--postgres-port", type=positive, default=None, help="PostgreSQL (default 25432)")
+    ports.add_argument("--mlflow-port", type=positive, default=None, help="MLflow server (default 25000)")
+    ports.add_argument("--ray-port", type=positive, default=None, help="Ray GCS (default 26379)")
+    ports.add_argument("--dashboard-port", type=positive, default=None, help="Ray dashboard (default 28265)")
     cl.set_defaults(handler=cmd_cluster)
 
     ui = sub.add_parser(
@@ -130,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_tracking_uri(ui)
     ui.add_argument("--host", default="127.0.0.1", help="address to serve the UI on")
-    ui.add_argument("--port", type=_positive, default=5000, help="port to serve the UI on")
+    ui.add_argument("--port", type=positive, default=5000, help="port to serve the UI on")
     ui.set_defaults(handler=cmd_ui)
 
     envs = sub.add_parser("envs", help="list the environments: the paper's, their aliases, all registered ids")
@@ -148,7 +145,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError("--resume needs --checkpoint-dir (where the checkpoint is)")
     cfg = trial_config_from_args(args)
     uri = resolve_tracking_uri(args.tracking_uri)
-    if not args.resume and (problem := writable_dir_problem(cfg.checkpoint_dir)):
+    if problem := writable_dir_problem(cfg.checkpoint_dir):
         raise UsageError(f"--checkpoint-dir {cfg.checkpoint_dir}: {problem}")
     try:
         trial = Trial(cfg)
@@ -162,8 +159,6 @@ def cmd_run(args: argparse.Namespace) -> int:
             except FileNotFoundError:
                 raise UsageError(f"--resume: no checkpoint at {path}") from None
             log.info("resumed from %s at step %d", path, trial.step)
-            if problem := writable_dir_problem(cfg.checkpoint_dir):
-                raise UsageError(f"--checkpoint-dir {cfg.checkpoint_dir}: {problem}")
         log.info("%s on %s, tracking in %s (experiment %r)", cfg.run_name, trial.device, uri, args.experiment)
         check_store(uri)
         run = RunRecorder(cfg, tracking_uri=uri, experiment=args.experiment)
@@ -333,8 +328,9 @@ def cmd_ui(args: argparse.Namespace) -> int:
     if served:
         print(f"the tracking server {uri} serves its own UI")
         return 0
-    mlflow = Path(sys.executable).parent / "mlflow"
-    argv = [str(mlflow), "ui", "--backend-store-uri", uri, "--host", args.host, "--port", str(args.port)]
+    from orchestrator.cluster.processes import which
+
+    argv = [which("mlflow"), "ui", "--backend-store-uri", uri, "--host", args.host, "--port", str(args.port)]
     print(f"starting MLflow's UI on {base} (Ctrl-C stops it)", flush=True)
     os.execv(argv[0], argv)
 

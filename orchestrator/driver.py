@@ -18,7 +18,7 @@ import logging
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -48,11 +48,11 @@ class SubmitError(UserError):
 class GridState:
     """``auxrl-grid.json``: what a later ``--resume`` must know before it lets Tune restore."""
 
-    format: int
     grid: str
     digest: str
     tracking_uri: str
     parent_run_id: str
+    format: int = GRID_FORMAT
     finished: bool = False
     trials_finished: int = 0
     trials_failed: int = 0
@@ -109,9 +109,9 @@ class RecordingCallback(tune.Callback):
         return {"format": GRID_FORMAT, "grid": self.grid, "digest": self.digest}
 
     def __setstate__(self, state: dict) -> None:
-        if not isinstance(state, dict) or state.get("format") != GRID_FORMAT:
-            raise IncompatibleGrid(f"callback state of format {state.get('format') if isinstance(state, dict) else '?'}"
-                                   f" (this auxrl reads {GRID_FORMAT})")
+        found = state.get("format") if isinstance(state, dict) else None
+        if found != GRID_FORMAT:
+            raise IncompatibleGrid(f"callback state of format {found} (this auxrl reads {GRID_FORMAT})")
         self.__init__(state["grid"], state["digest"])
 
     @property
@@ -240,15 +240,15 @@ def print_dry_run(spec: GridSpec, out=None) -> None:
         print(f"  note: {note}", file=out)
 
 
-def _check_resumable(experiment_path: str, spec: GridSpec) -> GridState:
+def _check_resumable(experiment_path: str, digest: str) -> GridState:
     """The grid's record, if Tune can restore the directory and it runs this spec; else one line."""
     state = GridState.read(experiment_path)
     if state is None:
         raise _incompatible(experiment_path, f"was written by another auxrl version (no {GRID_FILE} of format "
                                              f"{GRID_FORMAT})")
-    if state.digest != spec.digest():
+    if state.digest != digest:
         raise SubmitError(f"{experiment_path} holds grid {state.grid!r} of another spec (digest {state.digest}, "
-                          f"this spec {spec.digest()}): rename the grid (name:) or remove that directory to run "
+                          f"this spec {digest}): rename the grid (name:) or remove that directory to run "
                           f"this spec")
     if not state.finished and not tune.Tuner.can_restore(experiment_path):
         raise _incompatible(experiment_path, "holds no Tune state that can be restored")
@@ -262,6 +262,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     trial starts is checked first (tracking URI and store, storage, the resumed directory, the Ray
     cluster): each failure is a SubmitError with nothing started and nothing recorded."""
     trials: dict[str, TrialConfig] = {cfg.key: cfg for cfg in spec.trials()}
+    digest = spec.digest()
     storage = str(spec.storage_root)
     experiment_path = os.path.join(storage, spec.name)
     uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
@@ -273,7 +274,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     if not resume and exists:
         raise SubmitError(f"a grid named {spec.name!r} already exists at {experiment_path}: finish it with "
                           f"--resume, or rename the grid (name:) / remove that directory")
-    previous = _check_resumable(experiment_path, spec) if resume else None
+    previous = _check_resumable(experiment_path, digest) if resume else None
     if previous is not None and previous.finished:
         return SubmitResult(finished=previous.trials_finished, failed=previous.trials_failed, interrupted=False,
                             parent_run_id=previous.parent_run_id, experiment_path=experiment_path,
@@ -281,11 +282,10 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     limit_http_retries()
     check_store(uri)
     init_ray(address, **(ray_init_kwargs or {}))
-    recorder = GridRecorder(tracking_uri=uri, experiment=spec.name, grid_name=spec.name, digest=spec.digest(),
+    recorder = GridRecorder(tracking_uri=uri, experiment=spec.name, grid_name=spec.name, digest=digest,
                             trials=trials, spill_path=os.path.join(experiment_path, SPILL_FILE))
     parent = recorder.open_parent(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
-    state = GridState(format=GRID_FORMAT, grid=spec.name, digest=spec.digest(), tracking_uri=uri,
-                      parent_run_id=parent)
+    state = GridState(grid=spec.name, digest=digest, tracking_uri=uri, parent_run_id=parent)
     state.write(experiment_path)
     log.info("grid %s: %d trials, tracking %s (parent run %s), Tune storage %s", spec.name, len(trials), uri, parent,
              experiment_path)
@@ -298,7 +298,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
         {"key": key, "trial": trials[key].model_dump(mode="json"), "checkpoint_every": spec.execution.checkpoint_every}
         for key in ordered
     ])}
-    _LIVE[(spec.name, spec.digest())] = _LiveGrid(recorder, total_steps=sum(c.steps for c in trials.values()),
+    _LIVE[(spec.name, digest)] = _LiveGrid(recorder, total_steps=sum(c.steps for c in trials.values()),
                                                   progress=progress)
     concurrent = spec.execution.max_concurrent if max_concurrent is None else max_concurrent
     if resume:
@@ -317,8 +317,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
             tune_config=tune.TuneConfig(max_concurrent_trials=concurrent or None, reuse_actors=True,
                                         trial_dirname_creator=lambda t: t.trial_id),
             run_config=tune.RunConfig(
-                name=spec.name, storage_path=storage, verbose=0, callbacks=[RecordingCallback(spec.name,
-                                                                                              spec.digest())],
+                name=spec.name, storage_path=storage, verbose=0, callbacks=[RecordingCallback(spec.name, digest)],
                 failure_config=tune.FailureConfig(max_failures=spec.execution.max_failures),
                 checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
             ),
@@ -330,7 +329,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        _LIVE.pop((spec.name, spec.digest()), None)
+        _LIVE.pop((spec.name, digest), None)
     rows = recorder.score()
     finished = sum(r["status"] == "FINISHED" for r in rows)
     failed = sum(r["status"] == "FAILED" for r in rows)
@@ -343,8 +342,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
         log.error("tracking server %s did not take %d writes; they are saved in %s and delivered by "
                   "`auxrl submit SPEC --resume` once it answers", uri, undelivered, recorder.spill_path)
     if not interrupted and not undelivered:
-        GridState(format=GRID_FORMAT, grid=spec.name, digest=spec.digest(), tracking_uri=uri, parent_run_id=parent,
-                  finished=True, trials_finished=finished, trials_failed=failed).write(experiment_path)
+        replace(state, finished=True, trials_finished=finished, trials_failed=failed).write(experiment_path)
     log.info("grid %s: %d finished, %d failed in %.0f s", spec.name, finished, failed, time.perf_counter() - start)
     return SubmitResult(finished=finished, failed=failed, interrupted=interrupted or undelivered > 0,
                         parent_run_id=parent, experiment_path=experiment_path, undelivered=undelivered,

@@ -18,7 +18,6 @@ def writable_dir_problem(path: str | None) -> str | None:
     that nothing is left behind and a read-only mount, a file in the way or a missing permission
     shows before any work is done, not at the first checkpoint.
     """
-    import os
     import tempfile
     from pathlib import Path
 
@@ -35,6 +34,4 @@ def writable_dir_problem(path: str | None) -> str | None:
             pass
     except OSError as err:
         return f"cannot write in {existing}: {err.strerror or err}"
-    if existing != target and not os.access(existing, os.W_OK | os.X_OK):
-        return f"cannot create directories in {existing}"
     return None

@@ -85,18 +85,7 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None) -> Expe
             spec_text = mlflow.artifacts.load_text(f"{parent.info.artifact_uri}/spec.yaml")
         except Exception:  # an older or hand-made parent without the spec
             spec_text = None
-    records = []
-    for run in trials:
-        metric = score_metric(run.data.metrics)
-        curve = None
-        if metric in run.data.metrics:
-            curve = history_curve(client, run.info.run_id, metric)
-        tags, params = run.data.tags, run.data.params
-        records.append(RunRecord(
-            run_id=run.info.run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
-            her=tags.get("her", "false") == "true", status=run.info.status,
-            total_steps=int(params.get("steps", curve.steps[-1] if curve else 0)), metric=metric, curve=curve,
-        ))
+    records = [_record(client, run) for run in trials]
     return ExperimentRecord(experiment=experiment, runs=records, parent_run_id=parent.info.run_id if parent else None,
                             spec_text=spec_text, expected=expected_counts(spec_text))
 
@@ -122,6 +111,18 @@ def attach_artifacts(parent_run_id: str, directory: str | os.PathLike, *, tracki
         parent_run_id, str(directory), artifact_path)
 
 
+def _record(client, run) -> RunRecord:
+    """One auxrl trial run as a RunRecord, with its scored curve."""
+    metric = score_metric(run.data.metrics)
+    curve = history_curve(client, run.info.run_id, metric) if metric in run.data.metrics else None
+    tags, params = run.data.tags, run.data.params
+    return RunRecord(
+        run_id=run.info.run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
+        her=tags.get("her", "false") == "true", status=run.info.status,
+        total_steps=int(params.get("steps", curve.steps[-1] if curve else 0)), metric=metric, curve=curve,
+    )
+
+
 def baseline_runs(experiment: str, cfg: TrialConfig, *, tracking_uri: str | None = None) -> list[RunData]:
     """The baseline (aux none) runs of cfg's env x algo x her group in ``experiment``, for the
     scorer's reference (``auxrl tune`` normalises its objective by it)."""
@@ -133,14 +134,7 @@ def baseline_runs(experiment: str, cfg: TrialConfig, *, tracking_uri: str | None
     runs = client.search_runs([exp.experiment_id], filter_string=(
         f"tags.`auxrl.kind` = 'trial' and tags.env = '{cfg.env}' and tags.algo = '{cfg.algo}' "
         f"and tags.aux = 'none' and tags.her = '{her}'"))
-    out = []
-    for run in runs:
-        metric = score_metric(run.data.metrics)
-        curve = history_curve(client, run.info.run_id, metric) if metric in run.data.metrics else None
-        out.append(RunData(key=run.info.run_id, env=cfg.env, algo=cfg.algo, her=cfg.her, aux="none",
-                           seed=int(run.data.tags.get("seed", 0)), status=run.info.status,
-                           total_steps=int(run.data.params.get("steps", 0)), curve=curve, metric=metric))
-    return out
+    return [_record(client, run).data() for run in runs]
 
 
 def log_figures(run_id: str, figures: dict[str, Any], *, tracking_uri: str | None = None) -> None:
