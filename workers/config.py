@@ -45,6 +45,9 @@ class TrialConfig(BaseModel):
     checkpoint_dir: str | None = Field(None, description="where checkpoints go (needed by checkpoint_every)")
     device: str = Field("auto", description="auto (CUDA when present), cpu, cuda or cuda:N")
     threads: int = Field(1, gt=0, description="torch intra-op threads")
+    precision: Literal["fp32", "bf16", "auto"] = Field(
+        "fp32", description="matmuls of the training updates: fp32, bf16 (autocast; weights and optimiser state stay "
+        "fp32) or auto (bf16 where the CPU/GPU has it in hardware)")
     ofenet: OFENetConfig = Field(default_factory=OFENetConfig)
     td3: TD3Config = Field(default_factory=TD3Config)
     sac: SACConfig = Field(default_factory=SACConfig)

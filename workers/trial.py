@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 
 from workers.auxiliary import aux_target, target_size
 from workers.config import TrialConfig
+from workers.device import resolve_device, resolve_precision, update_context
 from workers.envs import make_env
 from workers.her import HerReplayBuffer
 from workers.ofenet import AuxLearner, Features, OFENet
@@ -51,15 +52,6 @@ class SeedStream(enum.IntEnum):
 
 MetricsSink = Callable[[int, dict[str, float]], None]
 """Receives (env step, metrics) for every train/aux/time report and every evaluation."""
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"device {name!r} requested but CUDA is not available on this machine")
-    return device
 
 
 def reset_seed(seed: int, *stream: int) -> int:
@@ -98,6 +90,8 @@ class Trial:
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
         self.device = resolve_device(cfg.device)
+        self.precision = resolve_precision(cfg.precision, self.device)
+        self._update_context = update_context(self.precision, self.device)
         torch.manual_seed(cfg.seed)
         self.env, self.info = make_env(cfg.env)
         self.eval_env, _ = make_env(cfg.env)
@@ -181,9 +175,10 @@ class Trial:
 
     def _train_step(self) -> None:
         batch = self.buffer.sample(self.cfg.batch)
-        if self.aux is not None:
-            self._accumulate(self._aux_update(batch))
-        self._accumulate(self.agent.update(batch))
+        with self._update_context():
+            if self.aux is not None:
+                self._accumulate(self._aux_update(batch))
+            self._accumulate(self.agent.update(batch))
 
     def evaluate(self) -> Evaluation:
         returns, lengths, successes, any_successes = [], [], [], []
