@@ -111,3 +111,25 @@ def test_auxiliary_loss_decreases_on_a_fixed_batch():
     for _ in range(200):
         last = learner.update(obs, act, target)["aux/loss"]
     assert last < 0.2 * first
+
+
+def test_the_preallocated_feature_pass_equals_the_concatenating_one():
+    """Without autograd the blocks write into one feature tensor: the very same numbers, fp32 and bf16."""
+    from workers.ofenet import run_stack
+
+    torch.manual_seed(0)
+    net = OFENet(17, 6, 17, layers=8, units=30, cfg=OFENetConfig())
+    net.train()
+    net(torch.randn(64, 17), torch.randn(64, 6))  # running statistics away from their initial values
+    net.eval()
+    x = torch.randn(32, 17)
+    with torch.no_grad():
+        assert torch.equal(run_stack(net.phi_o, x), net.phi_o(x))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            fast, plain = run_stack(net.phi_o, x), net.phi_o(x)
+    assert fast.dtype == torch.bfloat16
+    assert torch.allclose(fast.float(), plain.float(), atol=0.05, rtol=0.02)
+    with torch.enable_grad():  # with autograd the concatenating pass runs (gradients reach the input)
+        x.requires_grad_(True)
+        run_stack(net.phi_o, x).sum().backward()
+    assert x.grad is not None

@@ -103,3 +103,12 @@ def test_time_limit_truncation_is_stored_as_truncated_not_terminated():
     assert trial.buffer.truncated[:200].sum() == 1 and trial.buffer.truncated[199] == 1
     assert trial.buffer.terminated[:200].sum() == 0
     trial.close()
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_bf16_updates_run_deterministically(algo):
+    """precision: bf16 autocasts the updates' matmuls and stays reproducible (whether learning is
+    unchanged is benchmarks/learning_precision.py's question, not a unit test's)."""
+    a = returns(run_trial(tiny(algo=algo, precision="bf16"), progress=False))
+    assert a == returns(run_trial(tiny(algo=algo, precision="bf16"), progress=False))
+    assert all(np.isfinite(r) for _, r in a)

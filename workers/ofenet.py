@@ -54,6 +54,30 @@ def dense_stack(in_dim: int, layers: int, units: int, cfg: OFENetConfig) -> nn.S
     return nn.Sequential(*(DenseBlock(in_dim + i * units, units, cfg) for i in range(layers)))
 
 
+def run_stack(blocks: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """The blocks' output, [out_L, ..., out_1, x]: the same as ``blocks(x)``.
+
+    Without autograd (the agent's feature passes, acting) every block writes its output once into
+    one preallocated feature tensor, right to left, instead of copying all earlier features again
+    in a ``torch.cat`` per block (O(layers^2) copies). With autograd the blocks run as they are:
+    writing into a tensor that earlier blocks saved for backward is not allowed.
+    """
+    if torch.is_grad_enabled() or not blocks:
+        return blocks(x)
+    units = blocks[0].linear.out_features
+    n, width = x.shape[0], x.shape[1] + len(blocks) * units
+    device = x.device.type
+    dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else x.dtype
+    z = torch.empty(n, width, dtype=dtype, device=x.device)
+    start = width - x.shape[1]
+    z[:, start:] = x
+    for block in blocks:
+        inputs = z[:, start:]
+        start -= units
+        z[:, start:start + units] = block.act(block.norm(block.linear(inputs)))
+    return z
+
+
 class OFENet(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, target_size: int, *, layers: int, units: int,
                  cfg: OFENetConfig):
@@ -66,10 +90,10 @@ class OFENet(nn.Module):
         self.head = nn.Linear(self.z_oa_dim, target_size)
 
     def z_o(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.phi_o(obs)
+        return run_stack(self.phi_o, obs)
 
     def z_oa(self, z_o: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return self.phi_oa(torch.cat([z_o, act], dim=-1))
+        return run_stack(self.phi_oa, torch.cat([z_o, act], dim=-1))
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return self.head(self.z_oa(self.z_o(obs), act))
