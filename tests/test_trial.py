@@ -112,3 +112,42 @@ def test_bf16_updates_run_deterministically(algo):
     a = returns(run_trial(tiny(algo=algo, precision="bf16"), progress=False))
     assert a == returns(run_trial(tiny(algo=algo, precision="bf16"), progress=False))
     assert all(np.isfinite(r) for _, r in a)
+
+
+def _one_episode_at_a_time(trial: Trial) -> tuple[list[float], list]:
+    """The oracle: each evaluation episode alone, one actor forward per step (as before batching)."""
+    from workers.envs import make_env
+    from workers.trial import SeedStream, reset_seed
+
+    env = make_env(trial.cfg.env)[0]
+    returns_, successes = [], []
+    for ep in range(trial.cfg.eval_episodes):
+        obs, _ = env.reset(seed=reset_seed(trial.cfg.seed, SeedStream.EVAL_RESET, ep))
+        done, ret, info = False, 0.0, {}
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(trial.to_env_action(
+                trial.agent.act(obs, deterministic=True)))
+            ret += float(reward)
+            done = terminated or truncated
+        returns_.append(ret)
+        successes.append(info.get("is_success"))
+    env.close()
+    return returns_, successes
+
+
+@pytest.mark.parametrize(("env", "algo", "aux", "episodes"), [
+    ("Pendulum-v1", "td3", "fsp", 5), ("Pendulum-v1", "sac", "none", 5), ("Hopper-v5", "sac", "fsp", 3),
+    ("FetchSlideDense-v4", "td3", "none", 23),  # more episodes than EVAL_BATCH: two rounds
+])
+def test_batched_evaluation_gives_the_returns_of_one_episode_at_a_time(env, algo, aux, episodes):
+    trial = Trial(tiny(env=env, algo=algo, aux=aux, steps=200, warmup_steps=100, eval_every=200,
+                       eval_episodes=episodes))
+    trial.run(progress=False)  # a trained (not initial) policy
+    evaluation = trial.evaluate()
+    returns_, successes = _one_episode_at_a_time(trial)
+    # The same episodes from the same seeds; a batched matmul rounds the last bits of an action
+    # differently from a one-row one, hence the tolerance.
+    assert evaluation.ret == pytest.approx(np.mean(returns_), rel=1e-6)
+    if successes[0] is not None:
+        assert evaluation.success_rate == pytest.approx(np.mean(successes))
+    trial.close()

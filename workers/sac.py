@@ -87,6 +87,13 @@ class SAC:
             action = torch.tanh(self.actor(z_o)[0]) if deterministic else self.actor.sample(z_o)[0]
         return action[0].cpu().numpy()
 
+    @torch.no_grad()
+    def policy(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic actions (tanh of the mean) for a batch of observations (evaluation)."""
+        with self.features.agent_view():
+            mu, _ = self.actor(self.features.z_o(torch.as_tensor(obs, device=self.device)))
+            return torch.tanh(mu).cpu().numpy()
+
     def update(self, batch: Batch) -> dict[str, float]:
         cfg = self.cfg
         n = batch.obs.shape[0]

@@ -62,6 +62,12 @@ class TD3:
             action = (action + self.cfg.exploration_noise * torch.randn_like(action)).clamp(-1.0, 1.0)
         return action.cpu().numpy()
 
+    @torch.no_grad()
+    def policy(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic actions for a batch of observations (evaluation: one forward for all episodes)."""
+        with self.features.agent_view():
+            return self.actor(self.features.z_o(torch.as_tensor(obs, device=self.device))).cpu().numpy()
+
     def update(self, batch: Batch) -> dict[str, float]:
         cfg = self.cfg
         n = batch.obs.shape[0]

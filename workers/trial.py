@@ -42,6 +42,9 @@ log = logging.getLogger(__name__)
 CHECKPOINT_FILE = "checkpoint.pt"
 
 
+EVAL_BATCH = 20  # evaluation episodes stepped together (environments kept for it)
+
+
 class SeedStream(enum.IntEnum):
     """The independent random streams one ``seed`` feeds (``reset_seed(seed, stream, ...)``)."""
 
@@ -94,7 +97,7 @@ class Trial:
         self._update_context = update_context(self.precision, self.device)
         torch.manual_seed(cfg.seed)
         self.env, self.info = make_env(cfg.env)
-        self.eval_env, _ = make_env(cfg.env)
+        self.eval_envs: list = []  # made at the first evaluation, EVAL_BATCH at most
         self.rng = np.random.default_rng(reset_seed(cfg.seed, SeedStream.WARMUP_ACTIONS))
         space = self.env.action_space
         self.act_low, self.act_scale = space.low.astype(np.float32), ((space.high - space.low) / 2).astype(np.float32)
@@ -181,27 +184,45 @@ class Trial:
             self._accumulate(self.agent.update(batch))
 
     def evaluate(self) -> Evaluation:
-        returns, lengths, successes, any_successes = [], [], [], []
-        for ep in range(self.cfg.eval_episodes):
-            obs, _ = self.eval_env.reset(seed=reset_seed(self.cfg.seed, SeedStream.EVAL_RESET, ep))
-            done, ret, length, info, succeeded = False, 0.0, 0, {}, False
-            while not done:
-                action = self.agent.act(obs, deterministic=True)
-                obs, reward, terminated, truncated, info = self.eval_env.step(self.to_env_action(action))
-                ret += float(reward)
-                length += 1
-                succeeded = succeeded or bool(info.get("is_success", False))
-                done = terminated or truncated
-            returns.append(ret)
-            lengths.append(length)
-            if "is_success" in info:  # scored at the episode's last step (paper Sect. 4.3)
-                successes.append(float(info["is_success"]))
-                any_successes.append(float(succeeded))
+        """``eval_episodes`` deterministic episodes, up to EVAL_BATCH of them stepping together with
+        one batched actor forward per step. Episode ``ep`` resets from the same seed, and its
+        return is summed in the same order, as one-at-a-time evaluation would."""
+        n = self.cfg.eval_episodes
+        while len(self.eval_envs) < min(n, EVAL_BATCH):
+            self.eval_envs.append(make_env(self.cfg.env)[0])
+        episodes = [result for first in range(0, n, EVAL_BATCH)
+                    for result in self._evaluate_together(range(first, min(first + EVAL_BATCH, n)))]
+        returns, lengths, last, anywhere = zip(*episodes, strict=True)
+        goal = last[0] is not None  # is_success reported: scored at the last step (paper Sect. 4.3)
         return Evaluation(
             step=self.step, ret=float(np.mean(returns)), length=float(np.mean(lengths)),
-            success_rate=float(np.mean(successes)) if successes else None,
-            success_any=float(np.mean(any_successes)) if any_successes else None,
+            success_rate=float(np.mean(last)) if goal else None,
+            success_any=float(np.mean(anywhere)) if goal else None,
         )
+
+    def _evaluate_together(self, episodes: range) -> list[tuple[float, int, float | None, float]]:
+        """(return, length, success at the last step or None, success at any step) per episode."""
+        envs = self.eval_envs[:len(episodes)]
+        obs = [env.reset(seed=reset_seed(self.cfg.seed, SeedStream.EVAL_RESET, ep))[0]
+               for env, ep in zip(envs, episodes, strict=True)]
+        ret, length = [0.0] * len(envs), [0] * len(envs)
+        last: list[float | None] = [None] * len(envs)
+        anywhere = [False] * len(envs)
+        active = list(range(len(envs)))
+        while active:
+            actions = self.agent.policy(np.stack([obs[i] for i in active]))
+            running = []
+            for i, action in zip(active, actions, strict=True):
+                obs[i], reward, terminated, truncated, info = envs[i].step(self.to_env_action(action))
+                ret[i] += float(reward)
+                length[i] += 1
+                anywhere[i] = anywhere[i] or bool(info.get("is_success", False))
+                if terminated or truncated:
+                    last[i] = float(info["is_success"]) if "is_success" in info else None
+                else:
+                    running.append(i)
+            active = running
+        return [(ret[i], length[i], last[i], float(anywhere[i])) for i in range(len(envs))]
 
     def run(self, sink: MetricsSink | None = None, *, progress: bool = True,
             on_evaluation: Callable[[Trial, Evaluation], None] | None = None,
@@ -312,7 +333,8 @@ class Trial:
 
     def close(self) -> None:
         self.env.close()
-        self.eval_env.close()
+        for env in self.eval_envs:
+            env.close()
 
 
 def run_trial(cfg: TrialConfig, sink: MetricsSink | None = None, *, progress: bool = True) -> list[Evaluation]:
