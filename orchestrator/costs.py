@@ -1,9 +1,8 @@
 """Cost estimates for ``auxrl submit --dry-run``, from throughput measured on this project's machines.
 
-STEPS_PER_SEC holds training env steps/s at 1 torch thread, as printed by
-``benchmarks/throughput.py`` (HalfCheetah-v5) and ``benchmarks/learning_pendulum.py``
-(Pendulum-v1) on the 2-core Xeon development machine; see README "Benchmarks". Environments
-not measured are assumed to train at HalfCheetah's rate, and the estimate says so.
+STEPS_PER_SEC holds training env steps/s at 1 torch thread on every paper environment, as
+printed by ``benchmarks/throughput.py --rates``; see README "Benchmarks". An environment not in
+the table is assumed to train at HalfCheetah's rate, and the estimate says so.
 """
 
 from __future__ import annotations
@@ -12,28 +11,45 @@ from collections.abc import Iterable
 
 from workers.config import TrialConfig
 
-# (env, algo, uses OFENet) -> training env steps/s, 1 thread, batch 256, Table 1 OFENet preset.
-# Measured 2026-12-13 (benchmarks/results/): HalfCheetah rates are training steps only;
-# Pendulum rates are whole 15k-step trials (warm-up and evaluations included), OFENet averaged
-# over rwp/fsp/fsdp.
-STEPS_PER_SEC: dict[tuple[str, str, bool], float] = {
-    ("HalfCheetah-v5", "td3", False): 148.3,
-    ("HalfCheetah-v5", "td3", True): 33.4,
-    ("HalfCheetah-v5", "sac", False): 94.1,
-    ("HalfCheetah-v5", "sac", True): 25.6,
-    ("Pendulum-v1", "td3", False): 145.6,
-    ("Pendulum-v1", "td3", True): 89.8,
-    ("Pendulum-v1", "sac", False): 91.7,
-    ("Pendulum-v1", "sac", True): 71.5,
+# (env, algo, uses OFENet, HER) -> training env steps/s, 1 thread, batch 256 (HER: her_config's), Table 1
+# OFENet preset, the default path (precision auto: bf16 on this CPU). Measured 2026-12-14 with
+# `benchmarks/throughput.py --rates --steps 1000` (benchmarks/results/throughput_rates.txt): training
+# steps only, one measurement at a time in a fresh process.
+MEASURED_ON = "a 2-core AMD EPYC VM (AVX512-BF16), 1 torch thread"
+STEPS_PER_SEC: dict[tuple[str, str, bool, bool], float] = {
+    ("Pendulum-v1", "td3", False, False): 362.1,
+    ("Pendulum-v1", "td3", True, False): 233.6,
+    ("Pendulum-v1", "sac", False, False): 238.3,
+    ("Pendulum-v1", "sac", True, False): 169.4,
+    ("Hopper-v5", "td3", False, False): 343.0,
+    ("Hopper-v5", "td3", True, False): 105.4,
+    ("Hopper-v5", "sac", False, False): 225.7,
+    ("Hopper-v5", "sac", True, False): 81.7,
+    ("HalfCheetah-v5", "td3", False, False): 345.9,
+    ("HalfCheetah-v5", "td3", True, False): 89.2,
+    ("HalfCheetah-v5", "sac", False, False): 224.7,
+    ("HalfCheetah-v5", "sac", True, False): 70.5,
+    ("Humanoid-v5", "td3", False, False): 225.2,
+    ("Humanoid-v5", "td3", True, False): 58.7,
+    ("Humanoid-v5", "sac", False, False): 155.4,
+    ("Humanoid-v5", "sac", True, False): 48.6,
+    ("FetchSlideDense-v4", "td3", False, False): 262.0,
+    ("FetchSlideDense-v4", "td3", True, False): 79.8,
+    ("FetchSlideDense-v4", "sac", False, False): 186.0,
+    ("FetchSlideDense-v4", "sac", True, False): 65.3,
+    ("FetchSlideDense-v4", "td3", False, True): 248.7,
+    ("FetchSlideDense-v4", "td3", True, True): 78.6,
+    ("FetchSlideDense-v4", "sac", False, True): 184.7,
+    ("FetchSlideDense-v4", "sac", True, True): 65.3,
 }
 FALLBACK_ENV = "HalfCheetah-v5"
 
 
 def steps_per_sec(cfg: TrialConfig) -> tuple[float, bool]:
-    """Measured training rate for the trial's (env, algo, OFENet or not); False if assumed."""
-    rate = STEPS_PER_SEC.get((cfg.resolved_env, cfg.algo, cfg.uses_ofenet))
+    """Measured training rate for the trial's (env, algo, OFENet or not, HER or not); False if assumed."""
+    rate = STEPS_PER_SEC.get((cfg.resolved_env, cfg.algo, cfg.uses_ofenet, cfg.her))
     if rate is None:
-        return STEPS_PER_SEC[(FALLBACK_ENV, cfg.algo, cfg.uses_ofenet)], False
+        return STEPS_PER_SEC[(FALLBACK_ENV, cfg.algo, cfg.uses_ofenet, False)], False
     return rate, True
 
 

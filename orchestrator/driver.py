@@ -25,7 +25,7 @@ from typing import Any
 from ray import tune
 from tqdm.auto import tqdm
 
-from orchestrator.costs import estimate_cpu_hours, trial_seconds
+from orchestrator.costs import MEASURED_ON, estimate_cpu_hours, trial_seconds
 from orchestrator.errors import UserError, writable_dir_problem
 from orchestrator.ray_runtime import init_ray
 from orchestrator.spec import GridSpec
@@ -235,7 +235,7 @@ def print_dry_run(spec: GridSpec, out=None) -> None:
     total = sum(r["steps"] for r in rows)
     hours, notes = estimate_cpu_hours(spec.trials())
     print(f"\n{len(rows)} trials, {total:,} env steps in all, about {hours:,.1f} CPU-hours at 1 core per trial "
-          f"(steps/s measured by benchmarks/throughput.py on a 2-core Xeon)", file=out)
+          f"(steps/s measured by benchmarks/throughput.py --rates on {MEASURED_ON})", file=out)
     for note in notes:
         print(f"  note: {note}", file=out)
 

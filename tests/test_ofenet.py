@@ -133,3 +133,21 @@ def test_the_preallocated_feature_pass_equals_the_concatenating_one():
         x.requires_grad_(True)
         run_stack(net.phi_o, x).sum().backward()
     assert x.grad is not None
+
+
+def test_compiled_training_pass_matches_the_eager_one():
+    """compile: true runs OFENet's training pass through inductor: the same losses and weights
+    (to float tolerance: fused kernels round differently) as eager, update after update."""
+    torch.manual_seed(0)
+    eager_net = OFENet(17, 6, 17, layers=2, units=8, cfg=OFENetConfig())
+    compiled_net = copy.deepcopy(eager_net)
+    eager = AuxLearner(eager_net, OFENetConfig())
+    compiled = AuxLearner(compiled_net, OFENetConfig(), compile=True)
+    for _ in range(3):
+        obs, act, target = torch.randn(64, 17), torch.randn(64, 6), torch.randn(64, 17)
+        a = eager.update(obs, act, target)["aux/loss"]
+        b = compiled.update(obs, act, target)["aux/loss"]
+        assert b == pytest.approx(a, rel=1e-4)
+    for p, q in zip(eager_net.parameters(), compiled_net.parameters(), strict=True):
+        assert torch.allclose(p, q, atol=1e-5)
+    assert compiled._compiled  # it did compile here (gcc is on this machine), no silent fallback

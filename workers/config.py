@@ -45,9 +45,14 @@ class TrialConfig(BaseModel):
     checkpoint_dir: str | None = Field(None, description="where checkpoints go (needed by checkpoint_every)")
     device: str = Field("auto", description="auto (CUDA when present), cpu, cuda or cuda:N")
     threads: int = Field(1, gt=0, description="torch intra-op threads")
+    # auto by default: benchmarks/learning_precision.py shows bf16 learning as fp32 does (Pendulum TD3/SAC
+    # none/fsp, HalfCheetah TD3 fsp; README "Benchmarks") at 1.7-1.8x the OFENet training speed.
     precision: Literal["fp32", "bf16", "auto"] = Field(
-        "fp32", description="matmuls of the training updates: fp32, bf16 (autocast; weights and optimiser state stay "
-        "fp32) or auto (bf16 where the CPU/GPU has it in hardware)")
+        "auto", description="matmuls of the training updates: fp32, bf16 (autocast; weights, gradients and optimiser "
+        "state stay fp32) or auto (bf16 where the CPU has AVX512-BF16/AMX or the GPU bf16, else fp32); the one used "
+        "is logged as train/bf16_matmuls")
+    compile: bool = Field(False, description="torch.compile OFENet's training pass (inductor, dynamic=False; seconds "
+                          "to compile once per process; eager if no compiler works here)")
     ofenet: OFENetConfig = Field(default_factory=OFENetConfig)
     td3: TD3Config = Field(default_factory=TD3Config)
     sac: SACConfig = Field(default_factory=SACConfig)

@@ -9,6 +9,7 @@ from z_oa. ``IdentityFeatures`` is the ``none`` baseline with the same interface
 from __future__ import annotations
 
 import contextlib
+import logging
 from collections.abc import Iterator
 from typing import Literal
 
@@ -19,6 +20,7 @@ from torch.nn import functional as F
 
 from workers.nets import adam
 
+log = logging.getLogger(__name__)
 ACTIVATIONS: dict[str, type[nn.Module]] = {"swish": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
@@ -135,16 +137,34 @@ class Features:
 
 
 class AuxLearner:
-    """Trains OFENet on its auxiliary loss (MSE between prediction and target)."""
+    """Trains OFENet on its auxiliary loss (MSE between prediction and target).
 
-    def __init__(self, ofenet: OFENet, cfg: OFENetConfig):
+    With ``compile`` the training pass (forward and, through AOTAutograd, backward) runs as one
+    inductor graph: OFENet's 16 small blocks are dispatch-bound, the fusion pays (README
+    "Benchmarks"). Where compiling fails (no C compiler, an unsupported platform) the first update
+    says so once and the learner goes on eager.
+    """
+
+    def __init__(self, ofenet: OFENet, cfg: OFENetConfig, *, compile: bool = False):
         self.net = ofenet.eval()
         self.optimizer = adam(ofenet.parameters(), lr=cfg.lr)
+        self._forward = torch.compile(ofenet.forward, dynamic=False) if compile else ofenet.forward
+        self._compiled = compile
+
+    def _predict(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        if not self._compiled:
+            return self._forward(obs, act)
+        try:
+            return self._forward(obs, act)
+        except Exception as err:  # the compiler is not usable here: stay correct, lose only speed
+            log.warning("compile: torch.compile of OFENet failed (%s); training it eagerly", type(err).__name__)
+            self._forward, self._compiled = self.net.forward, False
+            return self._forward(obs, act)
 
     def update(self, obs: torch.Tensor, act: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
         """One auxiliary step with batch statistics (training-mode BatchNorm), then back to eval mode."""
         self.net.train()
-        loss = F.mse_loss(self.net(obs, act), target)
+        loss = F.mse_loss(self._predict(obs, act), target)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

@@ -110,7 +110,7 @@ class Trial:
                 info.obs_dim, info.act_dim, target_size(cfg.aux, info.target_dim),
                 layers=cfg.ofenet_layers, units=cfg.ofenet_units, cfg=cfg.ofenet,
             ).to(self.device)
-            self.aux = AuxLearner(self.ofenet, cfg.ofenet)
+            self.aux = AuxLearner(self.ofenet, cfg.ofenet, compile=cfg.compile)
         self.features = Features(self.ofenet, info.obs_dim, info.act_dim)
         agent_cls = TD3 if cfg.algo == "td3" else SAC
         self.agent: TD3 | SAC = agent_cls(self.features, info.act_dim, cfg.agent_config(), self.device)
@@ -244,6 +244,7 @@ class Trial:
         bar = tqdm(total=cfg.steps, initial=self.step, desc=cfg.run_name, unit="step", disable=not progress,
                    mininterval=1.0, smoothing=0.05, dynamic_ncols=True)
         if not self.curve:
+            emit(self.step, {"train/bf16_matmuls": float(self.precision == "bf16")})  # what "auto" chose
             record_evaluation()
         start_training = max(cfg.warmup, 1)
         tick, tick_step = time.perf_counter(), self.step
