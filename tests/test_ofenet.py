@@ -148,6 +148,8 @@ def test_compiled_training_pass_matches_the_eager_one():
         a = eager.update(obs, act, target)["aux/loss"]
         b = compiled.update(obs, act, target)["aux/loss"]
         assert b == pytest.approx(a, rel=1e-4)
+    # Adam's first steps move each weight by about lr * sign(gradient): where a gradient is near zero,
+    # rounding can flip its sign, so the weights agree to a few learning rates (3e-4), not to 1e-5.
     for p, q in zip(eager_net.parameters(), compiled_net.parameters(), strict=True):
-        assert torch.allclose(p, q, atol=1e-5)
+        assert torch.allclose(p, q, atol=2e-3)
     assert compiled._compiled  # it did compile here (gcc is on this machine), no silent fallback
