@@ -16,17 +16,21 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
+from workers.config import SCORES
 from workers.metrics import Curve, Reference, baseline_reference, normalized_max_return, se80
 
-# What a run is scored by: success rate on goal environments (Sect. 4.3), else return.
-SCORE_METRICS = ("eval/success_rate", "eval/return")
+# What a run can be scored by (its ``score`` tag names one; workers.config.SCORES).
+SCORE_METRICS = tuple(SCORES.values())
 ENDED = ("FINISHED", "FAILED", "KILLED")
 
 
-def score_metric(available: Iterable[str]) -> str:
-    """The metric a run is scored by, among the metric names it has logged."""
+def score_metric(available: Iterable[str], score: str | None = None) -> str:
+    """The metric a run is scored by: its ``score`` (tag) when it has one; for runs recorded before
+    scores were explicit, success rate where it was logged, else return."""
+    if score is not None:
+        return SCORES[score]
     names = set(available)
-    return next((m for m in SCORE_METRICS if m in names), SCORE_METRICS[-1])
+    return "eval/success_rate" if "eval/success_rate" in names else SCORES["return"]
 
 
 @dataclass(frozen=True)
@@ -42,7 +46,7 @@ class RunData:
     status: str  # PENDING, RUNNING, FINISHED, FAILED, KILLED
     total_steps: int
     curve: Curve | None
-    metric: str = SCORE_METRICS[-1]
+    metric: str = SCORES["return"]
 
     @property
     def group(self) -> tuple[str, str, bool]:

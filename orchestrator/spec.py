@@ -18,10 +18,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationIn
 
 from orchestrator.errors import UserError
 from workers.auxiliary import check_task
-from workers.config import TrialConfig, check_algo, describe_validation_error
+from workers.config import SCORES, TrialConfig, check_algo, describe_validation_error
 from workers.envs import make_env, resolve_env_id
 from workers.her import HERConfig
 from workers.ofenet import OFENetConfig
+from workers.presets import PRESETS, check_preset
 from workers.sac import SACConfig
 from workers.td3 import TD3Config
 
@@ -86,11 +87,37 @@ class TrainSpec(_Strict):
         return self.model_dump(exclude_none=True)
 
 
+class TD3Spec(TD3Config, TrainSpec):
+    """TD3's hyperparameters, and train fields that hold for TD3 trials only (``td3: {eval_episodes: 10}``)."""
+
+
+class SACSpec(SACConfig, TrainSpec):
+    """SAC's hyperparameters, and train fields that hold for SAC trials only (``sac: {eval_episodes: 100}``)."""
+
+
+AGENT_SPECS = {"td3": (TD3Spec, TD3Config), "sac": (SACSpec, SACConfig)}
+Score = Literal[tuple(SCORES)]  # type: ignore[valid-type]
+PRESET_HELP = (f"named settings ({', '.join(PRESETS)}; workers/presets.py) filling every field the spec does not "
+               "set; recorded as the run's preset param and tag")
+SCORE_HELP = ("what SE80, normalised max return, the report and the tuner use: return, success_any (success at any "
+              "step of an evaluation episode) or success_rate (at its last step); default: success_any on "
+              "FetchSlide, else return")
+
+
 class Override(_Strict):
+    preset: str | None = Field(None, description="this env's preset (default: the spec's)")
+    score: Score | None = Field(None, description="this env's score (default: the spec's)")
+    env_kwargs: dict[str, Any] | None = Field(None, description="keyword arguments of gymnasium.make (default: the "
+                                              "paper's observation, e.g. Humanoid without contact forces)")
     train: TrainSpec = Field(default_factory=TrainSpec)
     ofenet: OFENetConfig = Field(default_factory=OFENetConfig)
-    td3: TD3Config = Field(default_factory=TD3Config)
-    sac: SACConfig = Field(default_factory=SACConfig)
+    td3: TD3Spec = Field(default_factory=TD3Spec)
+    sac: SACSpec = Field(default_factory=SACSpec)
+
+    @field_validator("preset")
+    @classmethod
+    def _preset(cls, preset: str | None) -> str | None:
+        return None if preset is None else check_preset(preset)
 
 
 class ResourcesSpec(_Strict):
@@ -176,17 +203,27 @@ class TuneSpec(_Strict):
 
 class GridSpec(_Strict):
     name: str = Field(min_length=1, description="MLflow experiment name and Tune run name")
+    preset: str | None = Field(None, description=PRESET_HELP)
+    score: Score | None = Field(None, description=SCORE_HELP)
     tracking: TrackingSpec = Field(default_factory=TrackingSpec)
     grid: list[GridAxes] = Field(description="the axes (or a list of axis blocks: their union)")
     her_config: HERConfig = Field(default_factory=HERConfig, description="HER relabelling and agent settings")
     train: TrainSpec = Field(default_factory=TrainSpec)
     ofenet: OFENetConfig = Field(default_factory=OFENetConfig, description="default: the env's Table 1 preset")
-    td3: TD3Config = Field(default_factory=TD3Config, description="TD3 hyperparameters (workers/td3.py)")
-    sac: SACConfig = Field(default_factory=SACConfig, description="SAC hyperparameters (workers/sac.py)")
-    overrides: dict[str, Override] = Field(default_factory=dict, description="per env id: train/ofenet fields")
+    td3: TD3Spec = Field(default_factory=TD3Spec, description="TD3 hyperparameters (workers/td3.py) and train "
+                         "fields of TD3 trials")
+    sac: SACSpec = Field(default_factory=SACSpec, description="SAC hyperparameters (workers/sac.py) and train "
+                         "fields of SAC trials")
+    overrides: dict[str, Override] = Field(default_factory=dict, description="per env id: preset, score, env_kwargs, "
+                                           "train/ofenet/td3/sac fields")
     resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
     execution: ExecutionSpec = Field(default_factory=ExecutionSpec)
     tune: TuneSpec | None = Field(None, description="search space for `auxrl tune`")
+
+    @field_validator("preset")
+    @classmethod
+    def _preset(cls, preset: str | None) -> str | None:
+        return None if preset is None else check_preset(preset)
 
     @field_validator("name")
     @classmethod
@@ -222,14 +259,18 @@ class GridSpec(_Strict):
         for env in self.overrides:
             if env not in self.envs:
                 raise ValueError(f"overrides.{env}: {env!r} is not in grid.env")
-        for env in self.envs:
-            if self.train_values(env).get("steps") is None:
-                raise ValueError(f"train.steps: missing for {env} (set train.steps or overrides.{env}.train.steps)")
+        for env, algo in dict.fromkeys((e, a) for block in self.blocks for e in block.env for a in block.algo):
+            if self.train_values(env, algo).get("steps") is None:
+                raise ValueError(f"train.steps: missing for {env} {algo} (set train.steps, {algo}.steps or "
+                                 f"overrides.{env}.train.steps)")
         return self
 
-    def train_values(self, env: str) -> dict[str, Any]:
-        override = self.overrides.get(env)
-        return {**self.train.values(), **(override.train.values() if override else {})}
+    def train_values(self, env: str, algo: str | None = None) -> dict[str, Any]:
+        """Train fields of env's (and algo's) trials: spec, spec's algo block, env override, its algo block."""
+        override = self.overrides.get(env) or Override()
+        layers = [self.train, override.train] if algo is None else \
+            [self.train, getattr(self, algo), override.train, getattr(override, algo)]
+        return {k: v for layer in layers for k, v in _train_fields(layer).items()}
 
     def trials(self) -> list[TrialConfig]:
         """The grid in a stable order: block, env, algo, her, aux, seed."""
@@ -238,11 +279,13 @@ class GridSpec(_Strict):
                  for cell in itertools.product(axes.env, axes.algo, axes.her, axes.aux, axes.seed))
         for env, algo, her, aux, seed in cells:
             override = self.overrides.get(env) or Override()
-            merged = {part: {**_set_fields(getattr(self, part)), **_set_fields(getattr(override, part))}
+            merged = {part: {**_agent_fields(getattr(self, part)), **_agent_fields(getattr(override, part))}
                       for part in ("ofenet", "td3", "sac")}
+            chosen = {"preset": override.preset or self.preset, "score": override.score or self.score,
+                      "env_kwargs": override.env_kwargs}
             out.append(TrialConfig(
-                env=env, algo=algo, aux=aux, seed=seed, her=her, **self.train_values(env), **merged,
-                her_config=self.her_config,
+                env=env, algo=algo, aux=aux, seed=seed, her=her, **self.train_values(env, algo), **merged,
+                **{k: v for k, v in chosen.items() if v is not None}, her_config=self.her_config,
                 threads=max(1, int(self.resources.cpu)), device="auto" if self.resources.gpu > 0 else "cpu",
             ))
         return out
@@ -253,8 +296,17 @@ class GridSpec(_Strict):
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
 
 
-def _set_fields(model: BaseModel) -> dict[str, Any]:
-    return model.model_dump(exclude_unset=True)
+def _agent_fields(model: BaseModel) -> dict[str, Any]:
+    """The agent/OFENet fields a spec block sets (a td3/sac block's train fields left out)."""
+    own = set(OFENetConfig.model_fields) if isinstance(model, OFENetConfig) else \
+        set(next(config for spec, config in AGENT_SPECS.values() if isinstance(model, spec)).model_fields)
+    return {k: v for k, v in model.model_dump(exclude_unset=True).items() if k in own}
+
+
+def _train_fields(model: BaseModel) -> dict[str, Any]:
+    """The train fields a train/td3/sac block sets."""
+    return {k: v for k, v in model.model_dump(exclude_unset=True).items() if k in TrainSpec.model_fields
+            and v is not None}
 
 
 def _locate(root: yaml.Node | None, loc: tuple) -> tuple[str, int | None]:
@@ -299,12 +351,18 @@ def check_envs_build(spec: GridSpec) -> None:
     """Build each environment once, so that a registered but unusable id (e.g. a mujoco-py
     ``-v3``) fails at submission, not in every trial."""
     her_envs = {env for block in spec.blocks if True in block.her for env in block.env}
+    trials = spec.trials()
     for env_id in spec.envs:
+        kwargs = next(t.make_kwargs for t in trials if t.env == env_id)
         try:
-            env, info = make_env(env_id)
+            env, info = make_env(env_id, kwargs)
             env.close()
         except Exception as err:
             raise SpecError(f"grid.env: cannot build {env_id!r}: {err}") from None
+        scores = {t.score_name for t in trials if t.env == env_id} - {"return"}
+        if scores and not info.goal_env:
+            raise SpecError(f"score: {env_id} reports no success, so it cannot be scored by "
+                            f"{', '.join(sorted(scores))}; use score: return (or set it per env in overrides)")
         if env_id in her_envs and not info.goal_env:
             raise SpecError(f"grid.her: {env_id} has no goals; HER needs a goal env (dict observation with "
                             "achieved_goal/desired_goal, e.g. FetchSlideDense-v4)")

@@ -30,7 +30,7 @@ from ray.tune.search.optuna import OptunaSearch
 
 from orchestrator.errors import UserError, writable_dir_problem
 from orchestrator.ray_runtime import init_ray
-from orchestrator.scoring import group_reference, score_metric
+from orchestrator.scoring import group_reference
 from orchestrator.spec import GridSpec, Range, TuneSpec
 from orchestrator.tracking.readback import baseline_runs
 from orchestrator.tracking.recorders import StudyRecorder
@@ -75,7 +75,7 @@ def run_tuning_trial(config: dict[str, Any]) -> None:
             for trial in trials:
                 trial.run(progress=False, until=target)
             steps = np.array([e.step for e in trials[0].curve])
-            metric = score_metric(trials[0].curve[0].metrics())
+            metric = cfg.score_metric
             mean = np.mean([[e.metrics()[metric] for e in t.curve] for t in trials], axis=0)
             tune.report({"objective": objective_of(mean, tspec, ref), "env_step": int(target), "curve_metric": metric,
                          "curve": [[int(s), float(v)] for s, v in zip(steps, mean, strict=True)]})

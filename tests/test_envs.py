@@ -42,12 +42,18 @@ def test_fetch_slide_dict_observation_is_flattened_to_31_dims_in_documented_orde
 
 
 @pytest.mark.parametrize(("env_id", "obs", "act", "target"), [
-    ("Pendulum-v1", 3, 1, 3), ("Hopper-v5", 11, 3, 11), ("HalfCheetah-v5", 17, 6, 17), ("Humanoid-v5", 348, 17, 270),
+    ("Pendulum-v1", 3, 1, 3), ("Hopper-v5", 11, 3, 11), ("HalfCheetah-v5", 17, 6, 17), ("Humanoid-v5", 270, 17, 270),
 ])
 def test_dimensions_and_predicted_slice(env_id, obs, act, target):
     env, info = make_env(env_id)
     env.close()
     assert (info.obs_dim, info.act_dim, info.target_dim) == (obs, act, target)
+
+
+def test_humanoid_with_contact_forces_is_a_choice_and_still_predicts_the_table_1_part():
+    env, info = make_env("Humanoid-v2", {"include_cfrc_ext_in_observation": True})
+    env.close()
+    assert (info.obs_dim, info.target_dim) == (348, 270)
 
 
 def test_presets_follow_table_1_and_warmups_follow_sect_5():

@@ -10,10 +10,13 @@ from workers.auxiliary import check_task
 from workers.envs import EnvPreset, preset_for, resolve_env_id
 from workers.her import HERConfig
 from workers.ofenet import OFENetConfig
+from workers.presets import PRESETS, apply_preset, check_preset
 from workers.sac import SACConfig
 from workers.td3 import TD3Config
 
 ALGOS = ("td3", "sac")
+# What a run can be scored by (SE80, normalised max return, the report, the tuner) -> its metric.
+SCORES = {"return": "eval/return", "success_any": "eval/success_any", "success_rate": "eval/success_rate"}
 
 
 def check_algo(algo: str) -> str:
@@ -33,6 +36,13 @@ class TrialConfig(BaseModel):
     seed: int = Field(ge=0, description="seeds torch, numpy, the envs and the replay buffer")
     her: bool = Field(False, description="hindsight experience replay (goal envs only)")
     her_config: HERConfig = Field(default_factory=HERConfig, description="relabelling and agent settings of HER runs")
+    preset: str | None = Field(None, description=f"named settings filling every field not set ({', '.join(PRESETS)}; "
+                               "workers/presets.py; None: the models' defaults, which equal ota2020)")
+    score: Literal["return", "success_any", "success_rate"] | None = Field(
+        None, description="what SE80 and normalised max return use: return, success_any (success at any step of "
+        "an evaluation episode) or success_rate (at its last step); None: success_any on FetchSlide, else return")
+    env_kwargs: dict[str, Any] | None = Field(None, description="keyword arguments of gymnasium.make (None: the "
+                                              "paper's observation, e.g. Humanoid without contact forces)")
     steps: int = Field(gt=0, description="total environment steps, warm-up included")
     eval_every: int = Field(10_000, gt=0, description="environment steps between evaluations")
     eval_episodes: int = Field(10, gt=0, description="deterministic episodes per evaluation")
@@ -56,6 +66,16 @@ class TrialConfig(BaseModel):
     ofenet: OFENetConfig = Field(default_factory=OFENetConfig)
     td3: TD3Config = Field(default_factory=TD3Config)
     sac: SACConfig = Field(default_factory=SACConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_from_preset(cls, data: Any) -> Any:
+        return apply_preset(data) if isinstance(data, dict) else data
+
+    @field_validator("preset")
+    @classmethod
+    def _known_preset(cls, preset: str | None) -> str | None:
+        return None if preset is None else check_preset(preset)
 
     @field_validator("env")
     @classmethod
@@ -88,6 +108,19 @@ class TrialConfig(BaseModel):
     @property
     def resolved_env(self) -> str:
         return resolve_env_id(self.env)
+
+    @property
+    def score_name(self) -> str:
+        """What the run is scored by: the trial's ``score``, else the env's (success_any on FetchSlide)."""
+        return self.score or self.env_preset.score
+
+    @property
+    def score_metric(self) -> str:
+        return SCORES[self.score_name]
+
+    @property
+    def make_kwargs(self) -> dict[str, Any]:
+        return dict(self.env_preset.make_kwargs if self.env_kwargs is None else self.env_kwargs)
 
     @property
     def warmup(self) -> int:
@@ -135,6 +168,11 @@ class TrialConfig(BaseModel):
         data["warmup_steps"] = self.warmup
         data["pretrain_steps"] = self.pretrain
         data["buffer_size"] = self.buffer_size or self.steps
+        data["preset"] = self.preset or "none"
+        data["score"] = self.score_name
+        if not self.her:
+            data.pop("her_config")
+        data["env_kwargs"] = self.make_kwargs
         data["ofenet"] = {**data["ofenet"], "layers": self.ofenet_layers, "units": self.ofenet_units}
         data.pop("sac" if self.algo == "td3" else "td3")
         if not self.uses_ofenet:

@@ -12,7 +12,9 @@ import difflib
 import importlib
 import io
 import logging
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -42,18 +44,25 @@ class EnvPreset:
     """Random-policy steps before training (Sect. 5: 1,000 for Pendulum, 10,000 otherwise)."""
     target_dim: int | None
     """Leading observation entries predicted by fsp/fsdp; None = the whole observation."""
+    make_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    """Keyword arguments of ``gymnasium.make`` that give the paper's observation (Table 1)."""
+    score: str = "return"
+    """What runs are scored by (SE80, normalised max return): return, success_any, success_rate."""
 
 
-# target_dim: Humanoid's 292 in the reference code is the v2 observation without its contact
-# forces (cfrc_ext); the same cut on Humanoid-v5's 348-dim observation leaves 348 - 78 = 270.
+# Humanoid: Table 1's dim(o) = 292 is the v2 observation without its contact forces (cfrc_ext); the
+# same observation on v5 is 270 dims (348 with the contact forces, gymnasium's default). target_dim
+# 270 keeps fsp/fsdp on that part when a spec turns the contact forces back on (env_kwargs).
+# FetchSlide is scored, as the authors did, by success at any step of the episode (success_any).
 # FetchSlide: only the 25-dim 'observation' part moves; achieved_goal repeats the puck position
 # and desired_goal is constant within an episode, so neither is worth predicting.
 PRESETS: dict[str, EnvPreset] = {
     "Pendulum-v1": EnvPreset(layers=2, units=10, warmup_steps=1_000, target_dim=None),
     "Hopper-v5": EnvPreset(layers=6, units=40, warmup_steps=10_000, target_dim=None),
     "HalfCheetah-v5": EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=None),
-    "Humanoid-v5": EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=270),
-    "FetchSlideDense-v4": EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=25),
+    "Humanoid-v5": EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=270,
+                             make_kwargs={"include_cfrc_ext_in_observation": False}),
+    "FetchSlideDense-v4": EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=25, score="success_any"),
 }
 DEFAULT_PRESET = EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=None)
 
@@ -151,12 +160,14 @@ class EnvInfo:
     preset: EnvPreset
 
 
-def make_env(env_id: str) -> tuple[gym.Env, EnvInfo]:
-    """Build ``env_id`` (paper ids accepted) with a flat float32 Box observation."""
+def make_env(env_id: str, kwargs: Mapping[str, Any] | None = None) -> tuple[gym.Env, EnvInfo]:
+    """Build ``env_id`` (paper ids accepted) with a flat float32 Box observation; ``kwargs`` go to
+    ``gymnasium.make`` (None: the env's preset ones, e.g. Humanoid without contact forces)."""
     resolved = resolve_env_id(env_id)
     if resolved != env_id:
         log.info("environment %s is not on today's stack: using %s instead", env_id, resolved)
-    env = gym.make(resolved)
+    preset = PRESETS.get(resolved, DEFAULT_PRESET)
+    env = gym.make(resolved, **(preset.make_kwargs if kwargs is None else kwargs))
     if not isinstance(env.action_space, gym.spaces.Box):
         env.close()
         raise UnknownEnvError(f"environment {env_id!r} has a {type(env.action_space).__name__} action "
@@ -170,7 +181,6 @@ def make_env(env_id: str) -> tuple[gym.Env, EnvInfo]:
         env.close()
         raise UnknownEnvError(f"environment {env_id!r} has an unsupported observation space "
                               f"{env.observation_space}")
-    preset = PRESETS.get(resolved, DEFAULT_PRESET)
     obs_dim = int(env.observation_space.shape[0])
     info = EnvInfo(
         env_id=resolved,

@@ -17,6 +17,14 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def orthogonal_init(module: nn.Module) -> None:
+    """Orthogonal weights and zero biases for a Linear layer (``module.apply(orthogonal_init)``), as
+    pytorch_sac and the authors' SAC initialise."""
+    if isinstance(module, nn.Linear):
+        nn.init.orthogonal_(module.weight)
+        nn.init.zeros_(module.bias)
+
+
 class TwinQ(nn.Module):
     """Two independent Q heads on the same (state-action) features (clipped double Q)."""
 

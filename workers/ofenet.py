@@ -33,12 +33,14 @@ class OFENetConfig(BaseModel):
     units: int | None = Field(None, ge=1, le=4096, description="width of each block (None: Table 1 preset)")
     activation: Literal["swish", "relu", "tanh"] = Field("swish", description="block activation")
     batch_norm: bool = Field(True, description="BatchNorm after each block's Linear")
-    # Keras' BatchNormalization (original TF code) uses momentum 0.99 / eps 1e-3; torch's
-    # defaults are 0.1 / 1e-5. We keep the original's statistics: torch momentum 0.01 == Keras 0.99.
-    bn_momentum: float = Field(0.01, gt=0, le=1, description="torch-style BatchNorm momentum")
-    bn_eps: float = Field(1e-3, gt=0, description="BatchNorm epsilon")
-    # The original TF code uses 3e-4; the authors' PyTorch port silently used 1e-3.
-    lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of the auxiliary loss")
+    # Defaults: the original TF code (Keras BatchNormalization momentum 0.99 == torch 0.01, eps 1e-3;
+    # Adam 3e-4). The authors' PyTorch port kept torch's BatchNorm defaults (0.1, 1e-5) and Adam 1e-3:
+    # ``preset: authors`` (workers/presets.py).
+    bn_momentum: float = Field(0.01, gt=0, le=1, description="torch-style BatchNorm momentum (original: 0.01; "
+                               "authors: 0.1)")
+    bn_eps: float = Field(1e-3, gt=0, description="BatchNorm epsilon (original: 1e-3; authors: 1e-5)")
+    lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of the auxiliary loss (original: 3e-4; "
+                      "authors: 1e-3)")
 
 
 class DenseBlock(nn.Module):

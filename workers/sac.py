@@ -3,7 +3,8 @@
 Yarats' pytorch_sac lineage (which the paper used): twin Q, tanh-squashed Gaussian actor with
 tanh-bounded log-std, automatic temperature towards entropy -dim(a). Widths, learning rates
 and batch follow the common 256-256 / 3e-4 / 256 setting (REFERENCE.md), not Yarats' 1024-wide
-nets; the authors' port fixed alpha = 0.05 (``autotune: false, init_alpha: 0.05`` reproduces it).
+nets. The defaults are the original OFENet/pytorch_sac column; the authors' port fixed alpha = 0.05,
+bounded the log-std to [-20, 2] and initialised orthogonally (``preset: authors``, workers/presets.py).
 Actions live in [-1, 1]; the trial loop rescales them to the environment's bounds.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import Literal
 
 import numpy as np
 import torch
@@ -18,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 from torch.nn import functional as F
 
-from workers.nets import TwinQ, adam, critic_step, mlp, soft_update
+from workers.nets import TwinQ, adam, critic_step, mlp, orthogonal_init, soft_update
 from workers.ofenet import Features
 from workers.replay import Batch
 
@@ -31,10 +33,13 @@ class SACConfig(BaseModel):
     alpha_lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of the temperature")
     gamma: float = Field(0.99, gt=0, le=1, description="discount factor")
     tau: float = Field(0.005, gt=0, le=1, description="Polyak rate of the target critic")
-    init_alpha: float = Field(0.1, gt=0, description="initial temperature (pytorch_sac: 0.1)")
-    autotune: bool = Field(True, description="learn the temperature towards target entropy -dim(a)")
-    log_std_min: float = Field(-5.0, description="lower bound of the actor's log-std")
+    init_alpha: float = Field(0.1, gt=0, description="initial temperature, the fixed one when autotune is off "
+                              "(pytorch_sac: 0.1; authors: 0.05)")
+    autotune: bool = Field(True, description="learn the temperature towards target entropy -dim(a) (authors: false)")
+    log_std_min: float = Field(-5.0, description="lower bound of the actor's log-std (pytorch_sac: -5; authors: -20)")
     log_std_max: float = Field(2.0, description="upper bound of the actor's log-std")
+    init: Literal["torch", "orthogonal"] = Field("torch", description="weights of actor and critics: torch's default "
+                                                 "or orthogonal with zero biases (pytorch_sac, authors)")
     actor_freq: int = Field(1, ge=1, description="actor and temperature updates every N critic updates")
     target_freq: int = Field(1, ge=1, description="target critic updates every N critic updates")
 
@@ -68,6 +73,9 @@ class SAC:
         self.act_dim = act_dim
         self.actor = Actor(features.obs_dim, act_dim, cfg).to(device)
         self.critic = TwinQ(features.obs_act_dim, cfg.hidden).to(device)
+        if cfg.init == "orthogonal":
+            self.actor.apply(orthogonal_init)
+            self.critic.apply(orthogonal_init)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=device, requires_grad=cfg.autotune)
         self.target_entropy = -float(act_dim)

@@ -96,7 +96,10 @@ class Trial:
         self.precision = resolve_precision(cfg.precision, self.device)
         self._update_context = update_context(self.precision, self.device)
         torch.manual_seed(cfg.seed)
-        self.env, self.info = make_env(cfg.env)
+        self.env, self.info = make_env(cfg.env, cfg.make_kwargs)
+        if cfg.score_name != "return" and not self.info.goal_env:
+            self.env.close()
+            raise ValueError(f"score {cfg.score_name}: {cfg.env} reports no success; score it by return")
         self.eval_envs: list = []  # made at the first evaluation, EVAL_BATCH at most
         self.rng = np.random.default_rng(reset_seed(cfg.seed, SeedStream.WARMUP_ACTIONS))
         space = self.env.action_space
@@ -189,7 +192,7 @@ class Trial:
         return is summed in the same order, as one-at-a-time evaluation would."""
         n = self.cfg.eval_episodes
         while len(self.eval_envs) < min(n, EVAL_BATCH):
-            self.eval_envs.append(make_env(self.cfg.env)[0])
+            self.eval_envs.append(make_env(self.cfg.env, self.cfg.make_kwargs)[0])
         episodes = [result for first in range(0, n, EVAL_BATCH)
                     for result in self._evaluate_together(range(first, min(first + EVAL_BATCH, n)))]
         returns, lengths, last, anywhere = zip(*episodes, strict=True)

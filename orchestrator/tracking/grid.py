@@ -13,7 +13,7 @@ from typing import Any
 
 from mlflow.tracking import MlflowClient
 
-from orchestrator.scoring import SCORE_METRICS, RunData, RunScore, score_metric, score_runs
+from orchestrator.scoring import SCORE_METRICS, RunData, RunScore, score_runs
 from orchestrator.tracking.outbox import Outbox, Write, metric, send_write
 from orchestrator.tracking.store import (
     MAX_BATCH,
@@ -39,11 +39,10 @@ class _TrialState:
     last_step: dict[str, int] = field(default_factory=dict)
     curves: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
 
-    def curve(self) -> tuple[str, Curve | None]:
-        """The metric the run is scored by (orchestrator.scoring.score_metric) and its curve so far."""
-        name = score_metric(self.curves)
+    def curve(self, name: str) -> Curve | None:
+        """The run's curve of metric ``name`` (the one it is scored by) so far."""
         points = sorted(self.curves.get(name, []))
-        return name, Curve.of([s for s, _ in points], [v for _, v in points]) if points else None
+        return Curve.of([s for s, _ in points], [v for _, v in points]) if points else None
 
 
 
@@ -267,10 +266,9 @@ class GridRecorder:
         out = []
         for key, cfg in self.trials.items():
             state = self._state.get(key)
-            metric, curve = state.curve() if state else (SCORE_METRICS[-1], None)
             out.append(RunData(key=key, env=cfg.env, algo=cfg.algo, her=cfg.her, aux=cfg.aux, seed=cfg.seed,
-                               status=state.status if state else "PENDING", total_steps=cfg.steps, curve=curve,
-                               metric=metric))
+                               status=state.status if state else "PENDING", total_steps=cfg.steps,
+                               curve=state.curve(cfg.score_metric) if state else None, metric=cfg.score_metric))
         return out
 
     def score(self, only_group_of: str | None = None) -> list[dict[str, Any]]:

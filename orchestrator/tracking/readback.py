@@ -36,7 +36,7 @@ class RunRecord:
     status: str
     total_steps: int
     metric: str
-    """eval/success_rate on goal envs, else eval/return."""
+    """The metric it is scored by (its ``score`` tag: eval/return, eval/success_any or eval/success_rate)."""
     curve: Curve | None
 
     def data(self) -> RunData:
@@ -113,9 +113,9 @@ def attach_artifacts(parent_run_id: str, directory: str | os.PathLike, *, tracki
 
 def _record(client, run) -> RunRecord:
     """One auxrl trial run as a RunRecord, with its scored curve."""
-    metric = score_metric(run.data.metrics)
-    curve = history_curve(client, run.info.run_id, metric) if metric in run.data.metrics else None
     tags, params = run.data.tags, run.data.params
+    metric = score_metric(run.data.metrics, tags.get("score"))
+    curve = history_curve(client, run.info.run_id, metric) if metric in run.data.metrics else None
     return RunRecord(
         run_id=run.info.run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
         her=tags.get("her", "false") == "true", status=run.info.status,

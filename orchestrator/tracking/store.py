@@ -95,21 +95,23 @@ def store_error(uri: str, err: Exception) -> TrackingError:
 
 
 def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
-    """{'ofenet': {'layers': 8}} -> {'ofenet.layers': '8'}."""
+    """{'ofenet': {'layers': 8}} -> {'ofenet.layers': '8'}; booleans as tags spell them (true/false), so
+    that ``params.her = 'false'`` and ``tags.her = 'false'`` find the same runs."""
     out: dict[str, str] = {}
     for key, value in data.items():
         name = f"{prefix}{key}"
         if isinstance(value, Mapping):
             out.update(flatten(value, f"{name}."))
         else:
-            out[name] = str(value)
+            out[name] = str(value).lower() if isinstance(value, bool) else str(value)
     return out
 
 
 def trial_tags(cfg: TrialConfig) -> dict[str, str]:
     return {
         "env": cfg.env, "algo": cfg.algo, "aux": cfg.aux, "seed": str(cfg.seed), "her": str(cfg.her).lower(),
-        "env_resolved": cfg.resolved_env, "auxrl.kind": "trial",
+        "env_resolved": cfg.resolved_env, "auxrl.kind": "trial", "preset": cfg.preset or "none",
+        "score": cfg.score_name,
     }
 
 

@@ -1,0 +1,13 @@
+# The paper's Pendulum panel at CPU scale: TD3 and SAC with the baseline and the three auxiliary
+# tasks x 2 seeds, the authors' preset (SAC: fixed temperature 0.05, evaluated over 100 episodes),
+# 10k steps (1k of them the random warm-up). The paper finds little or no gain from OFENet here.
+# Results: README "Reproductions" (docs/reproductions/pendulum_cpu/).
+name: pendulum_cpu
+preset: authors
+grid:
+  env: [Pendulum-v1]
+  algo: [td3, sac]
+  aux: [none, rwp, fsp, fsdp]
+  seed: [0, 1]
+train: {steps: 10000, eval_every: 500}
+execution: {max_concurrent: 2}
