@@ -2,8 +2,9 @@
 
 Curves (Figs. 3, 4): one figure per algorithm (and HER setting), a panel per environment, a
 line per auxiliary task: seed mean of the smoothed curves with the min-max band across seeds.
-Efficiency map (Fig. 5): per environment, normalised max return against SE80 at the seed
-mean, error bars from the best to the worst seed, TD3 solid and SAC dotted. Tables per group
+Efficiency map (Fig. 5): per environment, normalised max return (mean over all seeds) against
+SE80 (the mean where every seed reached the threshold, else the best seed with a bar to the end),
+error bars from the worst to the best seed, TD3 solid and SAC dotted. Tables per group
 and, beyond the paper, an aggregate across environments (IQM with stratified-bootstrap CIs and
 the probability of improvement over the baseline).
 """
@@ -23,6 +24,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib import transforms
 
 from dashboards.analysis import (
     AUX_ORDER,
@@ -40,6 +42,7 @@ COLORS = {"none": "#444444", "rwp": "#d62728", "fsp": "#1f77b4", "fsdp": "#2ca02
 LINESTYLES = {"td3": "-", "sac": ":"}
 LABELS = {"none": "baseline", "rwp": "rwp", "fsp": "fsp", "fsdp": "fsdp"}
 MARKERS = {"td3": "o", "sac": "s"}
+OFFSETS = {"td3": -3.0, "sac": 3.0}  # points: TD3 and SAC markers of one task side by side, never hidden
 
 
 def _title(fig: plt.Figure, text: str) -> None:
@@ -83,27 +86,39 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
 
 
 def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
-    """Fig. 5: normalised max return (y) against SE80 (x); returns the figure and its notes."""
+    """Fig. 5 as its caption reads: per task, the normalised max return averaged over all seeds (y,
+    bars from the worst to the best seed) against SE80 (x). The SE80 marker is the seed mean only when
+    every seed reached the threshold; otherwise the marker sits at the best seed and its bar runs to the
+    end of training (SE80 = 1), and a note says so. Returns the figure and its notes."""
     panels = sorted({(c.group.env, c.group.her) for c in cells})
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
     notes = []
     for ax, (env, her) in zip(axes[0], panels, strict=True):
         for cell in [c for c in cells if (c.group.env, c.group.her) == (env, her)]:
-            reached = [(s, n) for s, n in zip(cell.se80, cell.norm, strict=True) if s is not None and n is not None]
-            label = f"{cell.group.algo}/{cell.aux}"
-            if not reached:
-                why = cell.note or "threshold never reached"
-                notes.append(f"{cell.group.label} / {cell.aux}: not drawn ({why})")
+            where = f"{cell.group.label} / {cell.aux}"
+            norm = np.array([n for n in cell.norm if n is not None])
+            reached = np.array([s for s in cell.se80 if s is not None])
+            if not norm.size:
+                notes.append(f"{where}: not drawn ({cell.note or 'no finished run'})")
                 continue
-            if len(reached) < len(cell.runs):
-                notes.append(f"{cell.group.label} / {cell.aux}: {len(reached)} of {len(cell.runs)} seeds reached "
-                             "the threshold; the marker averages those")
-            se, nm = np.array(reached).T
-            x, y = se.mean(), nm.mean()
-            # Error bars from the best to the worst seed (SE80: lower is better; norm: higher is better).
-            bars = ax.errorbar([x], [y], xerr=[[x - se.min()], [se.max() - x]], yerr=[[y - nm.min()], [nm.max() - y]],
+            if not reached.size:
+                notes.append(f"{where}: not drawn, no seed reached the threshold (normalised max return "
+                             f"{norm.mean():.3f}, in the table)")
+                continue
+            y = norm.mean()
+            if reached.size == norm.size:
+                x, xerr = reached.mean(), [[reached.mean() - reached.min()], [reached.max() - reached.mean()]]
+            else:
+                x, xerr = reached.min(), [[0.0], [1.0 - reached.min()]]
+                notes.append(f"{where}: {reached.size} of {norm.size} seeds reached the threshold; the SE80 marker "
+                             "is the best seed's, its bar runs to the end of training (no mean)")
+            # TD3 and SAC markers of one task can coincide (both baselines sit near (SE80, 1.0)): shift them
+            # apart by a few points on screen, so that every cell stays visible.
+            shift = transforms.offset_copy(ax.transData, fig=fig, x=OFFSETS.get(cell.group.algo, 0.0), units="points")
+            bars = ax.errorbar([x], [y], xerr=xerr, yerr=[[y - norm.min()], [norm.max() - y]], transform=shift,
                                fmt=MARKERS.get(cell.group.algo, "o"), color=COLORS.get(cell.aux), capsize=3,
-                               label=label, markerfacecolor="none" if cell.group.algo == "sac" else None)
+                               label=f"{cell.group.algo}/{cell.aux}",
+                               markerfacecolor="none" if cell.group.algo == "sac" else None)
             for line in bars[2]:
                 line.set_linestyle(LINESTYLES.get(cell.group.algo, "-"))
         ax.axhline(1.0, color="#999999", linewidth=0.8)
@@ -113,7 +128,8 @@ def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, ncol=2)
-    _title(fig, "Efficiency map: seed mean, bars from best to worst seed; TD3 solid (circles), SAC dotted (squares)")
+    _title(fig, "Efficiency map: mean over seeds, bars from worst to best seed; TD3 solid (circles), "
+                "SAC dotted (squares)")
     fig.tight_layout()
     return fig, notes
 

@@ -3,9 +3,14 @@
 # x the same tasks x 5 seeds = 40 more (240 in all). OFENet widths default to each env's
 # Table 1 preset; warm-ups follow Sect. 5 (1,000 steps for Pendulum, 10,000 otherwise).
 # Training lengths follow the original OFENet paper (1M steps; 3M for Humanoid); Pendulum is
-# solved long before, so it runs 50k. Fetch is evaluated over 100 episodes (of 50 steps) and
-# scored by success rate. `auxrl submit experiments/paper.yaml --dry-run` prints the cost.
+# solved long before, so it runs 50k. Agents and OFENet run as the authors' code ran them
+# (preset: authors, workers/presets.py): SAC with a fixed temperature 0.05 and 100 evaluation
+# episodes, TD3 with 10; OFENet's Adam at 1e-3. Fetch is evaluated over 100 episodes (of 50
+# steps) and scored, as the authors did, by success at any step of an episode (score:
+# success_any, FetchSlide's default). Humanoid observes no contact forces (Table 1's 292 dims,
+# 270 on v5). `auxrl submit experiments/paper.yaml --dry-run` prints all of it and the cost.
 name: paper
+preset: authors
 grid:
   - env: [Pendulum-v1, Hopper-v2, HalfCheetah-v2, Humanoid-v2, FetchSlideDense-v1]
     algo: [td3, sac]
@@ -17,11 +22,12 @@ grid:
     aux: [none, rwp, fsp, fsdp]
     seed: [0, 1, 2, 3, 4]
     her: [true]
-train: {steps: 1000000, eval_every: 10000, eval_episodes: 10}
+train: {steps: 1000000, eval_every: 10000}
+sac: {eval_episodes: 100}   # the preset's too; written out because Fig. 4's SAC curves rest on it
 her_config: {n_sampled_goal: 4}   # 'future' strategy; HER runs' agent settings: workers/her.py
 overrides:
   Pendulum-v1: {train: {steps: 50000, eval_every: 1000}}
   Humanoid-v2: {train: {steps: 3000000}}
-  FetchSlideDense-v1: {train: {eval_episodes: 100}}
+  FetchSlideDense-v1: {train: {eval_episodes: 100}, score: success_any}
 resources: {cpu: 1, gpu: 0}
 execution: {max_concurrent: 0, max_failures: 2, checkpoint_every: 10000}

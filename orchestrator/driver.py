@@ -220,18 +220,20 @@ def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
     for cfg in spec.trials():
         rows.append({"key": cfg.key, "env": cfg.env, "algo": cfg.algo, "aux": cfg.aux, "seed": cfg.seed,
                      "her": cfg.her, "steps": cfg.steps, "warmup": cfg.warmup,
-                     "ofenet": f"{cfg.ofenet_layers}x{cfg.ofenet_units}" if cfg.uses_ofenet else "-"})
+                     "ofenet": f"{cfg.ofenet_layers}x{cfg.ofenet_units}" if cfg.uses_ofenet else "-",
+                     "preset": cfg.preset or "none", "eval_episodes": cfg.eval_episodes, "score": cfg.score_name})
     return rows
 
 
 def print_dry_run(spec: GridSpec, out=None) -> None:
     out = out or sys.stdout
     rows = trial_table(spec)
-    header = f"{'env':<20} {'algo':<4} {'aux':<5} {'seed':>4} {'her':<5} {'steps':>9} {'warm-up':>8} {'ofenet':>6}"
+    header = (f"{'env':<20} {'algo':<4} {'aux':<5} {'seed':>4} {'her':<5} {'steps':>9} {'warm-up':>8} {'ofenet':>6} "
+              f"{'preset':<8} {'eval eps':>8} {'score':<12}")
     print(header, file=out)
     for r in rows:
-        print(f"{r['env']:<20} {r['algo']:<4} {r['aux']:<5} {r['seed']:>4} {r['her']!s:<5} {r['steps']:>9} "
-              f"{r['warmup']:>8} {r['ofenet']:>6}", file=out)
+        print(f"{r['env']:<20} {r['algo']:<4} {r['aux']:<5} {r['seed']:>4} {str(r['her']).lower():<5} {r['steps']:>9} "
+              f"{r['warmup']:>8} {r['ofenet']:>6} {r['preset']:<8} {r['eval_episodes']:>8} {r['score']:<12}", file=out)
     total = sum(r["steps"] for r in rows)
     hours, notes = estimate_cpu_hours(spec.trials())
     print(f"\n{len(rows)} trials, {total:,} env steps in all, about {hours:,.1f} CPU-hours at 1 core per trial "

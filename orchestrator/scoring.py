@@ -7,8 +7,8 @@ The driver (``summary.csv`` and the ``se80`` / ``norm_max_return`` metrics), ``a
 One rule for the baseline: a group is scored once none of its baseline runs (aux ``none``) is still
 to come (pending or running). The reference R0 / Rmax is made from the baseline runs that finished;
 failed seeds are left out and the note says how many. No finished baseline run, or one that never
-improved on its step-0 score (degenerate), and the group is not scored. Only finished runs are
-scored: a failed run's curve stops early and has no SE80 over the whole training.
+improved on its step-0 score by more than 5% of |R0| (degenerate), and the group is not scored. Only
+finished runs are scored: a failed run's curve stops early and has no SE80 over the whole training.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 from workers.config import SCORES
-from workers.metrics import Curve, Reference, baseline_reference, normalized_max_return, se80
+from workers.metrics import DEGENERATE_FRACTION, Curve, Reference, baseline_reference, normalized_max_return, se80
 
 # What a run can be scored by (its ``score`` tag names one; workers.config.SCORES).
 SCORE_METRICS = tuple(SCORES.values())
@@ -81,7 +81,8 @@ def group_reference(baseline: Sequence[RunData]) -> tuple[Reference | None, str]
         return None, "no finished baseline run: not scored"
     ref = baseline_reference([r.curve for r in finished])
     if ref.degenerate:
-        return None, "baseline never improved on its step-0 score (degenerate): not scored"
+        return None, (f"baseline range Rmax - R0 = {ref.rmax - ref.r0:.3g} is below {DEGENERATE_FRACTION:.0%} of "
+                      f"|R0| = {abs(ref.r0):.3g} (degenerate): not scored")
     left_out = len(baseline) - len(finished)
     note = f"reference from {len(finished)} of {len(baseline)} baseline seeds ({left_out} did not finish)" \
         if left_out else ""

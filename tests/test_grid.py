@@ -91,9 +91,9 @@ def test_tiny_grid_end_to_end(tmp_path, local_ray):
     for algo in ("td3", "sac"):
         group = [r for r in kids if r.data.tags["algo"] == algo]
         ref = baseline_reference([curve_of(client, r) for r in group if r.data.tags["aux"] == "none"])
-        if ref.degenerate:  # the baseline's best was its step-0 score: nothing to normalise by
+        if ref.degenerate:  # the baseline never improved by 5% of |R0|: nothing to normalise by
             assert all("norm_max_return" not in r.data.metrics for r in group)
-            assert "baseline never improved" in summary
+            assert "(degenerate): not scored" in summary
             continue
         scored_groups += 1
         for run in group:

@@ -47,6 +47,14 @@ def test_baseline_that_never_improves_is_degenerate_not_a_division_by_zero():
     assert normalized_max_return(Curve.of([0, 10], [0.0, 1.0]), ref) is None
 
 
+def test_a_baseline_range_below_5_percent_of_r0_is_degenerate_never_a_huge_ratio():
+    # FetchSlideDense without HER: the dense return moves from -10.0 to -9.8 at best (2% of |R0|).
+    ref = baseline_reference([Curve.of([0, 10], [-10.0, -9.8])])
+    assert ref.degenerate and normalized_max_return(Curve.of([0, 10], [-10.0, -8.0]), ref) is None
+    assert not baseline_reference([Curve.of([0, 10], [-10.0, -9.0])]).degenerate  # 10%: a real range
+    assert not baseline_reference([Curve.of([0, 10], [0.0, 0.02])]).degenerate  # success from 0: any gain counts
+
+
 def test_baseline_seed_mean_uses_shared_evaluation_steps():
     # A seed that stopped early only contributes where both were evaluated.
     ref = baseline_reference([Curve.of([0, 10, 20], [0, 10, 100]), Curve.of([0, 10], [2, 30])])

@@ -13,7 +13,6 @@ from workers.trial import Trial
     (3, 1, 2, 10, 23, 44),      # Pendulum-v1
     (11, 3, 6, 40, 251, 494),   # Hopper-v2
     (17, 6, 8, 30, 257, 503),   # HalfCheetah-v2
-    (292, 17, 8, 30, 532, 789),  # Humanoid-v2
     (31, 4, 8, 30, 271, 515),   # FetchSlideDense-v1
 ])
 def test_table_1_representation_sizes(obs, act, layers, units, z_o, z_oa):
@@ -24,6 +23,18 @@ def test_table_1_representation_sizes(obs, act, layers, units, z_o, z_oa):
     assert (net.z_o_dim, net.z_oa_dim) == (z_o, z_oa)
     assert zo.shape == (4, z_o) and zoa.shape == (4, z_oa)
     assert net(o, a).shape == (4, obs)
+
+
+def test_table_1_humanoid_from_the_real_env_without_contact_forces():
+    # Table 1's dim(o) = 292 is Humanoid-v2's observation without contact forces; on v5 the same
+    # observation is 270 dims (gymnasium's default, with them, is 348). The trial builds the real env.
+    trial = Trial(tiny(env="Humanoid-v2", aux="fsp", ofenet=OFENetConfig(layers=8, units=30)))
+    try:
+        assert trial.info.obs_dim == 270 and trial.info.act_dim == 17
+        assert (trial.ofenet.z_o_dim, trial.ofenet.z_oa_dim) == (270 + 8 * 30, 270 + 8 * 30 + 17 + 8 * 30)
+        assert trial.ofenet.head.out_features == 270  # fsp predicts the whole (contact-free) observation
+    finally:
+        trial.close()
 
 
 def test_densenet_concatenation_keeps_raw_inputs_in_the_representation():

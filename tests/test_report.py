@@ -87,6 +87,18 @@ def test_figures_have_the_expected_panels_lines_and_bands(store):
     assert [line.get_label() for line in panels["Hopper-v5"].get_lines()] == ["fsp (1)"]
     emap = report.figures["efficiency_map"]
     assert sorted(ax.get_title() for ax in emap.axes) == ["Hopper-v5", "Pendulum-v1"]
+    # Fig. 5's caption: y = normalised max return over all seeds (1.25: the seed that never reached the
+    # threshold counts); SE80 is not averaged over seeds that reached it only: the marker sits at the
+    # best seed's SE80 and its bar runs to the end of training.
+    fsp = next(c for c in report.cells if (c.group.env, c.aux) == ("Pendulum-v1", "fsp"))
+    best = min(v for v in fsp.se80 if v is not None)
+    emap_panel = next(ax for ax in emap.axes if ax.get_title() == "Pendulum-v1")
+    container = next(c for c in emap_panel.containers if c.get_label() == "td3/fsp")
+    marker = container.lines[0]
+    assert marker.get_ydata()[0] == pytest.approx(1.25) and marker.get_xdata()[0] == pytest.approx(best)
+    xbar = container.lines[2][0].get_segments()[0]
+    assert xbar[:, 0].min() == pytest.approx(best) and xbar[:, 0].max() == pytest.approx(1.0)
+    assert any("the SE80 marker is the best seed's" in n for n in report.notes)
     close(report)
 
 

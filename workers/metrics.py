@@ -16,6 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 
 SE80_FRACTION = 0.8
+# A baseline whose range Rmax - R0 is below this fraction of |R0| normalises nothing: every ratio by it
+# would be noise blown up (FetchSlideDense's dense return without HER moves by a few percent at most).
+DEGENERATE_FRACTION = 0.05
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,8 +51,9 @@ class Reference:
 
     @property
     def degenerate(self) -> bool:
-        """The baseline never improved on its untrained score: nothing can be normalised by it."""
-        return not self.rmax > self.r0
+        """The baseline's range is (next to) nothing: it never improved on its untrained score by more
+        than DEGENERATE_FRACTION of |R0|, so nothing can be normalised by it."""
+        return not self.rmax - self.r0 > DEGENERATE_FRACTION * abs(self.r0)
 
 
 def baseline_reference(baseline: Sequence[Curve]) -> Reference:

@@ -103,8 +103,17 @@ def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
         if isinstance(value, Mapping):
             out.update(flatten(value, f"{name}."))
         else:
-            out[name] = str(value).lower() if isinstance(value, bool) else str(value)
+            out[name] = _param(value)
     return out
+
+
+def _param(value: Any) -> str:
+    """A param's text: true/false, and whole floats without '.0' (``sac.log_std_min=-20``)."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
+        return str(int(value))
+    return str(value)
 
 
 def trial_tags(cfg: TrialConfig) -> dict[str, str]:

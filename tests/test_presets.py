@@ -1,0 +1,116 @@
+"""Presets (workers/presets.py): the authors' column and the original OFENet's, as built, tracked and
+overridden; per-algorithm train fields and the explicit score in specs."""
+
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+from torch import nn
+
+from orchestrator import cli
+from orchestrator.spec import SpecError, parse_spec
+from workers.config import TrialConfig
+from workers.presets import PRESETS
+from workers.trial import Trial
+
+
+def linears(module: nn.Module) -> list[nn.Linear]:
+    return [m for m in module.modules() if isinstance(m, nn.Linear)]
+
+
+def is_orthogonal(weight: torch.Tensor) -> bool:
+    w = weight if weight.shape[0] <= weight.shape[1] else weight.T  # rows (or columns) orthonormal
+    return torch.allclose(w @ w.T, torch.eye(w.shape[0]), atol=1e-5)
+
+
+def test_the_authors_preset_builds_exactly_the_authors_column():
+    """Issue 14's table, left column: SAC alpha fixed at 0.05, log-std in [-20, 2], orthogonal init,
+    100 evaluation episodes (TD3: 10); OFENet Adam 1e-3, BatchNorm momentum 0.1 / eps 1e-5."""
+    sac = Trial(_authors("sac"))
+    try:
+        cfg = sac.cfg
+        assert cfg.eval_episodes == 100
+        assert not cfg.sac.autotune and cfg.sac.init_alpha == 0.05
+        assert sac.agent.alpha.item() == pytest.approx(0.05) and not sac.agent.log_alpha.requires_grad
+        assert (sac.agent.actor.log_std_min, sac.agent.actor.log_std_max) == (-20.0, 2.0)
+        for net in (sac.agent.actor, sac.agent.critic):
+            for layer in linears(net):
+                assert is_orthogonal(layer.weight.detach()) and not layer.bias.detach().any()
+        norms = [m for m in sac.ofenet.modules() if isinstance(m, nn.BatchNorm1d)]
+        assert norms and all((m.momentum, m.eps) == (0.1, 1e-5) for m in norms)
+        assert sac.aux.optimizer.param_groups[0]["lr"] == 1e-3
+    finally:
+        sac.close()
+    assert _authors("td3").eval_episodes == 10
+
+
+def _authors(algo: str) -> TrialConfig:
+    """A tiny trial on the authors' preset: only sizes set, everything the preset covers left to it."""
+    return TrialConfig(env="Pendulum-v1", algo=algo, aux="fsp", seed=0, steps=300, eval_every=150, warmup_steps=100,
+                       pretrain_steps=20, batch_size=32, preset="authors", ofenet={"layers": 2, "units": 8},
+                       td3={"hidden": (32, 32)}, sac={"hidden": (32, 32)})
+
+
+def test_without_a_preset_the_models_defaults_are_the_ota2020_column():
+    plain, ota = (TrialConfig(env="Pendulum-v1", algo="sac", aux="fsp", seed=0, steps=10, preset=p)
+                  for p in (None, "ota2020"))
+    assert plain.sac == ota.sac and plain.ofenet == ota.ofenet and plain.eval_episodes == ota.eval_episodes
+    assert set(PRESETS) == {"authors", "ota2020"}
+
+
+def test_every_field_of_a_preset_stays_overridable():
+    cfg = TrialConfig(env="Pendulum-v1", algo="sac", aux="fsp", seed=0, steps=10, preset="authors",
+                      eval_episodes=7, sac={"init_alpha": 0.2, "autotune": True}, ofenet={"lr": 5e-4})
+    assert (cfg.eval_episodes, cfg.sac.init_alpha, cfg.sac.autotune, cfg.ofenet.lr) == (7, 0.2, True, 5e-4)
+    assert cfg.sac.log_std_min == -20.0 and cfg.ofenet.bn_momentum == 0.1  # the rest still from the preset
+    assert TrialConfig(**cfg.model_dump()) == cfg  # a dumped config reloads to itself
+
+
+def test_auxrl_run_preset_authors_records_the_preset_and_its_values(tmp_path):
+    uri = f"sqlite:///{tmp_path}/store.db"
+    assert cli.main(["run", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "fsp", "--seed", "0", "--steps", "200",
+                     "--eval-every", "200", "--warmup-steps", "100", "--pretrain-steps", "5", "--layers", "2",
+                     "--units", "4", "--preset", "authors", "--tracking-uri", uri, "--no-progress"]) == 0
+    client = MlflowClient(tracking_uri=uri)
+    run = client.search_runs([client.get_experiment_by_name("auxrl").experiment_id])[0]
+    params = run.data.params
+    assert params["preset"] == "authors" and run.data.tags["preset"] == "authors"
+    assert params["sac.autotune"] == "false" and params["sac.log_std_min"] == "-20"
+    assert params["ofenet.lr"] == "0.001" and params["eval_episodes"] == "100"
+    assert [v for k, v in params.items() if k.endswith("alpha")] == ["0.05"]  # sac.init_alpha, the fixed one
+    assert params["score"] == "return" and run.data.tags["score"] == "return"
+    assert not any(k.startswith("her_config.") for k in params)  # no HER: no HER settings
+
+
+SPEC = """
+name: s
+preset: authors
+grid: {env: [Pendulum-v1, FetchSlideDense-v1], algo: [td3, sac], aux: [none], seed: [0]}
+train: {steps: 1000}
+sac: {eval_episodes: 50}
+overrides:
+  FetchSlideDense-v1: {preset: ota2020, td3: {eval_episodes: 7, lr: 0.001}}
+"""
+
+
+def test_a_spec_sets_train_fields_per_algorithm_and_presets_per_env():
+    trials = {(t.env, t.algo): t for t in parse_spec(SPEC, check_envs=False).trials()}
+    pendulum_td3, pendulum_sac = trials[("Pendulum-v1", "td3")], trials[("Pendulum-v1", "sac")]
+    assert (pendulum_td3.eval_episodes, pendulum_sac.eval_episodes) == (10, 50)  # preset's TD3 10, spec's SAC 50
+    assert pendulum_sac.preset == "authors" and not pendulum_sac.sac.autotune
+    fetch_td3, fetch_sac = trials[("FetchSlideDense-v1", "td3")], trials[("FetchSlideDense-v1", "sac")]
+    assert fetch_td3.preset == "ota2020" and fetch_sac.sac.autotune
+    assert (fetch_td3.eval_episodes, fetch_td3.td3.lr) == (7, 0.001) and fetch_sac.eval_episodes == 50
+    assert pendulum_td3.td3.lr == 3e-4  # an env's override stays in its env
+
+
+def test_the_score_is_explicit_per_env_and_checked_against_the_env():
+    trials = parse_spec(SPEC, check_envs=False).trials()
+    assert {t.env: t.score_name for t in trials} == {"Pendulum-v1": "return", "FetchSlideDense-v1": "success_any"}
+    assert {t.env: t.score_metric for t in trials}["FetchSlideDense-v1"] == "eval/success_any"
+    chosen = parse_spec(SPEC.replace("FetchSlideDense-v1: {", "FetchSlideDense-v1: {score: success_rate, "),
+                        check_envs=False).trials()
+    assert {t.env: t.score_name for t in chosen}["FetchSlideDense-v1"] == "success_rate"
+    with pytest.raises(SpecError, match="Pendulum-v1 reports no success"):
+        parse_spec(SPEC.replace("preset: authors", "preset: authors\nscore: success_any"))
+    with pytest.raises(SpecError, match=r"preset \(line 3\): unknown preset 'author'"):
+        parse_spec(SPEC.replace("preset: authors", "preset: author"), check_envs=False)
