@@ -60,8 +60,19 @@ class Report:
     table_rows: list[dict]
 
 
+# What each score metric is called on an axis (the runs' ``score`` tag picks the metric).
+SCORE_LABELS = {"eval/return": "return", "eval/success_any": "success at any step (fraction of episodes)",
+                "eval/success_rate": "success at the last step (fraction of episodes)"}
+
+
 def _ylabel(runs: Sequence[RunRecord]) -> str:
-    return "success rate" if any(r.metric == "eval/success_rate" for r in runs) else "return"
+    metrics = sorted({r.metric for r in runs}) or ["eval/return"]
+    return " / ".join(SCORE_LABELS.get(m, m) for m in metrics)
+
+
+def _score_name(cells: Sequence[Cell]) -> str:
+    metrics = sorted({r.metric for c in cells for r in c.runs}) or ["eval/return"]
+    return " / ".join(m.removeprefix("eval/") for m in metrics)
 
 
 def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int) -> plt.Figure:
@@ -124,7 +135,7 @@ def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
         ax.axhline(1.0, color="#999999", linewidth=0.8)
         ax.set_title(f"{env}{' + HER' if her else ''}")
         ax.set_xlabel("SE80 (fraction of training steps, lower is better)")
-        ax.set_ylabel("normalised max return")
+        ax.set_ylabel(f"normalised max {_score_name([c for c in cells if (c.group.env, c.group.her) == (env, her)])}")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, ncol=2)

@@ -144,3 +144,30 @@ def test_unreachable_server_is_a_clear_error(capsys):
     assert cli.main(["report", "synth", "--tracking-uri", "http://127.0.0.1:9"]) == 2
     assert "cannot reach the tracking store http://127.0.0.1:9" in capsys.readouterr().err
     assert time.time() - start < 60
+
+
+def test_the_score_tag_picks_the_scored_metric_and_names_the_axes(tmp_path):
+    """Goal-env runs log return and both success metrics; the ``score`` tag decides which one the
+    scorer and the report use (success at any step here, where the return would say otherwise)."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("fetch")
+    parent = client.create_run(exp_id, run_name="fetch", tags={"auxrl.kind": "grid"}).info.run_id
+    now = int(time.time() * 1000)
+    for aux, seed, success in (("none", 0, BASE / 200), ("fsp", 0, BASE / 100)):  # success 0 -> 0.5, 0 -> 1
+        run = client.create_run(exp_id, tags={"auxrl.kind": "trial", "env": "FetchSlideDense-v4", "algo": "td3",
+                                              "aux": aux, "seed": str(seed), "her": "false", "score": "success_any",
+                                              "mlflow.parentRunId": parent}).info.run_id
+        client.log_param(run, "steps", "1000")
+        client.log_batch(run, metrics=[Metric(name, float(v), now, s) for s, v0 in zip(STEPS, success, strict=True)
+                                       for name, v in (("eval/success_any", v0), ("eval/success_rate", 0.0),
+                                                       ("eval/return", -10.0))])
+        client.set_terminated(run, status="FINISHED")
+    record = load_experiment("fetch", tracking_uri=uri)
+    assert {r.metric for r in record.runs} == {"eval/success_any"}
+    report = build(record, smooth_k=1, reps=50)
+    fsp = next(c for c in report.cells if c.aux == "fsp")
+    assert fsp.norm == [pytest.approx(2.0)]  # max 1.0 against the baseline's R0 = 0, Rmax = 0.5 (the return: 0/0)
+    assert report.figures["curves_td3"].axes[0].get_ylabel().startswith("success at any step")
+    assert report.figures["efficiency_map"].axes[0].get_ylabel() == "normalised max success_any"
+    close(report)
