@@ -5,6 +5,7 @@ command line and in ``--help`` without a second edit, and its default is written
 from __future__ import annotations
 
 import argparse
+import json
 import types
 import typing
 from typing import Any, Literal
@@ -40,6 +41,16 @@ def _integer(text: str, low: int) -> int:
     return value
 
 
+def json_mapping(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"expected a JSON object, e.g. '{{\"key\": true}}' ({err.msg})") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r}")
+    return value
+
+
 def _scalar(annotation: Any) -> Any:
     """The field's type without None (int | None -> int), or None for a non-scalar field."""
     args = [a for a in typing.get_args(annotation) if a is not type(None)]
@@ -47,6 +58,8 @@ def _scalar(annotation: Any) -> Any:
         return _scalar(args[0]) if len(args) == 1 else None
     if typing.get_origin(annotation) is Literal or annotation in (int, float, str, bool):
         return annotation
+    if typing.get_origin(annotation) is dict:  # a mapping (env_kwargs) is given as JSON
+        return dict
     return None
 
 
@@ -79,6 +92,8 @@ def _add(group: argparse._ArgumentGroup, dest: str, info: FieldInfo, flags: list
         kwargs["type"] = positive if low == 1 else non_negative if low == 0 else int
     elif kind is float:
         kwargs["type"] = float
+    elif kind is dict:
+        kwargs["type"] = json_mapping
     group.add_argument(*flags, **kwargs)
 
 
@@ -87,7 +102,7 @@ def add_trial_flags(parser: argparse.ArgumentParser) -> None:
     trial = parser.add_argument_group("trial")
     execution = parser.add_argument_group("execution")
     for name, info in TrialConfig.model_fields.items():
-        if name in SKIPPED or name in PARTS:
+        if name in SKIPPED or name in PARTS or _scalar(info.annotation) is None:
             continue
         _add(execution if name in EXECUTION else trial, name, info, [f"--{name.replace('_', '-')}"])
     for part in PARTS:
