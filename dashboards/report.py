@@ -11,8 +11,10 @@ the probability of improvement over the baseline).
 
 from __future__ import annotations
 
+import base64
 import csv
 import html
+import io
 import math
 import textwrap
 from collections.abc import Sequence
@@ -58,6 +60,7 @@ class Report:
     aggregates: list[Aggregate]
     notes: list[str]
     table_rows: list[dict]
+    numbers: list[dict]
 
 
 # What each score metric is called on an axis (the runs' ``score`` tag picks the metric).
@@ -75,8 +78,15 @@ def _score_name(cells: Sequence[Cell]) -> str:
     return " / ".join(m.removeprefix("eval/") for m in metrics)
 
 
+def smoothing_for(runs: Sequence[RunRecord], smooth_k: int) -> int:
+    """The smoothing actually used: never longer than a third of the shortest curve drawn."""
+    lengths = [len(r.curve.steps) for r in runs if r.curve is not None]
+    return max(1, min(smooth_k, min(lengths) // 3)) if lengths else 1
+
+
 def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int) -> plt.Figure:
     envs = sorted({r.env for r in runs})
+    smooth_k = smoothing_for(runs, smooth_k)
     fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.4), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
         env_runs = [r for r in runs if r.env == env and r.curve is not None]
@@ -91,7 +101,8 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, title="task (seeds)", title_fontsize=8)
     title = f"{algo.upper()}{' + HER' if her else ''}: seed mean, band = min-max across seeds"
-    _title(fig, title + (f", smoothed over {smooth_k} evaluations" if smooth_k > 1 else ""))
+    _title(fig, title + (f", trailing mean over {smooth_k} evaluations (the table's final is the last evaluation)"
+                         if smooth_k > 1 else ", not smoothed"))
     fig.tight_layout()
     return fig
 
@@ -151,19 +162,54 @@ def _fmt(values: Sequence[float | None], *, lower_is_better: bool) -> str:
         return "never reached" if values else "-"
     worst, best = (max(defined), min(defined)) if lower_is_better else (min(defined), max(defined))
     missing = f" ({len(values) - len(defined)} never)" if len(defined) < len(values) else ""
-    return f"{np.mean(defined):.3f} [{worst:.3f}, {best:.3f}]{missing}"
+    at_start = " (threshold met before training)" if lower_is_better and best == 0.0 else ""
+    return f"{np.mean(defined):.3f} [{worst:.3f}, {best:.3f}]{missing}{at_start}"
+
+
+def _stats(values: Sequence[float | None], *, lower_is_better: bool) -> tuple[float | None, ...]:
+    """(mean, worst, best) of the defined values, None where there are none."""
+    defined = [v for v in values if v is not None]
+    if not defined:
+        return None, None, None
+    worst, best = (max(defined), min(defined)) if lower_is_better else (min(defined), max(defined))
+    return float(np.mean(defined)), worst, best
+
+
+def _sd(values: Sequence[float]) -> float | None:
+    """Sample standard deviation (ddof 1); None for fewer than two values."""
+    return float(np.std(values, ddof=1)) if len(values) > 1 else None
 
 
 def table_rows(cells: Sequence[Cell]) -> list[dict]:
+    """One row per cell, formatted for reading (Markdown, HTML)."""
     rows = []
     for c in cells:
-        finals = c.finals
+        finals, sd = c.finals, _sd(c.finals)
+        final = "-" if not finals else f"{np.mean(finals):.3f}" + (f" +- {sd:.3f}" if sd is not None else "")
         rows.append({
-            "env": c.group.env, "algo": c.group.algo, "her": c.group.her, "aux": c.aux,
+            "env": c.group.env, "algo": c.group.algo, "her": str(c.group.her).lower(), "aux": c.aux,
             "se80 mean [worst, best]": _fmt(c.se80, lower_is_better=True) if not c.note else c.note,
             "norm max return mean [worst, best]": _fmt(c.norm, lower_is_better=False) if not c.note else c.note,
-            "final mean +- std": f"{np.mean(finals):.3f} +- {np.std(finals):.3f}" if finals else "-",
+            "final mean +- sd": final,
             "runs / expected": f"{len(c.runs)} / {c.expected if c.expected is not None else '?'}",
+        })
+    return rows
+
+
+def numeric_rows(cells: Sequence[Cell]) -> list[dict]:
+    """The same cells as numbers (table.csv): empty where undefined, sd the sample standard deviation."""
+    rows = []
+    for c in cells:
+        se_mean, se_worst, se_best = _stats(c.se80, lower_is_better=True)
+        nm_mean, nm_worst, nm_best = _stats(c.norm, lower_is_better=False)
+        finals = c.finals
+        rows.append({
+            "env": c.group.env, "algo": c.group.algo, "her": str(c.group.her).lower(), "aux": c.aux,
+            "se80_mean": se_mean, "se80_worst": se_worst, "se80_best": se_best,
+            "se80_reached": sum(v is not None for v in c.se80), "scored": sum(v is not None for v in c.norm),
+            "norm_max_return_mean": nm_mean, "norm_max_return_worst": nm_worst, "norm_max_return_best": nm_best,
+            "final_mean": float(np.mean(finals)) if finals else None, "final_sd": _sd(finals),
+            "runs": len(c.runs), "expected": c.expected, "note": c.note,
         })
     return rows
 
@@ -178,6 +224,11 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000) -> R
         figures[f"curves_{algo}{'_her' if her else ''}"] = curves_figure(runs, algo, her, smooth_k)
     figures["efficiency_map"], map_notes = efficiency_figure(cells)
     notes += map_notes
+    for cell in cells:
+        at_start = sum(v == 0.0 for v in cell.se80)
+        if at_start:
+            notes.append(f"{cell.group.label} / {cell.aux}: SE80 = 0 for {at_start} of {len(cell.runs)} seeds: the "
+                         "threshold was met at step 0, before any training (a weak baseline range, not a fast learner)")
     if expected is not None:
         missing = sum(missing_runs(record.runs, expected).values())
         if missing:
@@ -189,7 +240,7 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000) -> R
         statuses = ", ".join(sorted({r.status for r in unfinished}))
         notes.insert(0, f"{len(unfinished)} runs are not finished ({statuses}): drawn as far as they got, "
                         "scored only where the baseline is finished")
-    return Report(figures, cells, aggregate(cells, reps=reps), notes, table_rows(cells))
+    return Report(figures, cells, aggregate(cells, reps=reps), notes, table_rows(cells), numeric_rows(cells))
 
 
 def _markdown(rows: Sequence[dict]) -> str:
@@ -218,34 +269,74 @@ def aggregate_rows(aggregates: Sequence[Aggregate]) -> list[dict]:
              "P 95% CI": "-" if a.p_improve is None else f"[{fmt(a.p_low)}, {fmt(a.p_high)}]"} for a in aggregates]
 
 
+DPI = 150  # print resolution: a 4-panel figure is 2,500 px wide
+HOW_TO_READ = (
+    ("Learning curves", "one panel per environment, one line per auxiliary task: the mean over seeds of each "
+     "run's evaluation score (deterministic policy) against training steps; the band spans the worst to the best "
+     "seed. Curves may be smoothed by a trailing mean (the caption says over how many evaluations)."),
+    ("Normalised max return", "(max of a run's curve - R0) / (Rmax - R0), where R0 is the baseline's (aux none) "
+     "mean score at step 0 and Rmax the maximum of the baseline's seed-mean curve, within the same environment x "
+     "algorithm. 1.0 is the baseline's best; above 1 beats it."),
+    ("SE80", "sample efficiency: the first training step at which a run reaches R0 + 0.8 (Rmax - R0), as a "
+     "fraction of all training steps (lower is better). A run that never gets there has none; 0 means the "
+     "untrained agent already met the threshold."),
+    ("Efficiency map", "Fig. 5: normalised max return (mean over all seeds, bars worst to best) against SE80 (the "
+     "mean where every seed reached the threshold, else the best seed with a bar to the end of training). Up and "
+     "left is better. TD3 circles with solid bars, SAC squares with dotted bars, drawn a few points apart."),
+)
+
+
+def heading(name: str) -> str:
+    """A figure's heading: curves_sac_her -> 'Learning curves: SAC + HER'."""
+    if name == "efficiency_map":
+        return "Efficiency map (Fig. 5)"
+    if name.startswith("curves_"):
+        algo, _, her = name.removeprefix("curves_").partition("_")
+        return f"Learning curves: {algo.upper()}{' + HER' if her else ''} (Figs. 3, 4)"
+    return name.replace("_", " ")
+
+
+def _embedded_png(fig: plt.Figure) -> str:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=DPI)
+    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
 def write(report: Report, out: Path, *, formats: Sequence[str] = ("png",), title: str = "auxrl report") -> list[Path]:
+    """Figures (every format, DPI dots per inch), tables (CSV with numbers, Markdown formatted) and a
+    self-contained index.html: its figures are embedded, so it reads the same from disk, in a browser and
+    in MLflow's artifact viewer (a sandboxed frame where relative links load nothing)."""
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for name, fig in report.figures.items():
         for fmt in formats:
             path = out / f"{name}.{fmt}"
-            fig.savefig(path, dpi=110)
+            fig.savefig(path, dpi=DPI)
             written.append(path)
     agg = aggregate_rows(report.aggregates)
-    for stem, rows in (("table", report.table_rows), ("aggregate", agg)):
-        _csv(out / f"{stem}.csv", rows)
+    for stem, numbers, rows in (("table", report.numbers, report.table_rows), ("aggregate", agg, agg)):
+        _csv(out / f"{stem}.csv", numbers)
         (out / f"{stem}.md").write_text(_markdown(rows))
         written += [out / f"{stem}.csv", out / f"{stem}.md"]
-    image = formats[0]
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-             "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
-             "td,th{border:1px solid #ccc;padding:3px 6px;font-size:13px}img{max-width:100%}</style></head><body>",
+             "<style>body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse}"
+             "td,th{border:1px solid #ccc;padding:3px 6px;font-size:13px}img{max-width:100%}"
+             "dt{font-weight:bold;margin-top:.4em}</style></head><body>",
              f"<h1>{html.escape(title)}</h1>"]
     if report.notes:
         parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in report.notes) + "</ul>")
-    for name in report.figures:
-        parts.append(f"<h2>{html.escape(name)}</h2><img src='{name}.{image}' alt='{html.escape(name)}'>")
-    for heading, rows in (("Per group", report.table_rows), ("Across environments (IQM, rliable method)", agg)):
-        parts.append(f"<h2>{heading}</h2><table>")
+    for name, fig in report.figures.items():
+        parts.append(f"<h2>{html.escape(heading(name))}</h2><img src='{_embedded_png(fig)}' "
+                     f"alt='{html.escape(heading(name))}'>")
+    for name, rows in (("Per environment x algorithm x task", report.table_rows),
+                       ("Across environments (IQM, rliable method)", agg)):
+        parts.append(f"<h2>{name}</h2><table>")
         if rows:
             parts.append("<tr>" + "".join(f"<th>{html.escape(k)}</th>" for k in rows[0]) + "</tr>")
             parts += ["<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in r.values()) + "</tr>" for r in rows]
         parts.append("</table>")
+    parts.append("<h2>How to read this</h2><dl>" + "".join(
+        f"<dt>{html.escape(term)}</dt><dd>{html.escape(text)}</dd>" for term, text in HOW_TO_READ) + "</dl>")
     parts.append("</body></html>")
     (out / "index.html").write_text("\n".join(parts))
     written.append(out / "index.html")

@@ -19,6 +19,19 @@ class UsageError(UserError):
     """Bad input: reported as one line, exit status 2, nothing started."""
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Shows an option's default once, and only a default worth reading: none for required options,
+    flags and unset (None) defaults, none where the help text already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or action.required or default in (None, False, argparse.SUPPRESS)
+                or not action.option_strings or action.nargs == 0):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
 def _add_tracking_uri(parser, *, spec: bool = False) -> None:
     first = "the spec's tracking.uri, then " if spec else ""
     parser.add_argument("--tracking-uri", default=None,
@@ -27,7 +40,7 @@ def _add_tracking_uri(parser, *, spec: bool = False) -> None:
 
 def _spec_command(sub, name: str, *, help: str, description: str, spec_help: str, resume_help: str, handler):
     """A command that runs a spec's trials on Ray: SPEC, --address, --tracking-uri and --resume."""
-    parser = sub.add_parser(name, help=help, description=description)
+    parser = sub.add_parser(name, help=help, description=description, formatter_class=HelpFormatter)
     parser.add_argument("spec", help=spec_help)
     parser.add_argument("--address", default=None, help="Ray cluster address (default: $RAY_ADDRESS, else a local Ray)")
     _add_tracking_uri(parser, spec=True)
@@ -38,15 +51,16 @@ def _spec_command(sub, name: str, *, help: str, description: str, spec_help: str
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="auxrl",
+        prog="auxrl", formatter_class=HelpFormatter,
         description="Decoupled representation learning (OFENet) with auxiliary tasks for TD3 and SAC: "
         "run trials, record them in MLflow.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     run = sub.add_parser(
-        "run", help="run one trial (env x algo x aux x seed) and record it in MLflow",
-        description="Run one trial and record it as one MLflow run named {env}/{algo}/{aux}/seed{seed}. Every field "
+        "run", formatter_class=HelpFormatter, help="run one trial (env x algo x aux x seed) and record it in MLflow",
+        description="Run one trial and record it as one MLflow run named '{aux} s{seed} {algo} {env}' (tags env, "
+        "algo, aux, seed). Every field "
         "of the trial's config is a flag; unset ones keep the defaults shown (OFENet's widths: Table 1's preset).",
     )
     add_trial_flags(run)
@@ -70,12 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--no-progress", action="store_true", help="no live progress bar")
 
     rp = sub.add_parser(
-        "report", help="draw the paper's figures and tables from an experiment's MLflow runs",
+        "report", formatter_class=HelpFormatter,
+        help="draw the paper's figures and tables from an experiment's MLflow runs",
         description="Read EXPERIMENT's auxrl runs from MLflow (partial and running grids too) and write the "
         "learning curves (Figs. 3, 4), the efficiency map (Fig. 5), per-group tables, an aggregate across "
         "environments (IQM with stratified-bootstrap CIs, probability of improvement) and index.html; "
         "everything is also attached to the grid's parent run under report/.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     rp.add_argument("experiment", help="MLflow experiment name (a grid spec's name:)")
     _add_tracking_uri(rp)
@@ -96,13 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--out", default=None, help="where to write the snippet (default: SPEC_NAME.best.yaml)")
 
     cl = sub.add_parser(
-        "cluster", help="the docker-compose topology as local processes: PostgreSQL, MLflow server, Ray head+worker",
+        "cluster", formatter_class=HelpFormatter,
+        help="the docker-compose topology as local processes: PostgreSQL, MLflow server, Ray head+worker",
         description="Start (up), stop (down) or inspect the same services docker-compose.yml runs, as processes "
         "on 127.0.0.1 with their data, logs and pids under --root. Ray runs with token authentication and MLflow "
         "with its basic-auth app; `secrets` writes the missing secrets to cluster.local.env (`up` does it too, "
         "and docker compose reads that file). `env` prints what a driver needs as shell exports "
         "(eval \"$(auxrl cluster env)\"; then auxrl submit SPEC).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     cl.add_argument("action", choices=["up", "down", "status", "env", "secrets", "start", "stop", "restart", "kill"],
                     help="start/stop/restart/kill take a SERVICE; kill is SIGKILL to its process tree (a crash)")
@@ -119,18 +133,20 @@ def build_parser() -> argparse.ArgumentParser:
     cl.set_defaults(handler=cmd_cluster)
 
     ui = sub.add_parser(
-        "ui", help="browse the runs in MLflow's UI (starts `mlflow ui` on a SQLite store)",
-        description="Open the tracking store in MLflow's UI: on a SQLite store this starts `mlflow ui` (creating the "
-        "store first, safely beside other auxrl processes); a tracking server already serves its UI, so for an "
-        "http:// URI this prints its address. Prints a link to each auxrl experiment's runs table.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        "ui", formatter_class=HelpFormatter,
+        help="browse the runs in MLflow's UI (starts `mlflow ui` on a SQLite store)",
+        description="Open the tracking store in MLflow's UI: on a SQLite store this starts `mlflow ui` with one "
+        "worker (creating the store first, safely beside other auxrl processes), waits until it answers and "
+        "prints a link to each experiment's runs table; a tracking server already serves its UI, so for an "
+        "http:// URI this prints the links only.",
     )
     _add_tracking_uri(ui)
     ui.add_argument("--host", default="127.0.0.1", help="address to serve the UI on")
     ui.add_argument("--port", type=positive, default=5000, help="port to serve the UI on")
     ui.set_defaults(handler=cmd_ui)
 
-    envs = sub.add_parser("envs", help="list the environments: the paper's, their aliases, all registered ids")
+    envs = sub.add_parser("envs", formatter_class=HelpFormatter,
+                          help="list the environments: the paper's, their aliases, the other usable gymnasium ids")
     envs.set_defaults(handler=cmd_envs)
     return parser
 
@@ -312,41 +328,54 @@ def cmd_cluster(args: argparse.Namespace) -> int:
 
 
 def cmd_ui(args: argparse.Namespace) -> int:
-    import os
-
-    from orchestrator.tracking.store import client_for, resolve_tracking_uri, store_error
+    from orchestrator.browse import UI_WORKERS, experiment_links, start_ui
+    from orchestrator.tracking.store import resolve_tracking_uri
 
     uri = resolve_tracking_uri(args.tracking_uri)
     served = uri.startswith(("http://", "https://"))
     base = uri.rstrip("/") if served else f"http://{args.host}:{args.port}"
-    try:
-        experiments = [e for e in client_for(uri).search_experiments() if e.name != "Default"]
-    except Exception as err:
-        raise store_error(uri, err) from None
-    for exp in experiments:  # MLflow 3's UI opens an experiment on its GenAI view; this lands on the runs
-        print(f"{exp.name:<24} {base}/#/experiments/{exp.experiment_id}/runs?workflowType=machine_learning")
-    if served:
-        print(f"the tracking server {uri} serves its own UI")
+    links = experiment_links(uri, base)  # also creates a new SQLite store safely before the UI opens it
+    proc = None if served else start_ui(uri, host=args.host, port=args.port)
+    print(f"MLflow UI on {base}" + (" (the tracking server's own)" if served else
+                                     f" ({UI_WORKERS} worker; Ctrl-C stops it)"))
+    if not links:
+        print("  no experiments yet: run a grid (auxrl submit SPEC) or a trial (auxrl run ...)")
+    for link in links:
+        print(f"  {link.name:<24} {link.url}")
+    if proc is None:
         return 0
-    from orchestrator.cluster.processes import which
-
-    argv = [which("mlflow"), "ui", "--backend-store-uri", uri, "--host", args.host, "--port", str(args.port)]
-    print(f"starting MLflow's UI on {base} (Ctrl-C stops it)", flush=True)
-    os.execv(argv[0], argv)
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        proc.terminate()
+        proc.wait(timeout=10)
+        return 0
 
 
 def cmd_envs(args: argparse.Namespace) -> int:
-    from workers.envs import PAPER_ALIASES, PRESETS, registered_ids
+    import textwrap
 
-    print("paper environments (Table 1 preset: layers x units, warm-up steps, predicted dims):")
+    from workers.envs import PAPER_ALIASES, PRESETS, catalogue
+
+    aliases = {new: old for old, new in PAPER_ALIASES.items()}
+    print("The paper's environments (Table 1 presets; the paper's ids work as aliases):\n")
+    print(f"  {'env':<20} {'paper id':<20} {'OFENet':<8} {'warm-up':>7}  {'predicted':<10} score")
     for env_id, p in PRESETS.items():
-        target = p.target_dim or "all"
-        print(f"  {env_id:<20} {p.layers} x {p.units:<3} warm-up {p.warmup_steps:>6}  target_dim {target}")
-    print("paper ids accepted as aliases:")
-    for old, new in PAPER_ALIASES.items():
-        print(f"  {old:<20} -> {new}")
-    print("all registered gymnasium ids (continuous-action ones work with TD3/SAC):")
-    print("  " + " ".join(registered_ids()))
+        print(f"  {env_id:<20} {aliases.get(env_id, env_id):<20} {f'{p.layers} x {p.units}':<8} "
+              f"{p.warmup_steps:>7}  {p.target_dim or 'all'!s:<10} {p.score}")
+    entries = catalogue()
+    usable = [e for e in entries if e.usable and e.env_id not in PRESETS]
+    print(f"\nOther ids TD3/SAC can run ({len(usable)}, continuous actions; OFENet 8 x 30, warm-up 10,000):")
+    for family in sorted({e.family for e in usable}):
+        ids = " ".join(e.env_id for e in usable if e.family == family)
+        print(f"\n  {family}:")
+        print(textwrap.fill(ids, width=100, initial_indent="    ", subsequent_indent="    "))
+    discrete = [e.env_id for e in entries if e.why_not == "discrete actions"]
+    unbuildable = [e.env_id for e in entries if e.why_not.startswith("cannot")]
+    refused = (f"Refused: {len(discrete)} ids with discrete actions (TD3 and SAC act in a continuous Box), e.g. "
+               f"{', '.join(discrete[:4])}; {len(unbuildable)} that cannot be built here (mujoco-py -v2/-v3 ids, "
+               f"Box2D without its package), e.g. {', '.join(unbuildable[:4])}.")
+    print("\n" + textwrap.fill(refused, width=100))
     return 0
 
 

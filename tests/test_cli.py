@@ -31,9 +31,9 @@ def test_run_records_one_mlflow_run_with_tags_params_and_metric_histories(tmp_pa
     uri = f"sqlite:///{tmp_path}/store.db"
     result = auxrl("run", *SMALL, "--tracking-uri", uri, "--experiment", "cli-test", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
-    assert "Pendulum-v1/sac/fsdp/seed3" in result.stdout
+    assert "fsdp s3 sac Pendulum-v1" in result.stdout
     client, run = only_run(uri, "cli-test")
-    assert run.info.run_name == "Pendulum-v1/sac/fsdp/seed3"
+    assert run.info.run_name == "fsdp s3 sac Pendulum-v1"
     assert run.info.status == "FINISHED"
     for key, value in {"env": "Pendulum-v1", "algo": "sac", "aux": "fsdp", "seed": "3", "her": "false"}.items():
         assert run.data.tags[key] == value

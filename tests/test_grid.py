@@ -81,7 +81,7 @@ def test_tiny_grid_end_to_end(tmp_path, local_ray):
     for run in kids:
         assert run.info.status == "FINISHED"
         tags = run.data.tags
-        assert run.info.run_name == f"Pendulum-v1/{tags['algo']}/{tags['aux']}/seed{tags['seed']}"
+        assert run.info.run_name == f"{tags['aux']} s{tags['seed']} {tags['algo']} Pendulum-v1"
         assert steps_of(client, run) == [0, 150, 300]  # no missing or duplicated evaluation
         assert steps_of(client, run, "train/critic_loss") == [100, 150, 200, 250, 300]
         assert run.data.params["steps"] == "300"

@@ -90,7 +90,7 @@ def test_smoke_her_on_fetch(env_id, algo, aux):
 def test_her_run_uses_the_her_agent_settings():
     cfg = tiny(env="FetchReachDense-v4", her=True, her_config=HERConfig(gamma=0.9, batch_size=48))
     assert cfg.agent_config().gamma == 0.9 and cfg.batch == 48
-    assert cfg.run_name.startswith("FetchReachDense-v4/td3+her/")
+    assert cfg.run_name.endswith(" td3+her FetchReachDense-v4")
     assert tiny(env="FetchReachDense-v4").agent_config().gamma == 0.99
 
 

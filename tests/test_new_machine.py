@@ -58,7 +58,7 @@ def test_two_runs_started_at_once_on_a_new_store_both_finish(tmp_path):
         assert proc.returncode == 0, err[-3000:]
     client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
     runs = client.search_runs([client.get_experiment_by_name("auxrl").experiment_id])
-    assert sorted(r.info.run_name for r in runs) == ["Pendulum-v1/td3/none/seed0", "Pendulum-v1/td3/none/seed1"]
+    assert sorted(r.info.run_name for r in runs) == ["none s0 td3 Pendulum-v1", "none s1 td3 Pendulum-v1"]
     assert all(r.info.status == "FINISHED" for r in runs)
 
 

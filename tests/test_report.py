@@ -58,7 +58,11 @@ def test_tables_hold_exactly_the_constructed_scores(store, tmp_path):
     assert rows[("Pendulum-v1", "none")]["norm max return mean [worst, best]"] == "1.000 [1.000, 1.000]"
     assert rows[("Pendulum-v1", "fsp")]["se80 mean [worst, best]"] == "0.400 [0.400, 0.400] (1 never)"
     assert rows[("Pendulum-v1", "fsp")]["norm max return mean [worst, best]"] == "1.250 [0.500, 2.000]"
-    assert rows[("Pendulum-v1", "fsp")]["final mean +- std"] == "125.000 +- 75.000"
+    assert rows[("Pendulum-v1", "fsp")]["final mean +- sd"] == "125.000 +- 106.066"  # sample sd of 200, 50
+    numbers = {(r["env"], r["aux"]): r for r in report.numbers}["Pendulum-v1", "fsp"]
+    assert (numbers["norm_max_return_mean"], numbers["norm_max_return_worst"], numbers["norm_max_return_best"]) \
+        == pytest.approx((1.25, 0.5, 2.0))
+    assert numbers["se80_reached"] == 1 and numbers["final_sd"] == pytest.approx(106.066, abs=1e-3)
     assert rows[("Pendulum-v1", "fsp")]["runs / expected"] == "2 / 2"
     # Hopper's two baseline seeds have no run yet: the one scorer leaves the group unscored until they end.
     assert rows[("Hopper-v5", "fsp")]["se80 mean [worst, best]"] == "baseline not finished yet: not scored"
@@ -102,6 +106,28 @@ def test_figures_have_the_expected_panels_lines_and_bands(store):
     close(report)
 
 
+def test_smoothing_is_never_longer_than_a_third_of_the_curve(store):
+    uri, _, _ = store
+    report = build(load_experiment("synth", tracking_uri=uri), smooth_k=10, reps=50)
+    title = report.figures["curves_td3"].texts[0].get_text()  # the suptitle
+    assert "trailing mean over 2 evaluations" in title.replace("\n", " ")  # Hopper's 6 points: 6 // 3
+    close(report)
+
+
+def test_an_se80_of_zero_is_noted_as_met_before_training(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("z")
+    parent = client.create_run(exp_id, tags={"auxrl.kind": "grid"}).info.run_id
+    log_run(client, exp_id, parent, "Pendulum-v1", "none", 0, BASE)
+    log_run(client, exp_id, parent, "Pendulum-v1", "fsp", 0, BASE + 90)  # above the threshold at step 0
+    report = build(load_experiment("z", tracking_uri=uri), reps=50)
+    row = next(r for r in report.table_rows if r["aux"] == "fsp")
+    assert row["se80 mean [worst, best]"].endswith("(threshold met before training)")
+    assert any("SE80 = 0 for 1 of 1 seeds" in n for n in report.notes)
+    close(report)
+
+
 def test_smoothing_is_a_trailing_mean():
     from dashboards.analysis import smooth
 
@@ -122,7 +148,19 @@ def test_cli_writes_files_and_attaches_them_to_the_parent_run(store, tmp_path, c
                  "aggregate.csv", "aggregate.md", "index.html"):
         assert (out / name).stat().st_size > 0, name
     html = (out / "index.html").read_text()
-    assert "curves_td3.png" in html and "efficiency_map.png" in html and "not finished" in html
+    # Self-contained: every figure is embedded (MLflow's artifact viewer loads no relative link).
+    assert html.count("<img src='data:image/png;base64,") == 2 and "src='curves" not in html
+    assert "Learning curves: TD3" in html and "Efficiency map (Fig. 5)" in html and "How to read this" in html
+    assert "not finished" in html
+    import csv
+
+    with (out / "table.csv").open() as f:
+        rows = {(r["env"], r["aux"]): r for r in csv.DictReader(f)}
+    assert float(rows["Pendulum-v1", "fsp"]["norm_max_return_mean"]) == pytest.approx(1.25)  # numbers, not text
+    assert rows["Hopper-v5", "fsp"]["norm_max_return_mean"] == ""  # unscored: empty, the reason in its note
+    from PIL import Image
+
+    assert Image.open(out / "curves_td3.png").info["dpi"][0] == pytest.approx(150, abs=1)
     attached = {a.path for a in client.list_artifacts(parent, "report")}
     assert {"report/index.html", "report/curves_td3.png", "report/table.csv"} <= attached
 

@@ -149,9 +149,10 @@ class TrialConfig(BaseModel):
 
     @property
     def run_name(self) -> str:
-        """The name people read in MLflow: the key's fields, HER shown on the algorithm."""
+        """The name people read in MLflow, what tells runs of one grid apart first (a narrow runs column
+        shows ``fsp s0 td3 ...``): task, seed, algorithm (HER on it), environment. ``fsp s0 td3 Pendulum-v1``."""
         algo = f"{self.algo}+her" if self.her else self.algo
-        return f"{self.env}/{algo}/{self.aux}/seed{self.seed}"
+        return f"{self.aux} s{self.seed} {algo} {self.env}"
 
     @property
     def batch(self) -> int:

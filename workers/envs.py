@@ -12,6 +12,7 @@ import difflib
 import importlib
 import io
 import logging
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -112,6 +113,41 @@ def resolve_env_id(env_id: str) -> str:
             f"any of the {len(known)} registered gymnasium ids works too (`auxrl envs` lists them)."
         )
     return resolved
+
+
+@dataclass(frozen=True)
+class CatalogueEntry:
+    env_id: str
+    family: str
+    """Where the env comes from: gymnasium's mujoco, classic_control, box2d; robotics' fetch, maze, ..."""
+    usable: bool
+    why_not: str = ""
+    """For an env TD3/SAC cannot run: 'discrete actions' or why it cannot be built here."""
+
+
+def family_of(env_id: str) -> str:
+    entry = str(gym.spec(env_id).entry_point)
+    module = entry.split(":")[0].split(".")
+    if module[0] == "gymnasium_robotics":
+        return "robotics " + (module[2] if len(module) > 2 else "")
+    return module[2] if module[:2] == ["gymnasium", "envs"] and len(module) > 2 else module[0]
+
+
+def catalogue() -> list[CatalogueEntry]:
+    """Every registered id, built once (a few seconds in all): whether TD3/SAC can run it, and why not."""
+    out = []
+    for env_id in registered_ids():
+        try:
+            with contextlib.redirect_stderr(io.StringIO()), warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                env = gym.make(env_id)
+                continuous = isinstance(env.action_space, gym.spaces.Box)
+                env.close()
+            why = "" if continuous else "discrete actions"
+        except Exception as err:
+            why = f"cannot be built here ({type(err).__name__})"
+        out.append(CatalogueEntry(env_id, family_of(env_id), not why, why))
+    return out
 
 
 def preset_for(env_id: str) -> EnvPreset:

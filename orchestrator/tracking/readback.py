@@ -18,6 +18,7 @@ from orchestrator.tracking.store import (
     history_curve,
     resolve_tracking_uri,
     store_error,
+    unreachable,
 )
 from workers.config import TrialConfig
 from workers.metrics import Curve
@@ -58,6 +59,8 @@ class ExperimentRecord:
 def load_experiment(experiment: str, *, tracking_uri: str | None = None) -> ExperimentRecord:
     """Every auxrl trial run of ``experiment`` with its curve, and the grid's parent run and spec."""
     uri = resolve_tracking_uri(tracking_uri)
+    if error := unreachable(uri):
+        raise error
     if uri.startswith("http"):
         # Fail in seconds, not after MLflow's default minutes of retries.
         os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")

@@ -13,7 +13,7 @@ import mlflow
 from mlflow.entities import Param
 from mlflow.tracking import MlflowClient
 
-from orchestrator import http_ok
+from orchestrator import http_problem
 from orchestrator.errors import UserError, first_line
 from workers.config import TrialConfig
 from workers.metrics import Curve
@@ -73,8 +73,22 @@ def client_for(uri: str) -> MlflowClient:
     return client
 
 
+def unreachable(uri: str) -> TrackingError | None:
+    """For a tracking server that does not answer its /health within seconds: the one-line error."""
+    if not uri.startswith(("http://", "https://")):
+        return None
+    reason = http_problem(f"{uri.rstrip('/')}/health", timeout=3)
+    if reason is None:
+        return None
+    return TrackingError(f"cannot reach the tracking store {uri}: {reason}; start it (auxrl cluster up) or check "
+                         "--tracking-uri / $MLFLOW_TRACKING_URI")
+
+
 def check_store(uri: str) -> None:
-    """One read from the store, so that a store that cannot be used fails now, in one line."""
+    """One read from the store, so that a store that cannot be used fails now, in one line (a server
+    that does not answer at all within seconds, before MLflow's retries)."""
+    if error := unreachable(uri):
+        raise error
     try:
         client_for(uri).search_experiments(max_results=1)
     except Exception as err:
@@ -88,9 +102,8 @@ def store_error(uri: str, err: Exception) -> TrackingError:
         return TrackingError(f"the tracking server {uri} refused this client's login ({code}): set "
                              f"MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD (for the local cluster: "
                              f"eval \"$(scripts/local-cluster env)\")")
-    if uri.startswith(("http://", "https://")) and not http_ok(f"{uri.rstrip('/')}/health", timeout=3):
-        return TrackingError(f"cannot reach the tracking store {uri}: {first_line(err)} (is the server running? "
-                             f"for the local cluster: scripts/local-cluster up)")
+    if error := unreachable(uri):
+        return error
     return TrackingError(f"the tracking store {uri} answered with an error: {first_line(err)}")
 
 
