@@ -145,6 +145,19 @@ def build_parser() -> argparse.ArgumentParser:
     ui.add_argument("--port", type=positive, default=5000, help="port to serve the UI on")
     ui.set_defaults(handler=cmd_ui)
 
+    st = sub.add_parser(
+        "status", formatter_class=HelpFormatter,
+        help="a grid's live state from MLflow: trials done/running/failed/pending, steps, best score, SE80, ETA",
+        description="Read GRID's runs from MLflow (the tracking store only: it works for a grid started anywhere, "
+        "`ray job submit` on a cluster included) and print per env x algo x task: trials finished / running / "
+        "failed / pending, env steps done of the total, the best evaluation so far, SE80 where scored, and an "
+        "ETA from the rates the running trials measure.")
+    st.add_argument("grid", help="the grid's name (its spec's name:, the MLflow experiment)")
+    _add_tracking_uri(st)
+    st.add_argument("--watch", type=positive, nargs="?", const=30, default=None, metavar="SECONDS",
+                    help="refresh every SECONDS (30 when given alone) until nothing is left to run; Ctrl-C stops")
+    st.set_defaults(handler=cmd_status)
+
     envs = sub.add_parser("envs", formatter_class=HelpFormatter,
                           help="list the environments: the paper's, their aliases, the other usable gymnasium ids")
     envs.set_defaults(handler=cmd_envs)
@@ -350,6 +363,28 @@ def cmd_ui(args: argparse.Namespace) -> int:
         proc.terminate()
         proc.wait(timeout=10)
         return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    import time
+
+    from dashboards.status import grid_status, render
+    from orchestrator.tracking.readback import load_experiment
+
+    while True:
+        status = grid_status(load_experiment(args.grid, tracking_uri=args.tracking_uri, allow_empty=True))
+        text = render(status)
+        if args.watch is None:
+            print(text)
+            return 0
+        stamp = time.strftime("%H:%M:%S")
+        print(f"\033[H\033[J{text}\n(refreshed {stamp}, every {args.watch} s; Ctrl-C stops)", flush=True)
+        if status.done:
+            return 0
+        try:
+            time.sleep(args.watch)
+        except KeyboardInterrupt:
+            return 0
 
 
 def cmd_envs(args: argparse.Namespace) -> int:

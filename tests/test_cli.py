@@ -1,5 +1,6 @@
 """``auxrl run`` end to end against a real MLflow store (SQLite under tmp_path)."""
 
+import argparse
 import subprocess
 import sys
 
@@ -136,6 +137,51 @@ def test_help_is_complete(tmp_path):
                  "--layers", "--units", "--tracking-uri", "--experiment", "--device", "--threads",
                  "--checkpoint-dir", "--resume"):
         assert flag in text, flag
+
+
+def test_every_subcommand_help_shows_each_default_once_and_no_none(capsys):
+    import re
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) >= {"run", "submit", "report", "tune", "cluster", "ui", "status", "envs"}
+    for name, subparser in sub.choices.items():
+        text = subparser.format_help()
+        assert "(default: None)" not in text, name
+        # One option's help (up to the next option) never states its default twice.
+        for option in re.split(r"\n  (?=-)", text):
+            assert option.count("(default") <= 1, (name, option)
+    run_help = sub.choices["run"].format_help()
+    assert "--steps STEPS         total environment steps, warm-up included\n" in run_help  # required: no default
+    assert "(default: 1,000 Pendulum, else 10,000)" not in run_help
+
+
+def test_envs_lists_the_paper_envs_then_usable_ids_by_family(capsys):
+    assert cli.main(["envs"]) == 0
+    out = capsys.readouterr().out
+    assert "HalfCheetah-v5       HalfCheetah-v2       8 x 30" in out
+    assert "FetchSlideDense-v4   FetchSlideDense-v1   8 x 30     10000  25         success_any" in out
+    assert "\n  mujoco:\n" in out and "Walker2d-v5" in out
+    usable = out.split("Refused:")[0]
+    assert "CartPole-v1" not in usable and "discrete actions" in out.split("Refused:")[1]
+    assert max(len(line) for line in out.splitlines()) <= 100
+
+
+def test_an_unreachable_tracking_server_is_one_line_within_5_seconds(tmp_path):
+    import socket
+    import time
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    start = time.monotonic()
+    result = auxrl("run", *SMALL, "--tracking-uri", f"http://127.0.0.1:{port}", cwd=tmp_path)
+    elapsed = time.monotonic() - start
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    line = result.stderr.strip().splitlines()[-1]
+    assert f"cannot reach the tracking store http://127.0.0.1:{port}: connection refused" in line
+    assert "auxrl cluster up" in line and "--tracking-uri" in line
+    assert elapsed < 5 + 4  # the process's own start (imports: ~3 s here) plus at most 5 s of waiting
 
 
 def test_tracking_helpers():

@@ -23,6 +23,8 @@ from orchestrator.tracking.store import (
 from workers.config import TrialConfig
 from workers.metrics import Curve
 
+RATE = "time/steps_per_sec"
+
 
 @dataclass(frozen=True)
 class RunRecord:
@@ -39,6 +41,10 @@ class RunRecord:
     metric: str
     """The metric it is scored by (its ``score`` tag: eval/return, eval/success_any or eval/success_rate)."""
     curve: Curve | None
+    steps_done: int = 0
+    """Env steps it has reached (its last logged step; all of them once FINISHED)."""
+    steps_per_sec: float | None = None
+    """Its last measured training rate (``time/steps_per_sec``)."""
 
     def data(self) -> RunData:
         """The run as the scorer sees it (orchestrator.scoring)."""
@@ -55,9 +61,14 @@ class ExperimentRecord:
     expected: dict[tuple, int] | None = None
     """Trials per (env, algo, her, aux) in the grid's spec; None without a readable spec."""
 
+    def trials(self) -> list[TrialConfig] | None:
+        """The grid's trials as its spec (on the parent run) describes them; None without a readable spec."""
+        return spec_trials(self.spec_text)
 
-def load_experiment(experiment: str, *, tracking_uri: str | None = None) -> ExperimentRecord:
-    """Every auxrl trial run of ``experiment`` with its curve, and the grid's parent run and spec."""
+
+def load_experiment(experiment: str, *, tracking_uri: str | None = None, allow_empty: bool = False) -> ExperimentRecord:
+    """Every auxrl trial run of ``experiment`` with its curve, and the grid's parent run and spec
+    (``allow_empty``: a grid whose trials have no run yet is a record too, not an error)."""
     uri = resolve_tracking_uri(tracking_uri)
     if error := unreachable(uri):
         raise error
@@ -78,7 +89,7 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None) -> Expe
                             f"{', '.join(names) or '(none)'}")
     runs = client.search_runs([exp.experiment_id], max_results=50_000)
     trials = [r for r in runs if r.data.tags.get("auxrl.kind") == "trial"]
-    if not trials:
+    if not trials and not allow_empty:
         raise TrackingError(f"experiment {experiment!r} holds no auxrl runs (runs tagged auxrl.kind=trial)")
     parents = sorted((r for r in runs if r.data.tags.get("auxrl.kind") == "grid"), key=lambda r: r.info.start_time)
     parent = parents[-1] if parents else None
@@ -93,13 +104,19 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None) -> Expe
                             spec_text=spec_text, expected=expected_counts(spec_text))
 
 
-def expected_counts(spec_text: str | None) -> dict[tuple, int] | None:
-    """Trials per (env, algo, her, aux) in a grid's spec text, or None without a readable spec."""
+def spec_trials(spec_text: str | None) -> list[TrialConfig] | None:
     if not spec_text:
         return None
     try:
-        trials = parse_spec(spec_text, "spec.yaml of the parent run", check_envs=False).trials()
+        return parse_spec(spec_text, "spec.yaml of the parent run", check_envs=False).trials()
     except SpecError:
+        return None
+
+
+def expected_counts(spec_text: str | None) -> dict[tuple, int] | None:
+    """Trials per (env, algo, her, aux) in a grid's spec text, or None without a readable spec."""
+    trials = spec_trials(spec_text)
+    if trials is None:
         return None
     counts: dict[tuple, int] = {}
     for t in trials:
@@ -119,10 +136,16 @@ def _record(client, run) -> RunRecord:
     tags, params = run.data.tags, run.data.params
     metric = score_metric(run.data.metrics, tags.get("score"))
     curve = history_curve(client, run.info.run_id, metric) if metric in run.data.metrics else None
+    total = int(params.get("steps", curve.steps[-1] if curve else 0))
+    done = int(curve.steps[-1]) if curve else 0
+    if run.info.status == "FINISHED":
+        done = total
+    elif RATE in run.data.metrics:  # logged every log_every steps: closer to now than the last evaluation
+        done = max(done, max(m.step for m in client.get_metric_history(run.info.run_id, RATE)))
     return RunRecord(
         run_id=run.info.run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
-        her=tags.get("her", "false") == "true", status=run.info.status,
-        total_steps=int(params.get("steps", curve.steps[-1] if curve else 0)), metric=metric, curve=curve,
+        her=tags.get("her", "false") == "true", status=run.info.status, total_steps=total, metric=metric,
+        curve=curve, steps_done=done, steps_per_sec=run.data.metrics.get(RATE),
     )
 
 

@@ -1,0 +1,145 @@
+"""``auxrl status GRID``: a grid's live state read back from MLflow, without the driver's terminal.
+
+Per env x algo x her x task cell: trials finished / running / failed / pending (pending: the spec's
+trials with no run yet, or a run not started), env steps done of the cell's total, the best evaluation
+so far, SE80 where the one scorer can score it, and an ETA from the rates the running trials measure
+(``time/steps_per_sec``; for cells with none running yet, the rates measured by the benchmarks,
+orchestrator/costs.py). It reads MLflow only, so it works wherever the store is reachable: a grid
+started by ``ray job submit`` on a cluster included.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from dashboards.analysis import AUX_ORDER, score_cells
+from orchestrator.costs import steps_per_sec
+from orchestrator.tracking.readback import ExperimentRecord, RunRecord
+from workers.config import TrialConfig
+
+ACTIVE = ("RUNNING", "SCHEDULED")
+
+
+@dataclass(frozen=True)
+class CellStatus:
+    env: str
+    algo: str
+    her: bool
+    aux: str
+    finished: int
+    running: int
+    failed: int
+    pending: int
+    steps_done: int
+    steps_total: int
+    best: float | None
+    se80: str
+    seconds_left: float
+    """CPU-seconds of training left in the cell (remaining steps / measured or benchmarked rate)."""
+
+    @property
+    def label(self) -> str:
+        return f"{self.env} {self.algo}{'+her' if self.her else ''} {self.aux}"
+
+
+@dataclass(frozen=True)
+class GridStatus:
+    grid: str
+    cells: list[CellStatus]
+    parallel: int
+    """Trials running now: what the ETA divides the remaining CPU-time by."""
+    notes: list[str]
+
+    @property
+    def done(self) -> bool:
+        return all(c.running == 0 and c.pending == 0 for c in self.cells)
+
+    @property
+    def eta_seconds(self) -> float | None:
+        left = sum(c.seconds_left for c in self.cells)
+        if left == 0:
+            return 0.0
+        return left / self.parallel if self.parallel else None
+
+
+def _se80_text(values: Sequence[float | None], note: str, scored: int) -> str:
+    if note or not scored:
+        return "-"
+    reached = [v for v in values if v is not None]
+    if not reached:
+        return f"never (0/{scored})"
+    return f"{np.mean(reached):.2f} ({len(reached)}/{scored})"
+
+
+def grid_status(record: ExperimentRecord) -> GridStatus:
+    trials = record.trials()
+    notes = [] if trials is not None else ["no grid spec on a parent run: pending trials and totals unknown"]
+    by_cell: dict[tuple, list[RunRecord]] = {}
+    for run in record.runs:
+        by_cell.setdefault((run.env, run.algo, run.her, run.aux), []).append(run)
+    planned: dict[tuple, list[TrialConfig]] = {}
+    for cfg in trials or []:
+        planned.setdefault((cfg.env, cfg.algo, cfg.her, cfg.aux), []).append(cfg)
+    scores = {(c.group.env, c.group.algo, c.group.her, c.aux): c for c in score_cells(record.runs, record.expected)}
+    keys = sorted(set(by_cell) | set(planned), key=lambda k: (k[0], k[1], k[2], AUX_ORDER.index(k[3])
+                                                               if k[3] in AUX_ORDER else 99))
+    cells = []
+    for key in keys:
+        runs, plan = by_cell.get(key, []), planned.get(key, [])
+        running = [r for r in runs if r.status in ACTIVE]
+        missing = max(0, len(plan) - len(runs))
+        total = sum(r.total_steps for r in runs) + sum(c.steps for c in plan[len(runs):])
+        done = sum(r.steps_done if r.status != "FINISHED" else r.total_steps for r in runs)
+        measured = [r.steps_per_sec for r in running if r.steps_per_sec]
+        rate = float(np.mean(measured)) if measured else steps_per_sec(plan[0])[0] if plan else None
+        left = sum(r.total_steps - r.steps_done for r in runs if r.status in ACTIVE) + \
+            sum(c.steps for c in plan[len(runs):])
+        curves = [r.curve for r in runs if r.curve is not None]
+        cell = scores.get(key)
+        scored = sum(v is not None for v in cell.norm) if cell else 0
+        cells.append(CellStatus(
+            env=key[0], algo=key[1], her=key[2], aux=key[3],
+            finished=sum(r.status == "FINISHED" for r in runs), running=len(running),
+            failed=sum(r.status in ("FAILED", "KILLED") for r in runs), pending=missing,
+            steps_done=done, steps_total=total, best=max(float(c.values.max()) for c in curves) if curves else None,
+            se80=_se80_text(cell.se80, cell.note, scored) if cell else "-",
+            seconds_left=left / rate if rate and left > 0 else 0.0,
+        ))
+    parallel = sum(c.running for c in cells)
+    return GridStatus(record.experiment, cells, parallel, notes)
+
+
+def _duration(seconds: float) -> str:
+    minutes = round(seconds / 60)
+    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{minutes} min"
+
+
+def render(status: GridStatus) -> str:
+    header = (f"{'cell':<36} {'done':>4} {'run':>4} {'fail':>4} {'pend':>4} {'env steps':>21} {'best eval':>10} "
+              f"{'SE80 (reached)':>15}")
+    lines = [f"grid {status.grid}", header, "-" * len(header)]
+    for c in status.cells:
+        share = f"{c.steps_done:,}/{c.steps_total:,}"
+        best = "-" if c.best is None else f"{c.best:.3g}"
+        lines.append(f"{c.label:<36} {c.finished:>4} {c.running:>4} {c.failed:>4} {c.pending:>4} {share:>21} "
+                     f"{best:>10} {c.se80:>15}")
+    done = sum(c.steps_done for c in status.cells)
+    total = sum(c.steps_total for c in status.cells)
+    counts = {k: sum(getattr(c, k) for c in status.cells) for k in ("finished", "running", "failed", "pending")}
+    summary = ", ".join(f"{v} {k}" for k, v in counts.items())
+    lines.append("-" * len(header))
+    lines.append(f"{summary}; {done:,} of {total:,} env steps ({done / max(total, 1):.0%})")
+    eta = status.eta_seconds
+    if status.done:
+        lines.append("nothing left to run" + (f" ({counts['failed']} failed: auxrl submit SPEC --resume retries them)"
+                                             if counts["failed"] else ""))
+    elif eta is None:
+        lines.append("ETA: unknown (no trial is running now)")
+    else:
+        lines.append(f"ETA: about {_duration(eta)} at {status.parallel} trials at once (rates measured by the "
+                     "running trials)")
+    lines += [f"note: {n}" for n in status.notes]
+    return "\n".join(lines)

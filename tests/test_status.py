@@ -1,0 +1,73 @@
+"""``auxrl status``: a grid's live state from a real MLflow store (no driver running)."""
+
+import time
+
+import numpy as np
+import pytest
+from mlflow.entities import Metric
+from mlflow.tracking import MlflowClient
+
+from orchestrator import cli
+
+SPEC = """\
+name: live
+grid: {env: [Pendulum-v1], algo: [td3], aux: [none, fsp], seed: [0, 1]}
+train: {steps: 1000}
+"""
+STEPS = list(range(0, 1001, 100))
+BASE = np.linspace(0, 100, 11)
+
+
+def log_run(client, exp_id, parent, aux, seed, values, status, rate_steps=()):
+    tags = {"auxrl.kind": "trial", "env": "Pendulum-v1", "algo": "td3", "aux": aux, "seed": str(seed),
+            "her": "false", "score": "return", "mlflow.parentRunId": parent}
+    run = client.create_run(exp_id, tags=tags).info.run_id
+    client.log_param(run, "steps", "1000")
+    now = int(time.time() * 1000)
+    metrics = [Metric("eval/return", float(v), now, s) for s, v in zip(STEPS, values, strict=False)]
+    metrics += [Metric("time/steps_per_sec", 50.0, now, s) for s in rate_steps]
+    client.log_batch(run, metrics=metrics)
+    if status != "RUNNING":
+        client.set_terminated(run, status=status)
+
+
+@pytest.fixture
+def store(tmp_path):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("live")
+    parent = client.create_run(exp_id, tags={"auxrl.kind": "grid"}).info.run_id
+    client.log_text(parent, SPEC, "spec.yaml")
+    log_run(client, exp_id, parent, "none", 0, BASE, "FINISHED")
+    log_run(client, exp_id, parent, "none", 1, BASE, "FINISHED")
+    log_run(client, exp_id, parent, "fsp", 0, 2 * BASE, "FINISHED")
+    log_run(client, exp_id, parent, "fsp", 1, BASE[:4], "RUNNING", rate_steps=(100, 200, 300, 400, 500))
+    return uri
+
+
+def test_status_prints_each_cell_with_counts_steps_best_se80_and_eta(store, capsys):
+    assert cli.main(["status", "live", "--tracking-uri", store]) == 0
+    out = capsys.readouterr().out
+    rows = {line.split()[2]: line.split()[3:] for line in out.splitlines() if line.startswith("Pendulum-v1 td3")}
+    # done, run, fail, pend, steps done/total, best, SE80 (reached)
+    assert rows["none"][:6] == ["2", "0", "0", "0", "2,000/2,000", "100"]
+    assert rows["fsp"][:6] == ["1", "1", "0", "0", "1,500/2,000", "200"]  # the running seed logged step 500
+    assert rows["none"][6:] == ["0.80", "(2/2)"] and rows["fsp"][6:] == ["0.40", "(1/1)"]
+    assert "3 finished, 1 running, 0 failed, 0 pending; 3,500 of 4,000 env steps (88%)" in out
+    assert "ETA: about 0 min at 1 trials at once" in out  # 500 steps left at 50 steps/s: 10 s
+
+
+def test_status_of_a_grid_with_no_run_yet_counts_every_trial_pending(tmp_path, capsys):
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    parent = client.create_run(client.create_experiment("live"), tags={"auxrl.kind": "grid"}).info.run_id
+    client.log_text(parent, SPEC, "spec.yaml")
+    assert cli.main(["status", "live", "--tracking-uri", uri]) == 0
+    out = capsys.readouterr().out
+    assert "0 finished, 0 running, 0 failed, 4 pending; 0 of 4,000 env steps (0%)" in out
+    assert "ETA: unknown (no trial is running now)" in out
+
+
+def test_status_of_an_unknown_grid_is_one_line(store, capsys):
+    assert cli.main(["status", "nope", "--tracking-uri", store]) == 2
+    assert "unknown experiment 'nope'" in capsys.readouterr().err
