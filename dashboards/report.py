@@ -44,7 +44,10 @@ COLORS = {"none": "#444444", "rwp": "#d62728", "fsp": "#1f77b4", "fsdp": "#2ca02
 LINESTYLES = {"td3": "-", "sac": ":"}
 LABELS = {"none": "baseline", "rwp": "rwp", "fsp": "fsp", "fsdp": "fsdp"}
 MARKERS = {"td3": "o", "sac": "s"}
-OFFSETS = {"td3": -3.0, "sac": 3.0}  # points: TD3 and SAC markers of one task side by side, never hidden
+# Screen offsets (points) of each algorithm x task marker, so that coinciding cells (both baselines near
+# (SE80, 1.0), tasks that tie) stay side by side: TD3 to the left, SAC to the right, a step per task.
+OFFSETS = {algo: {aux: sign * 2.5 * (1 + i) for i, aux in enumerate(AUX_ORDER)}
+           for algo, sign in (("td3", -1), ("sac", 1))}
 
 
 def _title(fig: plt.Figure, text: str) -> None:
@@ -113,7 +116,7 @@ def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
     every seed reached the threshold; otherwise the marker sits at the best seed and its bar runs to the
     end of training (SE80 = 1), and a note says so. Returns the figure and its notes."""
     panels = sorted({(c.group.env, c.group.her) for c in cells})
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.4), squeeze=False)
     notes = []
     for ax, (env, her) in zip(axes[0], panels, strict=True):
         for cell in [c for c in cells if (c.group.env, c.group.her) == (env, her)]:
@@ -136,20 +139,24 @@ def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
                              "is the best seed's, its bar runs to the end of training (no mean)")
             # TD3 and SAC markers of one task can coincide (both baselines sit near (SE80, 1.0)): shift them
             # apart by a few points on screen, so that every cell stays visible.
-            shift = transforms.offset_copy(ax.transData, fig=fig, x=OFFSETS.get(cell.group.algo, 0.0), units="points")
-            bars = ax.errorbar([x], [y], xerr=xerr, yerr=[[y - norm.min()], [norm.max() - y]], transform=shift,
+            offset = OFFSETS.get(cell.group.algo, {}).get(cell.aux, 0.0)
+            shift = transforms.offset_copy(ax.transData, fig=fig, x=offset, units="points")
+            bars = ax.errorbar([x], [y], xerr=xerr, yerr=[[y - norm.min()], [norm.max() - y]],
                                fmt=MARKERS.get(cell.group.algo, "o"), color=COLORS.get(cell.aux), capsize=3,
                                label=f"{cell.group.algo}/{cell.aux}",
                                markerfacecolor="none" if cell.group.algo == "sac" else None)
             for line in bars[2]:
                 line.set_linestyle(LINESTYLES.get(cell.group.algo, "-"))
+            # Drawn in data coordinates (so the axes fit them), then moved by the screen offset.
+            for artist in (bars[0], *bars[1], *bars[2]):
+                artist.set_transform(shift)
         ax.axhline(1.0, color="#999999", linewidth=0.8)
         ax.set_title(f"{env}{' + HER' if her else ''}")
         ax.set_xlabel("SE80 (fraction of training steps, lower is better)")
         ax.set_ylabel(f"normalised max {_score_name([c for c in cells if (c.group.env, c.group.her) == (env, her)])}")
         ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7, ncol=2)
+        if ax.get_legend_handles_labels()[0]:  # below the axes: never over a marker
+            ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.22), frameon=False)
     _title(fig, "Efficiency map: mean over seeds, bars from worst to best seed; TD3 solid (circles), "
                 "SAC dotted (squares)")
     fig.tight_layout()
