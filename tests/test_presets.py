@@ -114,3 +114,20 @@ def test_the_score_is_explicit_per_env_and_checked_against_the_env():
         parse_spec(SPEC.replace("preset: authors", "preset: authors\nscore: success_any"))
     with pytest.raises(SpecError, match=r"preset \(line 3\): unknown preset 'author'"):
         parse_spec(SPEC.replace("preset: authors", "preset: author"), check_envs=False)
+
+
+def test_the_paper_grid_dry_run_shows_preset_sac_evaluation_and_fetch_score():
+    import io
+
+    from orchestrator.driver import print_dry_run
+    from orchestrator.spec import load_spec
+
+    out = io.StringIO()
+    print_dry_run(load_spec("experiments/paper.yaml", check_envs=False), out)
+    rows = [line.split() for line in out.getvalue().splitlines()[1:] if line.startswith(("Pendulum", "Fetch"))]
+    # env algo aux seed her steps warm-up ofenet preset eval-episodes score
+    assert {r[8] for r in rows} == {"authors"}
+    assert {r[9] for r in rows if r[0] == "Pendulum-v1" and r[1] == "sac"} == {"100"}
+    assert {r[9] for r in rows if r[0] == "Pendulum-v1" and r[1] == "td3"} == {"10"}
+    assert {r[10] for r in rows if r[0] == "FetchSlideDense-v1"} == {"success_any"}
+    assert {r[10] for r in rows if r[0] == "Pendulum-v1"} == {"return"}

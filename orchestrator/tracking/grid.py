@@ -285,7 +285,8 @@ class GridRecorder:
         run = score.run
         state = self._state.get(run.key)
         row: dict[str, Any] = {
-            "key": run.key, "env": run.env, "algo": run.algo, "her": run.her, "aux": run.aux, "seed": run.seed,
+            "key": run.key, "env": run.env, "algo": run.algo, "her": str(run.her).lower(), "aux": run.aux,
+            "seed": run.seed,
             "status": run.status, "run_id": state.run_id if state else "", "final": "", "max": "", "se80": "",
             "se80_reached": "", "norm_max_return": "", "note": score.note,
         }
@@ -293,7 +294,7 @@ class GridRecorder:
             row["final"], row["max"] = float(run.curve.values[-1]), float(run.curve.values.max())
         if not score.scored:
             return row
-        row.update(se80="" if score.se80 is None else score.se80, se80_reached=score.reached,
+        row.update(se80="" if score.se80 is None else score.se80, se80_reached=str(score.reached).lower(),
                    norm_max_return=score.norm_max_return)
         if not state.scored:
             metrics = [metric("norm_max_return", score.norm_max_return, 0)]
