@@ -321,8 +321,14 @@ def cmd_cluster(args: argparse.Namespace) -> int:
         elif args.action == "env":
             import shlex
 
-            stopped = [name for name, pid in cluster.status().items() if pid is None]
-            if stopped:
+            status = cluster.status()
+            stopped = [name for name, pid in status.items() if pid is None]
+            if len(stopped) == len(status):  # on stderr too: `eval "$(...)"` shows nothing of stdout
+                down = f"the local cluster at {args.root} is down: these exports point at nothing until " \
+                       f"`scripts/local-cluster up --root {args.root}`"
+                print(f"auxrl cluster env: note: {down}", file=sys.stderr)
+                print(f"# note: {down}")
+            elif stopped:
                 print(f"# note: not running: {', '.join(stopped)} (start with: scripts/local-cluster up)")
             for key, value in cluster.driver_env().items():
                 print(f"export {key}={shlex.quote(value)}")
