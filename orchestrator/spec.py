@@ -81,7 +81,7 @@ class TrainSpec(_Strict):
     pretrain_steps: int | None = Field(None, ge=0, description="OFENet pre-training updates (default: warm-up)")
     batch_size: int | None = Field(None, gt=0, description="batch of OFENet and agent updates")
     log_every: int | None = Field(None, gt=0, description="env steps between train/aux metric reports")
-    buffer_size: int | None = Field(None, gt=0, description="replay capacity (default: all steps)")
+    buffer_size: int | None = Field(None, gt=0, description="replay capacity in transitions (default 1,000,000)")
 
     def values(self) -> dict[str, Any]:
         return self.model_dump(exclude_none=True)

@@ -97,3 +97,32 @@ def test_her_run_uses_the_her_agent_settings():
 def test_her_on_an_env_without_goals_is_a_clear_error():
     with pytest.raises(ValueError, match="her: Pendulum-v1 has no goals"):
         Trial(tiny(her=True))
+
+
+@pytest.mark.parametrize("capacity", [10_000, 120])
+def test_each_observation_stored_once_gives_back_every_next_observation(capacity):
+    """The HER buffer keeps one copy of each observation; what it gives as a transition's next
+    observation (sampled and relabelling source alike) is exactly what was added, across episode ends
+    (FetchReach truncates every 50 steps) and wrap-around."""
+    from workers.envs import make_env
+
+    env, info = make_env("FetchReachDense-v4")
+    buf = HerReplayBuffer(info.obs_dim, info.act_dim, capacity, seed=0, key_dims=env.key_dims,
+                          compute_reward=env.unwrapped.compute_reward, cfg=HERConfig())
+    rng = np.random.default_rng(0)
+    added = {}
+    obs, _ = env.reset(seed=0)
+    for t in range(400):
+        act = rng.uniform(-1, 1, info.act_dim).astype(np.float32)
+        next_obs, rew, terminated, truncated, _ = env.step(act)
+        buf.add(obs, act, rew, next_obs, terminated, truncated)
+        added[t % capacity] = next_obs.copy()
+        slots = np.array(sorted(added))
+        if t % 17 == 0 or t == 399:
+            np.testing.assert_array_equal(buf.observations.next_obs(slots, lambda a, r: a[r]),
+                                          np.stack([added[s] for s in slots]))
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+    env.close()
+    assert buf.obs.shape == (capacity, info.obs_dim) and not hasattr(buf, "next_obs")

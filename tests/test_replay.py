@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from workers.replay import ReplayBuffer
@@ -12,10 +13,75 @@ def filled(capacity=10, n=7, seed=0) -> ReplayBuffer:
     return buf
 
 
-def test_storage_is_preallocated_float32():
+def test_storage_is_preallocated_float32_with_each_observation_once():
     buf = filled()
-    for t in (buf.obs, buf.act, buf.rew, buf.next_obs, buf.terminated, buf.truncated):
+    for t in (buf.obs, buf.act, buf.rew, buf.terminated, buf.truncated):
         assert t.dtype == torch.float32 and t.shape[0] == 10
+    assert not hasattr(buf, "next_obs")  # next observations are the following obs, or kept apart
+    assert sorted(buf.observations.finals) == [3, 5]  # the terminated and the truncated episode's ends
+
+
+class TwoArrayBuffer:
+    """The buffer as it was before observations were stored once (obs and next_obs arrays), as the
+    oracle: same RNG use, so the same seed must draw the same transitions with the same values."""
+
+    def __init__(self, obs_dim, act_dim, capacity, *, seed):
+        self.capacity, self.rng, self.ptr, self.size = capacity, np.random.default_rng(seed), 0, 0
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.act = np.zeros((capacity, act_dim), np.float32)
+        self.rew = np.zeros(capacity, np.float32)
+        self.done = np.zeros((capacity, 2), np.float32)
+
+    def add(self, obs, act, rew, next_obs, terminated, truncated):
+        i = self.ptr
+        self.obs[i], self.act[i], self.rew[i], self.next_obs[i] = obs, act, rew, next_obs
+        self.done[i] = terminated, truncated
+        self.ptr, self.size = (i + 1) % self.capacity, min(self.size + 1, self.capacity)
+
+    def sample(self, n):
+        idx = self.rng.integers(0, self.size, size=n)
+        return self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.done[idx]
+
+
+def drive(buffers, env_id: str, steps: int, seed: int = 0, restart_every: int | None = None):
+    """Feed every buffer the same real transitions (random actions), sampling as a trial does."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    batches = []
+    for t in range(steps):
+        act = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+        next_obs, rew, terminated, truncated, _ = env.step(act)
+        for b in buffers:
+            b.add(obs.astype(np.float32), act, float(rew), next_obs.astype(np.float32), terminated, truncated)
+        batches.append([b.sample(16) for b in buffers])
+        obs = next_obs
+        if terminated or truncated or (restart_every and t % restart_every == restart_every - 1):
+            obs, _ = env.reset()  # the last case: an episode cut without telling the buffer
+    env.close()
+    return batches
+
+
+@pytest.mark.parametrize(("capacity", "restart_every"), [(5000, None), (150, None), (150, 37)])
+def test_samples_equal_the_two_array_buffers_for_the_same_seed(capacity, restart_every):
+    # Hopper terminates early and often; capacity 150 wraps many times; restart_every cuts episodes
+    # without an end flag (the store keeps the pending observation then).
+    new, old = ReplayBuffer(11, 3, capacity, seed=7), TwoArrayBuffer(11, 3, capacity, seed=7)
+    for batch, (obs, act, rew, next_obs, done) in drive([new, old], "Hopper-v5", 600, restart_every=restart_every):
+        np.testing.assert_array_equal(batch.obs.numpy(), obs)
+        np.testing.assert_array_equal(batch.next_obs.numpy(), next_obs)
+        np.testing.assert_array_equal(batch.act.numpy(), act)
+        np.testing.assert_array_equal(batch.rew.numpy(), rew)
+        np.testing.assert_array_equal(torch.stack([batch.terminated, batch.truncated], 1).numpy(), done)
+
+
+def test_a_transition_takes_half_the_observation_memory():
+    buf = ReplayBuffer(270, 17, 1000, seed=0)  # Humanoid-v5 as in Table 1
+    floats = sum(t.numel() for t in (buf.obs, buf.act, buf.rew, buf.terminated, buf.truncated)) / 1000
+    assert floats == 270 + 17 + 3  # was 2 x 270 + 17 + 3
 
 
 def test_terminated_and_truncated_are_kept_apart_and_only_termination_cuts_bootstrapping():

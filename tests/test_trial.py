@@ -83,7 +83,7 @@ def test_checkpoint_holds_the_whole_state(tmp_path):
     assert {"actor", "critic", "critic_target", "log_alpha", "actor_optimizer", "critic_optimizer",
             "alpha_optimizer", "updates"} <= set(state["agent"])
     assert {"net", "optimizer"} <= set(state["aux"])
-    assert state["buffer"]["size"] == 200 and state["buffer"]["obs"].shape == (200, 3)
+    assert state["buffer"]["size"] == 200 and state["buffer"]["observations"]["obs"].shape == (200, 3)
     assert {"numpy", "torch"} <= set(state["rng"])
     assert len(state["curve"]) == 3
 

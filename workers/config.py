@@ -49,7 +49,10 @@ class TrialConfig(BaseModel):
     warmup_steps: int | None = Field(None, ge=0, description="random-policy steps (None: 1,000 Pendulum, else 10,000)")
     pretrain_steps: int | None = Field(None, ge=0, description="OFENet updates on warm-up data (None: = warm-up steps)")
     batch_size: int = Field(256, gt=0, description="transitions per update (OFENet and agent share the batch)")
-    buffer_size: int | None = Field(None, gt=0, description="replay capacity (None: all steps)")
+    # 1M transitions as the authors' TD3 (Fujimoto's) and SB3 keep: paper.yaml's 3M-step Humanoid would
+    # otherwise hold every step (8.6 GB of observations before they were stored once).
+    buffer_size: int = Field(1_000_000, gt=0, description="replay capacity in transitions (the oldest are "
+                             "overwritten); memory is allocated for min(buffer_size, steps)")
     log_every: int = Field(1_000, gt=0, description="environment steps between train/aux metric reports")
     checkpoint_every: int | None = Field(None, gt=0, description="environment steps between checkpoints")
     checkpoint_dir: str | None = Field(None, description="where checkpoints go (needed by checkpoint_every)")
@@ -168,7 +171,6 @@ class TrialConfig(BaseModel):
         data = self.model_dump(mode="json")
         data["warmup_steps"] = self.warmup
         data["pretrain_steps"] = self.pretrain
-        data["buffer_size"] = self.buffer_size or self.steps
         data["preset"] = self.preset or "none"
         data["score"] = self.score_name
         if not self.her:

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from workers.replay import Batch
+from workers.replay import Batch, ObservationStore
 
 RewardFn = Callable[[np.ndarray, np.ndarray, dict | None], np.ndarray]
 
@@ -47,6 +47,14 @@ class HERConfig(BaseModel):
                                   "hidden": self.hidden}.items() if v is not None}
 
 
+def _copy(value) -> np.ndarray:
+    return np.array(value, np.float32)
+
+
+def _take(array: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    return array[rows]
+
+
 class HerReplayBuffer:
     """Episode-aware buffer over flat goal observations; relabels with the 'future' strategy."""
 
@@ -61,16 +69,19 @@ class HerReplayBuffer:
         n_goal = key_dims["achieved_goal"]
         self.achieved = slice(n_obs, n_obs + n_goal)
         self.desired = slice(n_obs + n_goal, n_obs + 2 * n_goal)
-        self.obs = np.zeros((self.capacity, obs_dim), np.float32)
+        self.observations = ObservationStore(self.capacity, obs_dim, lambda *shape: np.zeros(shape, np.float32))
         self.act = np.zeros((self.capacity, act_dim), np.float32)
         self.rew = np.zeros(self.capacity, np.float32)
-        self.next_obs = np.zeros((self.capacity, obs_dim), np.float32)
         self.terminated = np.zeros(self.capacity, np.float32)
         self.truncated = np.zeros(self.capacity, np.float32)
         # Absolute transition counts: where each transition's episode starts and ends (exclusive).
         self.ep_end = np.full(self.capacity, -1, np.int64)  # -1: episode still running
         self.added = 0
         self.episode_start = 0
+
+    @property
+    def obs(self) -> np.ndarray:
+        return self.observations.obs
 
     @property
     def size(self) -> int:
@@ -82,7 +93,8 @@ class HerReplayBuffer:
     def add(self, obs: np.ndarray, act: np.ndarray, rew: float, next_obs: np.ndarray,
             terminated: bool, truncated: bool) -> None:
         i = self.added % self.capacity
-        self.obs[i], self.act[i], self.rew[i], self.next_obs[i] = obs, act, rew, next_obs
+        self.observations.put(i, obs, next_obs, terminated or truncated, _copy)
+        self.act[i], self.rew[i] = act, rew
         self.terminated[i], self.truncated[i] = terminated, truncated
         self.ep_end[i] = -1
         self.added += 1
@@ -97,14 +109,15 @@ class HerReplayBuffer:
         oldest = self.added - self.size
         absolute = self.rng.integers(oldest, self.added, size=batch_size)
         idx = absolute % self.capacity
-        obs, next_obs, rew = self.obs[idx].copy(), self.next_obs[idx].copy(), self.rew[idx].copy()
+        obs, rew = self.obs[idx], self.rew[idx].copy()  # fancy indexing: copies
+        next_obs = self.observations.next_obs(idx, _take)
 
         relabel = self.rng.random(batch_size) < self.relabel_fraction
         if relabel.any():
             t = absolute[relabel]
             end = np.where(self.ep_end[idx[relabel]] < 0, self.added, self.ep_end[idx[relabel]])
             future = self.rng.integers(t, end)  # a later (or the same) transition of the episode
-            goals = self.next_obs[future % self.capacity, self.achieved]
+            goals = self.observations.next_obs(future % self.capacity, _take)[:, self.achieved]
             obs[relabel, self.desired] = goals
             next_obs[relabel, self.desired] = goals
             rew[relabel] = self.compute_reward(next_obs[relabel, self.achieved], goals, None)
@@ -116,16 +129,22 @@ class HerReplayBuffer:
                      next_obs=tensor(next_obs), terminated=tensor(self.terminated[idx]),
                      truncated=tensor(self.truncated[idx]))
 
-    _FIELDS = ("obs", "act", "rew", "next_obs", "terminated", "truncated", "ep_end")
+    _FIELDS = ("act", "rew", "terminated", "truncated", "ep_end")
 
     def state_dict(self) -> dict:
         n = self.size
         return {"added": self.added, "episode_start": self.episode_start, "rng": self.rng.bit_generator.state,
+                "observations": self.observations.state_dict(n, lambda a: None if a is None else a.copy()),
                 **{f: getattr(self, f)[:n].copy() for f in self._FIELDS}}
 
     def load_state_dict(self, state: dict) -> None:
         n = min(int(state["added"]), self.capacity)
         for f in self._FIELDS:
             getattr(self, f)[:n] = state[f]
+
+        def rows(array: np.ndarray, count: int, values: np.ndarray) -> None:
+            array[:count] = values
+
+        self.observations.load_state_dict(state["observations"], n, rows)
         self.added, self.episode_start = int(state["added"]), int(state["episode_start"])
         self.rng.bit_generator.state = state["rng"]

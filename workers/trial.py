@@ -117,7 +117,7 @@ class Trial:
         self.features = Features(self.ofenet, info.obs_dim, info.act_dim)
         agent_cls = TD3 if cfg.algo == "td3" else SAC
         self.agent: TD3 | SAC = agent_cls(self.features, info.act_dim, cfg.agent_config(), self.device)
-        capacity = cfg.buffer_size or cfg.steps
+        capacity = min(cfg.buffer_size, cfg.steps)  # nothing beyond what the trial can fill
         replay_seed = reset_seed(cfg.seed, SeedStream.REPLAY)
         if cfg.her:
             if not info.goal_env:
