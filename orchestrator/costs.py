@@ -1,4 +1,5 @@
-"""Cost estimates for ``auxrl submit --dry-run``, from throughput measured on this project's machines.
+"""Cost estimates for ``auxrl submit --dry-run``: CPU-hours from throughput measured on this project's
+machines, and each trial's memory and checkpoint size (what Ray is asked to reserve for it).
 
 STEPS_PER_SEC holds training env steps/s at 1 torch thread on every paper environment, as
 printed by ``benchmarks/throughput.py --rates``; see README "Benchmarks". An environment not in
@@ -8,6 +9,7 @@ the table is assumed to train at HalfCheetah's rate, and the estimate says so.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import dataclass
 
 from workers.config import TrialConfig
 
@@ -66,3 +68,73 @@ def estimate_cpu_hours(trials: Iterable[TrialConfig]) -> tuple[float, list[str]]
         seconds += cfg.steps / rate
     notes = [f"{env}: not measured, assumed to train at {FALLBACK_ENV}'s rate" for env in sorted(guessed)]
     return seconds / 3600, notes
+
+
+# --- memory and storage ------------------------------------------------------------------------
+GIB = 2**30
+# A trial worker's own RSS before its replay buffer fills (Python, torch, MuJoCo, the Ray worker):
+# 610 MB measured here for a HalfCheetah TD3+OFENet trial holding 10 MB of transitions (`ps`, Ray worker).
+PROCESS_BYTES = 600 * 2**20
+FLOAT = 4
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """What one trial holds and writes, in bytes."""
+
+    buffer: int
+    """The replay buffer once filled: min(buffer_size, steps) transitions, each observation stored once."""
+    model: int
+    """Networks, their targets and Adam's two moments per trained parameter."""
+    checkpoint: int
+    """One checkpoint on disk: the filled buffer and the model state."""
+
+    @property
+    def peak(self) -> int:
+        """RAM at a checkpoint: the process, the buffer and the model, plus the copy of both that
+        ``state_dict()`` makes while it is written."""
+        return PROCESS_BYTES + 2 * (self.buffer + self.model)
+
+
+def transition_bytes(obs_dim: int, act_dim: int, *, her: bool) -> int:
+    """One stored transition: its observation (once), action, reward, terminated, truncated, a final-
+    observation flag (1 byte) and, for HER, the index of its episode's end (8 bytes)."""
+    return (obs_dim + act_dim + 3) * FLOAT + 1 + (8 if her else 0)
+
+
+def model_bytes(cfg: TrialConfig, obs_dim: int, act_dim: int) -> int:
+    """Parameters of the nets the trial builds (on CPU, without its env or buffer): trained ones
+    three times (weights and Adam's two moments), targets once."""
+    import torch
+
+    from workers.auxiliary import target_size
+    from workers.ofenet import Features, OFENet
+    from workers.sac import SAC
+    from workers.td3 import TD3
+
+    def count(module: torch.nn.Module) -> int:
+        return sum(p.numel() for p in module.parameters())
+
+    floats = 0
+    ofenet = None
+    if cfg.uses_ofenet:
+        ofenet = OFENet(obs_dim, act_dim, target_size(cfg.aux, obs_dim), layers=cfg.ofenet_layers,
+                        units=cfg.ofenet_units, cfg=cfg.ofenet)
+        floats += 3 * count(ofenet)
+    features = Features(ofenet, obs_dim, act_dim)
+    agent_cls = TD3 if cfg.algo == "td3" else SAC
+    agent = agent_cls(features, act_dim, cfg.agent_config(), torch.device("cpu"))
+    floats += 3 * (count(agent.actor) + count(agent.critic)) + count(agent.critic_target)
+    if hasattr(agent, "actor_target"):
+        floats += count(agent.actor_target)
+    return floats * FLOAT
+
+
+def footprint(cfg: TrialConfig, obs_dim: int, act_dim: int) -> Footprint:
+    buffer = min(cfg.buffer_size, cfg.steps) * transition_bytes(obs_dim, act_dim, her=cfg.her)
+    model = model_bytes(cfg, obs_dim, act_dim)
+    return Footprint(buffer=buffer, model=model, checkpoint=buffer + model)
+
+
+def gib(n: float) -> str:
+    return f"{n / GIB:.2f} GiB" if n >= GIB / 10 else f"{n / 2**20:.0f} MiB"

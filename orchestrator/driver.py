@@ -25,7 +25,15 @@ from typing import Any
 from ray import tune
 from tqdm.auto import tqdm
 
-from orchestrator.costs import MEASURED_ON, estimate_cpu_hours, trial_seconds
+from orchestrator.costs import (
+    GIB,
+    MEASURED_ON,
+    Footprint,
+    estimate_cpu_hours,
+    footprint,
+    gib,
+    trial_seconds,
+)
 from orchestrator.errors import UserError, writable_dir_problem
 from orchestrator.ray_runtime import init_ray
 from orchestrator.spec import GridSpec
@@ -33,7 +41,9 @@ from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri
 from orchestrator.trainable import run_trial_on_tune
 from workers.config import TrialConfig
+from workers.envs import make_env
 
+KEEP_CHECKPOINTS = 2  # per trial: the newest and the one before (a crash while writing loses neither)
 log = logging.getLogger("auxrl")
 SPILL_FILE = "tracking-outbox.jsonl"  # tracking writes the server did not take, for the next --resume
 GRID_FILE = "auxrl-grid.json"  # the grid's own record in its Tune directory (GridState)
@@ -225,21 +235,64 @@ def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
     return rows
 
 
+def footprints(spec: GridSpec) -> dict[str, Footprint]:
+    """Each trial's memory and checkpoint size (orchestrator.costs), its env built once per env id."""
+    dims: dict[tuple, tuple[int, int]] = {}
+    out = {}
+    for cfg in spec.trials():
+        where = (cfg.env, json.dumps(cfg.make_kwargs, sort_keys=True))
+        if where not in dims:
+            env, info = make_env(cfg.env, cfg.make_kwargs)
+            env.close()
+            dims[where] = (info.obs_dim, info.act_dim)
+        out[cfg.key] = footprint(cfg, *dims[where])
+    return out
+
+
+def memory_request(spec: GridSpec, trial: Footprint) -> int:
+    """Bytes of RAM Ray reserves for a trial: resources.memory (GiB) when the spec sets it, else its peak."""
+    return int(spec.resources.memory * GIB) if spec.resources.memory else trial.peak
+
+
 def print_dry_run(spec: GridSpec, out=None) -> None:
     out = out or sys.stdout
     rows = trial_table(spec)
+    prints = footprints(spec)
     header = (f"{'env':<20} {'algo':<4} {'aux':<5} {'seed':>4} {'her':<5} {'steps':>9} {'warm-up':>8} {'ofenet':>6} "
-              f"{'preset':<8} {'eval eps':>8} {'score':<12}")
+              f"{'preset':<8} {'eval eps':>8} {'score':<12} {'peak RAM':>9} {'ckpt':>9}")
     print(header, file=out)
     for r in rows:
+        f = prints[r["key"]]
         print(f"{r['env']:<20} {r['algo']:<4} {r['aux']:<5} {r['seed']:>4} {str(r['her']).lower():<5} {r['steps']:>9} "
-              f"{r['warmup']:>8} {r['ofenet']:>6} {r['preset']:<8} {r['eval_episodes']:>8} {r['score']:<12}", file=out)
+              f"{r['warmup']:>8} {r['ofenet']:>6} {r['preset']:<8} {r['eval_episodes']:>8} {r['score']:<12} "
+              f"{gib(f.peak):>9} {gib(f.checkpoint):>9}", file=out)
     total = sum(r["steps"] for r in rows)
     hours, notes = estimate_cpu_hours(spec.trials())
     print(f"\n{len(rows)} trials, {total:,} env steps in all, about {hours:,.1f} CPU-hours at 1 core per trial "
           f"(steps/s measured by benchmarks/throughput.py --rates on {MEASURED_ON})", file=out)
     for note in notes:
         print(f"  note: {note}", file=out)
+    largest_key = max(prints, key=lambda k: prints[k].peak)
+    largest = prints[largest_key]
+    storage = sum(f.checkpoint for f in prints.values()) * KEEP_CHECKPOINTS
+    asked = f"resources.memory {spec.resources.memory:g} GiB per trial" if spec.resources.memory else \
+        "each trial's peak"
+    print(f"memory: largest trial peak {gib(largest.peak)} ({largest_key}: buffer {gib(largest.buffer)}, model "
+          f"{gib(largest.model)}, the checkpoint's copy of both, the process); Ray reserves {asked}", file=out)
+    print(f"checkpoint storage: {gib(storage)} for the grid ({len(prints)} trials x {KEEP_CHECKPOINTS} kept "
+          f"checkpoints, the largest {gib(largest.checkpoint)}) under {spec.storage_root}", file=out)
+
+
+def _check_memory_fits(requests: dict[str, int]) -> None:
+    """Refuse a grid whose largest trial needs more memory than the largest node of the cluster has."""
+    import ray
+
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    largest = max((n.get("Resources", {}).get("memory", 0) for n in nodes), default=0)
+    key = max(requests, key=requests.get)
+    if largest and requests[key] > largest:
+        raise SubmitError(f"trial {key} needs {gib(requests[key])} of RAM and the largest node of the Ray cluster "
+                          f"offers {gib(largest)}: lower train.buffer_size, set resources.memory, or add a larger node")
 
 
 def _check_resumable(experiment_path: str, digest: str) -> GridState:
@@ -292,7 +345,13 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     log.info("grid %s: %d trials, tracking %s (parent run %s), Tune storage %s", spec.name, len(trials), uri, parent,
              experiment_path)
 
-    trainable = tune.with_resources(run_trial_on_tune, {"cpu": spec.resources.cpu, "gpu": spec.resources.gpu})
+    requests = {key: memory_request(spec, f) for key, f in footprints(spec).items()}
+    _check_memory_fits(requests)
+    cpu, gpu = spec.resources.cpu, spec.resources.gpu
+    # Per trial: Ray starts a trial only on a node with its memory free, so it never packs more
+    # Humanoid trials on a node than fit (resources.memory overrides the estimate).
+    trainable = tune.with_resources(run_trial_on_tune, lambda config: {
+        "cpu": cpu, "gpu": gpu, "memory": requests[config["grid"]["key"]]})
     # Longest trials first (estimated from measured steps/s): a grid's makespan is then close to
     # total work / workers instead of ending on one long trial while the other workers idle.
     ordered = sorted(trials, key=lambda k: -trial_seconds(trials[k]))
@@ -321,7 +380,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
             run_config=tune.RunConfig(
                 name=spec.name, storage_path=storage, verbose=0, callbacks=[RecordingCallback(spec.name, digest)],
                 failure_config=tune.FailureConfig(max_failures=spec.execution.max_failures),
-                checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
+                checkpoint_config=tune.CheckpointConfig(num_to_keep=KEEP_CHECKPOINTS),
             ),
         )
     start = time.perf_counter()

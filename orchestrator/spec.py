@@ -123,6 +123,8 @@ class Override(_Strict):
 class ResourcesSpec(_Strict):
     cpu: float = Field(1.0, gt=0, description="CPUs per trial (also its torch threads, at least 1)")
     gpu: float = Field(0.0, ge=0, description="GPUs per trial; fractional values share a GPU")
+    memory: float | None = Field(None, gt=0, description="GiB of RAM Ray reserves per trial (default: each trial's "
+                                 "estimated peak: process, replay buffer, model and the checkpoint's copy of both)")
 
 
 class ExecutionSpec(_Strict):
