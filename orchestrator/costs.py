@@ -76,6 +76,7 @@ GIB = 2**30
 # 610 MB measured here for a HalfCheetah TD3+OFENet trial holding 10 MB of transitions (`ps`, Ray worker).
 PROCESS_BYTES = 600 * 2**20
 FLOAT = 4
+KEEP_CHECKPOINTS = 2  # per trial, as Tune keeps them: the newest and the one before (a crash mid-write loses neither)
 
 
 @dataclass(frozen=True)
@@ -86,14 +87,25 @@ class Footprint:
     """The replay buffer once filled: min(buffer_size, steps) transitions, each observation stored once."""
     model: int
     """Networks, their targets and Adam's two moments per trained parameter."""
-    checkpoint: int
-    """One checkpoint on disk: the filled buffer and the model state."""
+    segment: int
+    """The transitions added between two checkpoints: what each checkpoint writes of the buffer."""
+
+    @property
+    def checkpoint(self) -> int:
+        """Bytes one checkpoint writes: the new segment and the whole model state."""
+        return self.segment + self.model
+
+    @property
+    def storage(self) -> int:
+        """Checkpoint storage the trial holds: its buffer's segments (one interval more for the older of
+        the KEEP kept checkpoints) and the model state of each kept checkpoint."""
+        return self.buffer + self.segment + KEEP_CHECKPOINTS * self.model
 
     @property
     def peak(self) -> int:
-        """RAM at a checkpoint: the process, the buffer and the model, plus the copy of both that
-        ``state_dict()`` makes while it is written."""
-        return PROCESS_BYTES + 2 * (self.buffer + self.model)
+        """RAM at a checkpoint: the process, the buffer, the model and the copy ``state_dict()`` makes of
+        the model and the new segment (never of the filled buffer)."""
+        return PROCESS_BYTES + self.buffer + 2 * self.model + self.segment
 
 
 def transition_bytes(obs_dim: int, act_dim: int, *, her: bool) -> int:
@@ -130,10 +142,11 @@ def model_bytes(cfg: TrialConfig, obs_dim: int, act_dim: int) -> int:
     return floats * FLOAT
 
 
-def footprint(cfg: TrialConfig, obs_dim: int, act_dim: int) -> Footprint:
-    buffer = min(cfg.buffer_size, cfg.steps) * transition_bytes(obs_dim, act_dim, her=cfg.her)
-    model = model_bytes(cfg, obs_dim, act_dim)
-    return Footprint(buffer=buffer, model=model, checkpoint=buffer + model)
+def footprint(cfg: TrialConfig, obs_dim: int, act_dim: int, checkpoint_every: int) -> Footprint:
+    per = transition_bytes(obs_dim, act_dim, her=cfg.her)
+    capacity = min(cfg.buffer_size, cfg.steps)
+    return Footprint(buffer=capacity * per, model=model_bytes(cfg, obs_dim, act_dim),
+                     segment=min(checkpoint_every, capacity) * per)
 
 
 def gib(n: float) -> str:

@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 
 from orchestrator.costs import (
     GIB,
+    KEEP_CHECKPOINTS,
     MEASURED_ON,
     Footprint,
     estimate_cpu_hours,
@@ -43,7 +44,6 @@ from orchestrator.trainable import run_trial_on_tune
 from workers.config import TrialConfig
 from workers.envs import make_env
 
-KEEP_CHECKPOINTS = 2  # per trial: the newest and the one before (a crash while writing loses neither)
 log = logging.getLogger("auxrl")
 SPILL_FILE = "tracking-outbox.jsonl"  # tracking writes the server did not take, for the next --resume
 GRID_FILE = "auxrl-grid.json"  # the grid's own record in its Tune directory (GridState)
@@ -245,7 +245,7 @@ def footprints(spec: GridSpec) -> dict[str, Footprint]:
             env, info = make_env(cfg.env, cfg.make_kwargs)
             env.close()
             dims[where] = (info.obs_dim, info.act_dim)
-        out[cfg.key] = footprint(cfg, *dims[where])
+        out[cfg.key] = footprint(cfg, *dims[where], spec.execution.checkpoint_every or cfg.eval_every)
     return out
 
 
@@ -259,7 +259,7 @@ def print_dry_run(spec: GridSpec, out=None) -> None:
     rows = trial_table(spec)
     prints = footprints(spec)
     header = (f"{'env':<20} {'algo':<4} {'aux':<5} {'seed':>4} {'her':<5} {'steps':>9} {'warm-up':>8} {'ofenet':>6} "
-              f"{'preset':<8} {'eval eps':>8} {'score':<12} {'peak RAM':>9} {'ckpt':>9}")
+              f"{'preset':<8} {'eval eps':>8} {'score':<12} {'peak RAM':>9} {'per ckpt':>9}")
     print(header, file=out)
     for r in rows:
         f = prints[r["key"]]
@@ -274,13 +274,14 @@ def print_dry_run(spec: GridSpec, out=None) -> None:
         print(f"  note: {note}", file=out)
     largest_key = max(prints, key=lambda k: prints[k].peak)
     largest = prints[largest_key]
-    storage = sum(f.checkpoint for f in prints.values()) * KEEP_CHECKPOINTS
     asked = f"resources.memory {spec.resources.memory:g} GiB per trial" if spec.resources.memory else \
         "each trial's peak"
     print(f"memory: largest trial peak {gib(largest.peak)} ({largest_key}: buffer {gib(largest.buffer)}, model "
-          f"{gib(largest.model)}, the checkpoint's copy of both, the process); Ray reserves {asked}", file=out)
-    print(f"checkpoint storage: {gib(storage)} for the grid ({len(prints)} trials x {KEEP_CHECKPOINTS} kept "
-          f"checkpoints, the largest {gib(largest.checkpoint)}) under {spec.storage_root}", file=out)
+          f"{gib(largest.model)} with Adam state, the process); Ray reserves {asked}", file=out)
+    print(f"checkpoints: each writes the transitions since the last one and the model state (the largest trial "
+          f"{gib(largest.checkpoint)}); storage for the grid {gib(sum(f.storage for f in prints.values()))} "
+          f"({len(prints)} trials: buffer segments once, model state x {KEEP_CHECKPOINTS} kept checkpoints) under "
+          f"{spec.storage_root}", file=out)
 
 
 def _check_memory_fits(requests: dict[str, int]) -> None:
@@ -356,7 +357,8 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     # total work / workers instead of ending on one long trial while the other workers idle.
     ordered = sorted(trials, key=lambda k: -trial_seconds(trials[k]))
     param_space = {"grid": tune.grid_search([
-        {"key": key, "trial": trials[key].model_dump(mode="json"), "checkpoint_every": spec.execution.checkpoint_every}
+        {"key": key, "trial": trials[key].model_dump(mode="json"), "checkpoint_every": spec.execution.checkpoint_every,
+         "segments_dir": str(Path(experiment_path) / "replay" / key.replace("/", "_"))}
         for key in ordered
     ])}
     _LIVE[(spec.name, digest)] = _LiveGrid(recorder, total_steps=sum(c.steps for c in trials.values()),

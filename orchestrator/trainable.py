@@ -23,11 +23,14 @@ def run_trial_on_tune(config: dict[str, Any]) -> None:
     grid = config["grid"]
     cfg = TrialConfig.model_validate(grid["trial"])
     checkpoint_every = int(grid.get("checkpoint_every") or cfg.eval_every)
+    # The buffer's segments live beside the grid's Tune storage (the same path on every node), outside
+    # the checkpoint directories: each checkpoint writes only what was added since the last one.
+    segments = grid.get("segments_dir")
     trial = Trial(cfg)
     checkpoint = tune.get_checkpoint()
     if checkpoint is not None:
         with checkpoint.as_directory() as directory:
-            trial.load(Path(directory) / CHECKPOINT_FILE)
+            trial.load(Path(directory) / CHECKPOINT_FILE, segments=segments)
     records: list[tuple[int, dict[str, float]]] = []
     last_checkpoint = trial.step
 
@@ -40,7 +43,7 @@ def run_trial_on_tune(config: dict[str, Any]) -> None:
             tune.report(result)
             return
         with tempfile.TemporaryDirectory() as directory:
-            current.save(Path(directory) / CHECKPOINT_FILE)
+            current.save(Path(directory) / CHECKPOINT_FILE, segments=segments)
             last_checkpoint = current.step
             tune.report(result, checkpoint=tune.Checkpoint.from_directory(directory))
 

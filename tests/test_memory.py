@@ -15,12 +15,14 @@ from workers.config import TrialConfig
 
 def test_footprint_of_a_paper_humanoid_trial():
     cfg = TrialConfig(env="Humanoid-v2", algo="td3", aux="fsp", seed=0, steps=3_000_000)
-    f = footprint(cfg, 270, 17)
+    f = footprint(cfg, 270, 17, checkpoint_every=10_000)
     assert cfg.buffer_size == 1_000_000  # the authors' capacity, not every step
     assert transition_bytes(270, 17, her=False) == (270 + 17 + 3) * 4 + 1  # each observation once
-    assert f.buffer == 1_000_000 * 1161 and f.checkpoint == f.buffer + f.model
+    assert f.buffer == 1_000_000 * 1161 and f.segment == 10_000 * 1161
     assert 10 * 2**20 < f.model < 40 * 2**20  # OFENet 8 x 30 and TD3 256-256 with targets and Adam
-    assert f.peak == PROCESS_BYTES + 2 * (f.buffer + f.model)
+    assert f.checkpoint == f.segment + f.model  # a checkpoint writes only the new transitions
+    assert f.peak == PROCESS_BYTES + f.buffer + 2 * f.model + f.segment  # no copy of the filled buffer
+    assert f.storage == f.buffer + f.segment + 2 * f.model
 
 
 @pytest.fixture

@@ -44,8 +44,9 @@ class TwoArrayBuffer:
         return self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.done[idx]
 
 
-def drive(buffers, env_id: str, steps: int, seed: int = 0, restart_every: int | None = None):
-    """Feed every buffer the same real transitions (random actions), sampling as a trial does."""
+def drive(buffers, env_id: str, steps: int, seed: int = 0, restart_every: int | None = None, after_step=None):
+    """Feed every buffer the same real transitions (random actions), sampling as a trial does;
+    ``after_step(t)`` runs after each."""
     import gymnasium as gym
 
     env = gym.make(env_id)
@@ -58,6 +59,8 @@ def drive(buffers, env_id: str, steps: int, seed: int = 0, restart_every: int | 
         for b in buffers:
             b.add(obs.astype(np.float32), act, float(rew), next_obs.astype(np.float32), terminated, truncated)
         batches.append([b.sample(16) for b in buffers])
+        if after_step is not None:
+            after_step(t)
         obs = next_obs
         if terminated or truncated or (restart_every and t % restart_every == restart_every - 1):
             obs, _ = env.reset()  # the last case: an episode cut without telling the buffer
@@ -117,3 +120,37 @@ def test_state_dict_round_trip_continues_the_same_samples():
     b.load_state_dict(a.state_dict())
     assert torch.equal(a.sample(8).obs, b.sample(8).obs)
     assert (b.ptr, len(b)) == (a.ptr, len(a))
+
+
+def test_segmented_checkpoints_write_only_new_transitions_and_restore_exactly(tmp_path):
+    from workers.replay import SegmentLog
+
+    log = SegmentLog(tmp_path / "replay")
+    buf = ReplayBuffer(11, 3, 50, seed=3)  # wraps every 50 transitions
+    twin = TwoArrayBuffer(11, 3, 50, seed=3)
+    states, counts = [], []
+
+    def checkpoint_every_20(t: int) -> None:
+        if t % 20 == 19:
+            states.append(buf.checkpoint(log))
+            counts.append(buf.last_checkpoint_bytes)
+            # the checkpoint itself holds no transitions: only sparse metadata (final observations, RNG)
+            assert "obs" not in states[-1]
+
+    drive([buf, twin], "Hopper-v5", 200, after_step=checkpoint_every_20)
+    files = sorted(p.name for p in (tmp_path / "replay").glob("seg_*.pt"))
+    # Each checkpoint wrote the 20 transitions since the one before, never the whole buffer ...
+    assert all(n == counts[1] for n in counts[1:])
+    assert all(log.read(a, a + 20)["obs"].shape == (20, 11) for a in range(120, 200, 20))
+    # ... and only the segments the last two checkpoints need are left (a window of 50 + 20 back).
+    assert files == [f"seg_{a:012d}_{a + 20:012d}.pt" for a in range(120, 200, 20)]
+    for state in states[-2:]:  # either checkpoint Tune keeps restores the buffer as it was then
+        back = ReplayBuffer(11, 3, 50, seed=99)
+        back.restore(state, log)
+        assert (back.added, back.size, back.ptr) == (state["added"], state["size"], state["ptr"])
+    back = ReplayBuffer(11, 3, 50, seed=99)
+    back.restore(states[-1], log)
+    for _ in range(5):  # the same samples as the buffer that never stopped
+        a, b = back.sample(32), buf.sample(32)
+        for field in ("obs", "act", "rew", "next_obs", "terminated", "truncated"):
+            assert torch.equal(getattr(a, field), getattr(b, field)), field

@@ -111,5 +111,6 @@ def test_dry_run_prints_trials_count_and_cost_without_ray(tmp_path, capsys):
     assert cli.main(["submit", str(write(tmp_path, GOOD)), "--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "16 trials, 10,400 env steps in all" in out and "CPU-hours" in out
-    assert out.count("HalfCheetah-v2") == 8
+    assert sum(line.startswith("HalfCheetah-v2 ") for line in out.splitlines()) == 8
+    assert "memory: largest trial peak" in out and "checkpoints: each writes" in out and "storage for the grid" in out
     assert "ray" not in sys.modules or not __import__("ray").is_initialized()

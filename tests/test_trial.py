@@ -83,7 +83,10 @@ def test_checkpoint_holds_the_whole_state(tmp_path):
     assert {"actor", "critic", "critic_target", "log_alpha", "actor_optimizer", "critic_optimizer",
             "alpha_optimizer", "updates"} <= set(state["agent"])
     assert {"net", "optimizer"} <= set(state["aux"])
-    assert state["buffer"]["size"] == 200 and state["buffer"]["observations"]["obs"].shape == (200, 3)
+    # The buffer is in append-only segments beside the checkpoint; the checkpoint names them.
+    assert state["buffer"]["format"] == "segments" and state["buffer"]["segments"] == [(0, 200)]
+    assert state["buffer"]["size"] == 200 and [p.name for p in (tmp_path / "replay").iterdir()] == [
+        "seg_000000000000_000000000200.pt"]
     assert {"numpy", "torch"} <= set(state["rng"])
     assert len(state["curve"]) == 3
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from workers.replay import Batch, ObservationStore
+from workers.replay import Batch, ObservationStore, Segmented
 
 RewardFn = Callable[[np.ndarray, np.ndarray, dict | None], np.ndarray]
 
@@ -55,8 +55,10 @@ def _take(array: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return array[rows]
 
 
-class HerReplayBuffer:
+class HerReplayBuffer(Segmented):
     """Episode-aware buffer over flat goal observations; relabels with the 'future' strategy."""
+
+    _ROWS = ("obs", "act", "rew", "terminated", "truncated")  # ep_end changes when an episode ends: in _meta
 
     def __init__(self, obs_dim: int, act_dim: int, capacity: int, *, seed: int, key_dims: dict[str, int],
                  compute_reward: RewardFn, cfg: HERConfig, device: torch.device | str = "cpu"):
@@ -78,6 +80,7 @@ class HerReplayBuffer:
         self.ep_end = np.full(self.capacity, -1, np.int64)  # -1: episode still running
         self.added = 0
         self.episode_start = 0
+        self._segments_init()
 
     @property
     def obs(self) -> np.ndarray:
@@ -130,6 +133,31 @@ class HerReplayBuffer:
                      truncated=tensor(self.truncated[idx]))
 
     _FIELDS = ("act", "rew", "terminated", "truncated", "ep_end")
+
+    def _rows(self, name: str, slots: np.ndarray) -> np.ndarray:
+        return getattr(self, name)[slots]  # fancy indexing: a copy of these rows only
+
+    def _put_rows(self, name: str, slots: np.ndarray, values: np.ndarray) -> None:
+        getattr(self, name)[slots] = values
+
+    def _meta(self) -> dict:
+        store, n = self.observations, self.size
+        return {"episode_start": self.episode_start, "rng": self.rng.bit_generator.state,
+                "ep_end": self.ep_end[:n].copy(), "final_slots": np.array(sorted(store.finals), np.int64),
+                "finals": [store.finals[k] for k in sorted(store.finals)], "pending": store.pending,
+                "newest": store.newest}
+
+    def _load_meta(self, state: dict) -> None:
+        store = self.observations
+        n = self.size
+        self.ep_end[:n] = state["ep_end"]
+        store.has_final[:] = False
+        store.finals = {}
+        for slot, value in zip(state["final_slots"].tolist(), state["finals"], strict=True):
+            store._keep_final(slot, value)
+        store.pending, store.newest = state["pending"], int(state["newest"])
+        self.episode_start = int(state["episode_start"])
+        self.rng.bit_generator.state = state["rng"]
 
     def state_dict(self) -> dict:
         n = self.size

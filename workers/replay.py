@@ -9,7 +9,9 @@ samples exactly what storing both would, for the same seed (tests/test_replay.py
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -103,8 +105,81 @@ def _same(a, b) -> bool:
     return bool(np.array_equal(a, b))
 
 
-class ReplayBuffer:
+class SegmentLog:
+    """A buffer's transitions on disk as append-only segments, ``seg_<start>_<end>.pt`` over absolute
+    transition counts, each written once (atomically). A checkpoint then writes only the transitions
+    added since the previous one and names the segments it needs; ``prune`` removes the files that
+    none of the last two checkpoints (the ones Tune keeps) names."""
+
+    def __init__(self, directory: str | os.PathLike):
+        self.directory = Path(directory)
+
+    def path(self, start: int, end: int) -> Path:
+        return self.directory / f"seg_{start:012d}_{end:012d}.pt"
+
+    def write(self, start: int, end: int, rows: dict) -> int:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        path = self.path(start, end)
+        tmp = path.with_suffix(".tmp")
+        torch.save(rows, tmp)
+        os.replace(tmp, path)
+        return path.stat().st_size
+
+    def read(self, start: int, end: int) -> dict:
+        path = self.path(start, end)
+        if not path.exists():
+            raise FileNotFoundError(f"replay segment {path} of this checkpoint is missing")
+        return torch.load(path, weights_only=False)
+
+    def prune(self, keep: set[tuple[int, int]]) -> None:
+        for path in self.directory.glob("seg_*.pt"):
+            start, end = (int(x) for x in path.stem.split("_")[1:])
+            if (start, end) not in keep:
+                path.unlink(missing_ok=True)
+
+
+class Segmented:
+    """Checkpoints in segments for a circular buffer with ``added`` (absolute count), ``size``,
+    ``capacity``, per-slot fields that never change once added (``_ROWS``, read with ``_rows``) and
+    a small mutable rest (``_meta`` / ``_load_meta``)."""
+
+    _ROWS: tuple[str, ...] = ()
+
+    def _segments_init(self) -> None:
+        self.segments: list[tuple[int, int]] = []  # what the newest checkpoint needs, oldest first
+        self._previous: list[tuple[int, int]] = []  # what the one before it needs (Tune keeps both)
+
+    def checkpoint(self, log: SegmentLog) -> dict:
+        """Write the transitions added since the last checkpoint as one segment; return the rest."""
+        written = 0
+        start = max(self.segments[-1][1] if self.segments else 0, self.added - self.size)
+        if self.added > start:
+            slots = np.arange(start, self.added) % self.capacity
+            written = log.write(start, self.added, {name: self._rows(name, slots) for name in self._ROWS})
+            self._previous, self.segments = self.segments, [*self.segments, (start, self.added)]
+        oldest = self.added - self.size
+        self.segments = [seg for seg in self.segments if seg[1] > oldest]
+        log.prune(set(self.segments) | set(self._previous))
+        self.last_checkpoint_bytes = written
+        return {"format": "segments", "segments": list(self.segments), "added": self.added, **self._meta()}
+
+    def restore(self, state: dict, log: SegmentLog) -> None:
+        self.added = int(state["added"])
+        for start, end in state["segments"]:
+            rows = log.read(start, end)
+            keep = np.arange(start, end) >= self.added - min(self.added, self.capacity)
+            slots = np.arange(start, end)[keep] % self.capacity
+            for name in self._ROWS:
+                self._put_rows(name, slots, rows[name][keep])
+        self.segments = [tuple(seg) for seg in state["segments"]]
+        self._previous = list(self.segments)
+        self._load_meta(state)
+
+
+class ReplayBuffer(Segmented):
     """Circular buffer of transitions stored as float32 tensors on ``device`` (observations once)."""
+
+    _ROWS = ("obs", "act", "rew", "terminated", "truncated")
 
     def __init__(self, obs_dim: int, act_dim: int, capacity: int, *, seed: int, device: torch.device | str = "cpu"):
         self.capacity = int(capacity)
@@ -112,6 +187,8 @@ class ReplayBuffer:
         self.rng = np.random.default_rng(seed)
         self.ptr = 0
         self.size = 0
+        self.added = 0
+        self._segments_init()
 
         def alloc(*shape: int) -> torch.Tensor:
             return torch.zeros((self.capacity, *shape), dtype=torch.float32, device=self.device)
@@ -139,6 +216,7 @@ class ReplayBuffer:
         self.truncated[i] = float(truncated)
         self.ptr = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+        self.added += 1
 
     def sample(self, batch_size: int) -> Batch:
         if self.size == 0:
@@ -157,6 +235,30 @@ class ReplayBuffer:
     def _take(self, array: torch.Tensor, rows: np.ndarray) -> torch.Tensor:
         return array[torch.from_numpy(rows).to(self.device)]
 
+    def _rows(self, name: str, slots: np.ndarray) -> torch.Tensor:
+        return self._take(getattr(self, name), slots).cpu()  # only these rows: no copy of the filled part
+
+    def _put_rows(self, name: str, slots: np.ndarray, values: torch.Tensor) -> None:
+        getattr(self, name)[torch.from_numpy(slots).to(self.device)] = values.to(self.device)
+
+    def _meta(self) -> dict:
+        store = self.observations
+        return {"ptr": self.ptr, "size": self.size, "rng": self.rng.bit_generator.state,
+                "final_slots": np.array(sorted(store.finals), np.int64),
+                "finals": [store.finals[k].cpu() for k in sorted(store.finals)],
+                "pending": None if store.pending is None else store.pending.cpu(), "newest": store.newest}
+
+    def _load_meta(self, state: dict) -> None:
+        store = self.observations
+        store.has_final[:] = False
+        store.finals = {}
+        for slot, value in zip(state["final_slots"].tolist(), state["finals"], strict=True):
+            store._keep_final(slot, value.to(self.device))
+        store.pending = None if state["pending"] is None else state["pending"].to(self.device)
+        store.newest = int(state["newest"])
+        self.ptr, self.size = int(state["ptr"]), int(state["size"])
+        self.rng.bit_generator.state = state["rng"]
+
     _FIELDS = ("act", "rew", "terminated", "truncated")
 
     def state_dict(self) -> dict:
@@ -167,7 +269,7 @@ class ReplayBuffer:
             return None if t is None else t.cpu().clone()
 
         return {
-            "ptr": self.ptr, "size": n, "rng": self.rng.bit_generator.state,
+            "ptr": self.ptr, "size": n, "added": self.added, "rng": self.rng.bit_generator.state,
             "observations": self.observations.state_dict(n, cpu),
             **{f: getattr(self, f)[:n].cpu().clone() for f in self._FIELDS},
         }
@@ -187,4 +289,5 @@ class ReplayBuffer:
         store.finals = {k: v.to(self.device) for k, v in store.finals.items()}
         store.pending = None if store.pending is None else store.pending.to(self.device)
         self.ptr, self.size = int(state["ptr"]), n
+        self.added = int(state.get("added", n))
         self.rng.bit_generator.state = state["rng"]

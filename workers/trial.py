@@ -33,13 +33,14 @@ from workers.device import resolve_device, resolve_precision, update_context
 from workers.envs import make_env
 from workers.her import HerReplayBuffer
 from workers.ofenet import AuxLearner, Features, OFENet
-from workers.replay import ReplayBuffer
+from workers.replay import ReplayBuffer, SegmentLog
 from workers.sac import SAC
 from workers.td3 import TD3
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FILE = "checkpoint.pt"
+SEGMENTS = "replay"  # beside a trial's own checkpoint: the buffer's append-only segments (workers/replay.py)
 
 
 EVAL_BATCH = 20  # evaluation episodes stepped together (environments kept for it)
@@ -271,12 +272,14 @@ class Trial:
             if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
                 record_evaluation()
             if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
-                self.save(Path(cfg.checkpoint_dir) / CHECKPOINT_FILE)
+                self.save(Path(cfg.checkpoint_dir) / CHECKPOINT_FILE, segments=Path(cfg.checkpoint_dir) / SEGMENTS)
         bar.update(self.step - bar.n)
         bar.close()
         return self.curve
 
-    def state_dict(self) -> dict:
+    def state_dict(self, segments: SegmentLog | None = None) -> dict:
+        """The whole trial state; with ``segments`` the buffer's transitions go to that log (only those
+        added since its last checkpoint) and the state names the segments it needs."""
         return {
             "config": self.cfg.model_dump(mode="json"),
             "step": self.step,
@@ -288,12 +291,12 @@ class Trial:
             "metric_sums": (dict(self._sums), dict(self._counts)),
             "agent": self.agent.state_dict(),
             "aux": self.aux.state_dict() if self.aux else None,
-            "buffer": self.buffer.state_dict(),
+            "buffer": self.buffer.checkpoint(segments) if segments else self.buffer.state_dict(),
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
         }
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict, segments: SegmentLog | None = None) -> None:
         saved = TrialConfig.model_validate(state["config"])
         for key in ("env", "algo", "aux", "seed"):
             if getattr(saved, key) != getattr(self.cfg, key):
@@ -305,7 +308,12 @@ class Trial:
         self.agent.load_state_dict(state["agent"])
         if self.aux is not None:
             self.aux.load_state_dict(state["aux"])
-        self.buffer.load_state_dict(state["buffer"])
+        if state["buffer"].get("format") == "segments":
+            if segments is None:
+                raise ValueError("this checkpoint keeps its replay buffer in segments: say where (segments=)")
+            self.buffer.restore(state["buffer"], segments)
+        else:
+            self.buffer.load_state_dict(state["buffer"])
         rng = state["rng"]
         self.rng.bit_generator.state = rng["numpy"]
         torch.set_rng_state(rng["torch"])
@@ -323,17 +331,23 @@ class Trial:
             log.warning("replaying the episode in progress did not reproduce its observation: "
                         "the environment is not deterministic; the resumed run continues from here")
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the whole trial state atomically (a crash mid-write leaves the last one intact)."""
+    def save(self, path: str | os.PathLike, *, segments: str | os.PathLike | None = None) -> Path:
+        """Write the whole trial state atomically (a crash mid-write leaves the last one intact). With
+        ``segments`` (a directory that outlives the checkpoint) the buffer is written there in
+        append-only segments: each checkpoint adds only the transitions since the previous one."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(path.suffix + ".tmp")
-        torch.save(self.state_dict(), tmp)
+        torch.save(self.state_dict(SegmentLog(segments) if segments else None), tmp)
         os.replace(tmp, path)
         return path
 
-    def load(self, path: str | os.PathLike) -> None:
-        self.load_state_dict(torch.load(path, map_location=self.device, weights_only=False))
+    def load(self, path: str | os.PathLike, *, segments: str | os.PathLike | None = None) -> None:
+        """Restore a checkpoint; a segmented one reads its buffer from ``segments`` (default: the
+        ``replay`` directory beside the checkpoint file, where ``run`` puts it)."""
+        state = torch.load(path, map_location=self.device, weights_only=False)
+        where = Path(segments) if segments else Path(path).parent / SEGMENTS
+        self.load_state_dict(state, SegmentLog(where))
 
     def close(self) -> None:
         self.env.close()
