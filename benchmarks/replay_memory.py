@@ -100,7 +100,7 @@ def main() -> None:
         for label, more in (("segmented, first checkpoint", 0), ("segmented, 10,000 steps later", 10_000)):
             add_more(buf, more)
             start = time.perf_counter()
-            buf.checkpoint(log)
+            buf.state_dict(log)
             took = time.perf_counter() - start
             print(f"{label:<32} checkpoint {took:6.2f} s   written {buf.last_checkpoint_bytes / 2**20:9.1f} MiB")
     del buf

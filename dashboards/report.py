@@ -164,13 +164,13 @@ def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
 
 
 def _fmt(values: Sequence[float | None], *, lower_is_better: bool) -> str:
-    defined = [v for v in values if v is not None]
-    if not defined:
+    mean, worst, best = _stats(values, lower_is_better=lower_is_better)
+    if mean is None:
         return "never reached" if values else "-"
-    worst, best = (max(defined), min(defined)) if lower_is_better else (min(defined), max(defined))
-    missing = f" ({len(values) - len(defined)} never)" if len(defined) < len(values) else ""
+    undefined = sum(v is None for v in values)
+    missing = f" ({undefined} never)" if undefined else ""
     at_start = " (threshold met before training)" if lower_is_better and best == 0.0 else ""
-    return f"{np.mean(defined):.3f} [{worst:.3f}, {best:.3f}]{missing}{at_start}"
+    return f"{mean:.3f} [{worst:.3f}, {best:.3f}]{missing}{at_start}"
 
 
 def _stats(values: Sequence[float | None], *, lower_is_better: bool) -> tuple[float | None, ...]:

@@ -91,12 +91,12 @@ def grid_status(record: ExperimentRecord) -> GridStatus:
         runs, plan = by_cell.get(key, []), planned.get(key, [])
         running = [r for r in runs if r.status in ACTIVE]
         missing = max(0, len(plan) - len(runs))
-        total = sum(r.total_steps for r in runs) + sum(c.steps for c in plan[len(runs):])
-        done = sum(r.steps_done if r.status != "FINISHED" else r.total_steps for r in runs)
+        unstarted = sum(c.steps for c in plan[len(runs):])  # planned trials with no run yet
+        total = sum(r.total_steps for r in runs) + unstarted
+        done = sum(r.steps_done for r in runs)  # a FINISHED run's steps_done is its total (readback)
         measured = [r.steps_per_sec for r in running if r.steps_per_sec]
         rate = float(np.mean(measured)) if measured else steps_per_sec(plan[0])[0] if plan else None
-        left = sum(r.total_steps - r.steps_done for r in runs if r.status in ACTIVE) + \
-            sum(c.steps for c in plan[len(runs):])
+        left = sum(r.total_steps - r.steps_done for r in running) + unstarted
         curves = [r.curve for r in runs if r.curve is not None]
         cell = scores.get(key)
         scored = sum(v is not None for v in cell.norm) if cell else 0

@@ -8,8 +8,8 @@ server already serves its own UI, so for an http(s) URI it only prints the links
 from __future__ import annotations
 
 import subprocess
-import time
 from dataclasses import dataclass
+from pathlib import Path
 
 from orchestrator import http_ok
 from orchestrator.errors import UserError
@@ -48,23 +48,22 @@ def experiment_links(uri: str, base: str) -> list[ExperimentLink]:
 
 def start_ui(uri: str, *, host: str = "127.0.0.1", port: int = 5000, workers: int = UI_WORKERS,
              log_path: str | None = None) -> subprocess.Popen:
-    """``mlflow ui`` on ``uri``, started and answering (its /health), or a UserError with its last words."""
-    from orchestrator.cluster.processes import which
+    """``mlflow ui`` on ``uri``, started and answering (its /health), or a UserError with its last words.
+    Its output goes to ``log_path``, else to this terminal (never to an undrained pipe)."""
+    from orchestrator.cluster.processes import wait_until_ready, which
 
     base = f"http://{host}:{port}"
     if http_ok(f"{base}/health"):
         raise UserError(f"something already answers on {base}: pick another --port")
     argv = [which("mlflow"), "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port),
             "--workers", str(workers)]
-    log = open(log_path, "ab") if log_path else subprocess.DEVNULL  # noqa: SIM115 - the child owns it
-    proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT if log_path else subprocess.PIPE)
-    deadline = time.monotonic() + READY_TIMEOUT_S
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            said = (proc.stderr.read().decode(errors="replace").strip().splitlines() or [""])[-1] if proc.stderr else ""
-            raise UserError(f"MLflow's UI exited at start ({proc.returncode}): {said or 'see ' + str(log_path)}")
-        if http_ok(f"{base}/health"):
-            return proc
-        time.sleep(0.5)
+    log = open(log_path, "ab") if log_path else None  # noqa: SIM115 - the child owns it
+    proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT if log else None)
+    if wait_until_ready(proc, lambda: http_ok(f"{base}/health"), READY_TIMEOUT_S):
+        return proc
+    if proc.poll() is not None:
+        said = Path(log_path).read_text(errors="replace").strip().splitlines()[-1:] if log_path else []
+        raise UserError(f"MLflow's UI exited at start ({proc.returncode}): "
+                        f"{said[0] if said else 'see its output above'}")
     proc.terminate()
     raise UserError(f"MLflow's UI did not answer on {base} within {READY_TIMEOUT_S:.0f} s")

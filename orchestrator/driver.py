@@ -42,7 +42,7 @@ from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri
 from orchestrator.trainable import run_trial_on_tune
 from workers.config import TrialConfig
-from workers.envs import make_env
+from workers.envs import env_info
 
 log = logging.getLogger("auxrl")
 SPILL_FILE = "tracking-outbox.jsonl"  # tracking writes the server did not take, for the next --resume
@@ -236,16 +236,11 @@ def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
 
 
 def footprints(spec: GridSpec) -> dict[str, Footprint]:
-    """Each trial's memory and checkpoint size (orchestrator.costs), its env built once per env id."""
-    dims: dict[tuple, tuple[int, int]] = {}
+    """Each trial's memory and checkpoint size (orchestrator.costs) from its env's dims."""
     out = {}
     for cfg in spec.trials():
-        where = (cfg.env, json.dumps(cfg.make_kwargs, sort_keys=True))
-        if where not in dims:
-            env, info = make_env(cfg.env, cfg.make_kwargs)
-            env.close()
-            dims[where] = (info.obs_dim, info.act_dim)
-        out[cfg.key] = footprint(cfg, *dims[where], spec.execution.checkpoint_every or cfg.eval_every)
+        info = env_info(cfg.env, cfg.make_kwargs)
+        out[cfg.key] = footprint(cfg, info.obs_dim, info.act_dim, spec.execution.checkpoint_every or cfg.eval_every)
     return out
 
 

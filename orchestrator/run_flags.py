@@ -53,6 +53,8 @@ def json_mapping(text: str) -> dict:
 
 def _scalar(annotation: Any) -> Any:
     """The field's type without None (int | None -> int), or None for a non-scalar field."""
+    if typing.get_origin(annotation) is typing.Annotated:  # a validated type (PresetName): its base type
+        return _scalar(typing.get_args(annotation)[0])
     args = [a for a in typing.get_args(annotation) if a is not type(None)]
     if isinstance(annotation, types.UnionType) or typing.get_origin(annotation) is typing.Union:
         return _scalar(args[0]) if len(args) == 1 else None

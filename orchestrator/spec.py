@@ -18,11 +18,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationIn
 
 from orchestrator.errors import UserError
 from workers.auxiliary import check_task
-from workers.config import SCORES, TrialConfig, check_algo, describe_validation_error
-from workers.envs import make_env, resolve_env_id
+from workers.config import SCORE_HELP, ScoreName, TrialConfig, check_algo, describe_validation_error
+from workers.envs import env_info, resolve_env_id
 from workers.her import HERConfig
 from workers.ofenet import OFENetConfig
-from workers.presets import PRESETS, check_preset
+from workers.presets import PRESET_HELP, PresetName
 from workers.sac import SACConfig
 from workers.td3 import TD3Config
 
@@ -96,28 +96,17 @@ class SACSpec(SACConfig, TrainSpec):
 
 
 AGENT_SPECS = {"td3": (TD3Spec, TD3Config), "sac": (SACSpec, SACConfig)}
-Score = Literal[tuple(SCORES)]  # type: ignore[valid-type]
-PRESET_HELP = (f"named settings ({', '.join(PRESETS)}; workers/presets.py) filling every field the spec does not "
-               "set; recorded as the run's preset param and tag")
-SCORE_HELP = ("what SE80, normalised max return, the report and the tuner use: return, success_any (success at any "
-              "step of an evaluation episode) or success_rate (at its last step); default: success_any on "
-              "FetchSlide, else return")
 
 
 class Override(_Strict):
-    preset: str | None = Field(None, description="this env's preset (default: the spec's)")
-    score: Score | None = Field(None, description="this env's score (default: the spec's)")
+    preset: PresetName | None = Field(None, description="this env's preset (default: the spec's)")
+    score: ScoreName | None = Field(None, description="this env's score (default: the spec's)")
     env_kwargs: dict[str, Any] | None = Field(None, description="keyword arguments of gymnasium.make (default: the "
                                               "paper's observation, e.g. Humanoid without contact forces)")
     train: TrainSpec = Field(default_factory=TrainSpec)
     ofenet: OFENetConfig = Field(default_factory=OFENetConfig)
     td3: TD3Spec = Field(default_factory=TD3Spec)
     sac: SACSpec = Field(default_factory=SACSpec)
-
-    @field_validator("preset")
-    @classmethod
-    def _preset(cls, preset: str | None) -> str | None:
-        return None if preset is None else check_preset(preset)
 
 
 class ResourcesSpec(_Strict):
@@ -205,8 +194,8 @@ class TuneSpec(_Strict):
 
 class GridSpec(_Strict):
     name: str = Field(min_length=1, description="MLflow experiment name and Tune run name")
-    preset: str | None = Field(None, description=PRESET_HELP)
-    score: Score | None = Field(None, description=SCORE_HELP)
+    preset: PresetName | None = Field(None, description=PRESET_HELP)
+    score: ScoreName | None = Field(None, description=SCORE_HELP)
     tracking: TrackingSpec = Field(default_factory=TrackingSpec)
     grid: list[GridAxes] = Field(description="the axes (or a list of axis blocks: their union)")
     her_config: HERConfig = Field(default_factory=HERConfig, description="HER relabelling and agent settings")
@@ -221,11 +210,6 @@ class GridSpec(_Strict):
     resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
     execution: ExecutionSpec = Field(default_factory=ExecutionSpec)
     tune: TuneSpec | None = Field(None, description="search space for `auxrl tune`")
-
-    @field_validator("preset")
-    @classmethod
-    def _preset(cls, preset: str | None) -> str | None:
-        return None if preset is None else check_preset(preset)
 
     @field_validator("name")
     @classmethod
@@ -357,8 +341,7 @@ def check_envs_build(spec: GridSpec) -> None:
     for env_id in spec.envs:
         kwargs = next(t.make_kwargs for t in trials if t.env == env_id)
         try:
-            env, info = make_env(env_id, kwargs)
-            env.close()
+            info = env_info(env_id, kwargs)
         except Exception as err:
             raise SpecError(f"grid.env: cannot build {env_id!r}: {err}") from None
         scores = {t.score_name for t in trials if t.env == env_id} - {"return"}

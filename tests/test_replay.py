@@ -132,7 +132,7 @@ def test_segmented_checkpoints_write_only_new_transitions_and_restore_exactly(tm
 
     def checkpoint_every_20(t: int) -> None:
         if t % 20 == 19:
-            states.append(buf.checkpoint(log))
+            states.append(buf.state_dict(log))
             counts.append(buf.last_checkpoint_bytes)
             # the checkpoint itself holds no transitions: only sparse metadata (final observations, RNG)
             assert "obs" not in states[-1]
@@ -146,10 +146,10 @@ def test_segmented_checkpoints_write_only_new_transitions_and_restore_exactly(tm
     assert files == [f"seg_{a:012d}_{a + 20:012d}.pt" for a in range(120, 200, 20)]
     for state in states[-2:]:  # either checkpoint Tune keeps restores the buffer as it was then
         back = ReplayBuffer(11, 3, 50, seed=99)
-        back.restore(state, log)
+        back.load_state_dict(state, log)
         assert (back.added, back.size, back.ptr) == (state["added"], state["size"], state["ptr"])
     back = ReplayBuffer(11, 3, 50, seed=99)
-    back.restore(states[-1], log)
+    back.load_state_dict(states[-1], log)
     for _ in range(5):  # the same samples as the buffer that never stopped
         a, b = back.sample(32), buf.sample(32)
         for field in ("obs", "act", "rew", "next_obs", "terminated", "truncated"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import typing
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -10,13 +11,17 @@ from workers.auxiliary import check_task
 from workers.envs import EnvPreset, preset_for, resolve_env_id
 from workers.her import HERConfig
 from workers.ofenet import OFENetConfig
-from workers.presets import PRESETS, apply_preset, check_preset
+from workers.presets import PRESET_HELP, PresetName, apply_preset
 from workers.sac import SACConfig
 from workers.td3 import TD3Config
 
 ALGOS = ("td3", "sac")
 # What a run can be scored by (SE80, normalised max return, the report, the tuner) -> its metric.
-SCORES = {"return": "eval/return", "success_any": "eval/success_any", "success_rate": "eval/success_rate"}
+ScoreName = Literal["return", "success_any", "success_rate"]
+SCORES = {name: f"eval/{name}" for name in typing.get_args(ScoreName)}
+SCORE_HELP = ("what SE80, normalised max return, the report and the tuner use: return, success_any (success at any "
+              "step of an evaluation episode) or success_rate (at its last step); default: success_any on "
+              "FetchSlide, else return")
 
 
 def check_algo(algo: str) -> str:
@@ -36,11 +41,8 @@ class TrialConfig(BaseModel):
     seed: int = Field(ge=0, description="seeds torch, numpy, the envs and the replay buffer")
     her: bool = Field(False, description="hindsight experience replay (goal envs only)")
     her_config: HERConfig = Field(default_factory=HERConfig, description="relabelling and agent settings of HER runs")
-    preset: str | None = Field(None, description=f"named settings filling every field not set ({', '.join(PRESETS)}; "
-                               "workers/presets.py; None: the models' defaults, which equal ota2020)")
-    score: Literal["return", "success_any", "success_rate"] | None = Field(
-        None, description="what SE80 and normalised max return use: return, success_any (success at any step of "
-        "an evaluation episode) or success_rate (at its last step); None: success_any on FetchSlide, else return")
+    preset: PresetName | None = Field(None, description=PRESET_HELP)
+    score: ScoreName | None = Field(None, description=SCORE_HELP)
     env_kwargs: dict[str, Any] | None = Field(None, description="keyword arguments of gymnasium.make (None: the "
                                               "paper's observation, e.g. Humanoid without contact forces)")
     steps: int = Field(gt=0, description="total environment steps, warm-up included")
@@ -74,11 +76,6 @@ class TrialConfig(BaseModel):
     @classmethod
     def _fill_from_preset(cls, data: Any) -> Any:
         return apply_preset(data) if isinstance(data, dict) else data
-
-    @field_validator("preset")
-    @classmethod
-    def _known_preset(cls, preset: str | None) -> str | None:
-        return None if preset is None else check_preset(preset)
 
     @field_validator("env")
     @classmethod

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import contextlib
 import difflib
+import functools
 import importlib
 import io
+import json
 import logging
 import warnings
 from collections.abc import Mapping
@@ -227,3 +229,16 @@ def make_env(env_id: str, kwargs: Mapping[str, Any] | None = None) -> tuple[gym.
         preset=preset,
     )
     return env, info
+
+
+def env_info(env_id: str, kwargs: Mapping[str, Any] | None = None) -> EnvInfo:
+    """What building ``env_id`` gives (dims, goal env), built once per process and id x kwargs: the
+    spec check and the memory estimate both ask."""
+    return _env_info(env_id, json.dumps(kwargs, sort_keys=True) if kwargs is not None else None)
+
+
+@functools.cache
+def _env_info(env_id: str, kwargs_json: str | None) -> EnvInfo:
+    env, info = make_env(env_id, None if kwargs_json is None else json.loads(kwargs_json))
+    env.close()
+    return info

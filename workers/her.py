@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from workers.replay import Batch, ObservationStore, Segmented
+from workers.replay import Batch, CircularBuffer, ObservationStore
 
 RewardFn = Callable[[np.ndarray, np.ndarray, dict | None], np.ndarray]
 
@@ -47,18 +47,13 @@ class HERConfig(BaseModel):
                                   "hidden": self.hidden}.items() if v is not None}
 
 
-def _copy(value) -> np.ndarray:
-    return np.array(value, np.float32)
-
-
 def _take(array: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return array[rows]
 
 
-class HerReplayBuffer(Segmented):
-    """Episode-aware buffer over flat goal observations; relabels with the 'future' strategy."""
-
-    _ROWS = ("obs", "act", "rew", "terminated", "truncated")  # ep_end changes when an episode ends: in _meta
+class HerReplayBuffer(CircularBuffer):
+    """Episode-aware buffer over flat goal observations; relabels with the 'future' strategy.
+    ``ep_end`` changes when an episode ends, so checkpoints carry it whole (``_extra``)."""
 
     def __init__(self, obs_dim: int, act_dim: int, capacity: int, *, seed: int, key_dims: dict[str, int],
                  compute_reward: RewardFn, cfg: HERConfig, device: torch.device | str = "cpu"):
@@ -71,7 +66,8 @@ class HerReplayBuffer(Segmented):
         n_goal = key_dims["achieved_goal"]
         self.achieved = slice(n_obs, n_obs + n_goal)
         self.desired = slice(n_obs + n_goal, n_obs + 2 * n_goal)
-        self.observations = ObservationStore(self.capacity, obs_dim, lambda *shape: np.zeros(shape, np.float32))
+        self.observations = ObservationStore(self.capacity, obs_dim, lambda *shape: np.zeros(shape, np.float32),
+                                             lambda row: np.asarray(row, np.float32))
         self.act = np.zeros((self.capacity, act_dim), np.float32)
         self.rew = np.zeros(self.capacity, np.float32)
         self.terminated = np.zeros(self.capacity, np.float32)
@@ -80,23 +76,12 @@ class HerReplayBuffer(Segmented):
         self.ep_end = np.full(self.capacity, -1, np.int64)  # -1: episode still running
         self.added = 0
         self.episode_start = 0
-        self._segments_init()
-
-    @property
-    def obs(self) -> np.ndarray:
-        return self.observations.obs
-
-    @property
-    def size(self) -> int:
-        return min(self.added, self.capacity)
-
-    def __len__(self) -> int:
-        return self.size
+        self._init_checkpoints()
 
     def add(self, obs: np.ndarray, act: np.ndarray, rew: float, next_obs: np.ndarray,
             terminated: bool, truncated: bool) -> None:
-        i = self.added % self.capacity
-        self.observations.put(i, obs, next_obs, terminated or truncated, _copy)
+        i = self.ptr
+        self.observations.put(i, obs, next_obs, terminated or truncated)
         self.act[i], self.rew[i] = act, rew
         self.terminated[i], self.truncated[i] = terminated, truncated
         self.ep_end[i] = -1
@@ -132,47 +117,15 @@ class HerReplayBuffer(Segmented):
                      next_obs=tensor(next_obs), terminated=tensor(self.terminated[idx]),
                      truncated=tensor(self.truncated[idx]))
 
-    _FIELDS = ("act", "rew", "terminated", "truncated", "ep_end")
-
     def _rows(self, name: str, slots: np.ndarray) -> np.ndarray:
         return getattr(self, name)[slots]  # fancy indexing: a copy of these rows only
 
     def _put_rows(self, name: str, slots: np.ndarray, values: np.ndarray) -> None:
         getattr(self, name)[slots] = values
 
-    def _meta(self) -> dict:
-        store, n = self.observations, self.size
-        return {"episode_start": self.episode_start, "rng": self.rng.bit_generator.state,
-                "ep_end": self.ep_end[:n].copy(), "final_slots": np.array(sorted(store.finals), np.int64),
-                "finals": [store.finals[k] for k in sorted(store.finals)], "pending": store.pending,
-                "newest": store.newest}
+    def _extra(self) -> dict:
+        return {"episode_start": self.episode_start, "ep_end": self.ep_end[:self.size].copy()}
 
-    def _load_meta(self, state: dict) -> None:
-        store = self.observations
-        n = self.size
-        self.ep_end[:n] = state["ep_end"]
-        store.has_final[:] = False
-        store.finals = {}
-        for slot, value in zip(state["final_slots"].tolist(), state["finals"], strict=True):
-            store._keep_final(slot, value)
-        store.pending, store.newest = state["pending"], int(state["newest"])
+    def _load_extra(self, state: dict) -> None:
+        self.ep_end[:self.size] = state["ep_end"]
         self.episode_start = int(state["episode_start"])
-        self.rng.bit_generator.state = state["rng"]
-
-    def state_dict(self) -> dict:
-        n = self.size
-        return {"added": self.added, "episode_start": self.episode_start, "rng": self.rng.bit_generator.state,
-                "observations": self.observations.state_dict(n, lambda a: None if a is None else a.copy()),
-                **{f: getattr(self, f)[:n].copy() for f in self._FIELDS}}
-
-    def load_state_dict(self, state: dict) -> None:
-        n = min(int(state["added"]), self.capacity)
-        for f in self._FIELDS:
-            getattr(self, f)[:n] = state[f]
-
-        def rows(array: np.ndarray, count: int, values: np.ndarray) -> None:
-            array[:count] = values
-
-        self.observations.load_state_dict(state["observations"], n, rows)
-        self.added, self.episode_start = int(state["added"]), int(state["episode_start"])
-        self.rng.bit_generator.state = state["rng"]

@@ -17,9 +17,9 @@ A preset fills only fields a trial does not set itself: a spec's or a flag's val
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel
+from pydantic import AfterValidator, BaseModel
 
 # name -> {"ofenet"/"td3"/"sac": agent or OFENet fields, "by_algo": {algo: trial fields of that algo's trials}}
 PRESETS: dict[str, dict[str, Any]] = {
@@ -41,6 +41,12 @@ def check_preset(name: str) -> str:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
     return name
+
+
+PresetName = Annotated[str, AfterValidator(check_preset)]
+PRESET_HELP = (f"named settings ({', '.join(PRESETS)}; workers/presets.py) filling every field not set; without "
+               "one the models' defaults (= ota2020) hold; recorded as the run's preset param and tag")
+"""A preset's name as a field type: validated wherever a preset can be chosen (trial, spec, override)."""
 
 
 def apply_preset(data: Mapping[str, Any]) -> dict[str, Any]:

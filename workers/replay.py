@@ -38,37 +38,40 @@ class Batch:
 class ObservationStore:
     """The observations of a circular buffer's transitions, each stored once.
 
-    ``obs`` is the array (a torch tensor or a numpy array, as ``zeros`` makes it). The next
-    observation of slot i is ``obs[i + 1]`` while i's episode goes on; a transition that ended its
-    episode (terminated or truncated) keeps its final observation in ``finals``; the newest one keeps
-    it in ``pending`` until the next transition arrives. If the next transition does not start from
-    that observation (a caller that did not continue the episode), the pending one is kept as a final
-    too, so ``next_obs`` is always what was added.
+    ``obs`` is the array (a torch tensor or a numpy array, as ``zeros`` makes it; ``to_row`` turns a
+    numpy observation into one of its rows). The next observation of slot i is ``obs[i + 1]`` while
+    i's episode goes on; a transition that ended its episode (terminated or truncated) keeps its final
+    observation in ``finals``; the newest one keeps it in ``pending`` (numpy) until the next transition
+    arrives. If the next transition does not start from that observation (a caller that did not
+    continue the episode), the pending one is kept as a final too, so ``next_obs`` is always what was
+    added.
     """
 
-    def __init__(self, capacity: int, obs_dim: int, zeros):
+    def __init__(self, capacity: int, obs_dim: int, zeros, to_row):
         self.capacity = capacity
         self.obs = zeros(capacity, obs_dim)
+        self.to_row = to_row
         self.has_final = np.zeros(capacity, bool)
         self.finals: dict[int, object] = {}
-        self.pending = None
+        self.pending: np.ndarray | None = None
         self.newest = -1
 
-    def put(self, i: int, obs, next_obs, ended: bool, copy) -> None:
+    def put(self, i: int, obs: np.ndarray, next_obs: np.ndarray, ended: bool) -> None:
         """Store slot i's observation (overwriting the oldest transition's when the buffer is full)."""
         prev = self.newest
-        if prev >= 0 and not self.has_final[prev] and not _same(self.pending, obs):
-            self._keep_final(prev, self.pending)  # the episode did not continue from where it stood
+        if prev >= 0 and not self.has_final[prev] and not np.array_equal(self.pending, obs):
+            self._keep_final(prev, self.to_row(self.pending))  # the episode did not continue from there
         if self.has_final[i]:
             self.has_final[i] = False
             del self.finals[i]
-        self.obs[i] = obs
+        self.obs[i] = self.to_row(obs)
         self.newest = i
+        next_obs = np.array(next_obs, np.float32)  # our own copy
         if ended:
-            self._keep_final(i, copy(next_obs))
+            self._keep_final(i, self.to_row(next_obs))
             self.pending = None
         else:
-            self.pending = copy(next_obs)
+            self.pending = next_obs
 
     def _keep_final(self, i: int, value) -> None:
         self.has_final[i] = True
@@ -80,29 +83,25 @@ class ObservationStore:
         special = np.flatnonzero(self.has_final[idx] | (idx == self.newest))
         for k in special:
             slot = int(idx[k])
-            out[k] = self.finals[slot] if self.has_final[slot] else self.pending
+            out[k] = self.finals[slot] if self.has_final[slot] else self.to_row(self.pending)
         return out
 
-    def state_dict(self, n: int, copy) -> dict:
+    def meta(self) -> dict:
+        """What changes after a transition is added (a few rows): saved whole with every checkpoint."""
         slots = sorted(self.finals)
-        return {"obs": copy(self.obs[:n]), "final_slots": np.array(slots, np.int64),
-                "finals": [self.finals[s] for s in slots], "pending": self.pending, "newest": self.newest}
+        return {"final_slots": np.array(slots, np.int64), "finals": [_numpy(self.finals[s]) for s in slots],
+                "pending": self.pending, "newest": self.newest}
 
-    def load_state_dict(self, state: dict, n: int, put_rows) -> None:
-        put_rows(self.obs, n, state["obs"])
+    def load_meta(self, state: dict) -> None:
         self.has_final[:] = False
         self.finals = {}
         for slot, value in zip(state["final_slots"].tolist(), state["finals"], strict=True):
-            self._keep_final(slot, value)
+            self._keep_final(slot, self.to_row(value))
         self.pending, self.newest = state["pending"], int(state["newest"])
 
 
-def _same(a, b) -> bool:
-    if a is None:
-        return False
-    if isinstance(a, torch.Tensor):
-        return bool(torch.equal(a, torch.as_tensor(b, device=a.device)))
-    return bool(np.array_equal(a, b))
+def _numpy(row) -> np.ndarray:
+    return row.detach().cpu().numpy() if isinstance(row, torch.Tensor) else np.asarray(row)
 
 
 class SegmentLog:
@@ -138,84 +137,128 @@ class SegmentLog:
                 path.unlink(missing_ok=True)
 
 
-class Segmented:
-    """Checkpoints in segments for a circular buffer with ``added`` (absolute count), ``size``,
-    ``capacity``, per-slot fields that never change once added (``_ROWS``, read with ``_rows``) and
-    a small mutable rest (``_meta`` / ``_load_meta``)."""
+class CircularBuffer:
+    """What both replay buffers share: the absolute count ``added`` (size and write slot follow from
+    it), observations stored once, and checkpoints, whole or in segments.
 
-    _ROWS: tuple[str, ...] = ()
+    A buffer holds per-slot fields that never change once added (``ROWS``, read with ``_rows`` and
+    written with ``_put_rows``) and a small rest that may (``_extra`` / ``_load_extra``, plus the
+    observation store's finals and its RNG). ``state_dict()`` saves the rows of every filled slot;
+    ``state_dict(log)`` writes only the rows added since the last checkpoint to ``log`` (append-only
+    segments) and names the segments it needs.
+    """
 
-    def _segments_init(self) -> None:
+    ROWS = ("obs", "act", "rew", "terminated", "truncated")
+    capacity: int
+    added: int
+    rng: np.random.Generator
+    observations: ObservationStore
+
+    def _init_checkpoints(self) -> None:
         self.segments: list[tuple[int, int]] = []  # what the newest checkpoint needs, oldest first
         self._previous: list[tuple[int, int]] = []  # what the one before it needs (Tune keeps both)
+        self.last_checkpoint_bytes = 0
 
-    def checkpoint(self, log: SegmentLog) -> dict:
-        """Write the transitions added since the last checkpoint as one segment; return the rest."""
-        written = 0
-        start = max(self.segments[-1][1] if self.segments else 0, self.added - self.size)
-        if self.added > start:
-            slots = np.arange(start, self.added) % self.capacity
-            written = log.write(start, self.added, {name: self._rows(name, slots) for name in self._ROWS})
-            self._previous, self.segments = self.segments, [*self.segments, (start, self.added)]
+    @property
+    def size(self) -> int:
+        return min(self.added, self.capacity)
+
+    @property
+    def ptr(self) -> int:
+        """The slot the next transition goes to."""
+        return self.added % self.capacity
+
+    def __len__(self) -> int:
+        return self.size
+
+    @property
+    def obs(self):
+        return self.observations.obs
+
+    def _slots(self, start: int, end: int) -> np.ndarray:
+        return np.arange(start, end) % self.capacity
+
+    def state_dict(self, log: SegmentLog | None = None) -> dict:
+        """The buffer's state: every filled row in it, or with ``log`` only the segments' names (the
+        transitions added since the previous checkpoint written there as one new segment)."""
+        meta = {"added": self.added, "size": self.size, "ptr": self.ptr, "rng": self.rng.bit_generator.state,
+                **self.observations.meta(), **self._extra()}
         oldest = self.added - self.size
+        if log is None:
+            return {"format": "whole", **meta, "rows": self._rows_of(oldest, self.added)}
+        start = max(self.segments[-1][1] if self.segments else 0, oldest)
+        self.last_checkpoint_bytes = 0
+        if self.added > start:
+            self.last_checkpoint_bytes = log.write(start, self.added, self._rows_of(start, self.added))
+            self._previous, self.segments = self.segments, [*self.segments, (start, self.added)]
         self.segments = [seg for seg in self.segments if seg[1] > oldest]
         log.prune(set(self.segments) | set(self._previous))
-        self.last_checkpoint_bytes = written
-        return {"format": "segments", "segments": list(self.segments), "added": self.added, **self._meta()}
+        return {"format": "segments", "segments": list(self.segments), **meta}
 
-    def restore(self, state: dict, log: SegmentLog) -> None:
+    def load_state_dict(self, state: dict, log: SegmentLog | None = None) -> None:
+        size = min(int(state["added"]), self.capacity)
+        if int(state["size"]) > self.capacity:
+            raise ValueError(f"checkpoint holds {state['size']} transitions, more than the capacity {self.capacity}")
         self.added = int(state["added"])
-        for start, end in state["segments"]:
-            rows = log.read(start, end)
-            keep = np.arange(start, end) >= self.added - min(self.added, self.capacity)
-            slots = np.arange(start, end)[keep] % self.capacity
-            for name in self._ROWS:
-                self._put_rows(name, slots, rows[name][keep])
-        self.segments = [tuple(seg) for seg in state["segments"]]
-        self._previous = list(self.segments)
-        self._load_meta(state)
+        oldest = self.added - size
+        if state["format"] == "whole":
+            self._put_rows_of(oldest, self.added, state["rows"])
+        else:
+            if log is None:
+                raise ValueError("this checkpoint keeps its replay buffer in segments: say where (segments=)")
+            for start, end in state["segments"]:
+                self._put_rows_of(max(start, oldest), end, log.read(start, end), skip=max(0, oldest - start))
+            self.segments = [tuple(seg) for seg in state["segments"]]
+            self._previous = list(self.segments)
+        self.observations.load_meta(state)
+        self._load_extra(state)
+        self.rng.bit_generator.state = state["rng"]
+
+    def _rows_of(self, start: int, end: int) -> dict:
+        slots = self._slots(start, end)
+        return {name: self._rows(name, slots) for name in self.ROWS}
+
+    def _put_rows_of(self, start: int, end: int, rows: dict, skip: int = 0) -> None:
+        slots = self._slots(start, end)
+        for name in self.ROWS:
+            self._put_rows(name, slots, rows[name][skip:])
+
+    def _extra(self) -> dict:
+        return {}
+
+    def _load_extra(self, state: dict) -> None:
+        pass
 
 
-class ReplayBuffer(Segmented):
+class ReplayBuffer(CircularBuffer):
     """Circular buffer of transitions stored as float32 tensors on ``device`` (observations once)."""
-
-    _ROWS = ("obs", "act", "rew", "terminated", "truncated")
 
     def __init__(self, obs_dim: int, act_dim: int, capacity: int, *, seed: int, device: torch.device | str = "cpu"):
         self.capacity = int(capacity)
         self.device = torch.device(device)
         self.rng = np.random.default_rng(seed)
-        self.ptr = 0
-        self.size = 0
         self.added = 0
-        self._segments_init()
+        self._init_checkpoints()
 
         def alloc(*shape: int) -> torch.Tensor:
             return torch.zeros((self.capacity, *shape), dtype=torch.float32, device=self.device)
 
-        self.observations = ObservationStore(self.capacity, obs_dim, lambda n, width: alloc(width))
+        self.observations = ObservationStore(
+            self.capacity, obs_dim, lambda n, width: alloc(width),
+            lambda row: torch.as_tensor(row, dtype=torch.float32, device=self.device))
         self.act = alloc(act_dim)
         self.rew = alloc()
         self.terminated = alloc()
         self.truncated = alloc()
 
-    @property
-    def obs(self) -> torch.Tensor:
-        return self.observations.obs
-
-    def __len__(self) -> int:
-        return self.size
-
     def add(self, obs: np.ndarray, act: np.ndarray, rew: float, next_obs: np.ndarray,
             terminated: bool, truncated: bool) -> None:
         i = self.ptr
-        self.observations.put(i, torch.as_tensor(obs), next_obs, terminated or truncated, self._tensor)
+        self.observations.put(i, obs, next_obs, terminated or truncated)
         self.act[i] = torch.as_tensor(act)
         self.rew[i] = float(rew)
         self.terminated[i] = float(terminated)
         self.truncated[i] = float(truncated)
-        self.ptr = (i + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
         self.added += 1
 
     def sample(self, batch_size: int) -> Batch:
@@ -229,9 +272,6 @@ class ReplayBuffer(Segmented):
             terminated=self.terminated[idx], truncated=self.truncated[idx],
         )
 
-    def _tensor(self, value) -> torch.Tensor:
-        return torch.as_tensor(value, dtype=torch.float32, device=self.device).clone()
-
     def _take(self, array: torch.Tensor, rows: np.ndarray) -> torch.Tensor:
         return array[torch.from_numpy(rows).to(self.device)]
 
@@ -240,54 +280,3 @@ class ReplayBuffer(Segmented):
 
     def _put_rows(self, name: str, slots: np.ndarray, values: torch.Tensor) -> None:
         getattr(self, name)[torch.from_numpy(slots).to(self.device)] = values.to(self.device)
-
-    def _meta(self) -> dict:
-        store = self.observations
-        return {"ptr": self.ptr, "size": self.size, "rng": self.rng.bit_generator.state,
-                "final_slots": np.array(sorted(store.finals), np.int64),
-                "finals": [store.finals[k].cpu() for k in sorted(store.finals)],
-                "pending": None if store.pending is None else store.pending.cpu(), "newest": store.newest}
-
-    def _load_meta(self, state: dict) -> None:
-        store = self.observations
-        store.has_final[:] = False
-        store.finals = {}
-        for slot, value in zip(state["final_slots"].tolist(), state["finals"], strict=True):
-            store._keep_final(slot, value.to(self.device))
-        store.pending = None if state["pending"] is None else state["pending"].to(self.device)
-        store.newest = int(state["newest"])
-        self.ptr, self.size = int(state["ptr"]), int(state["size"])
-        self.rng.bit_generator.state = state["rng"]
-
-    _FIELDS = ("act", "rew", "terminated", "truncated")
-
-    def state_dict(self) -> dict:
-        """Only the filled part is saved, so a checkpoint grows with the data, not the capacity."""
-        n = self.size
-
-        def cpu(t: torch.Tensor | None) -> torch.Tensor | None:
-            return None if t is None else t.cpu().clone()
-
-        return {
-            "ptr": self.ptr, "size": n, "added": self.added, "rng": self.rng.bit_generator.state,
-            "observations": self.observations.state_dict(n, cpu),
-            **{f: getattr(self, f)[:n].cpu().clone() for f in self._FIELDS},
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        n = int(state["size"])
-        if n > self.capacity:
-            raise ValueError(f"checkpoint holds {n} transitions, more than the capacity {self.capacity}")
-        for f in self._FIELDS:
-            getattr(self, f)[:n] = state[f].to(self.device)
-
-        def rows(array: torch.Tensor, count: int, values: torch.Tensor) -> None:
-            array[:count] = values.to(self.device)
-
-        self.observations.load_state_dict(state["observations"], n, rows)
-        store = self.observations
-        store.finals = {k: v.to(self.device) for k, v in store.finals.items()}
-        store.pending = None if store.pending is None else store.pending.to(self.device)
-        self.ptr, self.size = int(state["ptr"]), n
-        self.added = int(state.get("added", n))
-        self.rng.bit_generator.state = state["rng"]

@@ -291,7 +291,7 @@ class Trial:
             "metric_sums": (dict(self._sums), dict(self._counts)),
             "agent": self.agent.state_dict(),
             "aux": self.aux.state_dict() if self.aux else None,
-            "buffer": self.buffer.checkpoint(segments) if segments else self.buffer.state_dict(),
+            "buffer": self.buffer.state_dict(segments),
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
         }
@@ -308,12 +308,7 @@ class Trial:
         self.agent.load_state_dict(state["agent"])
         if self.aux is not None:
             self.aux.load_state_dict(state["aux"])
-        if state["buffer"].get("format") == "segments":
-            if segments is None:
-                raise ValueError("this checkpoint keeps its replay buffer in segments: say where (segments=)")
-            self.buffer.restore(state["buffer"], segments)
-        else:
-            self.buffer.load_state_dict(state["buffer"])
+        self.buffer.load_state_dict(state["buffer"], segments)
         rng = state["rng"]
         self.rng.bit_generator.state = rng["numpy"]
         torch.set_rng_state(rng["torch"])

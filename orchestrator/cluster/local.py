@@ -21,6 +21,7 @@ from orchestrator.cluster.processes import (
     server_pids,
     signal_all,
     tcp_open,
+    wait_until_ready,
     which,
 )
 from orchestrator.cluster.services import (
@@ -233,19 +234,14 @@ class LocalCluster:
     def _wait_ready(self, service: Service, proc: subprocess.Popen, logfile: Path, offset: int,
                     timeout: float) -> None:
         kind, _, target = service.ready.partition(":")
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if proc.poll() is not None:
-                tail = logfile.read_text(errors="replace")[offset:].strip().splitlines()[-5:]
-                raise ClusterError(f"{service.name} exited with status {proc.returncode}: "
-                                   f"{' | '.join(tail) or '(no output)'} (log: {logfile})")
-            if kind == "log" and target in logfile.read_text(errors="replace")[offset:]:
-                return
-            if kind == "http" and http_ok(target):
-                return
-            if kind == "tcp" and tcp_open(int(target)):
-                return
-            time.sleep(0.5)
+        checks = {"log": lambda: target in logfile.read_text(errors="replace")[offset:],
+                  "http": lambda: http_ok(target), "tcp": lambda: tcp_open(int(target))}
+        if wait_until_ready(proc, checks[kind], timeout):
+            return
+        if proc.poll() is not None:
+            tail = logfile.read_text(errors="replace")[offset:].strip().splitlines()[-5:]
+            raise ClusterError(f"{service.name} exited with status {proc.returncode}: "
+                               f"{' | '.join(tail) or '(no output)'} (log: {logfile})")
         raise ClusterError(f"{service.name} not ready after {timeout:.0f} s (log: {logfile})")
 
     def _init_postgres(self) -> None:

@@ -6,7 +6,10 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 from orchestrator.cluster.services import ClusterError, log
@@ -57,6 +60,19 @@ def signal_all(pids: list[int], sig: int) -> None:
     for pid in pids:
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, sig)
+
+
+def wait_until_ready(proc: subprocess.Popen, ready: Callable[[], bool], timeout: float) -> bool:
+    """Poll ``ready()`` every half second: True once it holds; False if ``proc`` exits first or
+    ``timeout`` seconds pass (``proc.poll()`` tells which)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            return False
+        if ready():
+            return True
+        time.sleep(0.5)
+    return False
 
 
 def which(name: str) -> str:
