@@ -1,9 +1,10 @@
 # A CPU-scale reproduction of the paper's HalfCheetah panel (Sect. 6, Figs. 4-5): TD3 with the
-# baseline and the three auxiliary tasks x 3 seeds, the authors' preset, 60k steps (10k of them
-# the random warm-up). The largest budget that fits about 75 minutes on a 2-core machine (two
-# trials at a time): `auxrl submit experiments/halfcheetah_cpu.yaml --dry-run` prints the cost.
-# The paper trains 1M steps; this run shows only the start of its curves. Results: README
-# "Reproductions" (docs/reproductions/halfcheetah_cpu/).
+# baseline and the three auxiliary tasks x 3 seeds, the authors' preset, 200k steps (10k of them
+# the random warm-up), evaluated every 5k. Hours on a 2-core machine (two trials at a time):
+# `auxrl submit experiments/halfcheetah_cpu.yaml --dry-run` prints the cost; an interrupted run is
+# finished with `--resume`. The paper trains 1M steps; this run shows the first fifth of its curves.
+# Results: README "Reproductions" (docs/reproductions/halfcheetah_cpu_200k/; the earlier 60k-step
+# point, evaluated every 2.5k, is docs/reproductions/halfcheetah_cpu/).
 name: halfcheetah_cpu
 preset: authors
 grid:
@@ -11,5 +12,5 @@ grid:
   algo: [td3]
   aux: [none, rwp, fsp, fsdp]
   seed: [0, 1, 2]
-train: {steps: 60000, eval_every: 2500}
+train: {steps: 200000, eval_every: 5000}
 execution: {max_concurrent: 2, checkpoint_every: 10000}

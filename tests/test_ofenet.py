@@ -146,6 +146,48 @@ def test_the_preallocated_feature_pass_equals_the_concatenating_one():
     assert x.grad is not None
 
 
+def poison_allocator(shape: tuple[int, int], dtype: torch.dtype) -> None:
+    """Leave NaN bit patterns (all ones) in the memory the next allocation of ``shape`` gets, as an
+    earlier computation may, and check that it does (glibc hands the freed chunk out again): without
+    that check a test built on it could pass without testing anything."""
+    for _ in range(2):  # the first large chunk may be mmapped and unmapped on free; the second is reused
+        junk = torch.full(shape, -1, dtype=torch.int16 if dtype.itemsize == 2 else torch.int32)
+        del junk
+    assert torch.empty(shape, dtype=dtype).isnan().any(), "could not poison the allocator"
+    junk = torch.full(shape, -1, dtype=torch.int16 if dtype.itemsize == 2 else torch.int32)
+    del junk
+
+
+@pytest.mark.parametrize(("obs", "act", "layers", "units"), [
+    (3, 1, 2, 10),     # Pendulum-v1
+    (11, 3, 6, 40),    # Hopper
+    (17, 6, 8, 30),    # HalfCheetah
+    (292, 17, 8, 30),  # Humanoid (Table 1's observation)
+    (31, 4, 8, 30),    # FetchSlideDense
+])
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_the_feature_pass_never_computes_from_uninitialised_memory(obs, act, layers, units, precision):
+    """The preallocated feature pass equals the concatenating one when the allocator hands out memory
+    full of NaN bit patterns. Can fail only on a CPU with AMX (amx_bf16 in /proc/cpuinfo: Sapphire
+    Rapids and later), in bf16: oneDNN's AMX matmul reads past each row of a strided input whose width
+    is not a multiple of 32 (issue #5717); with ``torch.empty`` in workers/ofenet.run_stack it failed
+    there for every shape here. Elsewhere it holds either way."""
+    from workers.ofenet import run_stack
+
+    torch.manual_seed(0)
+    net = OFENet(obs, act, obs, layers=layers, units=units, cfg=OFENetConfig()).eval()
+    x, a = torch.randn(256, obs), torch.rand(256, act) * 2 - 1
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+        for blocks, inputs in ((net.phi_o, x), (net.phi_oa, torch.cat([net.phi_o(x), a], dim=-1))):
+            plain = blocks(inputs).float()
+            width = plain.shape[1]
+            poison_allocator((inputs.shape[0], width), dtype)
+            fast = run_stack(blocks, inputs).float()
+            assert torch.isfinite(fast).all(), f"non-finite features from the preallocated pass ({precision})"
+            assert torch.allclose(fast, plain, atol=0.05, rtol=0.02), (fast - plain).abs().max()
+
+
 def test_compiled_training_pass_matches_the_eager_one():
     """compile: true runs OFENet's training pass through inductor: the same losses and weights
     (to float tolerance: fused kernels round differently) as eager, update after update."""

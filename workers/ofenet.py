@@ -65,6 +65,13 @@ def run_stack(blocks: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     one preallocated feature tensor, right to left, instead of copying all earlier features again
     in a ``torch.cat`` per block (O(layers^2) copies). With autograd the blocks run as they are:
     writing into a tensor that earlier blocks saved for backward is not allowed.
+
+    The feature tensor is zero-filled, never ``torch.empty``: each block reads the column slice
+    ``z[:, start:]``, whose rows are followed in memory by the next row's columns that later blocks
+    have not written yet. oneDNN's AMX bf16 matmul (torch 2.13 CPU) reads past the end of each row
+    when the input width is not a multiple of 32 and cancels those bytes with zero weights, which
+    holds for finite bytes only: a NaN bit pattern left in uninitialised memory came out as NaN
+    (oneDNN issue #5717; tests/test_ofenet.py poisons the allocator to prove it cannot recur).
     """
     if torch.is_grad_enabled() or not blocks:
         return blocks(x)
@@ -72,7 +79,7 @@ def run_stack(blocks: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     n, width = x.shape[0], x.shape[1] + len(blocks) * units
     device = x.device.type
     dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else x.dtype
-    z = torch.empty(n, width, dtype=dtype, device=x.device)
+    z = torch.zeros(n, width, dtype=dtype, device=x.device)
     start = width - x.shape[1]
     z[:, start:] = x
     for block in blocks:
