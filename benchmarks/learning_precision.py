@@ -2,7 +2,10 @@
 
 Pendulum-v1 TD3 and SAC x {none, fsp}, 2 seeds, 15k steps (all solve on fp32), and
 HalfCheetah-v5 TD3 fsp, 2 seeds, 20k steps. Prints step-0, best and final evaluation returns
-per trial for each precision and the per-cell means side by side, with the wall time.
+per trial for each precision and the per-cell means side by side, with the wall time, and the
+machine it ran on (CPU model, its bf16 ISA: amx_bf16, avx512_bf16 or none; torch): bf16 is computed by
+other kernels on each (on an Intel Xeon with AMX a kernel fault once turned every OFENet trial NaN),
+so a result holds for the CPU it names only.
 
     .venv/bin/python benchmarks/learning_precision.py --jobs 2 | tee benchmarks/results/learning_precision.txt
 """
@@ -14,8 +17,10 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
+import torch
 
 from workers.config import TrialConfig
+from workers.device import cpu_isa, cpu_model
 from workers.trial import run_trial
 
 CELLS = [("Pendulum-v1", algo, aux, 15_000, 1_000) for algo in ("td3", "sac") for aux in ("none", "fsp")] + [
@@ -42,6 +47,7 @@ def main() -> None:
                   key=lambda j: (j[0] != "HalfCheetah-v5", j[-1]))
     with ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(one, *zip(*jobs, strict=True)))
+    print(f"machine: {cpu_model()}, bf16 ISA {cpu_isa()}, torch {torch.__version__}, 1 thread per trial\n")
     print(f"{'env':<15} {'algo':<4} {'aux':<5} {'seed':>4} {'prec':<5} {'step-0':>9} {'best':>9} {'final':>9} "
           f"{'minutes':>8}")
     for r in sorted(results, key=lambda r: (r["env"], r["algo"], r["aux"], r["seed"], r["precision"])):

@@ -3,6 +3,9 @@
 Groups are env x algo x her (SE80's unit, Sect. 6); within a group, each auxiliary task has
 its seeds. Scores come from the one scorer (orchestrator.scoring), the same the driver logs
 with, so the report and MLflow agree on every run, a partial grid included.
+
+A diverged run (``RunData.diverged``: tagged so, or NaN / inf in its curve) counts toward its cell's
+seeds and is named as diverged; no curve mean, band, final, score or aggregate here is computed from it.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import numpy as np
 
 from orchestrator.scoring import RunData, score_runs
 from orchestrator.tracking.readback import RunRecord
-from workers.metrics import Curve
+from workers.metrics import Curve, Reference
 
 AUX_ORDER = ("none", "rwp", "fsp", "fsdp")
 
@@ -41,10 +44,39 @@ class Cell:
     se80: list[float | None] = field(default_factory=list)
     norm: list[float | None] = field(default_factory=list)
     note: str = ""
+    """The scorer's note on the group's reference ("" when all is well)."""
+    reference: Reference | None = None
+    """The group's R0 / Rmax; None: the group is not scored (``note`` says why)."""
+
+    @property
+    def unscored_reason(self) -> str:
+        """Why no run of the cell has a score; "" when the group is scored (its note is then only a remark,
+        e.g. that the reference leaves out a diverged baseline seed)."""
+        return self.note if self.reference is None else ""
+
+    @property
+    def diverged(self) -> list[RunRecord]:
+        """Its runs that diverged (left out of every number)."""
+        return [r for r in self.runs if has_diverged(r)]
+
+    @property
+    def scored(self) -> int:
+        """Seeds the scorer scored (finished, not diverged, in a scored group)."""
+        return sum(v is not None for v in self.norm)
 
     @property
     def finals(self) -> list[float]:
-        return [float(r.curve.values[-1]) for r in self.runs if r.curve is not None]
+        """Last evaluation of each run that has a curve and did not diverge."""
+        return [float(r.curve.values[-1]) for r in self.runs if r.curve is not None and not has_diverged(r)]
+
+
+def has_diverged(run: RunRecord) -> bool:
+    """The scorer's rule (orchestrator.scoring.RunData.diverged), for a run read back from MLflow."""
+    return run.data().diverged
+
+
+def divergence_step(run: RunRecord) -> int | None:
+    return run.data().divergence_step
 
 
 def smooth(values: np.ndarray, k: int) -> np.ndarray:
@@ -58,7 +90,10 @@ def smooth(values: np.ndarray, k: int) -> np.ndarray:
 
 
 def seed_band(curves: Sequence[Curve], k: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(steps, mean, min, max) over seeds on the evaluation steps all of them reached."""
+    """(steps, mean, min, max) over seeds on the evaluation steps all of them reached (finite curves
+    only: a diverged run's is not drawn as a result)."""
+    if any(not np.isfinite(c.values).all() for c in curves):
+        raise ValueError("seed_band: a curve holds NaN or inf (a diverged run): leave it out")
     common = curves[0].steps
     for c in curves[1:]:
         common = np.intersect1d(common, c.steps)
@@ -95,7 +130,8 @@ def score_cells(runs: Sequence[RunRecord], expected: dict[tuple, int] | None = N
         for aux in sorted(by_aux, key=lambda a: AUX_ORDER.index(a) if a in AUX_ORDER else 99):
             runs_ = by_aux[aux]
             key = (group.env, group.algo, group.her, aux)
-            cell = Cell(group, aux, runs_, (expected or {}).get(key), note=scores[runs_[0].run_id].note)
+            first = scores[runs_[0].run_id]
+            cell = Cell(group, aux, runs_, (expected or {}).get(key), note=first.note, reference=first.reference)
             for r in runs_:
                 cell.se80.append(scores[r.run_id].se80)
                 cell.norm.append(scores[r.run_id].norm_max_return)
@@ -140,21 +176,29 @@ def probability_of_improvement(x: Sequence[np.ndarray], y: Sequence[np.ndarray])
 class Aggregate:
     aux: str
     runs: int
-    iqm: float
-    iqm_low: float
-    iqm_high: float
+    """Runs aggregated (scored, so none diverged)."""
+    iqm: float | None
+    """None: no scored run (all diverged)."""
+    iqm_low: float | None
+    iqm_high: float | None
     p_improve: float | None
     p_low: float | None
     p_high: float | None
+    diverged: int = 0
+    """This task's runs that diverged, in the cells aggregated over: left out of IQM and P(improvement)."""
 
 
 def aggregate(cells: Sequence[Cell], *, reps: int = 2000, seed: int = 0) -> list[Aggregate]:
     """Across environments, per auxiliary task: IQM of normalised max return (stratified
-    bootstrap 95% CI) and the probability of improvement over the baseline in the same groups."""
+    bootstrap 95% CI) and the probability of improvement over the baseline in the same groups. Diverged
+    runs have no score, so they are in neither; ``diverged`` counts them."""
     out = []
     for aux in [a for a in AUX_ORDER if any(c.aux == a for c in cells)]:
         strata = _strata(cells, aux)
+        diverged = sum(len(c.diverged) for c in cells if c.aux == aux)
         if not strata:
+            if diverged:  # a row that says why there is no number
+                out.append(Aggregate(aux, 0, None, None, None, None, None, None, diverged))
             continue
         point, lo, hi = stratified_bootstrap(strata, lambda s: iqm(np.concatenate(s)), reps=reps, seed=seed)
         p = p_lo = p_hi = None
@@ -168,5 +212,5 @@ def aggregate(cells: Sequence[Cell], *, reps: int = 2000, seed: int = 0) -> list
                 n = len(xs)
                 p, p_lo, p_hi = stratified_bootstrap(
                     xs + ys, lambda s, n=n: probability_of_improvement(s[:n], s[n:]), reps=reps, seed=seed)
-        out.append(Aggregate(aux, sum(len(s) for s in strata), point, lo, hi, p, p_lo, p_hi))
+        out.append(Aggregate(aux, sum(len(s) for s in strata), point, lo, hi, p, p_lo, p_hi, diverged))
     return out

@@ -7,6 +7,10 @@ SE80 (the mean where every seed reached the threshold, else the best seed with a
 error bars from the worst to the best seed, TD3 solid and SAC dotted. Tables per group
 and, beyond the paper, an aggregate across environments (IQM with stratified-bootstrap CIs and
 the probability of improvement over the baseline).
+
+Diverged runs (NaN / inf: tagged ``auxrl.diverged_at`` by the trial, or NaN in the curve of a run
+recorded before that) are not drawn and not scored: the legends, captions, tables ("k of n seeds
+diverged at steps ...") and notes name them, so that no number shown is computed from NaN.
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ from dashboards.analysis import (
     Cell,
     Group,
     aggregate,
+    divergence_step,
+    has_diverged,
     missing_runs,
     score_cells,
     seed_band,
@@ -83,20 +89,27 @@ def _score_name(cells: Sequence[Cell]) -> str:
 
 def smoothing_for(runs: Sequence[RunRecord], smooth_k: int) -> int:
     """The smoothing actually used: never longer than a third of the shortest curve drawn."""
-    lengths = [len(r.curve.steps) for r in runs if r.curve is not None]
+    lengths = [len(r.curve.steps) for r in runs if r.curve is not None and not has_diverged(r)]
     return max(1, min(smooth_k, min(lengths) // 3)) if lengths else 1
 
 
 def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int) -> plt.Figure:
+    """Seed mean and min-max band of the runs that did not diverge; diverged runs are left out of both,
+    and their legend entry (and the caption) says how many."""
     envs = sorted({r.env for r in runs})
     smooth_k = smoothing_for(runs, smooth_k)
     fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.4), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
-        env_runs = [r for r in runs if r.env == env and r.curve is not None]
+        env_runs = [r for r in runs if r.env == env and (r.curve is not None or has_diverged(r))]
         for aux in [a for a in AUX_ORDER if any(r.aux == a for r in env_runs)]:
-            curves = [r.curve for r in env_runs if r.aux == aux]
+            curves = [r.curve for r in env_runs if r.aux == aux and not has_diverged(r)]
+            diverged = sum(has_diverged(r) for r in env_runs if r.aux == aux)
+            label = f"{LABELS.get(aux, aux)} ({len(curves)}" + (f"; {diverged} diverged)" if diverged else ")")
+            if not curves:  # every seed diverged: a legend entry only, so that the panel says so
+                ax.plot([], [], color=COLORS.get(aux), marker="x", linestyle="none", label=label)
+                continue
             steps, mean, low, high = seed_band(curves, smooth_k)
-            ax.plot(steps, mean, color=COLORS.get(aux), label=f"{LABELS.get(aux, aux)} ({len(curves)})")
+            ax.plot(steps, mean, color=COLORS.get(aux), label=label)
             ax.fill_between(steps, low, high, color=COLORS.get(aux), alpha=0.2, linewidth=0)
         ax.set_title(env)
         ax.set_xlabel("training steps")
@@ -104,8 +117,11 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, title="task (seeds)", title_fontsize=8)
     title = f"{algo.upper()}{' + HER' if her else ''}: seed mean, band = min-max across seeds"
-    _title(fig, title + (f", trailing mean over {smooth_k} evaluations (the table's final is the last evaluation)"
-                         if smooth_k > 1 else ", not smoothed"))
+    title += (f", trailing mean over {smooth_k} evaluations (the table's final is the last evaluation)"
+              if smooth_k > 1 else ", not smoothed")
+    diverged = sum(has_diverged(r) for r in runs)
+    _title(fig, title + (f"; {diverged} diverged run{'s' if diverged > 1 else ''} not drawn (legend: seeds drawn; "
+                         "diverged)" if diverged else ""))
     fig.tight_layout()
     return fig
 
@@ -123,8 +139,13 @@ def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
             where = f"{cell.group.label} / {cell.aux}"
             norm = np.array([n for n in cell.norm if n is not None])
             reached = np.array([s for s in cell.se80 if s is not None])
+            diverged = len(cell.diverged)
             if not norm.size:
-                notes.append(f"{where}: not drawn ({cell.note or 'no finished run'})")
+                why = cell.unscored_reason or (
+                    "every seed diverged" if diverged == len(cell.runs)
+                    else f"no finished run that did not diverge ({diverged} diverged)" if diverged
+                    else "no finished run")
+                notes.append(f"{where}: not drawn ({why})")
                 continue
             if not reached.size:
                 notes.append(f"{where}: not drawn, no seed reached the threshold (normalised max return "
@@ -157,17 +178,21 @@ def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # below the axes: never over a marker
             ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.22), frameon=False)
+    left_out = sum(len(c.diverged) for c in cells)
     _title(fig, "Efficiency map: mean over seeds, bars from worst to best seed; TD3 solid (circles), "
-                "SAC dotted (squares)")
+                "SAC dotted (squares)" + (f"; {left_out} diverged run{'s' if left_out > 1 else ''} left out (see the "
+                                          "notes)" if left_out else ""))
     fig.tight_layout()
     return fig, notes
 
 
-def _fmt(values: Sequence[float | None], *, lower_is_better: bool) -> str:
+def _fmt(values: Sequence[float | None], scored: Sequence[bool], *, lower_is_better: bool) -> str:
+    """mean [worst, best] of the scored seeds' values; ``(k never)``: scored seeds without one (SE80 not
+    reached). Unscored seeds (running, failed, diverged) are neither."""
     mean, worst, best = _stats(values, lower_is_better=lower_is_better)
     if mean is None:
-        return "never reached" if values else "-"
-    undefined = sum(v is None for v in values)
+        return "never reached" if any(scored) else "-"
+    undefined = sum(v is None and s for v, s in zip(values, scored, strict=True))
     missing = f" ({undefined} never)" if undefined else ""
     at_start = " (threshold met before training)" if lower_is_better and best == 0.0 else ""
     return f"{mean:.3f} [{worst:.3f}, {best:.3f}]{missing}{at_start}"
@@ -187,18 +212,48 @@ def _sd(values: Sequence[float]) -> float | None:
     return float(np.std(values, ddof=1)) if len(values) > 1 else None
 
 
+def _steps(steps: Sequence[int]) -> str:
+    return ("step " if len(steps) == 1 else "steps ") + ", ".join(f"{s:,}" for s in steps)
+
+
+def diverged_text(cell: Cell) -> str:
+    """The table's "seeds diverged": '1 of 3 at step 4,000', or '-'."""
+    steps = sorted(divergence_step(r) for r in cell.diverged)
+    return f"{len(steps)} of {len(cell.runs)} at {_steps(steps)}" if steps else "-"
+
+
+def _why_diverged(run: RunRecord) -> str:
+    """seed N: what went non-finite (the trial's failure_reason, or the curve of an older run)."""
+    reason = run.failure_reason or ""
+    if run.diverged_at is not None and reason.startswith("diverged at step") and ": " in reason:
+        return f"seed {run.seed}: {reason.split(': ', 1)[1]}"
+    if run.diverged_at is None and run.curve is not None:
+        bad = run.curve.values[~np.isfinite(run.curve.values)][0]
+        return f"seed {run.seed}: {run.metric} is {bad}, recorded as {run.status} before divergence was detected"
+    return f"seed {run.seed}"
+
+
+def diverged_note(cell: Cell) -> str:
+    """'k of n seeds diverged at steps ...' with each seed's reason, for the notes."""
+    runs = sorted(cell.diverged, key=divergence_step)
+    return (f"{cell.group.label} / {cell.aux}: {len(runs)} of {len(cell.runs)} seeds diverged at "
+            f"{_steps([divergence_step(r) for r in runs])} ({'; '.join(_why_diverged(r) for r in runs)})")
+
+
 def table_rows(cells: Sequence[Cell]) -> list[dict]:
     """One row per cell, formatted for reading (Markdown, HTML)."""
     rows = []
     for c in cells:
         finals, sd = c.finals, _sd(c.finals)
         final = "-" if not finals else f"{np.mean(finals):.3f}" + (f" +- {sd:.3f}" if sd is not None else "")
+        scored = [v is not None for v in c.norm]
         rows.append({
             "env": c.group.env, "algo": c.group.algo, "her": str(c.group.her).lower(), "aux": c.aux,
-            "se80 mean [worst, best]": _fmt(c.se80, lower_is_better=True) if not c.note else c.note,
-            "norm max return mean [worst, best]": _fmt(c.norm, lower_is_better=False) if not c.note else c.note,
+            "se80 mean [worst, best]": c.unscored_reason or _fmt(c.se80, scored, lower_is_better=True),
+            "norm max return mean [worst, best]": c.unscored_reason or _fmt(c.norm, scored, lower_is_better=False),
             "final mean +- sd": final,
             "runs / expected": f"{len(c.runs)} / {c.expected if c.expected is not None else '?'}",
+            "seeds diverged": diverged_text(c),
         })
     return rows
 
@@ -216,7 +271,9 @@ def numeric_rows(cells: Sequence[Cell]) -> list[dict]:
             "se80_reached": sum(v is not None for v in c.se80), "scored": sum(v is not None for v in c.norm),
             "norm_max_return_mean": nm_mean, "norm_max_return_worst": nm_worst, "norm_max_return_best": nm_best,
             "final_mean": float(np.mean(finals)) if finals else None, "final_sd": _sd(finals),
-            "runs": len(c.runs), "expected": c.expected, "note": c.note,
+            "runs": len(c.runs), "expected": c.expected,
+            "diverged": len(c.diverged), "diverged_at": " ".join(str(divergence_step(r)) for r in c.diverged),
+            "note": c.note,
         })
     return rows
 
@@ -230,24 +287,38 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000) -> R
         runs = [r for r in record.runs if (r.algo, r.her) == (algo, her)]
         figures[f"curves_{algo}{'_her' if her else ''}"] = curves_figure(runs, algo, her, smooth_k)
     figures["efficiency_map"], map_notes = efficiency_figure(cells)
-    notes += map_notes
-    for cell in cells:
-        at_start = sum(v == 0.0 for v in cell.se80)
-        if at_start:
-            notes.append(f"{cell.group.label} / {cell.aux}: SE80 = 0 for {at_start} of {len(cell.runs)} seeds: the "
-                         "threshold was met at step 0, before any training (a weak baseline range, not a fast learner)")
-    if expected is not None:
-        missing = sum(missing_runs(record.runs, expected).values())
-        if missing:
-            notes.insert(0, f"{missing} of {sum(expected.values())} trials of the grid have no run yet")
-    else:
-        notes.insert(0, "no grid spec found on a parent run: expected run counts unknown")
-    unfinished = [r for r in record.runs if r.status != "FINISHED"]
+    unfinished = [r for r in record.runs if r.status != "FINISHED" and not has_diverged(r)]
     if unfinished:
         statuses = ", ".join(sorted({r.status for r in unfinished}))
-        notes.insert(0, f"{len(unfinished)} runs are not finished ({statuses}): drawn as far as they got, "
-                        "scored only where the baseline is finished")
-    return Report(figures, cells, aggregate(cells, reps=reps), notes, table_rows(cells), numeric_rows(cells))
+        notes.append(f"{len(unfinished)} runs are not finished ({statuses}): drawn as far as they got, "
+                     "scored only where the baseline is finished")
+    if expected is None:
+        notes.append("no grid spec found on a parent run: expected run counts unknown")
+    elif missing := sum(missing_runs(record.runs, expected).values()):
+        notes.append(f"{missing} of {sum(expected.values())} trials of the grid have no run yet")
+    if diverged := sum(len(c.diverged) for c in cells):
+        notes.append(f"{diverged} of {len(record.runs)} runs diverged (NaN or inf in a loss, action, parameter or "
+                     "score): not drawn, not scored, left out of the efficiency map, IQM and P(improvement); per cell:")
+        notes += [diverged_note(c) for c in cells if c.diverged]
+    for group in dict.fromkeys(c.group for c in cells):  # a scored group's remark on its reference
+        remark = next(c.note for c in cells if c.group == group)
+        if remark and next(c.reference for c in cells if c.group == group) is not None:
+            notes.append(f"{group.label}: {remark}")
+    notes += map_notes
+    for cell in cells:
+        # SE80 is only ever 0 for a scored run (finished, finite curve) whose step-0 evaluation met the
+        # threshold: a diverged run has no SE80 (orchestrator.scoring), so it never makes this note.
+        at_start = sum(v == 0.0 for v in cell.se80)
+        if at_start:
+            notes.append(f"{cell.group.label} / {cell.aux}: SE80 = 0 for {at_start} of {cell.scored} scored seeds: "
+                         "the threshold was met at step 0, before any training (a weak baseline range, not a fast "
+                         "learner)")
+    aggregates = aggregate(cells, reps=reps)
+    if left_out := {a.aux: a.diverged for a in aggregates if a.diverged}:
+        notes.append(f"IQM and P(improvement over baseline) leave out {sum(left_out.values())} diverged runs ("
+                     + ", ".join(f"{aux}: {n}" for aux, n in left_out.items()) + "): computed from the scored "
+                     "runs only")
+    return Report(figures, cells, aggregates, notes, table_rows(cells), numeric_rows(cells))
 
 
 def _markdown(rows: Sequence[dict]) -> str:
@@ -271,9 +342,10 @@ def aggregate_rows(aggregates: Sequence[Aggregate]) -> list[dict]:
         return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"
 
     return [{"aux": a.aux, "runs": a.runs, "IQM norm max return": fmt(a.iqm),
-             "IQM 95% CI": f"[{fmt(a.iqm_low)}, {fmt(a.iqm_high)}]",
+             "IQM 95% CI": "-" if a.iqm is None else f"[{fmt(a.iqm_low)}, {fmt(a.iqm_high)}]",
              "P(improvement over baseline)": fmt(a.p_improve),
-             "P 95% CI": "-" if a.p_improve is None else f"[{fmt(a.p_low)}, {fmt(a.p_high)}]"} for a in aggregates]
+             "P 95% CI": "-" if a.p_improve is None else f"[{fmt(a.p_low)}, {fmt(a.p_high)}]",
+             "diverged (left out)": a.diverged} for a in aggregates]
 
 
 DPI = 150  # print resolution: a 4-panel figure is 2,500 px wide
@@ -290,6 +362,10 @@ HOW_TO_READ = (
     ("Efficiency map", "Fig. 5: normalised max return (mean over all seeds, bars worst to best) against SE80 (the "
      "mean where every seed reached the threshold, else the best seed with a bar to the end of training). Up and "
      "left is better. TD3 circles with solid bars, SAC squares with dotted bars, drawn a few points apart."),
+    ("Diverged runs", "a trial whose loss, action, parameters or score became NaN or infinite: its run is FAILED "
+     "with failure_reason 'diverged at step N: ...' (runs recorded before this was detected: NaN in their curve). "
+     "They count toward 'k of n seeds diverged at steps ...' (table and notes), and are left out of the curves, "
+     "scores, efficiency map, IQM and P(improvement): no number in this report is computed from NaN."),
 )
 
 

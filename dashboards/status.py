@@ -1,9 +1,11 @@
 """``auxrl status GRID``: a grid's live state read back from MLflow, without the driver's terminal.
 
-Per env x algo x her x task cell: trials finished / running / failed / pending (pending: the spec's
-trials with no run yet, or a run not started), env steps done of the cell's total, the best evaluation
-so far, SE80 where the one scorer can score it, and an ETA from the rates the running trials measure
-(``time/steps_per_sec``; for cells with none running yet, the rates measured by the benchmarks,
+Per env x algo x her x task cell: trials finished / running / failed / diverged / pending (pending: the
+spec's trials with no run yet, or a run not started; diverged: an ended run that went NaN or inf, by its
+``auxrl.diverged_at`` tag or, for runs recorded before that, its curve; counted there only, not as
+finished or failed), env steps done of the cell's total, the best finite evaluation so far of the runs
+that did not diverge, SE80 where the one scorer can score it, and an ETA from the rates the running
+trials measure (``time/steps_per_sec``; for cells with none running yet, the rates measured by the benchmarks,
 orchestrator/costs.py). It reads MLflow only, so it works wherever the store is reachable: a grid
 started by ``ray job submit`` on a cluster included.
 """
@@ -15,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dashboards.analysis import AUX_ORDER, score_cells
+from dashboards.analysis import AUX_ORDER, has_diverged, score_cells
 from orchestrator.costs import steps_per_sec
 from orchestrator.tracking.readback import ExperimentRecord, RunRecord
 from workers.config import TrialConfig
@@ -32,10 +34,12 @@ class CellStatus:
     finished: int
     running: int
     failed: int
+    diverged: int
     pending: int
     steps_done: int
     steps_total: int
     best: float | None
+    """Best finite evaluation of its runs that did not diverge; None: none yet."""
     se80: str
     seconds_left: float
     """CPU-seconds of training left in the cell (remaining steps / measured or benchmarked rate)."""
@@ -97,15 +101,18 @@ def grid_status(record: ExperimentRecord) -> GridStatus:
         measured = [r.steps_per_sec for r in running if r.steps_per_sec]
         rate = float(np.mean(measured)) if measured else steps_per_sec(plan[0])[0] if plan else None
         left = sum(r.total_steps - r.steps_done for r in running) + unstarted
-        curves = [r.curve for r in runs if r.curve is not None]
+        diverged = {r.run_id for r in runs if r.status not in ACTIVE and has_diverged(r)}
+        # A diverged run's evaluations are not results; the rest are finite (has_diverged), kept so explicitly.
+        best = max((float(v) for r in runs if r.curve is not None and not has_diverged(r)
+                    for v in r.curve.values if np.isfinite(v)), default=None)
         cell = scores.get(key)
         scored = sum(v is not None for v in cell.norm) if cell else 0
         cells.append(CellStatus(
             env=key[0], algo=key[1], her=key[2], aux=key[3],
-            finished=sum(r.status == "FINISHED" for r in runs), running=len(running),
-            failed=sum(r.status in ("FAILED", "KILLED") for r in runs), pending=missing,
-            steps_done=done, steps_total=total, best=max(float(c.values.max()) for c in curves) if curves else None,
-            se80=_se80_text(cell.se80, cell.note, scored) if cell else "-",
+            finished=sum(r.status == "FINISHED" and r.run_id not in diverged for r in runs), running=len(running),
+            failed=sum(r.status in ("FAILED", "KILLED") and r.run_id not in diverged for r in runs),
+            diverged=len(diverged), pending=missing, steps_done=done, steps_total=total, best=best,
+            se80=_se80_text(cell.se80, cell.unscored_reason, scored) if cell else "-",
             seconds_left=left / rate if rate and left > 0 else 0.0,
         ))
     parallel = sum(c.running for c in cells)
@@ -118,24 +125,26 @@ def _duration(seconds: float) -> str:
 
 
 def render(status: GridStatus) -> str:
-    header = (f"{'cell':<36} {'done':>4} {'run':>4} {'fail':>4} {'pend':>4} {'env steps':>21} {'best eval':>10} "
-              f"{'SE80 (reached)':>15}")
+    header = (f"{'cell':<36} {'done':>4} {'run':>4} {'fail':>4} {'div':>4} {'pend':>4} {'env steps':>21} "
+              f"{'best eval':>10} {'SE80 (reached)':>15}")
     lines = [f"grid {status.grid}", header, "-" * len(header)]
     for c in status.cells:
         share = f"{c.steps_done:,}/{c.steps_total:,}"
         best = "-" if c.best is None else f"{c.best:.3g}"
-        lines.append(f"{c.label:<36} {c.finished:>4} {c.running:>4} {c.failed:>4} {c.pending:>4} {share:>21} "
-                     f"{best:>10} {c.se80:>15}")
+        lines.append(f"{c.label:<36} {c.finished:>4} {c.running:>4} {c.failed:>4} {c.diverged:>4} {c.pending:>4} "
+                     f"{share:>21} {best:>10} {c.se80:>15}")
     done = sum(c.steps_done for c in status.cells)
     total = sum(c.steps_total for c in status.cells)
-    counts = {k: sum(getattr(c, k) for c in status.cells) for k in ("finished", "running", "failed", "pending")}
+    counts = {k: sum(getattr(c, k) for c in status.cells)
+              for k in ("finished", "running", "failed", "diverged", "pending")}
     summary = ", ".join(f"{v} {k}" for k, v in counts.items())
     lines.append("-" * len(header))
     lines.append(f"{summary}; {done:,} of {total:,} env steps ({done / max(total, 1):.0%})")
     eta = status.eta_seconds
     if status.done:
-        lines.append("nothing left to run" + (f" ({counts['failed']} failed: auxrl submit SPEC --resume retries them)"
-                                             if counts["failed"] else ""))
+        ended = [f"{counts['failed']} failed: auxrl submit SPEC --resume retries them"] if counts["failed"] else []
+        ended += [f"{counts['diverged']} diverged: auxrl report names where"] if counts["diverged"] else []
+        lines.append("nothing left to run" + (f" ({'; '.join(ended)})" if ended else ""))
     elif eta is None:
         lines.append("ETA: unknown (no trial is running now)")
     else:

@@ -168,6 +168,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.errors import writable_dir_problem
     from orchestrator.tracking.recorders import RunRecorder
     from orchestrator.tracking.store import check_store, resolve_tracking_uri
+    from workers.guards import Diverged
     from workers.trial import CHECKPOINT_FILE, Trial
 
     if args.resume and not args.checkpoint_dir:
@@ -191,6 +192,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         log.info("%s on %s, tracking in %s (experiment %r)", cfg.run_name, trial.device, uri, args.experiment)
         check_store(uri)
         run = RunRecorder(cfg, tracking_uri=uri, experiment=args.experiment)
+        run.describe(trial.run_params, trial.run_tags)
         try:
             curve = trial.run(run.log, progress=not args.no_progress,
                               on_evaluation=lambda _trial, _evaluation: run.flush())
@@ -199,6 +201,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             hint = f" (resume with --resume --checkpoint-dir {cfg.checkpoint_dir})" if cfg.checkpoint_dir else ""
             print(f"auxrl run: interrupted{hint}", file=sys.stderr)
             return 130
+        except Diverged as err:
+            run.diverged(err.step, str(err))
+            print(f"auxrl run: trial failed: {err}", file=sys.stderr)
+            return 1
         except Exception as err:
             reason = f"{type(err).__name__}: {err}"
             run.finish("FAILED", reason)
@@ -235,7 +241,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
               f"  auxrl submit {args.spec} --resume", file=sys.stderr)
         return 130
     already = " (finished earlier)" if result.already_finished else ""
-    print(f"grid {spec.name}{already}: {result.finished} trials finished, {result.failed} failed "
+    diverged = f" ({result.diverged} diverged)" if result.diverged else ""
+    print(f"grid {spec.name}{already}: {result.finished} trials finished, {result.failed} failed{diverged} "
           f"(MLflow parent run {result.parent_run_id} in {result.tracking_uri})")
     if result.already_finished:
         print(f"nothing to run; to run it afresh, remove {result.experiment_path} (its MLflow runs stay)")

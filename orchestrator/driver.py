@@ -172,7 +172,12 @@ class RecordingCallback(tune.Callback):
 
     def on_trial_result(self, iteration: int, trials: list, trial, result: dict, **info: Any) -> None:
         key = self.key(trial)
+        if "run_params" in result:
+            self.recorder.describe(key, result["run_params"], result.get("run_tags", {}))
         self.recorder.log_records(key, result.get("records", []))
+        if reason := result.get("diverged"):
+            self.recorder.diverged(key, int(result["diverged_at"]), reason)
+            log.error("trial %s failed for good: %s (not retried: it would diverge again)", key, reason)
         self._steps[key] = int(result.get("env_step", 0))
         self._refresh(trials)
 
@@ -182,7 +187,8 @@ class RecordingCallback(tune.Callback):
 
     def on_trial_complete(self, iteration: int, trials: list, trial, **info: Any) -> None:
         key = self.key(trial)
-        self.recorder.finish(key, "FINISHED")
+        if self.recorder.status(key) != "FAILED":  # a diverged trial returns normally; it is FAILED already
+            self.recorder.finish(key, "FINISHED")
         self._steps[key] = self.recorder.trials[key].steps
         self.recorder.score(only_group_of=key)  # scores the group once its baseline is complete
         self._refresh(trials)
@@ -220,6 +226,8 @@ class SubmitResult:
     experiment_path: str
     undelivered: int = 0
     """Tracking writes the server never took (saved for the next --resume)."""
+    diverged: int = 0
+    """Of the failed: trials that diverged (a non-finite loss, action, parameter or score)."""
     already_finished: bool = False
     """--resume of a grid that had finished: nothing was run."""
     tracking_uri: str = ""
@@ -391,6 +399,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     rows = recorder.score()
     finished = sum(r["status"] == "FINISHED" for r in rows)
     failed = sum(r["status"] == "FAILED" for r in rows)
+    diverged = sum(r["diverged_at"] != "" for r in rows)
     interrupted = interrupted or finished + failed < len(trials)
     if not interrupted:
         recorder.close(failed=failed)
@@ -401,7 +410,8 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
                   "`auxrl submit SPEC --resume` once it answers", uri, undelivered, recorder.spill_path)
     if not interrupted and not undelivered:
         replace(state, finished=True, trials_finished=finished, trials_failed=failed).write(experiment_path)
-    log.info("grid %s: %d finished, %d failed in %.0f s", spec.name, finished, failed, time.perf_counter() - start)
-    return SubmitResult(finished=finished, failed=failed, interrupted=interrupted or undelivered > 0,
+    log.info("grid %s: %d finished, %d failed (%d diverged) in %.0f s", spec.name, finished, failed, diverged,
+             time.perf_counter() - start)
+    return SubmitResult(finished=finished, failed=failed, diverged=diverged, interrupted=interrupted or undelivered > 0,
                         parent_run_id=parent, experiment_path=experiment_path, undelivered=undelivered,
                         tracking_uri=uri)

@@ -9,12 +9,18 @@ to come (pending or running). The reference R0 / Rmax is made from the baseline 
 failed seeds are left out and the note says how many. No finished baseline run, or one that never
 improved on its step-0 score by more than 5% of |R0| (degenerate), and the group is not scored. Only
 finished runs are scored: a failed run's curve stops early and has no SE80 over the whole training.
+
+A diverged run (a non-finite loss, action, parameter or score: ``diverged_at`` set, or a non-finite
+value in its curve, as runs recorded before divergence was detected have) is never scored, whatever
+its status, and never part of a reference: no number is computed from NaN.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 from workers.config import SCORES
 from workers.metrics import DEGENERATE_FRACTION, Curve, Reference, baseline_reference, normalized_max_return, se80
@@ -47,6 +53,27 @@ class RunData:
     total_steps: int
     curve: Curve | None
     metric: str = SCORES["return"]
+    diverged_at: int | None = None
+    """Env step at which the trial diverged (tag ``auxrl.diverged_at``); None if it did not."""
+
+    @property
+    def diverged(self) -> bool:
+        """Diverged: recorded as such, or its curve holds a non-finite value (a run recorded before
+        divergence was detected)."""
+        return self.diverged_at is not None or (self.curve is not None and not np.isfinite(self.curve.values).all())
+
+    @property
+    def divergence_step(self) -> int | None:
+        """Where it diverged: the recorded step, else the first non-finite point of its curve."""
+        if self.diverged_at is not None or self.curve is None:
+            return self.diverged_at
+        bad = np.nonzero(~np.isfinite(self.curve.values))[0]
+        return int(self.curve.steps[bad[0]]) if bad.size else None
+
+    @property
+    def scorable(self) -> bool:
+        """Finished, with a curve, and not diverged: the only runs a number is computed from."""
+        return self.status == "FINISHED" and self.curve is not None and not self.diverged
 
     @property
     def group(self) -> tuple[str, str, bool]:
@@ -76,16 +103,19 @@ def group_reference(baseline: Sequence[RunData]) -> tuple[Reference | None, str]
         return None, "no baseline (aux: none) in this group: not scored"
     if any(r.status not in ENDED for r in baseline):
         return None, "baseline not finished yet: not scored"
-    finished = [r for r in baseline if r.status == "FINISHED" and r.curve is not None]
+    finished = [r for r in baseline if r.scorable]
+    diverged = sum(r.diverged for r in baseline)
     if not finished:
-        return None, "no finished baseline run: not scored"
+        why = f" ({diverged} diverged)" if diverged else ""
+        return None, f"no finished baseline run{why}: not scored"
     ref = baseline_reference([r.curve for r in finished])
     if ref.degenerate:
         return None, (f"baseline range Rmax - R0 = {ref.rmax - ref.r0:.3g} is below {DEGENERATE_FRACTION:.0%} of "
                       f"|R0| = {abs(ref.r0):.3g} (degenerate): not scored")
     left_out = len(baseline) - len(finished)
-    note = f"reference from {len(finished)} of {len(baseline)} baseline seeds ({left_out} did not finish)" \
-        if left_out else ""
+    why = ", ".join(part for part, n in ((f"{left_out - diverged} did not finish", left_out - diverged),
+                                         (f"{diverged} diverged", diverged)) if n)
+    note = f"reference from {len(finished)} of {len(baseline)} baseline seeds ({why})" if left_out else ""
     return ref, note
 
 
@@ -97,7 +127,7 @@ def score_runs(runs: Sequence[RunData]) -> list[RunScore]:
     out = []
     for run in runs:
         ref, note = refs[run.group]
-        if ref is None or run.status != "FINISHED" or run.curve is None:
+        if ref is None or not run.scorable:
             out.append(RunScore(run, None, False, None, ref, note))
             continue
         value = se80(run.curve, ref, run.total_steps)

@@ -5,6 +5,11 @@ since the previous report (train/aux/time every ``log_every`` steps, the evaluat
 and a checkpoint when ``checkpoint_every`` steps have passed since the last one (and at the
 end). A retried trial restarts from its last checkpoint, so records between that checkpoint
 and the crash are reported again; the driver drops points it already logged.
+
+A trial that diverges (workers.guards) does not raise to Tune: a retry from its last checkpoint
+would diverge again. Its last report says ``diverged`` (the reason) and the driver records it
+FAILED. The first report carries the trial's ``run_params`` (precision used, CPU model and ISA)
+and ``run_tags`` (why ``precision: auto`` fell back to fp32) for its MLflow run.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from typing import Any
 from ray import tune
 
 from workers.config import TrialConfig
+from workers.guards import Diverged
 from workers.trial import CHECKPOINT_FILE, Evaluation, Trial
 
 
@@ -33,11 +39,12 @@ def run_trial_on_tune(config: dict[str, Any]) -> None:
             trial.load(Path(directory) / CHECKPOINT_FILE, segments=segments)
     records: list[tuple[int, dict[str, float]]] = []
     last_checkpoint = trial.step
+    described = {"run_params": trial.run_params, "run_tags": trial.run_tags}
 
     def on_evaluation(current: Trial, evaluation: Evaluation) -> None:
-        nonlocal records, last_checkpoint
-        result = {"env_step": current.step, "eval_return": evaluation.ret, "records": records}
-        records = []
+        nonlocal records, last_checkpoint, described
+        result = {"env_step": current.step, "eval_return": evaluation.ret, "records": records, **described}
+        records, described = [], {}
         due = current.step - last_checkpoint >= checkpoint_every or current.step >= cfg.steps
         if not due or current.step == 0:
             tune.report(result)
@@ -49,5 +56,8 @@ def run_trial_on_tune(config: dict[str, Any]) -> None:
 
     try:
         trial.run(lambda step, metrics: records.append((step, metrics)), progress=False, on_evaluation=on_evaluation)
+    except Diverged as err:
+        tune.report({"env_step": trial.step, "records": records, **described, "diverged": str(err),
+                     "diverged_at": err.step})
     finally:
         trial.close()

@@ -1,6 +1,9 @@
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
+import ray
 
 from workers.config import TrialConfig
 from workers.sac import SACConfig
@@ -21,3 +24,13 @@ def tiny(**overrides) -> TrialConfig:
 @pytest.fixture
 def tiny_config():
     return tiny
+
+
+@pytest.fixture
+def local_ray():
+    """A real local Ray (2 CPUs) whose workers import this checkout (and its test environments)."""
+    root = Path(__file__).resolve().parents[1]
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": str(root)}})
+    yield
+    ray.shutdown()

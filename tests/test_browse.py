@@ -19,7 +19,7 @@ from mlflow.tracking import MlflowClient
 
 from orchestrator import cli
 from orchestrator.browse import runs_url, start_ui
-from tests.test_grid import local_ray, spec_text, write_spec  # noqa: F401 - local_ray is a fixture
+from tests.test_grid import spec_text, write_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGE_TIMEOUT_S = 90
@@ -111,7 +111,7 @@ def check_pages(driver, base: str, experiment_id: str, grid: str, parent_run_id:
     driver.save_screenshot(str(out / "browse_report.png"))
 
 
-def test_runs_page_and_report_inside_mlflow(local_ray, browser, tmp_path):  # noqa: F811 - fixture
+def test_runs_page_and_report_inside_mlflow(local_ray, browser, tmp_path):
     from orchestrator.driver import submit
     from orchestrator.spec import load_spec
 

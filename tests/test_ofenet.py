@@ -148,14 +148,16 @@ def test_the_preallocated_feature_pass_equals_the_concatenating_one():
 
 def poison_allocator(shape: tuple[int, int], dtype: torch.dtype) -> None:
     """Leave NaN bit patterns (all ones) in the memory the next allocation of ``shape`` gets, as an
-    earlier computation may, and check that it does (glibc hands the freed chunk out again): without
-    that check a test built on it could pass without testing anything."""
-    for _ in range(2):  # the first large chunk may be mmapped and unmapped on free; the second is reused
-        junk = torch.full(shape, -1, dtype=torch.int16 if dtype.itemsize == 2 else torch.int32)
+    earlier computation may, and check that it does (glibc hands the last freed chunk of a size out
+    again; the check's own ``torch.empty`` writes nothing, so the chunk it frees is still poisoned):
+    without that check a test built on it could pass without testing anything."""
+    ints = torch.int16 if dtype.itemsize == 2 else torch.int32
+    for _ in range(20):  # a large chunk may be mmapped and unmapped on free; later ones are reused
+        junk = [torch.full(shape, -1, dtype=ints) for _ in range(3)]
         del junk
-    assert torch.empty(shape, dtype=dtype).isnan().any(), "could not poison the allocator"
-    junk = torch.full(shape, -1, dtype=torch.int16 if dtype.itemsize == 2 else torch.int32)
-    del junk
+        if torch.empty(shape, dtype=dtype).isnan().any():
+            return
+    raise AssertionError("could not poison the allocator")
 
 
 @pytest.mark.parametrize(("obs", "act", "layers", "units"), [

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import re
+import shutil
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,10 +14,12 @@ from matplotlib.collections import PolyCollection
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
-from dashboards.analysis import iqm, probability_of_improvement
-from dashboards.report import build, close
+from dashboards.analysis import iqm, probability_of_improvement, seed_band, smooth
+from dashboards.report import aggregate_rows, build, close
 from orchestrator import cli
 from orchestrator.tracking.readback import load_experiment
+from orchestrator.tracking.store import DIVERGED_TAG
+from workers.metrics import Curve
 
 SPEC = """\
 name: synth
@@ -24,9 +30,9 @@ STEPS = list(range(0, 1001, 100))
 BASE = np.linspace(0, 100, 11)  # R0 = 0, Rmax = 100, threshold 80 reached at step 800
 
 
-def log_run(client, exp_id, parent, env, aux, seed, values, status="FINISHED"):
+def log_run(client, exp_id, parent, env, aux, seed, values, status="FINISHED", tags=()):
     tags = {"auxrl.kind": "trial", "env": env, "algo": "td3", "aux": aux, "seed": str(seed), "her": "false",
-            "mlflow.parentRunId": parent}
+            "mlflow.parentRunId": parent, **dict(tags)}
     run = client.create_run(exp_id, run_name=f"{env}/td3/{aux}/seed{seed}", tags=tags)
     client.log_param(run.info.run_id, "steps", "1000")
     now = int(time.time() * 1000)
@@ -124,13 +130,11 @@ def test_an_se80_of_zero_is_noted_as_met_before_training(tmp_path):
     report = build(load_experiment("z", tracking_uri=uri), reps=50)
     row = next(r for r in report.table_rows if r["aux"] == "fsp")
     assert row["se80 mean [worst, best]"].endswith("(threshold met before training)")
-    assert any("SE80 = 0 for 1 of 1 seeds" in n for n in report.notes)
+    assert any("SE80 = 0 for 1 of 1 scored seeds" in n for n in report.notes)
     close(report)
 
 
 def test_smoothing_is_a_trailing_mean():
-    from dashboards.analysis import smooth
-
     np.testing.assert_allclose(smooth(np.array([0.0, 3.0, 6.0, 9.0]), 2), [0.0, 1.5, 4.5, 7.5])
     np.testing.assert_allclose(smooth(np.array([1.0, 2.0]), 1), [1.0, 2.0])
 
@@ -209,3 +213,148 @@ def test_the_score_tag_picks_the_scored_metric_and_names_the_axes(tmp_path):
     assert report.figures["curves_td3"].axes[0].get_ylabel().startswith("success at any step")
     assert report.figures["efficiency_map"].axes[0].get_ylabel() == "normalised max success_any"
     close(report)
+
+
+DIVERGED_SPEC = """\
+name: nan
+grid: {env: [Pendulum-v1], algo: [td3], aux: [none, rwp, fsp], seed: [0, 1, 2]}
+train: {steps: 1000}
+"""
+
+
+def nan_from(step: int, values) -> np.ndarray:
+    return np.where(np.array(STEPS) >= step, np.nan, values)
+
+
+def diverged_tags(step: int, metric: str = "train/critic_loss") -> dict:
+    return {"failure_reason": f"diverged at step {step}: {metric} is nan", DIVERGED_TAG: str(step)}
+
+
+@pytest.fixture
+def diverged_store(tmp_path):
+    """One group where runs diverged: recorded as such (FAILED, tagged, curve stopping before the step) and
+    as runs recorded before divergence was detected (FINISHED, NaN in the curve)."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("nan")
+    parent = client.create_run(exp_id, run_name="nan", tags={"auxrl.kind": "grid"}).info.run_id
+    client.log_text(parent, DIVERGED_SPEC, "spec.yaml")
+    log_run(client, exp_id, parent, "Pendulum-v1", "none", 0, BASE)
+    log_run(client, exp_id, parent, "Pendulum-v1", "none", 1, BASE)
+    log_run(client, exp_id, parent, "Pendulum-v1", "none", 2, nan_from(300, BASE))  # old run: NaN from step 300
+    log_run(client, exp_id, parent, "Pendulum-v1", "fsp", 0, 2 * BASE)  # SE80 0.4, norm 2.0
+    log_run(client, exp_id, parent, "Pendulum-v1", "fsp", 1, 3 * BASE[:5], status="FAILED", tags=diverged_tags(500))
+    # Old run, above the threshold (80) at step 0 and NaN from step 700: no SE80 = 0, no weak-baseline note.
+    log_run(client, exp_id, parent, "Pendulum-v1", "fsp", 2, nan_from(700, BASE + 90))
+    log_run(client, exp_id, parent, "Pendulum-v1", "rwp", 0, BASE[:3], status="FAILED",
+            tags=diverged_tags(300, "aux/loss"))  # every rwp seed that ran diverged
+    return uri, client, parent
+
+
+def shown(value) -> bool:
+    """A table cell reads as a number (or numbers) nowhere computed from NaN."""
+    return not re.search(r"\bnan\b|\binf\b", str(value), re.IGNORECASE)
+
+
+def test_diverged_runs_are_named_and_left_out_of_every_number(diverged_store):
+    uri, _, _ = diverged_store
+    report = build(load_experiment("nan", tracking_uri=uri), smooth_k=1, reps=200)
+    rows = {r["aux"]: r for r in report.table_rows}
+    assert rows["none"]["se80 mean [worst, best]"] == "0.800 [0.800, 0.800]"  # reference from seeds 0, 1
+    assert rows["none"]["seeds diverged"] == "1 of 3 at step 300"
+    # fsp: only seed 0 is a result; the diverged seeds are not "never reached", nor "met before training".
+    assert rows["fsp"]["se80 mean [worst, best]"] == "0.400 [0.400, 0.400]"
+    assert rows["fsp"]["norm max return mean [worst, best]"] == "2.000 [2.000, 2.000]"
+    assert rows["fsp"]["final mean +- sd"] == "200.000"
+    assert rows["fsp"]["seeds diverged"] == "2 of 3 at steps 500, 700"
+    assert rows["rwp"]["se80 mean [worst, best]"] == "-" and rows["rwp"]["final mean +- sd"] == "-"
+    assert rows["rwp"]["seeds diverged"] == "1 of 1 at step 300"
+    assert all(shown(v) for r in report.table_rows for v in r.values())
+    numbers = {r["aux"]: r for r in report.numbers}
+    assert (numbers["fsp"]["diverged"], numbers["fsp"]["diverged_at"], numbers["fsp"]["scored"]) == (2, "500 700", 1)
+    assert all(v is None or not isinstance(v, float) or np.isfinite(v) for r in report.numbers for v in r.values())
+
+    notes = report.notes
+    summary = next(i for i, n in enumerate(notes) if n.startswith("4 of 7 runs diverged"))
+    assert "not drawn, not scored, left out of the efficiency map, IQM and P(improvement)" in notes[summary]
+    assert [n.split(":")[0] for n in notes[summary + 1:summary + 4]] == [  # then the cells, by name
+        f"Pendulum-v1 / td3 / {aux}" for aux in ("none", "rwp", "fsp")]
+    fsp_note = next(n for n in notes if n.startswith("Pendulum-v1 / td3 / fsp: 2 of 3 seeds diverged"))
+    assert "at steps 500, 700 (seed 1: train/critic_loss is nan; seed 2: eval/return is nan, recorded as FINISHED " \
+           "before divergence was detected)" in fsp_note
+    assert any(n.startswith("Pendulum-v1 / td3 / rwp: 1 of 1 seeds diverged at step 300 (seed 0: aux/loss is nan)")
+               for n in notes)
+    assert not any("SE80 = 0" in n or "not finished" in n for n in notes)  # diverged runs are not "unfinished"
+    # "nan" in a note is only ever the reason a run diverged ("... is nan"), never a number shown.
+    assert all(shown(re.sub(r"is nan\b|NaN or inf", "", n)) for n in notes)
+    assert "Pendulum-v1 / td3: reference from 2 of 3 baseline seeds (1 diverged)" in notes
+    assert "Pendulum-v1 / td3 / rwp: not drawn (every seed diverged)" in notes
+
+    # IQM and P(improvement): scored runs only, and the table and a note say how many were left out.
+    agg = {a.aux: a for a in report.aggregates}
+    assert (agg["none"].runs, agg["none"].diverged, agg["none"].iqm) == (2, 1, pytest.approx(1.0))
+    assert (agg["fsp"].runs, agg["fsp"].diverged, agg["fsp"].iqm) == (1, 2, pytest.approx(2.0))
+    assert agg["fsp"].p_improve == pytest.approx(1.0)  # 2.0 against the two finite baseline seeds' 1.0
+    assert (agg["rwp"].runs, agg["rwp"].iqm, agg["rwp"].p_improve) == (0, None, None)
+    agg_rows = {r["aux"]: r for r in aggregate_rows(report.aggregates)}
+    assert agg_rows["rwp"]["IQM norm max return"] == "-" and agg_rows["rwp"]["diverged (left out)"] == 1
+    assert all(shown(v) for r in agg_rows.values() for v in r.values())
+    assert "IQM and P(improvement over baseline) leave out 4 diverged runs (none: 1, rwp: 1, fsp: 2)" \
+        in " ".join(notes)
+    close(report)
+
+
+def test_curves_leave_diverged_runs_out_and_say_so(diverged_store):
+    uri, _, _ = diverged_store
+    report = build(load_experiment("nan", tracking_uri=uri), smooth_k=3, reps=50)
+    fig = report.figures["curves_td3"]
+    panel = fig.axes[0]
+    assert [line.get_label() for line in panel.get_lines()] == [
+        "baseline (2; 1 diverged)", "rwp (0; 1 diverged)", "fsp (1; 2 diverged)"]
+    assert all(np.isfinite(line.get_ydata()).all() for line in panel.get_lines())
+    np.testing.assert_allclose(panel.get_lines()[2].get_ydata(), smooth(2 * BASE, 3))  # seed 0 alone
+    bands = [c for c in panel.collections if isinstance(c, PolyCollection)]
+    assert len(bands) == 2 and all(np.isfinite(b.get_paths()[0].vertices).all() for b in bands)
+    # Smoothing is sized by the curves drawn, not by rwp's 3-point diverged one.
+    title = fig.texts[0].get_text().replace("\n", " ")
+    assert "trailing mean over 3 evaluations" in title
+    assert "4 diverged runs not drawn (legend: seeds drawn; diverged)" in title
+    assert "4 diverged runs left out" in report.figures["efficiency_map"].texts[0].get_text().replace("\n", " ")
+    with pytest.raises(ValueError, match="diverged run"):
+        seed_band([Curve.of([0, 1], [0.0, np.nan])])
+    close(report)
+
+
+def test_the_report_page_names_diverged_runs_in_a_browser(diverged_store, tmp_path):
+    """The page as a reader sees it in headless Chromium: the notes name the diverged seeds, the tables
+    hold no NaN, every figure loads. The screenshot goes to AUXRL_SCREENSHOTS (or tmp_path)."""
+    uri, _, _ = diverged_store
+    if not (shutil.which("chromium") and shutil.which("chromedriver")):
+        pytest.skip("no headless Chromium here (scripts/install-chromium)")
+    webdriver = pytest.importorskip("selenium.webdriver")
+    from selenium.webdriver.chrome.service import Service
+    from selenium.webdriver.common.by import By
+
+    out = tmp_path / "report"
+    assert cli.main(["report", "nan", "--tracking-uri", uri, "--out", str(out)]) == 0
+    options = webdriver.ChromeOptions()
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1400,900",
+                "--hide-scrollbars"):
+        options.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
+    try:
+        driver.get((out / "index.html").as_uri())
+        notes = [li.text for li in driver.find_elements(By.CSS_SELECTOR, "ul li")]
+        assert any(n.startswith("4 of 7 runs diverged") for n in notes)
+        assert any("fsp: 2 of 3 seeds diverged at steps 500, 700" in n for n in notes)
+        cells = [td.text for td in driver.find_elements(By.TAG_NAME, "td")]
+        assert "2 of 3 at steps 500, 700" in cells and all(shown(c) for c in cells)
+        assert driver.execute_script("return [...document.images].every(i => i.complete && i.naturalWidth > 0)")
+        height = driver.execute_script("return document.documentElement.scrollHeight")
+        driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride",  # the whole page, not the window's height
+                               {"width": 1400, "height": height, "deviceScaleFactor": 1, "mobile": False})
+        shots = Path(os.environ.get("AUXRL_SCREENSHOTS", tmp_path))
+        shots.mkdir(parents=True, exist_ok=True)
+        driver.save_screenshot(str(shots / "report_diverged.png"))
+    finally:
+        driver.quit()

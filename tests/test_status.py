@@ -7,7 +7,10 @@ import pytest
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
+from dashboards.status import grid_status
 from orchestrator import cli
+from orchestrator.tracking.readback import load_experiment
+from orchestrator.tracking.store import DIVERGED_TAG
 
 SPEC = """\
 name: live
@@ -18,9 +21,9 @@ STEPS = list(range(0, 1001, 100))
 BASE = np.linspace(0, 100, 11)
 
 
-def log_run(client, exp_id, parent, aux, seed, values, status, rate_steps=()):
+def log_run(client, exp_id, parent, aux, seed, values, status, rate_steps=(), tags=()):
     tags = {"auxrl.kind": "trial", "env": "Pendulum-v1", "algo": "td3", "aux": aux, "seed": str(seed),
-            "her": "false", "score": "return", "mlflow.parentRunId": parent}
+            "her": "false", "score": "return", "mlflow.parentRunId": parent, **dict(tags)}
     run = client.create_run(exp_id, tags=tags).info.run_id
     client.log_param(run, "steps", "1000")
     now = int(time.time() * 1000)
@@ -49,11 +52,11 @@ def test_status_prints_each_cell_with_counts_steps_best_se80_and_eta(store, caps
     assert cli.main(["status", "live", "--tracking-uri", store]) == 0
     out = capsys.readouterr().out
     rows = {line.split()[2]: line.split()[3:] for line in out.splitlines() if line.startswith("Pendulum-v1 td3")}
-    # done, run, fail, pend, steps done/total, best, SE80 (reached)
-    assert rows["none"][:6] == ["2", "0", "0", "0", "2,000/2,000", "100"]
-    assert rows["fsp"][:6] == ["1", "1", "0", "0", "1,500/2,000", "200"]  # the running seed logged step 500
-    assert rows["none"][6:] == ["0.80", "(2/2)"] and rows["fsp"][6:] == ["0.40", "(1/1)"]
-    assert "3 finished, 1 running, 0 failed, 0 pending; 3,500 of 4,000 env steps (88%)" in out
+    # done, run, fail, div, pend, steps done/total, best, SE80 (reached)
+    assert rows["none"][:7] == ["2", "0", "0", "0", "0", "2,000/2,000", "100"]
+    assert rows["fsp"][:7] == ["1", "1", "0", "0", "0", "1,500/2,000", "200"]  # the running seed logged step 500
+    assert rows["none"][7:] == ["0.80", "(2/2)"] and rows["fsp"][7:] == ["0.40", "(1/1)"]
+    assert "3 finished, 1 running, 0 failed, 0 diverged, 0 pending; 3,500 of 4,000 env steps (88%)" in out
     assert "ETA: about 0 min at 1 trials at once" in out  # 500 steps left at 50 steps/s: 10 s
 
 
@@ -64,10 +67,46 @@ def test_status_of_a_grid_with_no_run_yet_counts_every_trial_pending(tmp_path, c
     client.log_text(parent, SPEC, "spec.yaml")
     assert cli.main(["status", "live", "--tracking-uri", uri]) == 0
     out = capsys.readouterr().out
-    assert "0 finished, 0 running, 0 failed, 4 pending; 0 of 4,000 env steps (0%)" in out
+    assert "0 finished, 0 running, 0 failed, 0 diverged, 4 pending; 0 of 4,000 env steps (0%)" in out
     assert "ETA: unknown (no trial is running now)" in out
 
 
 def test_status_of_an_unknown_grid_is_one_line(store, capsys):
     assert cli.main(["status", "nope", "--tracking-uri", store]) == 2
     assert "unknown experiment 'nope'" in capsys.readouterr().err
+
+
+def test_status_counts_diverged_runs_apart_and_its_best_eval_is_finite(tmp_path, capsys):
+    """A diverged run (FAILED and tagged, or an older FINISHED one with NaN in its curve) is counted as
+    diverged only, and its evaluations are not the cell's best (they are not results)."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("live")
+    parent = client.create_run(exp_id, tags={"auxrl.kind": "grid"}).info.run_id
+    client.log_text(parent, SPEC.replace("seed: [0, 1]", "seed: [0, 1, 2]"), "spec.yaml")
+    log_run(client, exp_id, parent, "none", 0, BASE, "FINISHED")
+    log_run(client, exp_id, parent, "none", 1, BASE, "FINISHED")
+    log_run(client, exp_id, parent, "none", 2, np.where(np.array(STEPS) >= 300, np.nan, 10 * BASE), "FINISHED")
+    log_run(client, exp_id, parent, "fsp", 0, 2 * BASE, "FINISHED")
+    log_run(client, exp_id, parent, "fsp", 1, 10 * BASE[:5], "FAILED",
+            tags={"failure_reason": "diverged at step 500: aux/loss is nan", DIVERGED_TAG: "500"})
+
+    status = grid_status(load_experiment("live", tracking_uri=uri))
+    cells = {c.aux: c for c in status.cells}
+    assert (cells["none"].finished, cells["none"].failed, cells["none"].diverged) == (2, 0, 1)
+    assert (cells["fsp"].finished, cells["fsp"].failed, cells["fsp"].diverged, cells["fsp"].pending) == (1, 0, 1, 1)
+    assert cells["none"].best == 100.0 and cells["fsp"].best == 200.0  # not the diverged runs' 200 / 400
+    assert cells["none"].se80 == "0.80 (2/2)" and cells["fsp"].se80 == "0.40 (1/1)"  # from the scored runs
+
+    assert cli.main(["status", "live", "--tracking-uri", uri]) == 0
+    out = capsys.readouterr().out
+    assert "div" in out.splitlines()[1].split()  # the header
+    rows = {line.split()[2]: line.split()[3:] for line in out.splitlines() if line.startswith("Pendulum-v1 td3")}
+    assert rows["none"] == ["2", "0", "0", "1", "0", "3,000/3,000", "100", "0.80", "(2/2)"]
+    assert rows["fsp"] == ["1", "0", "0", "1", "1", "1,400/3,000", "200", "0.40", "(1/1)"]  # diverged at 400 logged
+    assert "nan" not in out.lower()
+    assert "3 finished, 0 running, 0 failed, 2 diverged, 1 pending; 4,400 of 6,000 env steps (73%)" in out
+
+    log_run(client, exp_id, parent, "fsp", 2, 2 * BASE, "FINISHED")
+    assert cli.main(["status", "live", "--tracking-uri", uri]) == 0
+    assert "nothing left to run (2 diverged: auxrl report names where)" in capsys.readouterr().out

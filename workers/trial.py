@@ -15,8 +15,10 @@ environment is back in the same state without pickling simulator internals.
 
 from __future__ import annotations
 
+import copy
 import enum
 import logging
+import math
 import os
 import time
 from collections.abc import Callable
@@ -29,11 +31,12 @@ from tqdm.auto import tqdm
 
 from workers.auxiliary import aux_target, target_size
 from workers.config import TrialConfig
-from workers.device import resolve_device, resolve_precision, update_context
+from workers.device import hardware, precision_disagreement, resolve_device, resolve_precision, update_context
 from workers.envs import make_env
+from workers.guards import Diverged, check_array, check_metrics, check_parameters
 from workers.her import HerReplayBuffer
 from workers.ofenet import AuxLearner, Features, OFENet
-from workers.replay import ReplayBuffer, SegmentLog
+from workers.replay import Batch, ReplayBuffer, SegmentLog
 from workers.sac import SAC
 from workers.td3 import TD3
 
@@ -94,8 +97,6 @@ class Trial:
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
         self.device = resolve_device(cfg.device)
-        self.precision = resolve_precision(cfg.precision, self.device)
-        self._update_context = update_context(self.precision, self.device)
         torch.manual_seed(cfg.seed)
         self.env, self.info = make_env(cfg.env, cfg.make_kwargs)
         if cfg.score_name != "return" and not self.info.goal_env:
@@ -130,6 +131,12 @@ class Trial:
         else:
             self.buffer = ReplayBuffer(info.obs_dim, info.act_dim, capacity, seed=replay_seed, device=self.device)
 
+        self.precision, fallback = self._choose_precision()
+        self._update_context = update_context(self.precision, self.device)
+        self.run_params: dict[str, str] = {"precision_used": self.precision, **hardware(self.device)}
+        """What chose how this trial computes (params of its run): precision used, CPU model and ISA."""
+        self.run_tags: dict[str, str] = {"precision_fallback": fallback} if fallback else {}
+
         self.step = 0
         self.pretrained = False
         self.curve: list[Evaluation] = []
@@ -137,6 +144,75 @@ class Trial:
         self._sums: dict[str, float] = {}
         self._counts: dict[str, int] = {}
         self.obs = self._reset_episode()
+
+    def _choose_precision(self) -> tuple[str, str | None]:
+        """The precision the updates run in, and why ``auto`` fell back to fp32 (None if it did not).
+
+        ``auto`` proves bf16 on the machine it runs on: two training steps of this trial's own
+        networks on one synthetic batch, in fp32 and in bf16 from the same weights and RNG state
+        (a few ms to a few hundred ms), must agree (workers.device.precision_disagreement). A
+        kernel that computes garbage here (as oneDNN's AMX matmul did, oneDNN #5717) makes the trial
+        train in fp32, with one warning line and the ``precision_fallback`` tag, instead of diverging.
+        """
+        precision = resolve_precision(self.cfg.precision, self.device)
+        if self.cfg.precision != "auto" or precision != "bf16":
+            return precision, None
+        (fp32, _), (bf16, bf16_later) = (self._probe_steps(p) for p in ("fp32", "bf16"))
+        if (why := precision_disagreement(fp32, bf16, bf16_later)) is None:
+            return "bf16", None
+        reason = f"bf16 self-check failed on {hardware(self.device)['cpu_model']}: {why}"
+        log.warning("precision auto: %s; training in fp32", reason)
+        return "fp32", reason
+
+    def _probe_batch(self) -> Batch:
+        g = torch.Generator().manual_seed(0)
+        n, obs_dim, act_dim = self.cfg.batch, self.info.obs_dim, self.info.act_dim
+
+        def normal(*shape: int) -> torch.Tensor:
+            return torch.randn(*shape, generator=g).to(self.device)
+
+        return Batch(obs=normal(n, obs_dim), act=(torch.rand(n, act_dim, generator=g) * 2 - 1).to(self.device),
+                     rew=normal(n), next_obs=normal(n, obs_dim), terminated=torch.zeros(n, device=self.device),
+                     truncated=torch.zeros(n, device=self.device))
+
+    def _probe_steps(self, precision: str) -> tuple[dict[str, float], dict[str, float]]:
+        """Two training steps in ``precision`` on the probe batch: the first step's metrics (compared
+        with fp32: same weights, same batch), and the second's with a flag for finite parameters
+        (checked for finiteness only: Adam's first step moves every weight by about its learning rate
+        in the direction of its gradient's sign, which bf16 flips for tiny gradients, so the second
+        step starts from other weights). The second step reaches TD3's actor (policy_freq 2). The
+        trial's weights, optimiser states and RNG are left as they were."""
+        batch, context = self._probe_batch(), update_context(precision, self.device)
+        saved = copy.deepcopy((self.agent.state_dict(), self.aux.state_dict() if self.aux else None))
+        steps: list[dict[str, float]] = []
+        with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+            torch.manual_seed(0)
+            for _ in range(2):
+                with context():
+                    metrics = self._aux_update(batch) if self.aux is not None else {}
+                    metrics |= self.agent.update(batch)
+                steps.append(metrics)
+            try:
+                check_parameters(0, self.modules())
+                steps[1]["parameters"] = 0.0
+            except Diverged:
+                steps[1]["parameters"] = math.nan
+        self.agent.load_state_dict(saved[0])
+        if self.aux is not None:
+            self.aux.load_state_dict(saved[1])
+        for module in self.modules().values():
+            for p in [module] if isinstance(module, torch.Tensor) else module.parameters():
+                p.grad = None  # as if the probe never ran
+        return steps[0], steps[1]
+
+    def modules(self) -> dict[str, torch.nn.Module | torch.Tensor]:
+        """Every network and learned tensor of the trial (what a parameter check walks)."""
+        found: dict[str, torch.nn.Module | torch.Tensor] = {
+            name: value for name, value in vars(self.agent).items()
+            if isinstance(value, torch.nn.Module | torch.Tensor)}
+        if self.ofenet is not None:
+            found["ofenet"] = self.ofenet
+        return found
 
     def _reset_episode(self) -> np.ndarray:
         obs, _ = self.env.reset(seed=reset_seed(self.cfg.seed, SeedStream.TRAIN_RESET, self.episode.index))
@@ -146,6 +222,7 @@ class Trial:
         return self.act_low + (action + 1.0) * self.act_scale
 
     def _accumulate(self, metrics: dict[str, float]) -> None:
+        check_metrics(self.step, metrics)
         for k, v in metrics.items():
             self._sums[k] = self._sums.get(k, 0.0) + v
             self._counts[k] = self._counts.get(k, 0) + 1
@@ -163,14 +240,19 @@ class Trial:
         """OFENet pre-training on the warm-up data (reference code: one update per warm-up step)."""
         losses = [self._aux_update(self.buffer.sample(self.cfg.batch))["aux/loss"]
                   for _ in range(self.cfg.pretrain)]
-        return {"aux/pretrain_loss": float(np.mean(losses))} if losses else {}
+        metrics = {"aux/pretrain_loss": float(np.mean(losses))} if losses else {}
+        check_metrics(self.step, metrics)
+        return metrics
 
     def _env_step(self) -> None:
         if self.step < self.cfg.warmup:
             action = self.rng.uniform(-1.0, 1.0, size=self.info.act_dim).astype(np.float32)
         else:
             action = self.agent.act(self.obs, deterministic=False)
+            check_array(self.step + 1, "action", action)  # before the simulator sees it
         next_obs, reward, terminated, truncated, _ = self.env.step(self.to_env_action(action))
+        check_array(self.step + 1, "env reward", reward)
+        check_array(self.step + 1, "env observation", next_obs)
         self.buffer.add(self.obs, action, reward, next_obs, terminated, truncated)
         self.episode.actions.append(action)
         self.episode.ret += float(reward)
@@ -215,6 +297,7 @@ class Trial:
         active = list(range(len(envs)))
         while active:
             actions = self.agent.policy(np.stack([obs[i] for i in active]))
+            check_array(self.step, "evaluation action", actions)
             running = []
             for i, action in zip(active, actions, strict=True):
                 obs[i], reward, terminated, truncated, info = envs[i].step(self.to_env_action(action))
@@ -239,6 +322,7 @@ class Trial:
 
         def record_evaluation() -> None:
             evaluation = self.evaluate()
+            check_metrics(self.step, evaluation.metrics())
             self.curve.append(evaluation)
             emit(self.step, evaluation.metrics())
             bar.set_postfix_str(f"eval {evaluation.ret:.1f}", refresh=False)
@@ -264,6 +348,7 @@ class Trial:
             if self.step % 100 == 0:
                 bar.update(self.step - bar.n)
             if self.step % cfg.log_every == 0:
+                check_parameters(self.step, self.modules())
                 now = time.perf_counter()
                 metrics = self._drain()
                 metrics["time/steps_per_sec"] = (self.step - tick_step) / max(now - tick, 1e-9)
@@ -330,6 +415,7 @@ class Trial:
         """Write the whole trial state atomically (a crash mid-write leaves the last one intact). With
         ``segments`` (a directory that outlives the checkpoint) the buffer is written there in
         append-only segments: each checkpoint adds only the transitions since the previous one."""
+        check_parameters(self.step, self.modules())  # a checkpoint never holds a diverged trial
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(path.suffix + ".tmp")

@@ -16,6 +16,7 @@ from mlflow.tracking import MlflowClient
 from orchestrator.scoring import SCORE_METRICS, RunData, RunScore, score_runs
 from orchestrator.tracking.outbox import Outbox, Write, metric, send_write
 from orchestrator.tracking.store import (
+    DIVERGED_TAG,
     MAX_BATCH,
     TrackingError,
     client_for,
@@ -36,6 +37,8 @@ class _TrialState:
     run_id: str | None  # None until the run's creation reaches the store
     status: str = "RUNNING"
     scored: bool = False
+    described: bool = False  # the trial's run_params are logged (MLflow params cannot change)
+    diverged_at: int | None = None
     last_step: dict[str, int] = field(default_factory=dict)
     curves: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
 
@@ -203,8 +206,11 @@ class GridRecorder:
             key = run.data.tags.get("auxrl.trial_key")
             if key not in self.trials or key in self._state:
                 continue
+            diverged = run.data.tags.get(DIVERGED_TAG, "")
             state = _TrialState(run_id=run.info.run_id, status=run.info.status,
-                                scored=run.data.tags.get("auxrl.scored") == "true")
+                                scored=run.data.tags.get("auxrl.scored") == "true",
+                                described="precision_used" in run.data.params,
+                                diverged_at=int(diverged) if diverged.isdigit() else None)
             for name in run.data.metrics:
                 history = self.client.get_metric_history(run.info.run_id, name)
                 state.last_step[name] = max(m.step for m in history)
@@ -256,6 +262,22 @@ class GridRecorder:
         self._queue("set_terminated", key, status=status)
         state.status = status
 
+    def describe(self, key: str, params: Mapping[str, str], tags: Mapping[str, str]) -> None:
+        """What the trial found out about itself once built (precision used, CPU model and ISA) as
+        params, once per run (a retry on another node keeps the first), and its tags."""
+        state = self._trial(key)
+        params = {} if state.described else params
+        state.described = True
+        if params or tags:
+            self._queue("log_batch", key, params=list(params.items()), tags=list(tags.items()))
+
+    def diverged(self, key: str, step: int, reason: str) -> None:
+        """End the trial's run FAILED as diverged at ``step``: never retried, never scored."""
+        state = self._trial(key)
+        state.diverged_at = step
+        self._queue("log_batch", key, tags=[[DIVERGED_TAG, str(step)]])
+        self.finish(key, "FAILED", reason)
+
     def tag(self, key: str, name: str, value: str) -> None:
         self._trial(key)
         self._queue("log_batch", key, tags=[[name, value]])
@@ -268,7 +290,8 @@ class GridRecorder:
             state = self._state.get(key)
             out.append(RunData(key=key, env=cfg.env, algo=cfg.algo, her=cfg.her, aux=cfg.aux, seed=cfg.seed,
                                status=state.status if state else "PENDING", total_steps=cfg.steps,
-                               curve=state.curve(cfg.score_metric) if state else None, metric=cfg.score_metric))
+                               curve=state.curve(cfg.score_metric) if state else None, metric=cfg.score_metric,
+                               diverged_at=state.diverged_at if state else None))
         return out
 
     def score(self, only_group_of: str | None = None) -> list[dict[str, Any]]:
@@ -288,9 +311,12 @@ class GridRecorder:
             "key": run.key, "env": run.env, "algo": run.algo, "her": str(run.her).lower(), "aux": run.aux,
             "seed": run.seed,
             "status": run.status, "run_id": state.run_id if state else "", "final": "", "max": "", "se80": "",
-            "se80_reached": "", "norm_max_return": "", "note": score.note,
+            "se80_reached": "", "norm_max_return": "", "diverged_at": "", "note": score.note,
         }
-        if run.curve is not None:
+        if run.diverged:
+            row["diverged_at"] = run.divergence_step
+            row["note"] = "; ".join(filter(None, [f"diverged at step {run.divergence_step}: not scored", score.note]))
+        if run.curve is not None and not run.diverged:
             row["final"], row["max"] = float(run.curve.values[-1]), float(run.curve.values.max())
         if not score.scored:
             return row

@@ -13,6 +13,7 @@ import mlflow
 from orchestrator.scoring import RunData, score_metric
 from orchestrator.spec import SpecError, parse_spec
 from orchestrator.tracking.store import (
+    DIVERGED_TAG,
     TrackingError,
     client_for,
     history_curve,
@@ -45,11 +46,16 @@ class RunRecord:
     """Env steps it has reached (its last logged step; all of them once FINISHED)."""
     steps_per_sec: float | None = None
     """Its last measured training rate (``time/steps_per_sec``)."""
+    diverged_at: int | None = None
+    """Env step at which it diverged (tag ``auxrl.diverged_at``); see ``data().diverged`` for old runs."""
+    failure_reason: str | None = None
+    """Why it failed (tag ``failure_reason``): "diverged at step N: <metric> is nan" for a diverged run."""
 
     def data(self) -> RunData:
         """The run as the scorer sees it (orchestrator.scoring)."""
         return RunData(key=self.run_id, env=self.env, algo=self.algo, her=self.her, aux=self.aux, seed=self.seed,
-                       status=self.status, total_steps=self.total_steps, curve=self.curve, metric=self.metric)
+                       status=self.status, total_steps=self.total_steps, curve=self.curve, metric=self.metric,
+                       diverged_at=self.diverged_at)
 
 
 @dataclass(frozen=True)
@@ -146,6 +152,8 @@ def _record(client, run) -> RunRecord:
         run_id=run.info.run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
         her=tags.get("her", "false") == "true", status=run.info.status, total_steps=total, metric=metric,
         curve=curve, steps_done=done, steps_per_sec=run.data.metrics.get(RATE),
+        diverged_at=int(tags[DIVERGED_TAG]) if tags.get(DIVERGED_TAG, "").isdigit() else None,
+        failure_reason=tags.get("failure_reason"),
     )
 
 

@@ -15,6 +15,7 @@ from mlflow.entities import Metric, Param, RunTag
 from orchestrator.tracking.outbox import Outbox, Write, metric, send_write
 from orchestrator.tracking.store import (
     DEFAULT_EXPERIMENT,
+    DIVERGED_TAG,
     MAX_BATCH,
     client_for,
     flatten,
@@ -58,6 +59,15 @@ class RunRecorder:
             self._outbox.put(Write("log_batch", None, {"metrics": chunk}))
         self._last_flush = time.monotonic()
         return self._outbox.flush(wait)
+
+    def describe(self, params: Mapping[str, str], tags: Mapping[str, str]) -> None:
+        """What the trial found out about itself once built (precision used, CPU): params and tags."""
+        self._outbox.put(Write("log_batch", None, {"params": list(params.items()), "tags": list(tags.items())}))
+
+    def diverged(self, step: int, reason: str, *, wait: float = 60.0) -> bool:
+        """End the run FAILED as diverged at ``step`` (reason and step as tags)."""
+        self._outbox.put(Write("log_batch", None, {"tags": [[DIVERGED_TAG, str(step)]]}))
+        return self.finish("FAILED", reason, wait=wait)
 
     def finish(self, status: str = "FINISHED", reason: str | None = None, *, wait: float = 60.0) -> bool:
         """End the run as FINISHED, FAILED or KILLED (a failure's reason becomes a tag); True once

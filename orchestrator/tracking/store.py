@@ -22,6 +22,8 @@ DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 DEFAULT_EXPERIMENT = "auxrl"
 MAX_BATCH = 1000  # MLflow's limit of metrics per log_batch request
 MAX_PARAMS_PER_BATCH = 100  # MLflow's limit of params per log_batch request
+# A diverged trial's run: FAILED, ``failure_reason`` "diverged at step N: <metric> is nan", and this tag = N.
+DIVERGED_TAG = "auxrl.diverged_at"
 
 
 class TrackingError(UserError):

@@ -25,3 +25,43 @@ class BlowsUp(gym.Wrapper):
 
 if "BlowsUp-v0" not in gym.registry:
     gym.register("BlowsUp-v0", entry_point=BlowsUp)
+
+
+class Explodes(gym.Wrapper):
+    """Pendulum whose rewards become huge (finite, 1e36) from the ``at``-th step of an episode on:
+    the critic's squared error overflows to inf, as a diverging trial's does."""
+
+    def __init__(self, at: int = 120, scale: float = 1e36):
+        super().__init__(gym.make("Pendulum-v1"))
+        self.at, self.scale, self.t = at, scale, 0
+
+    def reset(self, **kwargs):
+        self.t = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        self.t += 1
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward * (self.scale if self.t >= self.at else 1.0), terminated, truncated, info
+
+
+class NaNReward(gym.Wrapper):
+    """Pendulum that returns a NaN reward on its ``at``-th step (counted over episodes), in the first
+    instance made in the process only (a trial's training env; its evaluation envs come later)."""
+
+    instances = 0
+
+    def __init__(self, at: int = 250):
+        super().__init__(gym.make("Pendulum-v1"))
+        NaNReward.instances += 1
+        self.at, self.first, self.steps_taken = at, NaNReward.instances == 1, 0
+
+    def step(self, action):
+        self.steps_taken += 1
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, float("nan") if self.first and self.steps_taken == self.at else reward, terminated, truncated, info
+
+
+for _name, _cls in (("Explodes-v0", Explodes), ("NaNReward-v0", NaNReward)):
+    if _name not in gym.registry:
+        gym.register(_name, entry_point=_cls)
