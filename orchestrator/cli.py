@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from orchestrator.cluster.services import SERVICES
-from orchestrator.errors import UserError
+from orchestrator.errors import UserError, bounded, redact
 from orchestrator.run_flags import add_trial_flags, non_negative, positive, trial_config_from_args
 
 log = logging.getLogger("auxrl")
@@ -243,7 +243,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
     already = " (finished earlier)" if result.already_finished else ""
     diverged = f" ({result.diverged} diverged)" if result.diverged else ""
     print(f"grid {spec.name}{already}: {result.finished} trials finished, {result.failed} failed{diverged} "
-          f"(MLflow parent run {result.parent_run_id} in {result.tracking_uri})")
+          f"(MLflow parent run {result.parent_run_id} in {redact(result.tracking_uri)})")
     if result.already_finished:
         print(f"nothing to run; to run it afresh, remove {result.experiment_path} (its MLflow runs stay)")
     uri = f" --tracking-uri {result.tracking_uri}" if args.tracking_uri else ""
@@ -427,11 +427,18 @@ def cmd_envs(args: argparse.Namespace) -> int:
     return 0
 
 
+def _redacting(record: logging.LogRecord) -> bool:
+    record.msg, record.args = redact(record.getMessage()), None
+    return True
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from orchestrator.ray_runtime import configure_environment
 
     configure_environment()
     logging.basicConfig(level=logging.INFO, format="auxrl: %(message)s")
+    for handler in logging.getLogger().handlers:  # no log line prints a password of a tracking URI
+        handler.addFilter(_redacting)
     for noisy in ("alembic", "mlflow"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     # urllib3 warns at each retry of a request to a down tracking server; the recorder reports outages.
@@ -440,7 +447,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return args.handler(args)
     except UserError as err:
-        print(f"auxrl {args.command}: error: {err}", file=sys.stderr)
+        print(f"auxrl {args.command}: error: {bounded(str(err))}", file=sys.stderr)
         return 2
 
 

@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import ray
 from ray import tune
 from tqdm.auto import tqdm
 
@@ -37,7 +38,7 @@ from orchestrator.costs import (
 )
 from orchestrator.errors import UserError, writable_dir_problem
 from orchestrator.ray_runtime import init_ray
-from orchestrator.spec import GridSpec
+from orchestrator.spec import RESUMABLE_CHANGES, GridSpec
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri
 from orchestrator.trainable import run_trial_on_tune
@@ -244,11 +245,16 @@ def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
 
 
 def footprints(spec: GridSpec) -> dict[str, Footprint]:
-    """Each trial's memory and checkpoint size (orchestrator.costs) from its env's dims."""
-    out = {}
+    """Each trial's memory and checkpoint size (orchestrator.costs) from its env's dims: computed once per
+    distinct cell (trials that differ only in their seed share it), so a large grid answers in seconds."""
+    out: dict[str, Footprint] = {}
+    cells: dict[str, Footprint] = {}
     for cfg in spec.trials():
-        info = env_info(cfg.env, cfg.make_kwargs)
-        out[cfg.key] = footprint(cfg, info.obs_dim, info.act_dim, spec.execution.checkpoint_every or cfg.eval_every)
+        cell = cfg.model_copy(update={"seed": 0}).model_dump_json()
+        if cell not in cells:
+            info = env_info(cfg.env, cfg.make_kwargs)
+            cells[cell] = footprint(cfg, info.obs_dim, info.act_dim, spec.execution.checkpoint_every or cfg.eval_every)
+        out[cfg.key] = cells[cell]
     return out
 
 
@@ -287,28 +293,56 @@ def print_dry_run(spec: GridSpec, out=None) -> None:
           f"{spec.storage_root}", file=out)
 
 
-def _check_memory_fits(requests: dict[str, int]) -> None:
-    """Refuse a grid whose largest trial needs more memory than the largest node of the cluster has."""
+def _check_resources_fit(spec: GridSpec, requests: dict[str, int]) -> None:
+    """Refuse a grid whose trials ask for more CPUs, GPUs or memory than the largest node of the Ray
+    cluster has (Tune would wait for them forever), with the numbers."""
     import ray
 
-    nodes = [n for n in ray.nodes() if n.get("Alive")]
-    largest = max((n.get("Resources", {}).get("memory", 0) for n in nodes), default=0)
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    cpu, gpu = (max((n.get(name, 0) for n in nodes), default=0) for name in ("CPU", "GPU"))
+    where = "the largest node of the Ray cluster has"
+    if spec.resources.cpu > cpu:
+        raise SubmitError(f"resources.cpu: each trial asks {spec.resources.cpu:g} CPUs; {where} {cpu:g}")
+    if spec.resources.gpu > gpu:
+        raise SubmitError(f"resources.gpu: each trial asks {spec.resources.gpu:g} GPUs; {where} {gpu:g}")
+    largest = max((n.get("memory", 0) for n in nodes), default=0)
     key = max(requests, key=requests.get)
     if largest and requests[key] > largest:
-        raise SubmitError(f"trial {key} needs {gib(requests[key])} of RAM and the largest node of the Ray cluster "
-                          f"offers {gib(largest)}: lower train.buffer_size, set resources.memory, or add a larger node")
+        field = "resources.memory: " if spec.resources.memory else ""
+        raise SubmitError(f"{field}trial {key} needs {gib(requests[key])} of RAM and {where} {gib(largest)}: lower "
+                          f"train.buffer_size, set resources.memory, or add a larger node")
 
 
-def _check_resumable(experiment_path: str, digest: str) -> GridState:
-    """The grid's record, if Tune can restore the directory and it runs this spec; else one line."""
+def _check_local_resources(spec: GridSpec, requests: dict[str, int]) -> None:
+    """Before a local Ray starts: a trial that asks for more CPUs, GPUs or memory than this machine has."""
+    import torch
+
+    cpus, gpus = os.cpu_count() or 1, torch.cuda.device_count()
+    ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    key = max(requests, key=requests.get)
+    if requests[key] > ram:
+        field = "resources.memory: " if spec.resources.memory else ""
+        raise SubmitError(f"{field}trial {key} needs {gib(requests[key])} of RAM; this machine has {gib(ram)}")
+    if spec.resources.cpu > cpus:
+        raise SubmitError(f"resources.cpu: each trial asks {spec.resources.cpu:g} CPUs; this machine has {cpus} "
+                          "(a local Ray; --address / $RAY_ADDRESS for a cluster)")
+    if spec.resources.gpu > gpus:
+        raise SubmitError(f"resources.gpu: each trial asks {spec.resources.gpu:g} GPUs; this machine has {gpus} "
+                          "(a local Ray; --address / $RAY_ADDRESS for a cluster)")
+
+
+def _check_resumable(experiment_path: str, spec: GridSpec) -> GridState:
+    """The grid's record, if Tune can restore the directory and it runs this spec; else one line. A grid
+    started before resources were part of the digest resumes under the digest it was started with."""
     state = GridState.read(experiment_path)
     if state is None:
         raise _incompatible(experiment_path, f"was written by another auxrl version (no {GRID_FILE} of format "
                                              f"{GRID_FORMAT})")
-    if state.digest != digest:
+    if state.digest not in (spec.digest(), spec.legacy_digest()):
+        may = ", ".join(f"{part}.{name}" for part, names in RESUMABLE_CHANGES.items() for name in sorted(names))
         raise SubmitError(f"{experiment_path} holds grid {state.grid!r} of another spec (digest {state.digest}, "
-                          f"this spec {digest}): rename the grid (name:) or remove that directory to run "
-                          f"this spec")
+                          f"this spec {spec.digest()}): only {may} may change when a grid is resumed; undo the "
+                          f"change, or rename the grid (name:) / remove that directory to run this spec")
     if not state.finished and not tune.Tuner.can_restore(experiment_path):
         raise _incompatible(experiment_path, "holds no Tune state that can be restored")
     return state
@@ -333,14 +367,20 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     if not resume and exists:
         raise SubmitError(f"a grid named {spec.name!r} already exists at {experiment_path}: finish it with "
                           f"--resume, or rename the grid (name:) / remove that directory")
-    previous = _check_resumable(experiment_path, digest) if resume else None
+    previous = _check_resumable(experiment_path, spec) if resume else None
+    if previous is not None:
+        digest = previous.digest  # the grid keeps the identity it was started with (its MLflow parent run's tag)
     if previous is not None and previous.finished:
         return SubmitResult(finished=previous.trials_finished, failed=previous.trials_failed, interrupted=False,
                             parent_run_id=previous.parent_run_id, experiment_path=experiment_path,
                             already_finished=True, tracking_uri=previous.tracking_uri)
+    requests = {key: memory_request(spec, f) for key, f in footprints(spec).items()}
+    if not (address or os.environ.get("RAY_ADDRESS") or ray.is_initialized()):
+        _check_local_resources(spec, requests)
     limit_http_retries()
     check_store(uri)
     init_ray(address, **(ray_init_kwargs or {}))
+    _check_resources_fit(spec, requests)  # before anything is recorded: a grid that cannot start leaves nothing
     recorder = GridRecorder(tracking_uri=uri, experiment=spec.name, grid_name=spec.name, digest=digest,
                             trials=trials, spill_path=os.path.join(experiment_path, SPILL_FILE))
     parent = recorder.open_parent(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
@@ -349,8 +389,6 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     log.info("grid %s: %d trials, tracking %s (parent run %s), Tune storage %s", spec.name, len(trials), uri, parent,
              experiment_path)
 
-    requests = {key: memory_request(spec, f) for key, f in footprints(spec).items()}
-    _check_memory_fits(requests)
     cpu, gpu = spec.resources.cpu, spec.resources.gpu
     # Per trial: Ray starts a trial only on a node with its memory free, so it never packs more
     # Humanoid trials on a node than fit (resources.memory overrides the estimate).

@@ -2,8 +2,30 @@
 bad input, or a service that cannot be used as asked. Nothing has been started when it is raised."""
 
 
+import re
+
+from workers.config import cut
+
+MAX_LINES = 30  # of one error message as printed (a spec with many problems lists the first ones)
+_CREDENTIALS = re.compile(r"(\b[a-z][a-z0-9+.-]*://[^/:@\s]*):[^@\s/]*@", re.IGNORECASE)
+
+
 class UserError(Exception):
     """Reported as ``auxrl COMMAND: error: MESSAGE``; the message names the input and what to do."""
+
+
+def redact(text: str) -> str:
+    """``postgresql://user:secret@host/db`` -> ``postgresql://user:***@host/db``: a password in a URI is
+    never printed or logged."""
+    return _CREDENTIALS.sub(r"\1:***@", text)
+
+
+def bounded(message: str) -> str:
+    """What the command line prints of an error: credentials redacted, each line cut to a few hundred
+    characters and at most MAX_LINES lines (a value is never echoed whole)."""
+    lines = [cut(line, 400) for line in redact(message).splitlines()] or [""]
+    more = f"\n... and {len(lines) - MAX_LINES} more lines" if len(lines) > MAX_LINES else ""
+    return "\n".join(lines[:MAX_LINES]) + more
 
 
 def first_line(err: BaseException, limit: int = 300) -> str:

@@ -10,6 +10,7 @@ import hashlib
 import itertools
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -18,7 +19,16 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationIn
 
 from orchestrator.errors import UserError
 from workers.auxiliary import check_task
-from workers.config import SCORE_HELP, ScoreName, TrialConfig, check_algo, describe_validation_error
+from workers.config import (
+    MAX_SEED,
+    SCORE_HELP,
+    ScoreName,
+    TrialConfig,
+    check_algo,
+    cut,
+    describe_validation_error,
+    error_message,
+)
 from workers.envs import env_info, resolve_env_id
 from workers.her import HERConfig
 from workers.ofenet import OFENetConfig
@@ -29,6 +39,17 @@ from workers.td3 import TD3Config
 
 class SpecError(UserError, ValueError):
     """A spec that cannot be run; the message names the field (and line) and the reason."""
+
+
+MAX_TRIALS = 10_000  # per grid: the paper's full grid is 200; a larger one is several specs (and several grids)
+MAX_VALUES = 100_000  # scalars a spec may expand to (YAML aliases can make a few lines into billions)
+MAX_BYTES = 1 << 20  # a spec file: the paper's full grid is 2 KB
+# libyaml where PyYAML was built with it (10x faster on large files), else the pure-Python loader: the same YAML.
+LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")  # one safe path component: it names directories
+# What may change when a grid is resumed: how many trials run at once, how often a crash is retried, how long
+# the driver waits for a tracking server. Everything else changes what a trial computes or where it runs.
+RESUMABLE_CHANGES = {"execution": {"max_concurrent", "max_failures"}, "tracking": {"outage_wait"}}
 
 
 class _Strict(BaseModel):
@@ -61,9 +82,13 @@ class GridAxes(_Strict):
     @field_validator("seed")
     @classmethod
     def _seeds(cls, seeds: list[int]) -> list[int]:
-        if any(s < 0 for s in seeds):
-            raise ValueError("seeds must be non-negative")
+        if any(not 0 <= s <= MAX_SEED for s in seeds):
+            raise ValueError(f"seeds must be between 0 and 2^32 - 1 ({MAX_SEED})")
         return _unique(seeds, "seed")
+
+    @property
+    def size(self) -> int:
+        return len(self.env) * len(self.algo) * len(self.aux) * len(self.seed) * len(self.her)
 
 
 def _unique(values: list, axis: str) -> list:
@@ -214,8 +239,9 @@ class GridSpec(_Strict):
     @field_validator("name")
     @classmethod
     def _name(cls, name: str) -> str:
-        if not all(c.isalnum() or c in "-_." for c in name):
-            raise ValueError("use letters, digits, '-', '_' and '.' only (it names directories too)")
+        if not NAME.fullmatch(name):
+            raise ValueError(f"{cut(name, 60)!r}: a name is 1 to 100 letters, digits, '-', '_' and '.', starting "
+                             "with a letter or digit (it names a directory: Tune's and the replay segments')")
         return name
 
     @field_validator("grid", mode="before")
@@ -242,6 +268,8 @@ class GridSpec(_Strict):
     def _complete(self) -> GridSpec:
         if not self.blocks:
             raise ValueError("grid: needs at least one block of axes")
+        if (size := sum(block.size for block in self.blocks)) > MAX_TRIALS:
+            raise ValueError(f"grid: {size:,} trials; at most {MAX_TRIALS:,} in one grid: split it into several specs")
         for env in self.overrides:
             if env not in self.envs:
                 raise ValueError(f"overrides.{env}: {env!r} is not in grid.env")
@@ -269,17 +297,29 @@ class GridSpec(_Strict):
                       for part in ("ofenet", "td3", "sac")}
             chosen = {"preset": override.preset or self.preset, "score": override.score or self.score,
                       "env_kwargs": override.env_kwargs}
-            out.append(TrialConfig(
-                env=env, algo=algo, aux=aux, seed=seed, her=her, **self.train_values(env, algo), **merged,
-                **{k: v for k, v in chosen.items() if v is not None}, her_config=self.her_config,
-                threads=max(1, int(self.resources.cpu)), device="auto" if self.resources.gpu > 0 else "cpu",
-            ))
+            try:
+                out.append(TrialConfig(
+                    env=env, algo=algo, aux=aux, seed=seed, her=her, **self.train_values(env, algo), **merged,
+                    **{k: v for k, v in chosen.items() if v is not None}, her_config=self.her_config,
+                    threads=max(1, int(self.resources.cpu)), device="auto" if self.resources.gpu > 0 else "cpu",
+                ))
+            except ValidationError as err:
+                raise SpecError(f"trial {env}/{algo}/{aux}/seed{seed}/her{int(her)}: "
+                                f"{cut(describe_validation_error(err))}") from None
         return out
 
     def digest(self) -> str:
-        """Identifies what the grid computes (not how it is scheduled)."""
-        data = self.model_dump(mode="json", exclude={"resources", "execution", "tracking"})
-        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
+        """Identifies the grid: what its trials compute and how they are scheduled (resources, checkpoints,
+        storage, the tracking store); only RESUMABLE_CHANGES may differ when it is resumed."""
+        return _sha(self.model_dump(mode="json", exclude=RESUMABLE_CHANGES))
+
+    def legacy_digest(self) -> str:
+        """The digest of auxrl before resources were part of it (grids started then still resume)."""
+        return _sha(self.model_dump(mode="json", exclude={"resources", "execution", "tracking"}))
+
+
+def _sha(data: Any) -> str:
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def _agent_fields(model: BaseModel) -> dict[str, Any]:
@@ -328,9 +368,48 @@ def _format_errors(err: ValidationError, root: yaml.Node | None) -> str:
             continue
         path, line = _locate(root, tuple(p for p in e["loc"] if p not in tags))
         where = f"{path or 'spec'}" + (f" (line {line})" if line else "")
-        msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"].removeprefix("Value error, ")
-        lines.append(f"{where}: {msg}")
+        msg = "unknown key" if e["type"] == "extra_forbidden" else error_message(e)
+        lines.append(cut(f"{where}: {msg}"))
     return "\n".join(lines)
+
+
+def _repeated_key(root: yaml.Node | None) -> str | None:
+    """The first mapping key given twice (YAML would silently keep the last), as 'path (line N): ...'."""
+    seen: set[int] = set()
+    stack: list[tuple[yaml.Node, str]] = [(root, "")] if root is not None else []
+    while stack:
+        node, path = stack.pop()
+        if id(node) in seen:  # an alias: its node was checked where it was defined
+            continue
+        seen.add(id(node))
+        if isinstance(node, yaml.MappingNode):
+            lines: dict[str, int] = {}
+            for key, value in node.value:
+                name = str(key.value)
+                if name in lines:
+                    here = f"{path}.{name}" if path else name
+                    return (f"{cut(here, 100)} (line {key.start_mark.line + 1}): given twice (first at line "
+                            f"{lines[name]}); YAML would keep only the last")
+                lines[name] = key.start_mark.line + 1
+                stack.append((value, f"{path}.{name}" if path else name))
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend((item, f"{path}[{i}]") for i, item in enumerate(node.value))
+    return None
+
+
+def _expands_beyond(data: Any, limit: int = MAX_VALUES) -> bool:
+    """Whether ``data`` holds more than ``limit`` values once its aliases are expanded (stops at the limit)."""
+    count, stack = 0, [data]
+    while stack:
+        item = stack.pop()
+        count += 1
+        if count > limit:
+            return True
+        if isinstance(item, dict):
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+    return False
 
 
 def check_envs_build(spec: GridSpec) -> None:
@@ -356,31 +435,47 @@ def check_envs_build(spec: GridSpec) -> None:
 def load_spec(path: str | Path, *, check_envs: bool = True) -> GridSpec:
     """The spec in file ``path``, validated (and its environments built, unless check_envs=False)."""
     path = Path(path)
+    if path.is_dir():
+        raise SpecError(f"{path}: a directory, not a spec file (give the YAML file, e.g. experiments/smoke.yaml)")
     if not path.is_file():
         raise SpecError(f"{path}: no such spec file")
-    return parse_spec(path.read_text(), path, check_envs=check_envs)
+    if (size := path.stat().st_size) > MAX_BYTES:
+        raise SpecError(f"{path}: {size:,} bytes; a spec is at most {MAX_BYTES:,} (a grid description is a few KB)")
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise SpecError(f"{path}: not a text file (byte {err.start} is not UTF-8): a spec is YAML text") from None
+    if "\x00" in text:
+        raise SpecError(f"{path}: not a text file (it holds NUL bytes): a spec is a YAML text file")
+    return parse_spec(text, path, check_envs=check_envs)
 
 
 def parse_spec(text: str, path: str | Path = "<spec>", *, check_envs: bool = True) -> GridSpec:
     """The spec in ``text`` (errors are reported against ``path``)."""
     try:
-        root = yaml.compose(text)
-        data = yaml.safe_load(text)
+        root = yaml.compose(text, Loader=LOADER)
+        data = yaml.load(text, Loader=LOADER)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
         problem = getattr(err, "problem", None) or str(err)
-        raise SpecError(f"{path}: not valid YAML{where}: {problem}") from None
+        raise SpecError(f"{path}: not valid YAML{where}: {cut(problem, 200)}") from None
     if not isinstance(data, dict):
         raise SpecError(f"{path}: a spec is a YAML mapping with at least 'name', 'grid' and 'train'")
+    if repeated := _repeated_key(root):
+        raise SpecError(f"{path}: {repeated}")
+    if _expands_beyond(data):
+        raise SpecError(f"{path}: expands to more than {MAX_VALUES:,} values (YAML aliases?): a spec this large "
+                        "is not a grid description")
     try:
         spec = GridSpec.model_validate(data)
     except ValidationError as err:
         raise SpecError(f"{path}: invalid spec\n{_format_errors(err, root)}") from None
     try:
         trials = spec.trials()
-    except ValidationError as err:
-        raise SpecError(f"{path}: invalid trial\n{describe_validation_error(err)}") from None
+    except SpecError as err:
+        raise SpecError(f"{path}: {err}") from None
     keys = [t.key for t in trials]
     if len(set(keys)) != len(keys):
         twice = sorted({k for k in keys if keys.count(k) > 1})

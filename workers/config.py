@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import typing
+from collections.abc import Mapping
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -24,6 +25,9 @@ SCORE_HELP = ("what SE80, normalised max return, the report and the tuner use: r
               "FetchSlide, else return")
 
 
+MAX_SEED = 2**32 - 1  # what every seeded library takes (numpy's legacy seeding, gymnasium spaces, Ray's int64)
+
+
 def check_algo(algo: str) -> str:
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}")
@@ -38,7 +42,8 @@ class TrialConfig(BaseModel):
     env: str = Field(description="gymnasium id; the paper's -v2/-v1 ids are accepted as aliases")
     algo: Literal["td3", "sac"] = Field(description="the agent")
     aux: str = Field(description="auxiliary task: none (baseline, raw observations), rwp, fsp, fsdp")
-    seed: int = Field(ge=0, description="seeds torch, numpy, the envs and the replay buffer")
+    seed: int = Field(ge=0, le=MAX_SEED, description="seeds torch, numpy, the envs and the replay buffer "
+                      "(0 to 2^32 - 1)")
     her: bool = Field(False, description="hindsight experience replay (goal envs only)")
     her_config: HERConfig = Field(default_factory=HERConfig, description="relabelling and agent settings of HER runs")
     preset: PresetName | None = Field(None, description=PRESET_HELP)
@@ -99,6 +104,13 @@ class TrialConfig(BaseModel):
     def _consistent(self) -> TrialConfig:
         if self.checkpoint_every and not self.checkpoint_dir:
             raise ValueError("checkpoint_every needs a checkpoint_dir")
+        if self.warmup >= self.steps:
+            raise ValueError(f"warmup_steps {self.warmup:,} is not below steps {self.steps:,}: the whole trial would "
+                             "be random-policy steps")
+        if self.eval_every > self.steps:
+            default = "" if "eval_every" in self.model_fields_set else " (the default)"
+            raise ValueError(f"eval_every {self.eval_every:,}{default} is more than steps {self.steps:,}: the trial "
+                             "would be evaluated at its start and end only (set eval_every <= steps)")
         return self
 
     @property
@@ -180,11 +192,30 @@ class TrialConfig(BaseModel):
         return data
 
 
+def error_message(e: Mapping[str, Any]) -> str:
+    """pydantic's message for one error, said for a spec's author: a number YAML read as a string
+    (``1e5``, ``100k``) is named as such, with what to write instead."""
+    msg = e["msg"].removeprefix("Value error, ")
+    value = e.get("input")
+    if e["type"] in ("int_parsing", "int_from_float", "float_parsing") and isinstance(value, str):
+        try:
+            number = float(value.replace("_", ""))
+        except ValueError:
+            return f"{msg} (got the text {cut(value, 40)!r})"
+        whole = f"{int(number)}" if number.is_integer() else f"{number}"
+        return f"{msg}: YAML reads {value!r} as a string (its exponents need a dot and a sign: 1.0e+5); write {whole}"
+    return msg
+
+
+def cut(text: str, limit: int = 300) -> str:
+    """``text`` cut to ``limit`` characters (errors never echo a value whole: a spec can hold megabytes)."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text):,} characters)"
+
+
 def describe_validation_error(err: ValidationError) -> str:
     """One line per problem: 'field.path: reason'."""
     lines = []
     for e in err.errors():
-        path = ".".join(str(p) for p in e["loc"]) or "config"
-        msg = e["msg"].removeprefix("Value error, ")
-        lines.append(f"{path}: {msg}")
+        path = ".".join(str(p) for p in e["loc"])
+        lines.append(f"{path}: {error_message(e)}" if path else error_message(e))
     return "; ".join(lines)

@@ -5,16 +5,18 @@ from __future__ import annotations
 
 import fcntl
 import os
+import socket
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import mlflow
 from mlflow.entities import Param
 from mlflow.tracking import MlflowClient
 
 from orchestrator import http_problem
-from orchestrator.errors import UserError, first_line
+from orchestrator.errors import UserError, first_line, redact
 from workers.config import TrialConfig
 from workers.metrics import Curve
 
@@ -75,8 +77,34 @@ def client_for(uri: str) -> MlflowClient:
     return client
 
 
+DB_PORTS = {"postgresql": 5432, "mysql": 3306, "mssql": 1433}
+
+
+def _db_problem(uri: str, timeout: float = 3.0) -> str | None:
+    """Why a database store's host does not take a connection within seconds (None: it does). MLflow
+    would otherwise retry for minutes, printing the URI (password included) at every attempt."""
+    parts = urlsplit(uri)
+    try:
+        with socket.create_connection((parts.hostname or "localhost", parts.port or DB_PORTS[_scheme(uri)]),
+                                      timeout=timeout):
+            return None
+    except OSError as err:
+        return err.strerror or type(err).__name__
+    except ValueError as err:  # a port that is not a number
+        return str(err)
+
+
+def _scheme(uri: str) -> str:
+    return uri.split("://", 1)[0].split("+", 1)[0].lower()
+
+
 def unreachable(uri: str) -> TrackingError | None:
-    """For a tracking server that does not answer its /health within seconds: the one-line error."""
+    """For a tracking server (or a database store) that does not answer within seconds: the one-line error."""
+    if _scheme(uri) in DB_PORTS:
+        if (reason := _db_problem(uri)) is None:
+            return None
+        return TrackingError(f"cannot reach the tracking database {redact(uri)}: {reason}; start it or check "
+                             "--tracking-uri / $MLFLOW_TRACKING_URI")
     if not uri.startswith(("http://", "https://")):
         return None
     reason = http_problem(f"{uri.rstrip('/')}/health", timeout=3)
