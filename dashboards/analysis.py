@@ -17,9 +17,14 @@ import numpy as np
 
 from orchestrator.scoring import RunData, score_runs
 from orchestrator.tracking.readback import RunRecord
+from workers.auxiliary import order as order_tasks
+from workers.auxiliary import task_names
 from workers.metrics import Curve, Reference
 
-AUX_ORDER = ("none", "rwp", "fsp", "fsdp")
+
+def task_rank(aux: str) -> int:
+    """Where a task comes in tables and legends (the task registry's order; combinations after)."""
+    return order_tasks([*task_names(), aux]).index(aux)
 
 
 @dataclass(frozen=True)
@@ -127,7 +132,7 @@ def score_cells(runs: Sequence[RunRecord], expected: dict[tuple, int] | None = N
     scores = {s.run.key: s for s in score_runs(data)}
     cells = []
     for group, by_aux in groups_of(runs).items():
-        for aux in sorted(by_aux, key=lambda a: AUX_ORDER.index(a) if a in AUX_ORDER else 99):
+        for aux in order_tasks(by_aux):
             runs_ = by_aux[aux]
             key = (group.env, group.algo, group.her, aux)
             first = scores[runs_[0].run_id]
@@ -193,7 +198,7 @@ def aggregate(cells: Sequence[Cell], *, reps: int = 2000, seed: int = 0) -> list
     bootstrap 95% CI) and the probability of improvement over the baseline in the same groups. Diverged
     runs have no score, so they are in neither; ``diverged`` counts them."""
     out = []
-    for aux in [a for a in AUX_ORDER if any(c.aux == a for c in cells)]:
+    for aux in order_tasks(c.aux for c in cells):
         strata = _strata(cells, aux)
         diverged = sum(len(c.diverged) for c in cells if c.aux == aux)
         if not strata:

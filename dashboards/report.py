@@ -33,7 +33,6 @@ import numpy as np
 from matplotlib import transforms
 
 from dashboards.analysis import (
-    AUX_ORDER,
     Aggregate,
     Cell,
     Group,
@@ -43,17 +42,22 @@ from dashboards.analysis import (
     missing_runs,
     score_cells,
     seed_band,
+    task_rank,
 )
 from orchestrator.tracking.readback import ExperimentRecord, RunRecord
+from workers.auxiliary import color
+from workers.auxiliary import order as order_tasks
 
-COLORS = {"none": "#444444", "rwp": "#d62728", "fsp": "#1f77b4", "fsdp": "#2ca02c"}
 LINESTYLES = {"td3": "-", "sac": ":"}
-LABELS = {"none": "baseline", "rwp": "rwp", "fsp": "fsp", "fsdp": "fsdp"}
+LABELS = {"none": "baseline"}
 MARKERS = {"td3": "o", "sac": "s"}
-# Screen offsets (points) of each algorithm x task marker, so that coinciding cells (both baselines near
-# (SE80, 1.0), tasks that tie) stay side by side: TD3 to the left, SAC to the right, a step per task.
-OFFSETS = {algo: {aux: sign * 2.5 * (1 + i) for i, aux in enumerate(AUX_ORDER)}
-           for algo, sign in (("td3", -1), ("sac", 1))}
+SIDES = {"td3": -1, "sac": 1}
+
+
+def offset(algo: str, aux: str) -> float:
+    """Screen offset (points) of an algorithm x task marker, so that coinciding cells (both baselines near
+    (SE80, 1.0), tasks that tie) stay side by side: TD3 to the left, SAC to the right, a step per task."""
+    return SIDES.get(algo, 0) * 2.5 * (1 + task_rank(aux))
 
 
 def _title(fig: plt.Figure, text: str) -> None:
@@ -101,16 +105,16 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
     fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.4), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
         env_runs = [r for r in runs if r.env == env and (r.curve is not None or has_diverged(r))]
-        for aux in [a for a in AUX_ORDER if any(r.aux == a for r in env_runs)]:
+        for aux in order_tasks(r.aux for r in env_runs):
             curves = [r.curve for r in env_runs if r.aux == aux and not has_diverged(r)]
             diverged = sum(has_diverged(r) for r in env_runs if r.aux == aux)
             label = f"{LABELS.get(aux, aux)} ({len(curves)}" + (f"; {diverged} diverged)" if diverged else ")")
             if not curves:  # every seed diverged: a legend entry only, so that the panel says so
-                ax.plot([], [], color=COLORS.get(aux), marker="x", linestyle="none", label=label)
+                ax.plot([], [], color=color(aux), marker="x", linestyle="none", label=label)
                 continue
             steps, mean, low, high = seed_band(curves, smooth_k)
-            ax.plot(steps, mean, color=COLORS.get(aux), label=label)
-            ax.fill_between(steps, low, high, color=COLORS.get(aux), alpha=0.2, linewidth=0)
+            ax.plot(steps, mean, color=color(aux), label=label)
+            ax.fill_between(steps, low, high, color=color(aux), alpha=0.2, linewidth=0)
         ax.set_title(env)
         ax.set_xlabel("training steps")
         ax.set_ylabel(_ylabel(env_runs))
@@ -160,10 +164,9 @@ def efficiency_figure(cells: Sequence[Cell]) -> tuple[plt.Figure, list[str]]:
                              "is the best seed's, its bar runs to the end of training (no mean)")
             # TD3 and SAC markers of one task can coincide (both baselines sit near (SE80, 1.0)): shift them
             # apart by a few points on screen, so that every cell stays visible.
-            offset = OFFSETS.get(cell.group.algo, {}).get(cell.aux, 0.0)
-            shift = transforms.offset_copy(ax.transData, fig=fig, x=offset, units="points")
+            shift = transforms.offset_copy(ax.transData, fig=fig, x=offset(cell.group.algo, cell.aux), units="points")
             bars = ax.errorbar([x], [y], xerr=xerr, yerr=[[y - norm.min()], [norm.max() - y]],
-                               fmt=MARKERS.get(cell.group.algo, "o"), color=COLORS.get(cell.aux), capsize=3,
+                               fmt=MARKERS.get(cell.group.algo, "o"), color=color(cell.aux), capsize=3,
                                label=f"{cell.group.algo}/{cell.aux}",
                                markerfacecolor="none" if cell.group.algo == "sac" else None)
             for line in bars[2]:

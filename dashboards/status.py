@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dashboards.analysis import AUX_ORDER, has_diverged, score_cells
+from dashboards.analysis import has_diverged, score_cells, task_rank
 from orchestrator.costs import steps_per_sec
 from orchestrator.tracking.readback import ExperimentRecord, RunRecord
 from workers.config import TrialConfig
@@ -88,8 +88,7 @@ def grid_status(record: ExperimentRecord) -> GridStatus:
     for cfg in trials or []:
         planned.setdefault((cfg.env, cfg.algo, cfg.her, cfg.aux), []).append(cfg)
     scores = {(c.group.env, c.group.algo, c.group.her, c.aux): c for c in score_cells(record.runs, record.expected)}
-    keys = sorted(set(by_cell) | set(planned), key=lambda k: (k[0], k[1], k[2], AUX_ORDER.index(k[3])
-                                                               if k[3] in AUX_ORDER else 99))
+    keys = sorted(set(by_cell) | set(planned), key=lambda k: (k[0], k[1], k[2], task_rank(k[3])))
     cells = []
     for key in keys:
         runs, plan = by_cell.get(key, []), planned.get(key, [])

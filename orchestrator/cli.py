@@ -174,6 +174,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.resume and not args.checkpoint_dir:
         raise UsageError("--resume needs --checkpoint-dir (where the checkpoint is)")
     cfg = trial_config_from_args(args)
+    for warning in cfg.warnings:
+        print(f"auxrl run: warning: {warning}", file=sys.stderr)
     uri = resolve_tracking_uri(args.tracking_uri)
     if problem := writable_dir_problem(cfg.checkpoint_dir):
         raise UsageError(f"--checkpoint-dir {cfg.checkpoint_dir}: {problem}")
@@ -223,6 +225,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
     from orchestrator.spec import load_spec
 
     spec = load_spec(args.spec)  # a SpecError is a UserError: one line, exit 2
+    for warning in spec.warnings():
+        print(f"auxrl submit: warning: {warning}", file=sys.stderr)
     if args.dry_run:
         from orchestrator.driver import print_dry_run
 

@@ -114,38 +114,26 @@ def transition_bytes(obs_dim: int, act_dim: int, *, her: bool) -> int:
     return (obs_dim + act_dim + 3) * FLOAT + 1 + (8 if her else 0)
 
 
-def model_bytes(cfg: TrialConfig, obs_dim: int, act_dim: int) -> int:
+def model_bytes(cfg: TrialConfig, obs_dim: int, act_dim: int, target_dim: int) -> int:
     """Parameters of the nets the trial builds (on CPU, without its env or buffer): trained ones
     three times (weights and Adam's two moments), targets once."""
     import torch
 
-    from workers.auxiliary import target_size
-    from workers.ofenet import Features, OFENet
-    from workers.sac import SAC
-    from workers.td3 import TD3
+    from workers.agents import build_learners
 
-    def count(module: torch.nn.Module) -> int:
-        return sum(p.numel() for p in module.parameters())
+    def count(module: torch.nn.Module | torch.Tensor) -> int:
+        return module.numel() if isinstance(module, torch.Tensor) else sum(p.numel() for p in module.parameters())
 
-    floats = 0
-    ofenet = None
-    if cfg.uses_ofenet:
-        ofenet = OFENet(obs_dim, act_dim, target_size(cfg.aux, obs_dim), layers=cfg.ofenet_layers,
-                        units=cfg.ofenet_units, cfg=cfg.ofenet)
-        floats += 3 * count(ofenet)
-    features = Features(ofenet, obs_dim, act_dim)
-    agent_cls = TD3 if cfg.algo == "td3" else SAC
-    agent = agent_cls(features, act_dim, cfg.agent_config(), torch.device("cpu"))
-    floats += 3 * (count(agent.actor) + count(agent.critic)) + count(agent.critic_target)
-    if hasattr(agent, "actor_target"):
-        floats += count(agent.actor_target)
+    learners = build_learners(cfg.model_copy(update={"compile": False}), obs_dim, act_dim, target_dim)
+    trained = {*learners.agent.trained(), "ofenet"}
+    floats = sum((3 if name in trained else 1) * count(m) for name, m in learners.modules().items())
     return floats * FLOAT
 
 
-def footprint(cfg: TrialConfig, obs_dim: int, act_dim: int, checkpoint_every: int) -> Footprint:
+def footprint(cfg: TrialConfig, obs_dim: int, act_dim: int, target_dim: int, checkpoint_every: int) -> Footprint:
     per = transition_bytes(obs_dim, act_dim, her=cfg.her)
     capacity = min(cfg.buffer_size, cfg.steps)
-    return Footprint(buffer=capacity * per, model=model_bytes(cfg, obs_dim, act_dim),
+    return Footprint(buffer=capacity * per, model=model_bytes(cfg, obs_dim, act_dim, target_dim),
                      segment=min(checkpoint_every, capacity) * per)
 
 

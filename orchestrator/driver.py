@@ -253,7 +253,8 @@ def footprints(spec: GridSpec) -> dict[str, Footprint]:
         cell = cfg.model_copy(update={"seed": 0}).model_dump_json()
         if cell not in cells:
             info = env_info(cfg.env, cfg.make_kwargs)
-            cells[cell] = footprint(cfg, info.obs_dim, info.act_dim, spec.execution.checkpoint_every or cfg.eval_every)
+            cells[cell] = footprint(cfg, info.obs_dim, info.act_dim, info.target_dim,
+                                    spec.execution.checkpoint_every or cfg.eval_every)
         out[cfg.key] = cells[cell]
     return out
 
@@ -300,7 +301,7 @@ def _check_resources_fit(spec: GridSpec, requests: dict[str, int]) -> None:
 
     nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
     cpu, gpu = (max((n.get(name, 0) for n in nodes), default=0) for name in ("CPU", "GPU"))
-    where = "the largest node of the Ray cluster has"
+    where = "the largest node of the Ray cluster offers"
     if spec.resources.cpu > cpu:
         raise SubmitError(f"resources.cpu: each trial asks {spec.resources.cpu:g} CPUs; {where} {cpu:g}")
     if spec.resources.gpu > gpu:

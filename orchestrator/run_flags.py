@@ -14,12 +14,14 @@ from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
 
 from orchestrator.errors import UserError
+from workers.agents import AGENTS
 from workers.config import TrialConfig, describe_validation_error
 
 EXECUTION = ("device", "threads", "checkpoint_dir", "checkpoint_every")  # where it runs, not what it computes
 PARTS = ("ofenet", "td3", "sac")  # nested models whose scalar fields become --PART-FIELD
 ALIASES = {"ofenet.layers": "--layers", "ofenet.units": "--units"}  # the short names the README uses
 SKIPPED = ("her_config",)  # HER's settings are a spec's business (grid blocks), not single flags
+REGISTRIES = {"algo": AGENTS}  # fields whose choices are a registry's names (read when the parser is built)
 
 
 def positive(text: str) -> int:
@@ -86,8 +88,8 @@ def _add(group: argparse._ArgumentGroup, dest: str, info: FieldInfo, flags: list
         return
     kwargs: dict[str, Any] = {"dest": dest, "default": None, "required": required, "help": text + shown,
                               "metavar": dest.rsplit(".", 1)[-1].upper()}
-    if typing.get_origin(kind) is Literal:
-        kwargs["choices"] = list(typing.get_args(kind))
+    if typing.get_origin(kind) is Literal or dest in REGISTRIES:
+        kwargs["choices"] = list(REGISTRIES[dest]) if dest in REGISTRIES else list(typing.get_args(kind))
         del kwargs["metavar"]
     elif kind is int:
         low = _lower_bound(info)

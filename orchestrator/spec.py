@@ -18,13 +18,13 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from orchestrator.errors import UserError
+from workers.agents import check_algo
 from workers.auxiliary import check_task
 from workers.config import (
     MAX_SEED,
     SCORE_HELP,
     ScoreName,
     TrialConfig,
-    check_algo,
     cut,
     describe_validation_error,
     error_message,
@@ -307,6 +307,10 @@ class GridSpec(_Strict):
                 raise SpecError(f"trial {env}/{algo}/{aux}/seed{seed}/her{int(her)}: "
                                 f"{cut(describe_validation_error(err))}") from None
         return out
+
+    def warnings(self) -> list[str]:
+        """What defaults make odd about the grid's trials, once per (env, algo, message)."""
+        return list(dict.fromkeys(f"{t.env} {t.algo}: {w}" for t in self.trials() for w in t.warnings))
 
     def digest(self) -> str:
         """Identifies the grid: what its trials compute and how they are scheduled (resources, checkpoints,

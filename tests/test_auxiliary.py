@@ -34,4 +34,4 @@ def test_sr_and_inv_are_refused_with_the_papers_reason(task, reason):
 
 def test_unknown_task_lists_the_valid_ones():
     with pytest.raises(AuxTaskError, match="none, rwp, fsp, fsdp"):
-        check_task("fsp+rwp")
+        check_task("fsq")

@@ -39,12 +39,8 @@ CASES = {
                     "train (line 4): given twice (first at line 3)"),
     "a nested key twice": ("name: t\n" + AXES + "train: {steps: 2000, steps: 3000}\n",
                            "train.steps (line 3): given twice"),
-    "eval_every above steps": ("name: e\n" + AXES + "train: {steps: 2000, eval_every: 5000}\n",
-                               "eval_every 5,000 is more than steps 2,000"),
-    "default eval_every above steps": ("name: e\n" + AXES + "train: {steps: 2000}\n",
-                                       "eval_every 10,000 (the default) is more than steps 2,000"),
-    "warm-up above steps": ("name: w\ngrid: {env: [HalfCheetah-v5], algo: [td3], aux: [none], seed: [0]}\n" + TRAIN,
-                            "warmup_steps 10,000 is not below steps 2,000: the whole trial would be random"),
+    "warm-up above steps": ("name: w\n" + AXES + "train: {steps: 2000, eval_every: 1000, warmup_steps: 3000}\n",
+                            "warmup_steps 3,000 is more than steps 2,000: the whole trial would be random"),
     "1e5 steps": ("name: x\n" + AXES + "train: {steps: 1e5}\n",
                   "train.steps (line 3): Input should be a valid integer, unable to parse string as an integer: "
                   "YAML reads '1e5' as a string (its exponents need a dot and a sign: 1.0e+5); write 100000"),
@@ -133,3 +129,17 @@ def test_an_unreachable_database_store_fails_in_seconds_without_printing_its_pas
     assert "cannot reach the tracking database postgresql://user:***@127.0.0.1:1/db" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert time.perf_counter() - start < 60
+
+
+def test_a_default_that_exceeds_the_steps_is_said_once_not_refused(tmp_path, capsys):
+    path = tmp_path / "spec.yaml"
+    path.write_text("name: d\ngrid: {env: [HalfCheetah-v5], algo: [td3, sac], aux: [none], seed: [0, 1]}\n"
+                    "train: {steps: 2000}\n")
+    assert cli.main(["submit", str(path), "--dry-run"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("warmup_steps 10,000 (the default on HalfCheetah-v5) is more than steps 2,000") == 2  # td3, sac
+    assert "HalfCheetah-v5 td3: eval_every 10,000 (the default) is more than steps 2,000" in err
+    path.write_text("name: d\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0]}\n"
+                    "train: {steps: 2000, eval_every: 5000}\n")
+    assert cli.main(["submit", str(path), "--dry-run"]) == 0
+    assert "Pendulum-v1 td3: eval_every 5,000 is more than steps 2,000" in capsys.readouterr().err

@@ -15,7 +15,7 @@ from workers.config import TrialConfig
 
 def test_footprint_of_a_paper_humanoid_trial():
     cfg = TrialConfig(env="Humanoid-v2", algo="td3", aux="fsp", seed=0, steps=3_000_000)
-    f = footprint(cfg, 270, 17, checkpoint_every=10_000)
+    f = footprint(cfg, 270, 17, 270, checkpoint_every=10_000)
     assert cfg.buffer_size == 1_000_000  # the authors' capacity, not every step
     assert transition_bytes(270, 17, her=False) == (270 + 17 + 3) * 4 + 1  # each observation once
     assert f.buffer == 1_000_000 * 1161 and f.segment == 10_000 * 1161

@@ -17,7 +17,7 @@ grid:
   seed: [0, 1]
 train: {steps: 1000, eval_every: 500}
 overrides:
-  Pendulum-v1: {train: {steps: 300, warmup_steps: 100}, ofenet: {units: 4}}
+  Pendulum-v1: {train: {steps: 300, warmup_steps: 100, eval_every: 150}, ofenet: {units: 4}}
 """
 
 

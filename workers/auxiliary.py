@@ -1,15 +1,60 @@
-"""Auxiliary tasks of the paper (Sect. 3): what OFENet predicts from (o_t, a_t).
+"""Auxiliary tasks (paper Sect. 3) as a registry: what OFENet predicts from (o_t, a_t), and weighted
+combinations of them (Sect. 2), e.g. ``fsp+0.5*rwp``.
 
-``none`` is the baseline: no OFENet, the agent sees raw observations.
+``none`` is the baseline: no OFENet, the agent sees raw observations. A task is an ``AuxTask`` in
+``TASKS`` (its name, its head width for an environment, its target from a batch, its colour in the
+figures); ``REFUSED_TASKS`` holds the paper's reasons why two others cannot work with OFENet. An
+``Objective`` is what a trial trains OFENet on: one task, or a weighted sum of tasks whose loss is the
+weighted sum of each part's own mean-squared error (so a 17-dim target does not outweigh a 1-dim one
+by its width). ``canonical`` gives every combination one spelling (parts in alphabetical order, weight
+1 left out), the one used in tags, params, trial keys and run names.
 """
 
 from __future__ import annotations
 
+import math
+import re
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
 import torch
+from torch.nn import functional as F
 
 from workers.replay import Batch
 
-AUX_TASKS: tuple[str, ...] = ("none", "rwp", "fsp", "fsdp")
+BASELINE = "none"
+
+
+@dataclass(frozen=True)
+class AuxTask:
+    name: str
+    description: str
+    width: Callable[[int], int]
+    """Its prediction's width, given the env's predicted observation slice (``target_dim``)."""
+    target: Callable[[Batch, int], torch.Tensor]
+    """Its target for each transition of a batch (the batch, ``target_dim``)."""
+    color: str
+    """Its line and marker colour in the report's figures."""
+
+
+TASKS: dict[str, AuxTask] = {}
+
+
+def register_task(task: AuxTask) -> AuxTask:
+    """Add a task to the registry: from then on specs, flags, trials, scoring and the report take it."""
+    if task.name in TASKS or task.name == BASELINE or not re.fullmatch(r"[a-z][a-z0-9_]*", task.name):
+        raise ValueError(f"cannot register auxiliary task {task.name!r}: taken, or not a lowercase identifier")
+    TASKS[task.name] = task
+    return task
+
+
+register_task(AuxTask("rwp", "reward prediction: r_t", lambda target_dim: 1,
+                      lambda batch, target_dim: batch.rew.unsqueeze(-1), "#d62728"))
+register_task(AuxTask("fsp", "forward state prediction: o_{t+1}", lambda target_dim: target_dim,
+                      lambda batch, target_dim: batch.next_obs[:, :target_dim], "#1f77b4"))
+register_task(AuxTask("fsdp", "forward state difference prediction: o_{t+1} - o_t", lambda target_dim: target_dim,
+                      lambda batch, target_dim: batch.next_obs[:, :target_dim] - batch.obs[:, :target_dim],
+                      "#2ca02c"))
 
 # Sect. 3 gives the reason each of these cannot work with OFENet feeding an actor-critic agent.
 REFUSED_TASKS: dict[str, str] = {
@@ -21,30 +66,121 @@ REFUSED_TASKS: dict[str, str] = {
     "(paper Sect. 3, Fig. 2)",
 }
 
+BASELINE_COLOR = "#444444"
+COMBINATION_COLORS = ("#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#ff7f0e")
+_PART = re.compile(r"(?:(?P<weight>[^*+]+)\*)?(?P<name>[^*+]+)")
+
 
 class AuxTaskError(ValueError):
     pass
 
 
+@dataclass(frozen=True)
+class Objective:
+    """What OFENet is trained on: (task, weight) parts, one or more."""
+
+    parts: tuple[tuple[AuxTask, float], ...]
+
+    @property
+    def name(self) -> str:
+        """The canonical spelling: ``fsp``, ``fsp+rwp``, ``fsp+0.5*rwp``."""
+        return "+".join(task.name if weight == 1 else f"{weight:g}*{task.name}" for task, weight in self.parts)
+
+    @property
+    def combined(self) -> bool:
+        return len(self.parts) > 1
+
+    def width(self, target_dim: int) -> int:
+        """Width of OFENet's head: the parts' predictions side by side."""
+        return sum(task.width(target_dim) for task, _ in self.parts)
+
+    def target(self, batch: Batch, target_dim: int) -> torch.Tensor:
+        targets = [task.target(batch, target_dim) for task, _ in self.parts]
+        return targets[0] if len(targets) == 1 else torch.cat(targets, dim=-1)
+
+    def loss(self, prediction: torch.Tensor, target: torch.Tensor, target_dim: int
+             ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The weighted sum of each part's mean-squared error, and each part's (for a combination)."""
+        if not self.combined:
+            return F.mse_loss(prediction, target), {}
+        parts, total, start = {}, 0.0, 0
+        for task, weight in self.parts:
+            width = task.width(target_dim)
+            parts[task.name] = F.mse_loss(prediction[:, start:start + width], target[:, start:start + width])
+            total = total + weight * parts[task.name]
+            start += width
+        return total, parts
+
+
+def parse_objective(spelling: str) -> Objective:
+    """``fsp``, ``fsp+rwp`` or ``fsp+0.5*rwp`` (any order, spaces allowed) as an Objective; a bad part
+    (refused, unknown, repeated, ``none``, a weight that is not a positive number) is refused in one line."""
+    text = spelling.replace(" ", "")
+    if not text:
+        raise AuxTaskError("an empty auxiliary task")
+    parts: dict[str, float] = {}
+    for piece in text.split("+"):
+        match = _PART.fullmatch(piece)
+        if match is None:
+            raise AuxTaskError(f"auxiliary task {spelling!r}: cannot read the part {piece!r} (write task or "
+                               "weight*task, e.g. fsp+0.5*rwp)")
+        name, weight = match["name"], match["weight"]
+        if name == BASELINE:
+            raise AuxTaskError(f"auxiliary task {spelling!r}: 'none' (the baseline, no OFENet) cannot be part of a "
+                               "combination")
+        if name in REFUSED_TASKS:
+            raise AuxTaskError(f"auxiliary task {name!r} is refused: {REFUSED_TASKS[name]}")
+        if name not in TASKS:
+            raise AuxTaskError(f"unknown auxiliary task {name!r}; choose one of {', '.join(task_names())}, or a "
+                               "weighted combination such as fsp+0.5*rwp")
+        if name in parts:
+            raise AuxTaskError(f"auxiliary task {spelling!r}: {name} is given twice")
+        try:
+            value = 1.0 if weight is None else float(weight)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and value > 0):
+            raise AuxTaskError(f"auxiliary task {spelling!r}: the weight of {name} must be a positive number, "
+                               f"not {weight!r}")
+        parts[name] = value
+    return Objective(tuple((TASKS[name], parts[name]) for name in sorted(parts)))
+
+
+def task_names() -> tuple[str, ...]:
+    """The baseline and every registered task, in the registry's order."""
+    return (BASELINE, *TASKS)
+
+
+def canonical(spelling: str) -> str:
+    """The one spelling of a task or combination (``rwp+fsp`` -> ``fsp+rwp``); ``none`` stays ``none``."""
+    return BASELINE if spelling.strip() == BASELINE else parse_objective(spelling).name
+
+
 def check_task(task: str) -> str:
-    if task in REFUSED_TASKS:
-        raise AuxTaskError(f"auxiliary task {task!r} is refused: {REFUSED_TASKS[task]}")
-    if task not in AUX_TASKS:
-        raise AuxTaskError(f"unknown auxiliary task {task!r}; choose one of {', '.join(AUX_TASKS)}")
-    return task
+    """``task`` in its canonical spelling, or an AuxTaskError that names the bad part."""
+    return canonical(task)
+
+
+def order(names: Iterable[str]) -> list[str]:
+    """Tasks as the report lists them: the baseline, the registry's tasks, then combinations by name."""
+    singles = {name: i for i, name in enumerate(task_names())}
+    return sorted(set(names), key=lambda name: (name not in singles, singles.get(name, 0), name))
+
+
+def color(name: str) -> str:
+    """A task's colour in the figures (combinations get one of their own, stable per name)."""
+    if name == BASELINE:
+        return BASELINE_COLOR
+    if name in TASKS:
+        return TASKS[name].color
+    return COMBINATION_COLORS[sum(map(ord, name)) % len(COMBINATION_COLORS)]
 
 
 def target_size(task: str, target_dim: int) -> int:
-    """Output width of OFENet's prediction head."""
-    return 1 if task == "rwp" else target_dim
+    """Width of OFENet's prediction head for ``task`` (a task or combination)."""
+    return parse_objective(task).width(target_dim)
 
 
 def aux_target(task: str, batch: Batch, target_dim: int) -> torch.Tensor:
     """The prediction target of ``task`` for each transition of ``batch``."""
-    if task == "rwp":
-        return batch.rew.unsqueeze(-1)
-    if task == "fsp":
-        return batch.next_obs[:, :target_dim]
-    if task == "fsdp":
-        return batch.next_obs[:, :target_dim] - batch.obs[:, :target_dim]
-    raise AuxTaskError(f"auxiliary task {task!r} has no prediction target")
+    return parse_objective(task).target(batch, target_dim)

@@ -8,6 +8,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from workers.agents import AGENTS, check_algo
 from workers.auxiliary import check_task
 from workers.envs import EnvPreset, preset_for, resolve_env_id
 from workers.her import HERConfig
@@ -16,7 +17,6 @@ from workers.presets import PRESET_HELP, PresetName, apply_preset
 from workers.sac import SACConfig
 from workers.td3 import TD3Config
 
-ALGOS = ("td3", "sac")
 # What a run can be scored by (SE80, normalised max return, the report, the tuner) -> its metric.
 ScoreName = Literal["return", "success_any", "success_rate"]
 SCORES = {name: f"eval/{name}" for name in typing.get_args(ScoreName)}
@@ -25,13 +25,8 @@ SCORE_HELP = ("what SE80, normalised max return, the report and the tuner use: r
               "FetchSlide, else return")
 
 
+AGENT_BLOCKS = ("td3", "sac")  # agents with a config block in a trial (and a spec); others take their defaults
 MAX_SEED = 2**32 - 1  # what every seeded library takes (numpy's legacy seeding, gymnasium spaces, Ray's int64)
-
-
-def check_algo(algo: str) -> str:
-    if algo not in ALGOS:
-        raise ValueError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}")
-    return algo
 
 
 class TrialConfig(BaseModel):
@@ -40,8 +35,9 @@ class TrialConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     env: str = Field(description="gymnasium id; the paper's -v2/-v1 ids are accepted as aliases")
-    algo: Literal["td3", "sac"] = Field(description="the agent")
-    aux: str = Field(description="auxiliary task: none (baseline, raw observations), rwp, fsp, fsdp")
+    algo: str = Field(description="the agent: td3, sac (or one registered with workers.agents.register_agent)")
+    aux: str = Field(description="auxiliary task: none (baseline, raw observations), rwp, fsp, fsdp, or a weighted "
+                     "combination such as fsp+rwp or fsp+0.5*rwp (stored in one canonical spelling)")
     seed: int = Field(ge=0, le=MAX_SEED, description="seeds torch, numpy, the envs and the replay buffer "
                       "(0 to 2^32 - 1)")
     her: bool = Field(False, description="hindsight experience replay (goal envs only)")
@@ -93,6 +89,11 @@ class TrialConfig(BaseModel):
     def _known_task(cls, aux: str) -> str:
         return check_task(aux)
 
+    @field_validator("algo")
+    @classmethod
+    def _known_algo(cls, algo: str) -> str:
+        return check_algo(algo)
+
     @field_validator("device")
     @classmethod
     def _device(cls, device: str) -> str:
@@ -104,14 +105,30 @@ class TrialConfig(BaseModel):
     def _consistent(self) -> TrialConfig:
         if self.checkpoint_every and not self.checkpoint_dir:
             raise ValueError("checkpoint_every needs a checkpoint_dir")
-        if self.warmup >= self.steps:
-            raise ValueError(f"warmup_steps {self.warmup:,} is not below steps {self.steps:,}: the whole trial would "
-                             "be random-policy steps")
-        if self.eval_every > self.steps:
-            default = "" if "eval_every" in self.model_fields_set else " (the default)"
-            raise ValueError(f"eval_every {self.eval_every:,}{default} is more than steps {self.steps:,}: the trial "
-                             "would be evaluated at its start and end only (set eval_every <= steps)")
+        for problem, explicit in self._step_problems():
+            if explicit:
+                raise ValueError(problem)
         return self
+
+    def _step_problems(self) -> list[tuple[str, bool]]:
+        """Warm-up or evaluation interval beyond the trial's steps, and whether the trial set that value
+        itself (an error) or took a default (a warning: ``warnings``)."""
+        out = []
+        if self.warmup > self.steps:
+            explicit = self.warmup_steps is not None
+            default = "" if explicit else f" (the default on {self.env})"
+            out.append((f"warmup_steps {self.warmup:,}{default} is more than steps {self.steps:,}: the whole trial "
+                        "would be random-policy steps (set warmup_steps below steps)", explicit))
+        if self.eval_every > self.steps:  # odd but not wrong (and a dumped config cannot tell a default): said
+            default = "" if "eval_every" in self.model_fields_set else " (the default)"
+            out.append((f"eval_every {self.eval_every:,}{default} is more than steps {self.steps:,}: the trial would "
+                        "be evaluated at its start and end only (set eval_every <= steps)", False))
+        return out
+
+    @property
+    def warnings(self) -> list[str]:
+        """What a default makes odd about this trial (said once before it runs, not refused)."""
+        return [problem for problem, explicit in self._step_problems() if not explicit]
 
     @property
     def env_preset(self) -> EnvPreset:
@@ -171,9 +188,14 @@ class TrialConfig(BaseModel):
         """Transitions per update: HER runs may use their own batch size."""
         return (self.her_config.batch_size or self.batch_size) if self.her else self.batch_size
 
-    def agent_config(self) -> TD3Config | SACConfig:
-        agent = self.td3 if self.algo == "td3" else self.sac
-        return agent.model_copy(update=self.her_config.agent_overrides()) if self.her else agent
+    def agent_config(self) -> BaseModel:
+        """The agent's hyperparameters: its block (``td3:``/``sac:``; a registered agent without a block:
+        its config's defaults), with HER's agent settings on HER runs (those its config has)."""
+        agent = getattr(self, self.algo, None) or AGENTS[self.algo].config()
+        if not self.her:
+            return agent
+        return agent.model_copy(update={k: v for k, v in self.her_config.agent_overrides().items()
+                                        if k in type(agent).model_fields})
 
     def resolved(self) -> dict[str, Any]:
         """The config with every default that depends on the env filled in (for tracking)."""
@@ -186,7 +208,11 @@ class TrialConfig(BaseModel):
             data.pop("her_config")
         data["env_kwargs"] = self.make_kwargs
         data["ofenet"] = {**data["ofenet"], "layers": self.ofenet_layers, "units": self.ofenet_units}
-        data.pop("sac" if self.algo == "td3" else "td3")
+        for name in AGENT_BLOCKS:
+            if name != self.algo:
+                data.pop(name)
+        if self.algo not in AGENT_BLOCKS:
+            data[self.algo] = self.agent_config().model_dump(mode="json")
         if not self.uses_ofenet:
             data.pop("ofenet")
         return data

@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import Iterator
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -19,6 +19,9 @@ from torch import nn
 from torch.nn import functional as F
 
 from workers.nets import adam
+
+if TYPE_CHECKING:
+    from workers.auxiliary import Objective
 
 log = logging.getLogger(__name__)
 ACTIVATIONS: dict[str, type[nn.Module]] = {"swish": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
@@ -154,8 +157,10 @@ class AuxLearner:
     says so once and the learner goes on eager.
     """
 
-    def __init__(self, ofenet: OFENet, cfg: OFENetConfig, *, compile: bool = False):
+    def __init__(self, ofenet: OFENet, cfg: OFENetConfig, *, objective: Objective | None = None,
+                 target_dim: int = 0, compile: bool = False):
         self.net = ofenet.eval()
+        self.objective, self.target_dim = objective, target_dim
         self.optimizer = adam(ofenet.parameters(), lr=cfg.lr)
         self._forward = torch.compile(ofenet.forward, dynamic=False) if compile else ofenet.forward
         self._compiled = compile
@@ -173,12 +178,16 @@ class AuxLearner:
     def update(self, obs: torch.Tensor, act: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
         """One auxiliary step with batch statistics (training-mode BatchNorm), then back to eval mode."""
         self.net.train()
-        loss = F.mse_loss(self._predict(obs, act), target)
+        prediction = self._predict(obs, act)
+        if self.objective is None:
+            loss, parts = F.mse_loss(prediction, target), {}
+        else:  # one task: its MSE; a combination: the weighted sum of each part's MSE
+            loss, parts = self.objective.loss(prediction, target, self.target_dim)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
         self.net.eval()
-        return {"aux/loss": loss.item()}
+        return {"aux/loss": loss.item(), **{f"aux/loss/{name}": part.item() for name, part in parts.items()}}
 
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}

@@ -141,6 +141,13 @@ class SAC:
                 soft_update(self.critic_target, self.critic, cfg.tau)
         return metrics
 
+    def modules(self) -> dict[str, nn.Module | torch.Tensor]:
+        return {"actor": self.actor, "critic": self.critic, "critic_target": self.critic_target,
+                "log_alpha": self.log_alpha}
+
+    def trained(self) -> tuple[str, ...]:
+        return ("actor", "critic", "log_alpha")
+
     def state_dict(self) -> dict:
         return {
             "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),

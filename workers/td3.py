@@ -98,6 +98,13 @@ class TD3:
                 metrics["train/actor_loss"] = actor_loss.item()
         return metrics
 
+    def modules(self) -> dict[str, nn.Module]:
+        return {"actor": self.actor, "actor_target": self.actor_target, "critic": self.critic,
+                "critic_target": self.critic_target}
+
+    def trained(self) -> tuple[str, ...]:
+        return ("actor", "critic")
+
     def state_dict(self) -> dict:
         return {
             "actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),

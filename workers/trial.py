@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from workers.auxiliary import aux_target, target_size
+from workers.agents import Agent, build_learners
 from workers.config import TrialConfig
 from workers.device import hardware, precision_disagreement, resolve_device, resolve_precision, update_context
 from workers.envs import make_env
@@ -37,8 +37,6 @@ from workers.guards import Diverged, check_array, check_metrics, check_parameter
 from workers.her import HerReplayBuffer
 from workers.ofenet import AuxLearner, Features, OFENet
 from workers.replay import Batch, ReplayBuffer, SegmentLog
-from workers.sac import SAC
-from workers.td3 import TD3
 
 log = logging.getLogger(__name__)
 
@@ -108,17 +106,11 @@ class Trial:
         self.act_low, self.act_scale = space.low.astype(np.float32), ((space.high - space.low) / 2).astype(np.float32)
 
         info = self.info
-        self.ofenet: OFENet | None = None
-        self.aux: AuxLearner | None = None
-        if cfg.uses_ofenet:
-            self.ofenet = OFENet(
-                info.obs_dim, info.act_dim, target_size(cfg.aux, info.target_dim),
-                layers=cfg.ofenet_layers, units=cfg.ofenet_units, cfg=cfg.ofenet,
-            ).to(self.device)
-            self.aux = AuxLearner(self.ofenet, cfg.ofenet, compile=cfg.compile)
-        self.features = Features(self.ofenet, info.obs_dim, info.act_dim)
-        agent_cls = TD3 if cfg.algo == "td3" else SAC
-        self.agent: TD3 | SAC = agent_cls(self.features, info.act_dim, cfg.agent_config(), self.device)
+        self.learners = build_learners(cfg, info.obs_dim, info.act_dim, info.target_dim, self.device)
+        self.ofenet: OFENet | None = self.learners.ofenet
+        self.aux: AuxLearner | None = self.learners.aux
+        self.features: Features = self.learners.features
+        self.agent: Agent = self.learners.agent
         capacity = min(cfg.buffer_size, cfg.steps)  # nothing beyond what the trial can fill
         replay_seed = reset_seed(cfg.seed, SeedStream.REPLAY)
         if cfg.her:
@@ -207,12 +199,7 @@ class Trial:
 
     def modules(self) -> dict[str, torch.nn.Module | torch.Tensor]:
         """Every network and learned tensor of the trial (what a parameter check walks)."""
-        found: dict[str, torch.nn.Module | torch.Tensor] = {
-            name: value for name, value in vars(self.agent).items()
-            if isinstance(value, torch.nn.Module | torch.Tensor)}
-        if self.ofenet is not None:
-            found["ofenet"] = self.ofenet
-        return found
+        return self.learners.modules()
 
     def _reset_episode(self) -> np.ndarray:
         obs, _ = self.env.reset(seed=reset_seed(self.cfg.seed, SeedStream.TRAIN_RESET, self.episode.index))
@@ -233,7 +220,7 @@ class Trial:
         return out
 
     def _aux_update(self, batch) -> dict[str, float]:
-        target = aux_target(self.cfg.aux, batch, self.info.target_dim)
+        target = self.aux.objective.target(batch, self.info.target_dim)
         return self.aux.update(batch.obs, batch.act, target)
 
     def _pretrain(self) -> dict[str, float]:
