@@ -48,11 +48,19 @@ FALLBACK_ENV = "HalfCheetah-v5"
 
 
 def steps_per_sec(cfg: TrialConfig) -> tuple[float, bool]:
-    """Measured training rate for the trial's (env, algo, OFENet or not, HER or not); False if assumed."""
+    """Measured training rate for the trial's (env, algo, OFENet or not, HER or not); False if assumed.
+
+    Any OFENet task, a weighted combination included, trains at the OFENet rate (the head's few extra
+    outputs cost nothing measurable). An agent without a measured rate (a registered third one) is priced
+    at the slowest measured agent of the same env and OFENet use, and marked as assumed."""
     rate = STEPS_PER_SEC.get((cfg.resolved_env, cfg.algo, cfg.uses_ofenet, cfg.her))
-    if rate is None:
-        return STEPS_PER_SEC[(FALLBACK_ENV, cfg.algo, cfg.uses_ofenet, False)], False
-    return rate, True
+    if rate is not None:
+        return rate, True
+    for env, her in ((cfg.resolved_env, cfg.her), (FALLBACK_ENV, False)):
+        rates = [r for (e, _, ofenet, h), r in STEPS_PER_SEC.items() if (e, ofenet, h) == (env, cfg.uses_ofenet, her)]
+        if rates:
+            return STEPS_PER_SEC.get((env, cfg.algo, cfg.uses_ofenet, her), min(rates)), False
+    raise AssertionError("the fallback environment has measured rates")
 
 
 def trial_seconds(cfg: TrialConfig) -> float:

@@ -77,6 +77,8 @@ class GridAxes(_Strict):
         check = {"env": resolve_env_id, "algo": check_algo, "aux": check_task}[info.field_name]
         for value in values:
             check(value)
+        if info.field_name == "aux":  # one spelling per task combination: rwp+fsp and fsp+rwp are one cell
+            values = [check_task(value) for value in values]
         return _unique(values, info.field_name)
 
     @field_validator("seed")
@@ -283,8 +285,8 @@ class GridSpec(_Strict):
         """Train fields of env's (and algo's) trials: spec, spec's algo block, env override, its algo block."""
         override = self.overrides.get(env) or Override()
         layers = [self.train, override.train] if algo is None else \
-            [self.train, getattr(self, algo), override.train, getattr(override, algo)]
-        return {k: v for layer in layers for k, v in _train_fields(layer).items()}
+            [self.train, getattr(self, algo, None), override.train, getattr(override, algo, None)]
+        return {k: v for layer in layers if layer is not None for k, v in _train_fields(layer).items()}
 
     def trials(self) -> list[TrialConfig]:
         """The grid in a stable order: block, env, algo, her, aux, seed."""

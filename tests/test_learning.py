@@ -16,7 +16,7 @@ def test_td3_improves_quickly_on_pendulum():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["td3", "sac"])
-@pytest.mark.parametrize("aux", ["none", "fsp"])
+@pytest.mark.parametrize("aux", ["none", "fsp", "fsp+rwp"])
 def test_solves_pendulum_within_15k_steps(algo, aux):
     # Public TD3/SAC solve Pendulum (mean eval return >= -200) within about 10-15k steps.
     cfg = TrialConfig(env="Pendulum-v1", algo=algo, aux=aux, seed=0, steps=15_000, eval_every=1000,
