@@ -19,6 +19,7 @@ from orchestrator.scoring import RunData, score_runs
 from orchestrator.tracking.readback import RunRecord
 from workers.auxiliary import order as order_tasks
 from workers.auxiliary import task_names
+from workers.config import CellKey
 from workers.metrics import Curve, Reference
 
 
@@ -52,6 +53,10 @@ class Cell:
     """The scorer's note on the group's reference ("" when all is well)."""
     reference: Reference | None = None
     """The group's R0 / Rmax; None: the group is not scored (``note`` says why)."""
+
+    @property
+    def key(self) -> CellKey:
+        return CellKey(self.group.env, self.group.algo, self.group.her, self.aux)
 
     @property
     def unscored_reason(self) -> str:
@@ -117,7 +122,7 @@ def missing_runs(runs: Sequence[RunRecord], expected: dict[tuple, int] | None) -
     """(env, algo, her, aux) -> how many of the spec's trials have no run yet (none without a spec)."""
     present: dict[tuple, int] = {}
     for r in runs:
-        present[(r.env, r.algo, r.her, r.aux)] = present.get((r.env, r.algo, r.her, r.aux), 0) + 1
+        present[r.cell] = present.get(r.cell, 0) + 1
     return {k: n - present.get(k, 0) for k, n in (expected or {}).items() if n > present.get(k, 0)}
 
 

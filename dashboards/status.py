@@ -83,11 +83,11 @@ def grid_status(record: ExperimentRecord) -> GridStatus:
     notes = [] if trials is not None else ["no grid spec on a parent run: pending trials and totals unknown"]
     by_cell: dict[tuple, list[RunRecord]] = {}
     for run in record.runs:
-        by_cell.setdefault((run.env, run.algo, run.her, run.aux), []).append(run)
+        by_cell.setdefault(run.cell, []).append(run)
     planned: dict[tuple, list[TrialConfig]] = {}
     for cfg in trials or []:
-        planned.setdefault((cfg.env, cfg.algo, cfg.her, cfg.aux), []).append(cfg)
-    scores = {(c.group.env, c.group.algo, c.group.her, c.aux): c for c in score_cells(record.runs, record.expected)}
+        planned.setdefault(cfg.cell, []).append(cfg)
+    scores = {c.key: c for c in score_cells(record.runs, record.expected)}
     keys = sorted(set(by_cell) | set(planned), key=lambda k: (k[0], k[1], k[2], task_rank(k[3])))
     cells = []
     for key in keys:

@@ -42,7 +42,7 @@ from orchestrator.spec import RESUMABLE_CHANGES, GridSpec
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri
 from orchestrator.trainable import run_trial_on_tune
-from workers.config import TrialConfig
+from workers.config import TrialConfig, checkpoint_interval
 from workers.envs import env_info
 
 log = logging.getLogger("auxrl")
@@ -254,7 +254,7 @@ def footprints(spec: GridSpec) -> dict[str, Footprint]:
         if cell not in cells:
             info = env_info(cfg.env, cfg.make_kwargs)
             cells[cell] = footprint(cfg, info.obs_dim, info.act_dim, info.target_dim,
-                                    spec.execution.checkpoint_every or cfg.eval_every)
+                                    checkpoint_interval(cfg, spec.execution.checkpoint_every))
         out[cfg.key] = cells[cell]
     return out
 

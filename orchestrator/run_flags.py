@@ -15,7 +15,7 @@ from pydantic.fields import FieldInfo
 
 from orchestrator.errors import UserError
 from workers.agents import AGENTS
-from workers.config import TrialConfig, describe_validation_error
+from workers.config import TrialConfig, checkpoint_interval, describe_validation_error
 
 EXECUTION = ("device", "threads", "checkpoint_dir", "checkpoint_every")  # where it runs, not what it computes
 PARTS = ("ofenet", "td3", "sac")  # nested models whose scalar fields become --PART-FIELD
@@ -133,9 +133,10 @@ def trial_config_from_args(args: argparse.Namespace) -> TrialConfig:
                 data[name] = part
         elif name in given:
             data[name] = given[name]
-    if data.get("checkpoint_dir") and "checkpoint_every" not in data:
-        data["checkpoint_every"] = data.get("eval_every", TrialConfig.model_fields["eval_every"].default)
     try:
-        return TrialConfig(**data)
+        cfg = TrialConfig(**data)
     except ValidationError as err:
         raise UserError(describe_validation_error(err)) from None
+    if cfg.checkpoint_dir and cfg.checkpoint_every is None:  # a checkpoint directory: checkpoints by the one rule
+        cfg = cfg.model_copy(update={"checkpoint_every": checkpoint_interval(cfg)})
+    return cfg

@@ -20,7 +20,7 @@ from typing import Any
 
 from ray import tune
 
-from workers.config import TrialConfig
+from workers.config import TrialConfig, checkpoint_interval
 from workers.guards import Diverged
 from workers.trial import CHECKPOINT_FILE, Evaluation, Trial
 
@@ -28,7 +28,7 @@ from workers.trial import CHECKPOINT_FILE, Evaluation, Trial
 def run_trial_on_tune(config: dict[str, Any]) -> None:
     grid = config["grid"]
     cfg = TrialConfig.model_validate(grid["trial"])
-    checkpoint_every = int(grid.get("checkpoint_every") or cfg.eval_every)
+    checkpoint_every = checkpoint_interval(cfg, grid.get("checkpoint_every"))
     # The buffer's segments live beside the grid's Tune storage (the same path on every node), outside
     # the checkpoint directories: each checkpoint writes only what was added since the last one.
     segments = grid.get("segments_dir")

@@ -131,9 +131,8 @@ def cells(spec: GridSpec) -> list[TrialConfig]:
     """One representative trial config per OFENet cell (seed set per trial by tune.seeds)."""
     seen: dict[tuple, TrialConfig] = {}
     for cfg in spec.trials():
-        key = (cfg.env, cfg.algo, cfg.aux, cfg.her)
-        if cfg.uses_ofenet and key not in seen:
-            seen[key] = cfg
+        if cfg.uses_ofenet and cfg.cell not in seen:
+            seen[cfg.cell] = cfg
     return list(seen.values())
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typing
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -27,6 +27,22 @@ SCORE_HELP = ("what SE80, normalised max return, the report and the tuner use: r
 
 AGENT_BLOCKS = ("td3", "sac")  # agents with a config block in a trial (and a spec); others take their defaults
 MAX_SEED = 2**32 - 1  # what every seeded library takes (numpy's legacy seeding, gymnasium spaces, Ray's int64)
+
+
+class CellKey(NamedTuple):
+    """A grid's cell: the trials that differ only in their seed (SE80's unit is (env, algo, her);
+    a cell adds the task). The one key readback, analysis, status and tuning group by."""
+
+    env: str
+    algo: str
+    her: bool
+    aux: str
+
+
+def checkpoint_interval(cfg: TrialConfig, every: int | None = None) -> int:
+    """Env steps between a trial's checkpoints: ``every`` (a grid's execution.checkpoint_every), else the
+    trial's own checkpoint_every, else every evaluation. The one rule for auxrl run, grids and costs."""
+    return int(every or cfg.checkpoint_every or cfg.eval_every)
 
 
 class TrialConfig(BaseModel):
@@ -170,6 +186,10 @@ class TrialConfig(BaseModel):
     @property
     def uses_ofenet(self) -> bool:
         return self.aux != "none"
+
+    @property
+    def cell(self) -> CellKey:
+        return CellKey(self.env, self.algo, self.her, self.aux)
 
     @property
     def key(self) -> str:

@@ -17,11 +17,12 @@ from orchestrator.tracking.store import (
     TrackingError,
     client_for,
     history_curve,
+    limit_http_retries,
     resolve_tracking_uri,
     store_error,
     unreachable,
 )
-from workers.config import TrialConfig
+from workers.config import CellKey, TrialConfig
 from workers.metrics import Curve
 
 RATE = "time/steps_per_sec"
@@ -51,6 +52,10 @@ class RunRecord:
     failure_reason: str | None = None
     """Why it failed (tag ``failure_reason``): "diverged at step N: <metric> is nan" for a diverged run."""
 
+    @property
+    def cell(self) -> CellKey:
+        return CellKey(self.env, self.algo, self.her, self.aux)
+
     def data(self) -> RunData:
         """The run as the scorer sees it (orchestrator.scoring)."""
         return RunData(key=self.run_id, env=self.env, algo=self.algo, her=self.her, aux=self.aux, seed=self.seed,
@@ -79,9 +84,7 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None, allow_e
     if error := unreachable(uri):
         raise error
     if uri.startswith("http"):
-        # Fail in seconds, not after MLflow's default minutes of retries.
-        os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
-        os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+        limit_http_retries("reader")  # fail in seconds, not after MLflow's default minutes of retries
     elif uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).exists():
         raise TrackingError(f"no MLflow store at {uri}")
     try:
@@ -126,7 +129,7 @@ def expected_counts(spec_text: str | None) -> dict[tuple, int] | None:
         return None
     counts: dict[tuple, int] = {}
     for t in trials:
-        key = (t.env, t.algo, t.her, t.aux)
+        key = t.cell
         counts[key] = counts.get(key, 0) + 1
     return counts
 

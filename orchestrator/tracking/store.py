@@ -196,8 +196,14 @@ def log_params(client: MlflowClient, run_id: str, params: Iterable[tuple[str, st
         client.log_batch(run_id, params=items[i:i + MAX_PARAMS_PER_BATCH])
 
 
-def limit_http_retries() -> None:
-    """Keep MLflow's own retries short in a driver: a call into a down server blocks Tune's loop
-    for as long as they last (7 retries by default, about 2 minutes); the Outbox retries instead."""
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
+# MLflow's own HTTP retries and timeout (seconds) per kind of caller. A driver keeps them short: a call into
+# a down server blocks Tune's loop for as long as they last (7 retries by default, about 2 minutes), and its
+# Outbox retries instead. A reader (report, status) fails in seconds: nothing is lost by asking again.
+HTTP_SETTINGS = {"driver": (2, 30), "reader": (0, 10)}
+
+
+def limit_http_retries(caller: str = "driver") -> None:
+    """The one place MLflow's HTTP retry settings are made (a user's own environment values win)."""
+    retries, timeout = HTTP_SETTINGS[caller]
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", str(retries))
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", str(timeout))
