@@ -430,6 +430,12 @@ class Trial:
         where = Path(segments) if segments else Path(path).parent / SEGMENTS
         self.load_state_dict(state, SegmentLog(where))
 
+    @staticmethod
+    def checkpoint_step(path: str | os.PathLike) -> int:
+        """The env step a checkpoint file was taken at (read without building a trial; any error of
+        an unreadable file is raised)."""
+        return int(torch.load(path, map_location="cpu", weights_only=False, mmap=True)["step"])
+
     def close(self) -> None:
         self.env.close()
         for env in self.eval_envs:

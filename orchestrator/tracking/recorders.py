@@ -1,13 +1,17 @@
 """The recorders besides the grid's: ``StudyRecorder`` (an Optuna study: a parent run, a child run
-per Optuna trial) and ``RunRecorder`` (``auxrl run``'s one run). Both write through an ``Outbox``
+per Optuna trial) and ``RunRecorder`` (``auxrl run``'s one run, with ``RunHandle``, the record in its
+checkpoint directory that lets ``--resume`` continue that run). Both write through an ``Outbox``
 like ``GridRecorder``, so an outage of the tracking server is met the same way everywhere."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
 from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 from mlflow.entities import Metric, Param, RunTag
@@ -27,19 +31,85 @@ from orchestrator.tracking.store import (
 from workers.config import TrialConfig
 
 log = logging.getLogger("auxrl")
+RUN_FILE = "auxrl-run.json"  # beside an ``auxrl run`` checkpoint: the MLflow run it belongs to (RunHandle)
+RUN_FORMAT = 1  # of RUN_FILE; bump when RunHandle changes
+
+
+class UnreadableHandle(ValueError):
+    """A RUN_FILE that cannot be read, or of another format (its message says which)."""
+
+
+@dataclass(frozen=True)
+class RunHandle:
+    """``auxrl-run.json``: which MLflow run (in which store and experiment) a checkpoint directory's
+    trial records into, written when the run is created, so that ``auxrl run --resume`` continues
+    that run instead of starting a second one."""
+
+    run_id: str
+    tracking_uri: str
+    experiment: str
+    format: int = RUN_FORMAT
+
+    def write(self, directory: str | os.PathLike) -> None:
+        path = Path(directory) / RUN_FILE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(asdict(self), indent=2) + "\n")
+        os.replace(tmp, path)
+
+    @classmethod
+    def read(cls, directory: str | os.PathLike) -> RunHandle | None:
+        """The directory's handle; None when it has none; UnreadableHandle when it cannot be read."""
+        path = Path(directory) / RUN_FILE
+        if not path.exists():
+            return None
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as err:
+            raise UnreadableHandle(f"{path} cannot be read ({type(err).__name__})") from None
+        found = data.get("format") if isinstance(data, dict) else None
+        if found != RUN_FORMAT:
+            raise UnreadableHandle(f"{path} is of format {found} (this auxrl reads {RUN_FORMAT})")
+        try:
+            return cls(**data)
+        except TypeError:
+            raise UnreadableHandle(f"{path} does not hold a run handle") from None
+
+
+def run_exists(tracking_uri: str, run_id: str) -> bool:
+    """Whether the store holds run ``run_id`` (not deleted)."""
+    from mlflow.exceptions import MlflowException
+
+    try:
+        return client_for(tracking_uri).get_run(run_id).info.lifecycle_stage != "deleted"
+    except MlflowException:
+        return False
 
 
 class RunRecorder:
     """``auxrl run``'s MLflow run: metrics buffered into batches of at most ``MAX_BATCH``, sent
-    through an outbox every ``flush_seconds`` (and at each evaluation and at the end)."""
+    through an outbox every ``flush_seconds`` (and at each evaluation and at the end).
+
+    With ``handle_dir`` (the trial's checkpoint directory) the run's ``RunHandle`` is written there
+    once the run exists. With ``resume_run`` that run is continued instead of a new one created: set
+    RUNNING again, and metric points at steps it already holds (logged after the checkpoint the trial
+    resumed from, before it was killed) dropped, so the run keeps one point per step. ``supersedes``:
+    a run of the same checkpoint directory killed before its first checkpoint, ended KILLED here if
+    it is still RUNNING (its trial starts again from step 0 in this run).
+    """
 
     def __init__(self, cfg: TrialConfig, *, tracking_uri: str | None = None, experiment: str = DEFAULT_EXPERIMENT,
-                 flush_seconds: float = 10.0):
+                 flush_seconds: float = 10.0, handle_dir: str | os.PathLike | None = None,
+                 resume_run: str | None = None, supersedes: str | None = None):
         self.tracking_uri = resolve_tracking_uri(tracking_uri)
         self.client = client_for(self.tracking_uri)
         self.cfg, self.flush_seconds = cfg, flush_seconds
+        self.experiment = experiment
         self.experiment_id = get_or_create_experiment(self.client, experiment)
+        self.handle_dir, self.resume_run, self.supersedes = handle_dir, resume_run, supersedes
         self.run_id: str | None = None
+        self._logged: dict[str, int] = {}  # metric -> last step the resumed run held before this session
+        self._params: dict[str, str] = {}  # the params the run holds (MLflow params never change)
         self._pending: list[list] = []
         self._last_flush = time.monotonic()
         self._outbox = Outbox(self.tracking_uri, self._send)
@@ -49,7 +119,8 @@ class RunRecorder:
 
     def log(self, step: int, metrics: Mapping[str, float]) -> None:
         now_ms = int(time.time() * 1000)
-        self._pending.extend(metric(key, value, step, now_ms) for key, value in metrics.items())
+        self._pending.extend(metric(key, value, step, now_ms) for key, value in metrics.items()
+                             if step > self._logged.get(key, -1))
         if len(self._pending) >= MAX_BATCH or time.monotonic() - self._last_flush > self.flush_seconds:
             self.flush()
 
@@ -61,8 +132,10 @@ class RunRecorder:
         return self._outbox.flush(wait)
 
     def describe(self, params: Mapping[str, str], tags: Mapping[str, str]) -> None:
-        """What the trial found out about itself once built (precision used, CPU): params and tags."""
-        self._outbox.put(Write("log_batch", None, {"params": list(params.items()), "tags": list(tags.items())}))
+        """What the trial found out about itself once built (precision used, CPU): params and tags. A
+        resumed run keeps the params of its first session (a resume on another machine: its tags say so)."""
+        fresh = [[k, v] for k, v in params.items() if k not in self._params]
+        self._outbox.put(Write("log_batch", None, {"params": fresh, "tags": list(tags.items())}))
 
     def diverged(self, step: int, reason: str, *, wait: float = 60.0) -> bool:
         """End the run FAILED as diverged at ``step`` (reason and step as tags)."""
@@ -81,12 +154,45 @@ class RunRecorder:
     def _send(self, write: Write) -> None:
         if write.op == "create":
             if self.run_id is None:
-                cfg = self.cfg
-                self.run_id = self.client.create_run(self.experiment_id, run_name=cfg.run_name,
-                                                     tags=trial_tags(cfg)).info.run_id
-                log_params(self.client, self.run_id, flatten(cfg.resolved()).items())
+                self._reopen() if self.resume_run else self._create()
             return
-        send_write(self.client, self.run_id, write)
+        send_write(self.client, write.key or self.run_id, write)
+
+    def _create(self) -> None:
+        cfg = self.cfg
+        run_id = self.client.create_run(self.experiment_id, run_name=cfg.run_name, tags=trial_tags(cfg)).info.run_id
+        params = flatten(cfg.resolved())
+        log_params(self.client, run_id, params.items())
+        self._params, self.run_id = params, run_id
+        self._write_handle()
+        if self.supersedes and run_exists(self.tracking_uri, self.supersedes) and \
+                self.client.get_run(self.supersedes).info.status == "RUNNING":
+            self._outbox.put(Write("log_batch", self.supersedes, {"tags": [[
+                "failure_reason", f"killed before its first checkpoint; run again from step 0 as run {run_id}"]]}))
+            self._outbox.put(Write("set_terminated", self.supersedes, {"status": "KILLED"}))
+
+    def _reopen(self) -> None:
+        """Continue ``resume_run``: RUNNING again, the last step of each metric it holds, the params it
+        lacks (and, as the tag ``auxrl.resumed_with``, the ones this session changed: ``steps`` when a
+        resume extends the trial)."""
+        run = self.client.get_run(self.resume_run)
+        self._logged = {name: max(m.step for m in self.client.get_metric_history(run.info.run_id, name))
+                        for name in run.data.metrics}
+        held, wanted = dict(run.data.params), flatten(self.cfg.resolved())
+        log_params(self.client, run.info.run_id, [(k, v) for k, v in wanted.items() if k not in held])
+        changed = ", ".join(f"{k}={v} (was {held[k]})" for k, v in wanted.items() if k in held and held[k] != v)
+        if changed:
+            self.client.set_tag(run.info.run_id, "auxrl.resumed_with", changed[:5000])
+        if "failure_reason" in run.data.tags:  # why the last session ended (Ctrl-C, a crash) no longer holds
+            self.client.delete_tag(run.info.run_id, "failure_reason")
+        self.client.update_run(run.info.run_id, status="RUNNING")
+        self._params, self.run_id = {**wanted, **held}, run.info.run_id
+        self._write_handle()
+
+    def _write_handle(self) -> None:
+        if self.handle_dir is not None:
+            RunHandle(run_id=self.run_id, tracking_uri=self.tracking_uri, experiment=self.experiment).write(
+                self.handle_dir)
 
 
 class StudyRecorder:
