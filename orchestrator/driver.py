@@ -25,6 +25,7 @@ from typing import Any
 from ray import tune
 from tqdm.auto import tqdm
 
+from orchestrator.checkpoints import replace_missing
 from orchestrator.costs import (
     GIB,
     KEEP_CHECKPOINTS,
@@ -167,6 +168,9 @@ class RecordingCallback(tune.Callback):
         self.recorder.flush()  # retries buffered writes once due (returns at once during an outage)
 
     def on_trial_start(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        # Tune restores the trial right after this call: a checkpoint its saved state names that is gone
+        # (a driver SIGKILLed between Tune's snapshots) is replaced by one that exists, not failed on.
+        replace_missing(trial, self.key(trial))
         self.recorder.start(self.key(trial))
         self._refresh(trials)
 
@@ -174,6 +178,8 @@ class RecordingCallback(tune.Callback):
         key = self.key(trial)
         if "run_params" in result:
             self.recorder.describe(key, result["run_params"], result.get("run_tags", {}))
+        for note in result.get("notes", ()):  # e.g. the checkpoint it skipped as unreadable
+            log.warning("trial %s: %s", key, note)
         self.recorder.log_records(key, result.get("records", []))
         if reason := result.get("diverged"):
             self.recorder.diverged(key, int(result["diverged_at"]), reason)

@@ -1,9 +1,16 @@
-"""Joining Ray from a driver: the environment Tune runs in here, and ``init_ray``."""
+"""Joining Ray from a driver: the environment Tune runs in here, ``init_ray``, and the clean-up of what
+a killed driver's local Ray left behind."""
 
 from __future__ import annotations
 
 import logging
 import os
+import re
+import signal
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger("auxrl")
 
 
 def configure_environment() -> None:
@@ -19,6 +26,16 @@ def configure_environment() -> None:
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     # With Tune's file loggers off, its result analysis warns that it found no result files.
     logging.getLogger("ray.tune.analysis.experiment_analysis").setLevel(logging.ERROR)
+    # Tune logs each failed attempt of a trial with the remote traceback; the driver's callback says the
+    # same in one line ("trial KEY failed (reason); retrying") and the traceback stays in the trial's error.txt.
+    controller = logging.getLogger("ray.tune.execution.tune_controller")
+    if not any(isinstance(f, _TrialFailureTraceback) for f in controller.filters):
+        controller.addFilter(_TrialFailureTraceback())
+
+
+class _TrialFailureTraceback(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Trial task failed for trial")
 
 
 def init_ray(address: str | None = None, **kwargs) -> None:
@@ -33,6 +50,7 @@ def init_ray(address: str | None = None, **kwargs) -> None:
     configure_environment()
     if ray.is_initialized():
         return
+    stop_strays()
     address = address or os.environ.get("RAY_ADDRESS") or None
     try:
         ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
@@ -45,3 +63,82 @@ def init_ray(address: str | None = None, **kwargs) -> None:
                         f"{first_line(err, 120)}") from None
     except ConnectionError as err:
         raise UserError(f"cannot join the Ray cluster at {address}: {first_line(err)}") from None
+
+
+@dataclass(frozen=True)
+class Stray:
+    """A process of a local Ray session whose driver is dead, left running under PID 1."""
+
+    pid: int
+    name: str  # ray::DashboardAgent, ray::RuntimeEnvAgent, ...
+    session: str  # session_<date>_<driver pid>
+
+    @property
+    def driver_pid(self) -> int:
+        return int(self.session.rsplit("_", 1)[-1])
+
+
+_SESSION = re.compile(r"/(session_\d{4}-\d{2}-\d{2}_\d{2}-\d{2}-\d{2}_\d+_(\d+))/")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def strays() -> list[Stray]:
+    """This user's Ray processes that outlived their session: ``ray::`` processes re-parented to PID 1
+    of a session whose driver (the pid that names the session directory: the process that started the
+    local Ray) is gone and whose raylet and GCS are gone too. A live cluster's processes (a raylet or GCS
+    of their session runs: ``ray start`` exits once it started them) are never listed. Ray's agents stay
+    behind so when a driver is SIGKILLed, and ignore SIGTERM. Linux only (/proc); elsewhere none are found."""
+    candidates, live = [], set()
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            if proc.stat().st_uid != os.getuid():
+                continue
+            args = (proc / "cmdline").read_bytes().split(b"\0")
+            name = args[0].decode(errors="replace").strip()
+            if name.endswith(("/raylet", "/gcs_server")):  # a session that still runs
+                live.update(m.group(1) for m in _SESSION.finditer(b" ".join(args).decode(errors="replace") + "/"))
+                continue
+            if not name.startswith("ray::"):
+                continue
+            status = (proc / "status").read_text()
+            if re.search(r"^PPid:\s*1$", status, re.M) is None or re.search(r"^State:\s*Z", status, re.M):
+                continue
+            links = " ".join(os.readlink(fd) for fd in (proc / "fd").iterdir() if fd.is_symlink())
+        except OSError:  # gone meanwhile, or not readable: not ours to touch
+            continue
+        if session := _SESSION.search(links + "/"):
+            candidates.append(Stray(pid=int(proc.name), name=name, session=session.group(1)))
+    return [c for c in candidates if c.session not in live and not _alive(c.driver_pid)]
+
+
+def stop_strays() -> None:
+    """SIGKILL the processes a killed driver's local Ray left behind (``strays``; SIGTERM does not stop
+    them), each session said in one line; where that is not allowed, say how."""
+    left = strays()
+    for session in sorted({s.session for s in left}):
+        procs = [s for s in left if s.session == session]
+        stopped, refused = [], []
+        for proc in procs:
+            try:
+                os.kill(proc.pid, signal.SIGKILL)
+                stopped.append(proc)
+            except ProcessLookupError:
+                pass
+            except PermissionError:
+                refused.append(proc)
+        what = ", ".join(f"{p.name.removeprefix('ray::')} {p.pid}" for p in stopped)
+        if stopped:
+            log.warning("stopped %d processes that Ray session %s left behind when its driver (pid %d) was killed: "
+                        "%s", len(stopped), session, procs[0].driver_pid, what)
+        if refused:
+            log.warning("Ray session %s (driver pid %d, killed) left processes this user cannot stop; stop them "
+                        "with: kill -9 %s", session, procs[0].driver_pid, " ".join(str(p.pid) for p in refused))

@@ -9,7 +9,12 @@ and the crash are reported again; the driver drops points it already logged.
 A trial that diverges (workers.guards) does not raise to Tune: a retry from its last checkpoint
 would diverge again. Its last report says ``diverged`` (the reason) and the driver records it
 FAILED. The first report carries the trial's ``run_params`` (precision used, CPU model and ISA)
-and ``run_tags`` (why ``precision: auto`` fell back to fp32) for its MLflow run.
+and ``run_tags`` (why ``precision: auto`` fell back to fp32) for its MLflow run, and ``notes``: lines
+for the driver to print (the worker's own log does not reach the user's terminal).
+
+A checkpoint that does not load (a corrupt or deleted file) is not the end of the trial: it resumes
+from the newest older checkpoint of the trial that loads (orchestrator/checkpoints.py) and its first
+report says so. With none readable it fails, naming each checkpoint and why.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ from typing import Any
 
 from ray import tune
 
+from orchestrator.checkpoints import name_of, older_checkpoints
+from orchestrator.errors import first_line
 from workers.config import TrialConfig
 from workers.guards import Diverged
 from workers.trial import CHECKPOINT_FILE, Evaluation, Trial
@@ -32,14 +39,11 @@ def run_trial_on_tune(config: dict[str, Any]) -> None:
     # The buffer's segments live beside the grid's Tune storage (the same path on every node), outside
     # the checkpoint directories: each checkpoint writes only what was added since the last one.
     segments = grid.get("segments_dir")
-    trial = Trial(cfg)
     checkpoint = tune.get_checkpoint()
-    if checkpoint is not None:
-        with checkpoint.as_directory() as directory:
-            trial.load(Path(directory) / CHECKPOINT_FILE, segments=segments)
+    trial, notes = (Trial(cfg), []) if checkpoint is None else _restored(cfg, checkpoint, segments)
     records: list[tuple[int, dict[str, float]]] = []
     last_checkpoint = trial.step
-    described = {"run_params": trial.run_params, "run_tags": trial.run_tags}
+    described = {"run_params": trial.run_params, "run_tags": trial.run_tags, "notes": notes}
 
     def on_evaluation(current: Trial, evaluation: Evaluation) -> None:
         nonlocal records, last_checkpoint, described
@@ -61,3 +65,25 @@ def run_trial_on_tune(config: dict[str, Any]) -> None:
                      "diverged_at": err.step})
     finally:
         trial.close()
+
+
+class NoReadableCheckpoint(RuntimeError):
+    """None of a trial's checkpoints loads (the message names each and why)."""
+
+
+def _restored(cfg: TrialConfig, checkpoint: tune.Checkpoint, segments: str | None) -> tuple[Trial, list[str]]:
+    """The trial restored from ``checkpoint``, else from the newest older one that loads; and the note
+    saying which it skipped. A failed load may leave a trial half-restored: each try builds it anew."""
+    failures = []
+    for candidate in [checkpoint, *older_checkpoints(checkpoint)]:
+        trial = Trial(cfg)
+        try:
+            with candidate.as_directory() as directory:
+                trial.load(Path(directory) / CHECKPOINT_FILE, segments=segments)
+        except Exception as err:
+            trial.close()
+            failures.append(f"{name_of(candidate.path)} unreadable ({first_line(err, 160)})")
+            continue
+        notes = [f"{'; '.join(failures)}: resuming from {name_of(candidate.path)}"] if failures else []
+        return trial, notes
+    raise NoReadableCheckpoint(f"no checkpoint of this trial loads: {'; '.join(failures)}")
