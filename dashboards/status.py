@@ -142,8 +142,11 @@ def render(status: GridStatus) -> str:
     lines.append(f"{summary}; {done:,} of {total:,} env steps ({done / max(total, 1):.0%})")
     eta = status.eta_seconds
     if status.done:
-        ended = [f"{counts['failed']} failed: auxrl submit SPEC --resume retries them"] if counts["failed"] else []
-        ended += [f"{counts['diverged']} diverged: auxrl report names where"] if counts["diverged"] else []
+        # What `auxrl submit SPEC --resume` then does (orchestrator.driver.submit): it runs the failed trials
+        # again from their last checkpoints, and never the diverged ones (they would diverge again).
+        ended = [f"{counts['failed']} failed: auxrl submit SPEC --resume retries them from their last checkpoints"] \
+            if counts["failed"] else []
+        ended += [f"{counts['diverged']} diverged, not retried: auxrl report names where"] if counts["diverged"] else []
         lines.append("nothing left to run" + (f" ({'; '.join(ended)})" if ended else ""))
     elif eta is None:
         lines.append("ETA: unknown (no trial is running now)")

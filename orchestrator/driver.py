@@ -171,6 +171,8 @@ class RecordingCallback(tune.Callback):
         # Tune restores the trial right after this call: a checkpoint its saved state names that is gone
         # (a driver SIGKILLed between Tune's snapshots) is replaced by one that exists, not failed on.
         replace_missing(trial, self.key(trial))
+        if self.recorder.status(self.key(trial)) == "FAILED":  # a failed trial retried by --resume
+            self.recorder.untag(self.key(trial), "failure_reason")
         self.recorder.start(self.key(trial))
         self._refresh(trials)
 
@@ -320,6 +322,16 @@ def _check_resumable(experiment_path: str, digest: str) -> GridState:
     return state
 
 
+def errored_trials(experiment_path: str) -> list[str]:
+    """Keys of the trials Tune's saved state holds as failed (status ERROR): the ones a restore with
+    ``resume_errored`` runs again."""
+    try:
+        trials = tune.ExperimentAnalysis(experiment_path).trials
+    except Exception:  # no readable Tune state: nothing Tune would retry
+        return []
+    return sorted(t.config["grid"]["key"] for t in trials if t.status == "ERROR")
+
+
 def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracking_uri: str | None = None,
            resume: bool = False, max_concurrent: int | None = None, progress: bool = True,
            ray_init_kwargs: dict | None = None) -> SubmitResult:
@@ -341,9 +353,17 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
                           f"--resume, or rename the grid (name:) / remove that directory")
     previous = _check_resumable(experiment_path, digest) if resume else None
     if previous is not None and previous.finished:
-        return SubmitResult(finished=previous.trials_finished, failed=previous.trials_failed, interrupted=False,
-                            parent_run_id=previous.parent_run_id, experiment_path=experiment_path,
-                            already_finished=True, tracking_uri=previous.tracking_uri)
+        # What `auxrl status` advises for failed trials: --resume retries those Tune ended in error (a
+        # diverged trial ended normally in Tune, FAILED in MLflow only: it would diverge again).
+        retry = errored_trials(experiment_path)
+        if not retry:
+            return SubmitResult(finished=previous.trials_finished, failed=previous.trials_failed, interrupted=False,
+                                parent_run_id=previous.parent_run_id, experiment_path=experiment_path,
+                                already_finished=True, tracking_uri=previous.tracking_uri)
+        if not tune.Tuner.can_restore(experiment_path):
+            raise _incompatible(experiment_path, "holds no Tune state that can be restored")
+        log.info("grid %s finished earlier with %d failed trials: retrying them from their last checkpoints (%s)",
+                 spec.name, len(retry), ", ".join(retry))
     limit_http_retries()
     check_store(uri)
     init_ray(address, **(ray_init_kwargs or {}))

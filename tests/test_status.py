@@ -109,4 +109,4 @@ def test_status_counts_diverged_runs_apart_and_its_best_eval_is_finite(tmp_path,
 
     log_run(client, exp_id, parent, "fsp", 2, 2 * BASE, "FINISHED")
     assert cli.main(["status", "live", "--tracking-uri", uri]) == 0
-    assert "nothing left to run (2 diverged: auxrl report names where)" in capsys.readouterr().out
+    assert "nothing left to run (2 diverged, not retried: auxrl report names where)" in capsys.readouterr().out

@@ -282,6 +282,11 @@ class GridRecorder:
         self._trial(key)
         self._queue("log_batch", key, tags=[[name, value]])
 
+    def untag(self, key: str, name: str) -> None:
+        """Remove a tag the run holds (a failed trial's ``failure_reason`` once it is retried)."""
+        self._trial(key)
+        self._queue("delete_tag", key, name=name)
+
     def run_data(self) -> list[RunData]:
         """Every trial of the grid as the scorer sees it (PENDING: not started in any session)."""
         self.sync()

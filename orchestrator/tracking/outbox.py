@@ -38,7 +38,7 @@ class Write:
     one session is read by the next whatever the code in between.
     """
 
-    op: str  # create | update_run | log_batch | set_terminated | log_text
+    op: str  # create | update_run | log_batch | set_terminated | delete_tag | log_text
     key: str | None
     args: dict[str, Any] = field(default_factory=dict)
     attempts: int = 0
@@ -68,6 +68,8 @@ def send_write(client: MlflowClient, run_id: str, write: Write) -> None:
         client.update_run(run_id, status=args["status"])
     elif write.op == "set_terminated":
         client.set_terminated(run_id, status=args["status"])
+    elif write.op == "delete_tag":
+        client.delete_tag(run_id, args["name"])
     elif write.op == "log_text":
         client.log_text(run_id, args["text"], args["artifact_file"])
     else:

@@ -4,6 +4,8 @@ Referenced as ``tests.envs.faulty:BlowsUp-v0`` so that every process (Ray worker
 registers it on import, as users register their own environments.
 """
 
+import os
+
 import gymnasium as gym
 
 
@@ -65,3 +67,24 @@ class NaNReward(gym.Wrapper):
 for _name, _cls in (("Explodes-v0", Explodes), ("NaNReward-v0", NaNReward)):
     if _name not in gym.registry:
         gym.register(_name, entry_point=_cls)
+
+
+class BlowsUpWhileFlagged(gym.Wrapper):
+    """Pendulum that raises on the ``fail_at``-th step of the process while the file ``flag`` exists: a
+    trial that fails until its cause is fixed (the file removed), then resumes and finishes."""
+
+    steps_taken = 0
+
+    def __init__(self, flag: str, fail_at: int = 400):
+        super().__init__(gym.make("Pendulum-v1"))
+        self.flag, self.fail_at = flag, fail_at
+
+    def step(self, action):
+        BlowsUpWhileFlagged.steps_taken += 1
+        if BlowsUpWhileFlagged.steps_taken >= self.fail_at and os.path.exists(self.flag):
+            raise RuntimeError("simulated physics blow-up")
+        return self.env.step(action)
+
+
+if "BlowsUpWhileFlagged-v0" not in gym.registry:
+    gym.register("BlowsUpWhileFlagged-v0", entry_point=BlowsUpWhileFlagged)
