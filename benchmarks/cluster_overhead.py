@@ -57,7 +57,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--outage", type=float, default=0.0, help="seconds the MLflow server stays down (0: none)")
     args = parser.parse_args()
-    auxrl = [sys.executable, "-m", "orchestrator.cli", "submit"]
+    auxrl = [sys.executable, "-m", "commands", "submit"]
 
     with tempfile.TemporaryDirectory(dir="/tmp") as tmp:
         work = Path(tmp)

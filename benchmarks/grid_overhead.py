@@ -37,7 +37,7 @@ def main() -> None:
     parser.add_argument("--spec", default=str(ROOT / "experiments" / "smoke.yaml"))
     args = parser.parse_args()
     spec = load_spec(args.spec)
-    auxrl = [sys.executable, "-m", "orchestrator.cli"]
+    auxrl = [sys.executable, "-m", "commands"]
 
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)

@@ -14,6 +14,10 @@ class UserError(Exception):
     """Reported as ``auxrl COMMAND: error: MESSAGE``; the message names the input and what to do."""
 
 
+class SubmitError(UserError):
+    """A grid that cannot be submitted as asked (reported in one line, nothing started)."""
+
+
 def redact(text: str) -> str:
     """``postgresql://user:secret@host/db`` -> ``postgresql://user:***@host/db``: a password in a URI is
     never printed or logged."""

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator import cli
+from commands import main as cli
 from orchestrator.spec import MAX_TRIALS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,7 +102,7 @@ def submit_subprocess(work: Path, spec: str, *extra: str) -> subprocess.Complete
     (work / "spec.yaml").write_text(spec)
     (home := work.parent / "home").mkdir()
     env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "HOME": str(home)}
-    return subprocess.run([sys.executable, "-m", "orchestrator.cli", "submit", "spec.yaml", *extra], cwd=work,
+    return subprocess.run([sys.executable, "-m", "commands", "submit", "spec.yaml", *extra], cwd=work,
                           capture_output=True, text=True, timeout=300, env=env)
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from orchestrator import cli
+from commands import main as cli
 from orchestrator.browse import runs_url, start_ui
 from tests.test_grid import spec_text, write_spec
 

@@ -7,7 +7,7 @@ import sys
 import pytest
 from mlflow.tracking import MlflowClient
 
-from orchestrator import cli
+from commands import main as cli
 from orchestrator.tracking.store import flatten, resolve_tracking_uri
 
 SMALL = ["--env", "Pendulum-v1", "--algo", "sac", "--aux", "fsdp", "--seed", "3", "--steps", "300",
@@ -16,7 +16,7 @@ SMALL = ["--env", "Pendulum-v1", "--algo", "sac", "--aux", "fsdp", "--seed", "3"
 
 
 def auxrl(*args, cwd, env=None):
-    return subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], cwd=cwd, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "commands", *args], cwd=cwd, capture_output=True,
                           text=True, env=env, timeout=600)
 
 

@@ -120,7 +120,7 @@ def admin(cluster: LocalCluster) -> tuple[str, str]:
 
 def driver_env(cluster: LocalCluster) -> dict[str, str]:
     """This process's environment plus what `auxrl cluster env` prints (RAY_ADDRESS, token, MLflow login)."""
-    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "cluster", "env", "--root", str(cluster.root)],
+    done = subprocess.run([sys.executable, "-m", "commands", "cluster", "env", "--root", str(cluster.root)],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     exports = dict(shlex.split(line.removeprefix("export "))[0].split("=", 1) for line in done.stdout.splitlines()
@@ -148,7 +148,7 @@ def test_smoke_grid_on_the_cluster_survives_a_tracking_restart_and_a_worker_loss
     rest = Rest(cluster.tracking_uri, admin(cluster))
     with open(log, "w") as out:
         driver = subprocess.Popen(
-            [sys.executable, "-m", "orchestrator.cli", "submit", str(spec_path), "--no-progress"],
+            [sys.executable, "-m", "commands", "submit", str(spec_path), "--no-progress"],
             stdout=out, stderr=subprocess.STDOUT, cwd=tmp_path, env=driver_env(cluster))
     try:
         exp = wait_for("the experiment", lambda: rest.experiment_id("cluster-smoke"), 120, driver, log)
@@ -207,7 +207,7 @@ def test_a_driver_with_a_wrong_token_or_no_login_is_refused_in_one_line(cluster,
                     f"train: {{steps: 300}}\nexecution: {{storage_path: {tmp_path / 'ray'}}}\n")
     wrong = tmp_path / "wrong_token"
     wrong.write_text("0" * 64 + "\n")
-    cmd = [sys.executable, "-m", "orchestrator.cli", "submit", str(spec), "--no-progress"]
+    cmd = [sys.executable, "-m", "commands", "submit", str(spec), "--no-progress"]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=300,
                           env={**driver_env(cluster), "RAY_AUTH_TOKEN_PATH": str(wrong)})
     assert done.returncode == 2, done.stderr[-2000:]
@@ -231,7 +231,7 @@ def test_submit_to_a_tracking_server_that_does_not_answer_fails_fast_in_one_line
     spec = tmp_path / "spec.yaml"
     spec.write_text("name: nowhere\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0]}\n"
                     f"train: {{steps: 300}}\nexecution: {{storage_path: {tmp_path / 'ray'}}}\n")
-    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "submit", str(spec), "--tracking-uri",
+    done = subprocess.run([sys.executable, "-m", "commands", "submit", str(spec), "--tracking-uri",
                            f"http://127.0.0.1:{free_port()}", "--no-progress"],
                           capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert done.returncode == 2
@@ -241,7 +241,7 @@ def test_submit_to_a_tracking_server_that_does_not_answer_fails_fast_in_one_line
 
 
 def test_cluster_command_errors_are_one_line(tmp_path):
-    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "cluster", "restart", "--root", str(tmp_path)],
+    done = subprocess.run([sys.executable, "-m", "commands", "cluster", "restart", "--root", str(tmp_path)],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "needs a SERVICE" in done.stderr and "Traceback" not in done.stderr
 

@@ -36,7 +36,7 @@ def test_killed_run_resumes_into_the_same_mlflow_run_with_the_whole_curve(tmp_pa
     args = [*SMALL, "--steps", "1200", "--batch-size", "32", "--checkpoint-dir", str(ckpt), "--checkpoint-every",
             "300", "--tracking-uri", uri, "--experiment", "faults"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", *args], cwd=tmp_path, env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "commands", "run", *args], cwd=tmp_path, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     wait_for(lambda: (ckpt / "checkpoint.pt").exists() or proc.poll() is not None, what="the first checkpoint")
     proc.send_signal(signal.SIGKILL)
@@ -147,7 +147,7 @@ def test_resume_after_a_driver_sigkill_prints_no_traceback_and_stops_what_the_ki
                            "resources: {cpu: 1}\n")
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "PYTHONPATH": str(ROOT)}
-    cmd = [sys.executable, "-m", "orchestrator.cli", "submit", str(path), "--no-progress"]
+    cmd = [sys.executable, "-m", "commands", "submit", str(path), "--no-progress"]
     driver = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wait_for(lambda: any((tmp_path / "ray" / "killed").glob("*/checkpoint_000002")) or driver.poll() is not None,
              what="a trial's third checkpoint")

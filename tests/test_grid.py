@@ -136,7 +136,7 @@ def test_interrupted_grid_resumes_to_exactly_one_run_per_trial(tmp_path):
     path.write_text(text + f"execution: {{storage_path: {tmp_path / 'ray'}, max_concurrent: 1}}\n")
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "PYTHONPATH": str(ROOT)}
-    cmd = [sys.executable, "-m", "orchestrator.cli", "submit", str(path), "--no-progress"]
+    cmd = [sys.executable, "-m", "commands", "submit", str(path), "--no-progress"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     client = MlflowClient(tracking_uri=uri)
     deadline = time.time() + 300

@@ -7,7 +7,8 @@ import ray
 from mlflow.tracking import MlflowClient
 
 from orchestrator.costs import GIB, PROCESS_BYTES, footprint, transition_bytes
-from orchestrator.driver import SubmitError, submit
+from orchestrator.driver import submit
+from orchestrator.errors import SubmitError
 from orchestrator.spec import load_spec
 from tests.test_grid import ROOT, spec_text, write_spec
 from workers.config import TrialConfig

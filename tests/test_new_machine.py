@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from orchestrator.driver import GRID_FILE, GRID_FORMAT, IncompatibleGrid, RecordingCallback
+from orchestrator.grid_callback import RecordingCallback
+from orchestrator.grid_state import GRID_FILE, GRID_FORMAT, IncompatibleGrid
 from orchestrator.tracking.store import TrackingError, resolve_tracking_uri
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,7 +28,7 @@ SPEC = ("name: {name}\ngrid: {{env: [Pendulum-v1], algo: [td3], aux: [none], see
 
 
 def auxrl(*args, cwd, env=None, timeout=600):
-    return subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], cwd=cwd, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "commands", *args], cwd=cwd, capture_output=True, text=True,
                           env=env, timeout=timeout)
 
 
@@ -50,7 +51,7 @@ def test_nothing_generated_is_tracked():
 def test_two_runs_started_at_once_on_a_new_store_both_finish(tmp_path):
     """Two terminals, two seeds, one brand-new sqlite:///mlflow.db: both create and migrate it."""
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    procs = [subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", *TINY_RUN, "--seed", str(seed)],
+    procs = [subprocess.Popen([sys.executable, "-m", "commands", "run", *TINY_RUN, "--seed", str(seed)],
                               cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for seed in (0, 1)]
     outputs = [p.communicate(timeout=600) for p in procs]

@@ -6,7 +6,7 @@ import torch
 from mlflow.tracking import MlflowClient
 from torch import nn
 
-from orchestrator import cli
+from commands import main as cli
 from orchestrator.spec import SpecError, parse_spec
 from workers.config import TrialConfig
 from workers.presets import PRESETS
@@ -119,7 +119,7 @@ def test_the_score_is_explicit_per_env_and_checked_against_the_env():
 def test_the_paper_grid_dry_run_shows_preset_sac_evaluation_and_fetch_score():
     import io
 
-    from orchestrator.driver import print_dry_run
+    from orchestrator.planning import print_dry_run
     from orchestrator.spec import load_spec
 
     out = io.StringIO()

@@ -13,7 +13,7 @@ from mlflow.tracking import MlflowClient
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
-from orchestrator import cli
+from commands import main as cli
 from orchestrator.spec import SpecError, parse_spec
 from tests.conftest import tiny
 from tests.test_auxiliary import hand_made_batch
@@ -161,3 +161,22 @@ def test_a_third_agent_registered_in_a_test_runs_through_spec_dry_run_and_a_reco
     assert run.data.params["rand.lr"] == "0.001" and "td3.tau" not in run.data.params
     losses = [m.value for m in client.get_metric_history(run.info.run_id, "train/critic_loss")]
     assert losses and all(math.isfinite(v) for v in losses)
+
+
+def test_imports_run_one_way_spec_to_dashboards_and_the_command_line_sits_above_them():
+    """workers/ import neither ray nor mlflow nor anything above them; orchestrator/ never imports the
+    dashboards or the command line; dashboards/ never the command line (issue 22: one arrow ran back up)."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    forbidden = {"workers": {"ray", "mlflow", "orchestrator", "dashboards", "commands"},
+                 "orchestrator": {"dashboards", "commands"}, "dashboards": {"commands"}}
+    found = []
+    for floor, banned in forbidden.items():
+        for path in (root / floor).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                    [node.module] if isinstance(node, ast.ImportFrom) and node.module else []
+                found += [f"{path.relative_to(root)}: {n}" for n in names if n.split(".")[0] in banned]
+    assert found == []

@@ -14,9 +14,9 @@ from matplotlib.collections import PolyCollection
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
+from commands import main as cli
 from dashboards.analysis import iqm, probability_of_improvement, seed_band, smooth
 from dashboards.report import aggregate_rows, build, close
-from orchestrator import cli
 from orchestrator.tracking.readback import load_experiment
 from orchestrator.tracking.store import DIVERGED_TAG
 from workers.metrics import Curve

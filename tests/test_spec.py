@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator import cli
+from commands import main as cli
 from orchestrator.spec import SpecError, load_spec
 
 ROOT = Path(__file__).resolve().parents[1]

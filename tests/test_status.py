@@ -7,8 +7,8 @@ import pytest
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
+from commands import main as cli
 from dashboards.status import grid_status
-from orchestrator import cli
 from orchestrator.tracking.readback import load_experiment
 from orchestrator.tracking.store import DIVERGED_TAG
 

@@ -9,7 +9,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 from optuna.storages.journal import JournalFileBackend
 
-from orchestrator import cli
+from commands import main as cli
 from orchestrator.spec import SpecError, load_spec
 
 SPEC = """\

@@ -1,0 +1,7 @@
+"""``python -m commands``: the ``auxrl`` command line."""
+
+import sys
+
+from commands.main import main
+
+sys.exit(main())

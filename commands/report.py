@@ -1,0 +1,31 @@
+"""``auxrl report``: the paper's figures and tables of an experiment, attached to its parent run."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from commands.common import UsageError
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from orchestrator.tracking.readback import attach_artifacts, load_experiment
+
+    formats = [f.strip().lower() for f in args.format.split(",") if f.strip()]
+    bad = [f for f in formats if f not in ("png", "svg", "pdf")]
+    if bad or not formats:
+        raise UsageError(f"--format: choose from png, svg, pdf (got {args.format!r})")
+    record = load_experiment(args.experiment, tracking_uri=args.tracking_uri)
+    from dashboards.report import build, close, write
+
+    report = build(record, smooth_k=args.smooth)
+    out = Path(args.out or Path("reports") / args.experiment)
+    written = write(report, out, formats=formats, title=f"auxrl report: {args.experiment}")
+    close(report)
+    for note in report.notes:
+        print(f"note: {note}")
+    print(f"wrote {len(written)} files to {out} (open {out / 'index.html'})")
+    if record.parent_run_id and not args.no_attach:
+        attach_artifacts(record.parent_run_id, out, tracking_uri=args.tracking_uri)
+        print(f"attached to the grid's parent run {record.parent_run_id} under report/")
+    return 0

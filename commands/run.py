@@ -1,0 +1,120 @@
+"""``auxrl run``: one trial, recorded in one MLflow run (resumed into the same run)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from commands.common import UsageError, log
+from orchestrator.run_flags import trial_config_from_args
+
+
+def _run_handle(args: argparse.Namespace, cfg, uri: str):
+    """What ``--checkpoint-dir`` holds decides how the run starts: (the run to continue, the run a killed
+    attempt left without a checkpoint). A checkpoint without --resume, or a resume into another store or
+    experiment than the run's, is refused (UsageError) before anything starts."""
+    from orchestrator.tracking.recorders import RUN_FILE, RunHandle, UnreadableHandle
+    from workers.trial import CHECKPOINT_FILE, Trial
+
+    directory = cfg.checkpoint_dir
+    if not directory:
+        return None, None
+    try:
+        handle = RunHandle.read(directory)
+    except UnreadableHandle as err:
+        raise UsageError(f"--checkpoint-dir {directory}: {err}: remove {directory} to start afresh") from None
+    checkpoint = Path(directory) / CHECKPOINT_FILE
+    if not args.resume:
+        if checkpoint.exists():
+            try:
+                at = f"a checkpoint at step {Trial.checkpoint_step(checkpoint):,}"
+            except Exception as err:
+                at = f"an unreadable checkpoint ({type(err).__name__})"
+            raise UsageError(f"--checkpoint-dir {directory} holds {at}: --resume to continue, or remove "
+                             f"{directory} to start afresh")
+        return None, handle.run_id if handle and handle.tracking_uri == uri else None
+    if not checkpoint.exists():
+        raise UsageError(f"--resume: no checkpoint at {checkpoint}")
+    if handle is None:
+        log.warning("%s has no %s (a checkpoint of an older auxrl): the resumed part is recorded in a new run",
+                    directory, RUN_FILE)
+        return None, None
+    if handle.tracking_uri != uri:
+        raise UsageError(f"--resume: the run of {directory} is recorded in {handle.tracking_uri}, not {uri}: resume "
+                         f"with --tracking-uri {handle.tracking_uri}")
+    if handle.experiment != args.experiment:
+        raise UsageError(f"--resume: the run of {directory} is in experiment {handle.experiment!r}, not "
+                         f"{args.experiment!r}: resume with --experiment {handle.experiment}")
+    return handle.run_id, None
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from orchestrator.errors import writable_dir_problem
+    from orchestrator.tracking.recorders import RunRecorder, run_exists
+    from orchestrator.tracking.store import check_store, resolve_tracking_uri
+    from workers.guards import Diverged
+    from workers.trial import CHECKPOINT_FILE, Trial
+
+    if args.resume and not args.checkpoint_dir:
+        raise UsageError("--resume needs --checkpoint-dir (where the checkpoint is)")
+    cfg = trial_config_from_args(args)
+    for warning in cfg.warnings:
+        print(f"auxrl run: warning: {warning}", file=sys.stderr)
+    uri = resolve_tracking_uri(args.tracking_uri)
+    if problem := writable_dir_problem(cfg.checkpoint_dir):
+        raise UsageError(f"--checkpoint-dir {cfg.checkpoint_dir}: {problem}")
+    resume_run, supersedes = _run_handle(args, cfg, uri)
+    try:
+        trial = Trial(cfg)
+    except Exception as err:  # env construction, device selection: bad input, nothing recorded
+        raise UsageError(f"cannot build the trial: {err}") from None
+    try:
+        if args.resume:
+            path = f"{cfg.checkpoint_dir}/{CHECKPOINT_FILE}"
+            try:
+                trial.load(path)
+            except Exception as err:
+                raise UsageError(f"--resume: cannot read the checkpoint {path} ({type(err).__name__}: "
+                                 f"{str(err)[:200]}): remove {cfg.checkpoint_dir} to start afresh") from None
+            log.info("resumed from %s at step %d", path, trial.step)
+        log.info("%s on %s, tracking in %s (experiment %r)", cfg.run_name, trial.device, uri, args.experiment)
+        check_store(uri)
+        if resume_run and not run_exists(uri, resume_run):
+            raise UsageError(f"--resume: {uri} holds no run {resume_run} (the run of {cfg.checkpoint_dir}): resume "
+                             f"with the store it was recorded in, or remove {cfg.checkpoint_dir} to start afresh")
+        run = RunRecorder(cfg, tracking_uri=uri, experiment=args.experiment, handle_dir=cfg.checkpoint_dir,
+                          resume_run=resume_run, supersedes=supersedes)
+        if resume_run:
+            log.info("continuing MLflow run %s", resume_run)
+        run.describe(trial.run_params, trial.run_tags)
+
+        def sink(step: int, metrics) -> None:
+            run.log(step, metrics)
+            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
+                run.flush()  # what precedes a checkpoint is in the store before it is written: a resume misses none
+
+        try:
+            curve = trial.run(sink, progress=not args.no_progress,
+                              on_evaluation=lambda _trial, _evaluation: run.flush())
+        except KeyboardInterrupt:
+            run.finish("KILLED", "interrupted by the user")
+            hint = f" (resume with --resume --checkpoint-dir {cfg.checkpoint_dir})" if cfg.checkpoint_dir else ""
+            print(f"auxrl run: interrupted{hint}", file=sys.stderr)
+            return 130
+        except Diverged as err:
+            run.diverged(err.step, str(err))
+            print(f"auxrl run: trial failed: {err}", file=sys.stderr)
+            return 1
+        except Exception as err:
+            reason = f"{type(err).__name__}: {err}"
+            run.finish("FAILED", reason)
+            print(f"auxrl run: trial failed: {reason}", file=sys.stderr)
+            return 1
+        run.finish("FINISHED")
+    finally:
+        trial.close()
+    best = max(e.ret for e in curve)
+    print(f"{cfg.run_name}: step-0 return {curve[0].ret:.1f}, best {best:.1f}, final {curve[-1].ret:.1f} "
+          f"(MLflow run {run.run_id})")
+    return 0

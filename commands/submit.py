@@ -1,0 +1,44 @@
+"""``auxrl submit``: a spec's grid on Ray (or its --dry-run table and cost)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from orchestrator.errors import redact
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    from orchestrator.spec import load_spec
+
+    spec = load_spec(args.spec)  # a SpecError is a UserError: one line, exit 2
+    for warning in spec.warnings():
+        print(f"auxrl submit: warning: {warning}", file=sys.stderr)
+    if args.dry_run:
+        from orchestrator.planning import print_dry_run
+
+        print_dry_run(spec)
+        return 0
+    from orchestrator.driver import submit
+
+    result = submit(spec, Path(args.spec).read_text(), address=args.address, tracking_uri=args.tracking_uri,
+                    resume=args.resume, max_concurrent=args.max_concurrent, progress=not args.no_progress)
+    if result.undelivered:
+        print(f"auxrl submit: the tracking server did not take {result.undelivered} writes (saved with the grid); "
+              f"once it answers, deliver them with:\n  auxrl submit {args.spec} --resume", file=sys.stderr)
+        return 75  # EX_TEMPFAIL
+    if result.interrupted:
+        print(f"auxrl submit: interrupted with {result.finished} trials finished; resume with:\n"
+              f"  auxrl submit {args.spec} --resume", file=sys.stderr)
+        return 130
+    already = " (finished earlier)" if result.already_finished else ""
+    diverged = f" ({result.diverged} diverged)" if result.diverged else ""
+    print(f"grid {spec.name}{already}: {result.finished} trials finished, {result.failed} failed{diverged} "
+          f"(MLflow parent run {result.parent_run_id} in {redact(result.tracking_uri)})")
+    if result.already_finished:
+        print(f"nothing to run; to run it afresh, remove {result.experiment_path} (its MLflow runs stay)")
+    uri = f" --tracking-uri {result.tracking_uri}" if args.tracking_uri else ""
+    print(f"figures and tables:  auxrl report {spec.name}{uri}\n"
+          f"browse the runs:     auxrl ui{uri}")
+    return 1 if result.failed else 0

@@ -1,0 +1,150 @@
+"""The driver's Tune callback: every trial report to MLflow (via GridRecorder), the live progress
+bar, and the one-line account of each failure. Tune pickles it into ``tuner.pkl`` as a small versioned
+handle (format, grid, digest) that finds this session's live recorder."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ray import tune
+from tqdm.auto import tqdm
+
+from orchestrator.checkpoints import replace_missing
+from orchestrator.grid_state import GRID_FORMAT, IncompatibleGrid
+from orchestrator.tracking.grid import GridRecorder
+
+log = logging.getLogger("auxrl")
+
+
+@dataclass
+class _LiveGrid:
+    recorder: GridRecorder
+    total_steps: int
+    progress: bool
+
+
+_LIVE: dict[tuple[str, str], _LiveGrid] = {}  # (grid, digest) -> this session's recorder
+
+
+class RecordingCallback(tune.Callback):
+    """Sends every trial report to MLflow (via GridRecorder) and draws the live progress bar.
+
+    Tune pickles it into tuner.pkl: it pickles as a handle (format, grid, digest) and, restored in
+    a later session, drives that session's recorder (its tracking URI, its outbox).
+    """
+
+    def __init__(self, grid: str, digest: str):
+        self.grid, self.digest = grid, digest
+        self._steps: dict[str, int] = {}
+        self._bar = None
+
+    def __getstate__(self) -> dict:
+        return {"format": GRID_FORMAT, "grid": self.grid, "digest": self.digest}
+
+    def __setstate__(self, state: dict) -> None:
+        found = state.get("format") if isinstance(state, dict) else None
+        if found != GRID_FORMAT:
+            raise IncompatibleGrid(f"callback state of format {found} (this auxrl reads {GRID_FORMAT})")
+        self.__init__(state["grid"], state["digest"])
+
+    @property
+    def _live(self) -> _LiveGrid:
+        return _LIVE[(self.grid, self.digest)]
+
+    @property
+    def recorder(self) -> GridRecorder:
+        return self._live.recorder
+
+    @property
+    def total_steps(self) -> int:
+        return self._live.total_steps
+
+    @staticmethod
+    def key(trial) -> str:
+        return trial.config["grid"]["key"]
+
+    def setup(self, **info: Any) -> None:
+        self._bar = tqdm(total=self.total_steps, desc="grid", unit="step", disable=not self._live.progress,
+                         dynamic_ncols=True, mininterval=1.0, smoothing=0.1)
+        for row in self.recorder.score():  # trials finished in an earlier session
+            if row["status"] == "FINISHED":
+                self._steps[row["key"]] = self.recorder.trials[row["key"]].steps
+        self._refresh()
+
+    def _refresh(self, trials: list | None = None) -> None:
+        if self._bar is None:
+            return
+        self._bar.n = min(sum(self._steps.values()), self.total_steps)
+        if trials is not None:
+            counts: dict[str, int] = {}
+            for t in trials:
+                counts[t.status] = counts.get(t.status, 0) + 1
+            self._bar.set_postfix_str(
+                f"done {counts.get('TERMINATED', 0)} running {counts.get('RUNNING', 0)} "
+                f"pending {counts.get('PENDING', 0) + counts.get('PAUSED', 0)} failed {counts.get('ERROR', 0)}",
+                refresh=False,
+            )
+        self._bar.refresh()
+
+    def on_step(self, iteration: int, trials: list, **info: Any) -> None:
+        self.recorder.flush()  # retries buffered writes once due (returns at once during an outage)
+
+    def on_trial_start(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        # Tune restores the trial right after this call: a checkpoint its saved state names that is gone
+        # (a driver SIGKILLed between Tune's snapshots) is replaced by one that exists, not failed on.
+        replace_missing(trial, self.key(trial))
+        if self.recorder.status(self.key(trial)) == "FAILED":  # a failed trial retried by --resume
+            self.recorder.untag(self.key(trial), "failure_reason")
+        self.recorder.start(self.key(trial))
+        self._refresh(trials)
+
+    def on_trial_result(self, iteration: int, trials: list, trial, result: dict, **info: Any) -> None:
+        key = self.key(trial)
+        if "run_params" in result:
+            self.recorder.describe(key, result["run_params"], result.get("run_tags", {}))
+        for note in result.get("notes", ()):  # e.g. the checkpoint it skipped as unreadable
+            log.warning("trial %s: %s", key, note)
+        self.recorder.log_records(key, result.get("records", []))
+        if reason := result.get("diverged"):
+            self.recorder.diverged(key, int(result["diverged_at"]), reason)
+            log.error("trial %s failed for good: %s (not retried: it would diverge again)", key, reason)
+        self._steps[key] = int(result.get("env_step", 0))
+        self._refresh(trials)
+
+    def on_trial_recover(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        self.recorder.tag(self.key(trial), "auxrl.retries", str(trial.run_metadata.num_failures))
+        log.warning("trial %s failed (%s); retrying from its last checkpoint", self.key(trial), _error_of(trial))
+
+    def on_trial_complete(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        key = self.key(trial)
+        if self.recorder.status(key) != "FAILED":  # a diverged trial returns normally; it is FAILED already
+            self.recorder.finish(key, "FINISHED")
+        self._steps[key] = self.recorder.trials[key].steps
+        self.recorder.score(only_group_of=key)  # scores the group once its baseline is complete
+        self._refresh(trials)
+
+    def on_trial_error(self, iteration: int, trials: list, trial, **info: Any) -> None:
+        reason = _error_of(trial)
+        self.recorder.finish(self.key(trial), "FAILED", reason)
+        log.error("trial %s failed for good: %s", self.key(trial), reason)
+        self._refresh(trials)
+
+    def on_experiment_end(self, trials: list, **info: Any) -> None:
+        rows = self.recorder.score()
+        self.recorder.write_summary(rows)
+        if self._bar is not None:
+            self._refresh(trials)
+            self._bar.close()
+
+
+def _error_of(trial) -> str:
+    """The last line of the trial's error (the exception), not the whole remote traceback."""
+    try:
+        text = Path(trial.error_file).read_text() if trial.error_file else ""
+    except OSError:
+        text = ""
+    lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
+    return lines[-1] if lines else "unknown error (see the Tune trial logs)"

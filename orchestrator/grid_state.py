@@ -1,0 +1,88 @@
+"""The grid's own record beside Tune's files (``auxrl-grid.json``: plain, versioned data), and
+whether a directory can be resumed by a spec (its format, its digest, its failed trials)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from ray import tune
+
+from orchestrator.errors import SubmitError
+from orchestrator.spec import RESUMABLE_CHANGES, GridSpec
+
+log = logging.getLogger("auxrl")
+
+
+GRID_FILE = "auxrl-grid.json"  # the grid's own record in its Tune directory (GridState)
+
+
+GRID_FORMAT = 1  # of GRID_FILE and of the callback handle in tuner.pkl; bump when either changes
+
+
+@dataclass(frozen=True)
+class GridState:
+    """``auxrl-grid.json``: what a later ``--resume`` must know before it lets Tune restore."""
+
+    grid: str
+    digest: str
+    tracking_uri: str
+    parent_run_id: str
+    format: int = GRID_FORMAT
+    finished: bool = False
+    trials_finished: int = 0
+    trials_failed: int = 0
+
+    def write(self, experiment_path: str) -> None:
+        path = Path(experiment_path) / GRID_FILE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(asdict(self), indent=2) + "\n")
+
+    @classmethod
+    def read(cls, experiment_path: str) -> GridState | None:
+        path = Path(experiment_path) / GRID_FILE
+        if not path.exists():
+            return None
+        try:
+            data = json.loads(path.read_text())
+            return cls(**data) if data.get("format") == GRID_FORMAT else None
+        except (ValueError, TypeError):
+            return None
+
+
+def incompatible(experiment_path: str, why: str) -> SubmitError:
+    return SubmitError(f"{experiment_path} {why}: resume it with the auxrl version that started it, or rename the "
+                       f"grid (name:) / remove that directory to run it afresh")
+
+
+class IncompatibleGrid(Exception):
+    """A pickled callback handle of another format (raised while Tune unpickles tuner.pkl)."""
+
+
+def check_resumable(experiment_path: str, spec: GridSpec) -> GridState:
+    """The grid's record, if Tune can restore the directory and it runs this spec; else one line. A grid
+    started before resources were part of the digest resumes under the digest it was started with."""
+    state = GridState.read(experiment_path)
+    if state is None:
+        raise incompatible(experiment_path, f"was written by another auxrl version (no {GRID_FILE} of format "
+                                             f"{GRID_FORMAT})")
+    if state.digest not in (spec.digest(), spec.legacy_digest()):
+        may = ", ".join(f"{part}.{name}" for part, names in RESUMABLE_CHANGES.items() for name in sorted(names))
+        raise SubmitError(f"{experiment_path} holds grid {state.grid!r} of another spec (digest {state.digest}, "
+                          f"this spec {spec.digest()}): only {may} may change when a grid is resumed; undo the "
+                          f"change, or rename the grid (name:) / remove that directory to run this spec")
+    if not state.finished and not tune.Tuner.can_restore(experiment_path):
+        raise incompatible(experiment_path, "holds no Tune state that can be restored")
+    return state
+
+
+def errored_trials(experiment_path: str) -> list[str]:
+    """Keys of the trials Tune's saved state holds as failed (status ERROR): the ones a restore with
+    ``resume_errored`` runs again."""
+    try:
+        trials = tune.ExperimentAnalysis(experiment_path).trials
+    except Exception:  # no readable Tune state: nothing Tune would retry
+        return []
+    return sorted(t.config["grid"]["key"] for t in trials if t.status == "ERROR")

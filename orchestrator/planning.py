@@ -1,0 +1,124 @@
+"""What a grid asks for before it runs: the trial table, each trial's memory and checkpoint footprint
+(once per distinct cell), the resources no node has (refused with the numbers), and ``--dry-run``."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from typing import Any
+
+import ray
+
+from orchestrator.costs import (
+    GIB,
+    KEEP_CHECKPOINTS,
+    MEASURED_ON,
+    Footprint,
+    estimate_cpu_hours,
+    footprint,
+    gib,
+)
+from orchestrator.errors import SubmitError
+from orchestrator.spec import GridSpec
+from workers.config import checkpoint_interval
+from workers.envs import env_info
+
+log = logging.getLogger("auxrl")
+
+
+def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
+    rows = []
+    for cfg in spec.trials():
+        rows.append({"key": cfg.key, "env": cfg.env, "algo": cfg.algo, "aux": cfg.aux, "seed": cfg.seed,
+                     "her": cfg.her, "steps": cfg.steps, "warmup": cfg.warmup,
+                     "ofenet": f"{cfg.ofenet_layers}x{cfg.ofenet_units}" if cfg.uses_ofenet else "-",
+                     "preset": cfg.preset or "none", "eval_episodes": cfg.eval_episodes, "score": cfg.score_name})
+    return rows
+
+
+def footprints(spec: GridSpec) -> dict[str, Footprint]:
+    """Each trial's memory and checkpoint size (orchestrator.costs) from its env's dims: computed once per
+    distinct cell (trials that differ only in their seed share it), so a large grid answers in seconds."""
+    out: dict[str, Footprint] = {}
+    cells: dict[str, Footprint] = {}
+    for cfg in spec.trials():
+        cell = cfg.model_copy(update={"seed": 0}).model_dump_json()
+        if cell not in cells:
+            info = env_info(cfg.env, cfg.make_kwargs)
+            cells[cell] = footprint(cfg, info.obs_dim, info.act_dim, info.target_dim,
+                                    checkpoint_interval(cfg, spec.execution.checkpoint_every))
+        out[cfg.key] = cells[cell]
+    return out
+
+
+def memory_request(spec: GridSpec, trial: Footprint) -> int:
+    """Bytes of RAM Ray reserves for a trial: resources.memory (GiB) when the spec sets it, else its peak."""
+    return int(spec.resources.memory * GIB) if spec.resources.memory else trial.peak
+
+
+def print_dry_run(spec: GridSpec, out=None) -> None:
+    out = out or sys.stdout
+    rows = trial_table(spec)
+    prints = footprints(spec)
+    header = (f"{'env':<20} {'algo':<4} {'aux':<5} {'seed':>4} {'her':<5} {'steps':>9} {'warm-up':>8} {'ofenet':>6} "
+              f"{'preset':<8} {'eval eps':>8} {'score':<12} {'peak RAM':>9} {'per ckpt':>9}")
+    print(header, file=out)
+    for r in rows:
+        f = prints[r["key"]]
+        print(f"{r['env']:<20} {r['algo']:<4} {r['aux']:<5} {r['seed']:>4} {str(r['her']).lower():<5} {r['steps']:>9} "
+              f"{r['warmup']:>8} {r['ofenet']:>6} {r['preset']:<8} {r['eval_episodes']:>8} {r['score']:<12} "
+              f"{gib(f.peak):>9} {gib(f.checkpoint):>9}", file=out)
+    total = sum(r["steps"] for r in rows)
+    hours, notes = estimate_cpu_hours(spec.trials())
+    print(f"\n{len(rows)} trials, {total:,} env steps in all, about {hours:,.1f} CPU-hours at 1 core per trial "
+          f"(steps/s measured by benchmarks/throughput.py --rates on {MEASURED_ON})", file=out)
+    for note in notes:
+        print(f"  note: {note}", file=out)
+    largest_key = max(prints, key=lambda k: prints[k].peak)
+    largest = prints[largest_key]
+    asked = f"resources.memory {spec.resources.memory:g} GiB per trial" if spec.resources.memory else \
+        "each trial's peak"
+    print(f"memory: largest trial peak {gib(largest.peak)} ({largest_key}: buffer {gib(largest.buffer)}, model "
+          f"{gib(largest.model)} with Adam state, the process); Ray reserves {asked}", file=out)
+    print(f"checkpoints: each writes the transitions since the last one and the model state (the largest trial "
+          f"{gib(largest.checkpoint)}); storage for the grid {gib(sum(f.storage for f in prints.values()))} "
+          f"({len(prints)} trials: buffer segments once, model state x {KEEP_CHECKPOINTS} kept checkpoints) under "
+          f"{spec.storage_root}", file=out)
+
+
+def check_resources_fit(spec: GridSpec, requests: dict[str, int]) -> None:
+    """Refuse a grid whose trials ask for more CPUs, GPUs or memory than the largest node of the Ray
+    cluster has (Tune would wait for them forever), with the numbers."""
+
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    cpu, gpu = (max((n.get(name, 0) for n in nodes), default=0) for name in ("CPU", "GPU"))
+    where = "the largest node of the Ray cluster offers"
+    if spec.resources.cpu > cpu:
+        raise SubmitError(f"resources.cpu: each trial asks {spec.resources.cpu:g} CPUs; {where} {cpu:g}")
+    if spec.resources.gpu > gpu:
+        raise SubmitError(f"resources.gpu: each trial asks {spec.resources.gpu:g} GPUs; {where} {gpu:g}")
+    largest = max((n.get("memory", 0) for n in nodes), default=0)
+    key = max(requests, key=requests.get)
+    if largest and requests[key] > largest:
+        field = "resources.memory: " if spec.resources.memory else ""
+        raise SubmitError(f"{field}trial {key} needs {gib(requests[key])} of RAM and {where} {gib(largest)}: lower "
+                          f"train.buffer_size, set resources.memory, or add a larger node")
+
+
+def check_local_resources(spec: GridSpec, requests: dict[str, int]) -> None:
+    """Before a local Ray starts: a trial that asks for more CPUs, GPUs or memory than this machine has."""
+    import torch
+
+    cpus, gpus = os.cpu_count() or 1, torch.cuda.device_count()
+    ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    key = max(requests, key=requests.get)
+    if requests[key] > ram:
+        field = "resources.memory: " if spec.resources.memory else ""
+        raise SubmitError(f"{field}trial {key} needs {gib(requests[key])} of RAM; this machine has {gib(ram)}")
+    if spec.resources.cpu > cpus:
+        raise SubmitError(f"resources.cpu: each trial asks {spec.resources.cpu:g} CPUs; this machine has {cpus} "
+                          "(a local Ray; --address / $RAY_ADDRESS for a cluster)")
+    if spec.resources.gpu > gpus:
+        raise SubmitError(f"resources.gpu: each trial asks {spec.resources.gpu:g} GPUs; this machine has {gpus} "
+                          "(a local Ray; --address / $RAY_ADDRESS for a cluster)")
