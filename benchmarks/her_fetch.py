@@ -3,7 +3,7 @@
 1. Learning: FetchReachDense-v4, TD3+HER and SAC+HER (no OFENet), N seeds: evaluation success
    rate against env steps. Public HER implementations reach ~1.0 within about 10-20k steps.
 2. Throughput: FetchSlideDense-v4 training steps/s, TD3+HER and SAC+HER, without OFENet and
-   with it (fsp, Table 1 preset 8 x 30), 1 torch thread.
+   with it (fsp, Table 1 defaults 8 x 30), 1 torch thread.
 
     .venv/bin/python benchmarks/her_fetch.py --steps 15000 --seeds 0 1 --jobs 2
 """

@@ -33,7 +33,7 @@ def main() -> None:
         trial.step += 1
         t1 = time.perf_counter()
         batch = trial.buffer.sample(cfg.batch)
-        if trial.aux is not None:
+        if trial.aux_learner is not None:
             trial._aux_update(batch)
         t2 = time.perf_counter()
         trial.agent.update(batch)

@@ -8,16 +8,16 @@ import argparse
 def cmd_envs(args: argparse.Namespace) -> int:
     import textwrap
 
-    from workers.envs import PAPER_ALIASES, PRESETS, catalogue
+    from workers.envs import ENV_DEFAULTS, PAPER_ALIASES, catalogue
 
     aliases = {new: old for old, new in PAPER_ALIASES.items()}
-    print("The paper's environments (Table 1 presets; the paper's ids work as aliases):\n")
+    print("The paper's environments (Table 1 defaults; the paper's ids work as aliases):\n")
     print(f"  {'env':<20} {'paper id':<20} {'OFENet':<8} {'warm-up':>7}  {'predicted':<10} score")
-    for env_id, p in PRESETS.items():
+    for env_id, p in ENV_DEFAULTS.items():
         print(f"  {env_id:<20} {aliases.get(env_id, env_id):<20} {f'{p.layers} x {p.units}':<8} "
               f"{p.warmup_steps:>7}  {p.target_dim or 'all'!s:<10} {p.score}")
     entries = catalogue()
-    usable = [e for e in entries if e.usable and e.env_id not in PRESETS]
+    usable = [e for e in entries if e.usable and e.env_id not in ENV_DEFAULTS]
     print(f"\nOther ids TD3/SAC can run ({len(usable)}, continuous actions; OFENet 8 x 30, warm-up 10,000):")
     for family in sorted({e.family for e in usable}):
         ids = " ".join(e.env_id for e in usable if e.family == family)

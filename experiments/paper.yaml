@@ -1,7 +1,7 @@
 # The paper's full grid (Lange et al., Sects. 4-5): five environments x {TD3, SAC} x
 # {baseline, rwp, fsp, fsdp} x 5 seeds = 200 trials, plus FetchSlideDense with HER x {TD3, SAC}
 # x the same tasks x 5 seeds = 40 more (240 in all). OFENet widths default to each env's
-# Table 1 preset; warm-ups follow Sect. 5 (1,000 steps for Pendulum, 10,000 otherwise).
+# Table 1 defaults; warm-ups follow Sect. 5 (1,000 steps for Pendulum, 10,000 otherwise).
 # Training lengths follow the original OFENet paper (1M steps; 3M for Humanoid); Pendulum is
 # solved long before, so it runs 50k. Agents and OFENet run as the authors' code ran them
 # (preset: authors, workers/presets.py): SAC with a fixed temperature 0.05 and 100 evaluation

@@ -227,7 +227,7 @@ class GridSpec(_Strict):
     grid: list[GridAxes] = Field(description="the axes (or a list of axis blocks: their union)")
     her_config: HERConfig = Field(default_factory=HERConfig, description="HER relabelling and agent settings")
     train: TrainSpec = Field(default_factory=TrainSpec)
-    ofenet: OFENetConfig = Field(default_factory=OFENetConfig, description="default: the env's Table 1 preset")
+    ofenet: OFENetConfig = Field(default_factory=OFENetConfig, description="default: the env's Table 1 defaults")
     td3: TD3Spec = Field(default_factory=TD3Spec, description="TD3 hyperparameters (workers/td3.py) and train "
                          "fields of TD3 trials")
     sac: SACSpec = Field(default_factory=SACSpec, description="SAC hyperparameters (workers/sac.py) and train "

@@ -90,8 +90,8 @@ def test_the_precision_self_check_leaves_the_trial_as_it_was():
     assert auto.run_params["precision_used"] == ("bf16" if cpu_has_bf16() else "fp32")
     assert auto.run_params["cpu_isa"] in ("amx_bf16", "avx512_bf16", "none") and auto.run_params["cpu_model"]
     assert fp32.run_params["precision_used"] == "fp32" and fp32.run_tags == {}
-    assert_same_state({"agent": auto.agent.state_dict(), "aux": auto.aux.state_dict()},
-                      {"agent": fp32.agent.state_dict(), "aux": fp32.aux.state_dict()})
+    assert_same_state({"agent": auto.agent.state_dict(), "aux": auto.aux_learner.state_dict()},
+                      {"agent": fp32.agent.state_dict(), "aux": fp32.aux_learner.state_dict()})
     auto.close(), fp32.close()
 
 

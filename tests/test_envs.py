@@ -3,7 +3,7 @@ import logging
 import numpy as np
 import pytest
 
-from workers.envs import PAPER_ALIASES, UnknownEnvError, make_env, preset_for, resolve_env_id
+from workers.envs import PAPER_ALIASES, UnknownEnvError, defaults_for, make_env, resolve_env_id
 
 
 @pytest.mark.parametrize(("paper_id", "today"), sorted(PAPER_ALIASES.items()))
@@ -57,7 +57,7 @@ def test_humanoid_with_contact_forces_is_a_choice_and_still_predicts_the_table_1
 
 
 def test_presets_follow_table_1_and_warmups_follow_sect_5():
-    assert (preset_for("Pendulum-v1").layers, preset_for("Pendulum-v1").units) == (2, 10)
-    assert (preset_for("Hopper-v2").layers, preset_for("Hopper-v2").units) == (6, 40)
-    assert preset_for("Pendulum-v1").warmup_steps == 1_000
-    assert preset_for("Humanoid-v5").warmup_steps == 10_000
+    assert (defaults_for("Pendulum-v1").layers, defaults_for("Pendulum-v1").units) == (2, 10)
+    assert (defaults_for("Hopper-v2").layers, defaults_for("Hopper-v2").units) == (6, 40)
+    assert defaults_for("Pendulum-v1").warmup_steps == 1_000
+    assert defaults_for("Humanoid-v5").warmup_steps == 10_000

@@ -104,7 +104,7 @@ def test_ofenet_update_leaves_every_agent_parameter_unchanged(algo):
     batch = trial.buffer.sample(32)
     before_agent = _agent_params(trial.agent)
     before_ofenet = copy.deepcopy(trial.ofenet.state_dict())
-    trial.aux.update(batch.obs, batch.act, aux_target("fsp", batch, trial.info.target_dim))
+    trial.aux_learner.update(batch.obs, batch.act, aux_target("fsp", batch, trial.info.target_dim))
     after_agent = _agent_params(trial.agent)
     for key, value in before_agent.items():
         assert torch.equal(value, after_agent[key]), key

@@ -37,7 +37,7 @@ def test_the_authors_preset_builds_exactly_the_authors_column():
                 assert is_orthogonal(layer.weight.detach()) and not layer.bias.detach().any()
         norms = [m for m in sac.ofenet.modules() if isinstance(m, nn.BatchNorm1d)]
         assert norms and all((m.momentum, m.eps) == (0.1, 1e-5) for m in norms)
-        assert sac.aux.optimizer.param_groups[0]["lr"] == 1e-3
+        assert sac.aux_learner.optimizer.param_groups[0]["lr"] == 1e-3
     finally:
         sac.close()
     assert _authors("td3").eval_episodes == 10

@@ -90,7 +90,7 @@ class Learners:
     reads, and the agent."""
 
     ofenet: OFENet | None
-    aux: AuxLearner | None
+    aux_learner: AuxLearner | None
     features: Features
     agent: Agent
 
@@ -104,12 +104,12 @@ class Learners:
 def build_learners(cfg: TrialConfig, obs_dim: int, act_dim: int, target_dim: int,
                    device: torch.device | str = "cpu") -> Learners:
     device = torch.device(device)
-    ofenet = aux = None
+    ofenet = aux_learner = None
     if cfg.uses_ofenet:
         objective = parse_objective(cfg.aux)
         ofenet = OFENet(obs_dim, act_dim, objective.width(target_dim), layers=cfg.ofenet_layers,
                         units=cfg.ofenet_units, cfg=cfg.ofenet).to(device)
-        aux = AuxLearner(ofenet, cfg.ofenet, objective=objective, target_dim=target_dim, compile=cfg.compile)
+        aux_learner = AuxLearner(ofenet, cfg.ofenet, objective=objective, target_dim=target_dim, compile=cfg.compile)
     features = Features(ofenet, obs_dim, act_dim)
     agent = AGENTS[cfg.algo].cls(features, act_dim, cfg.agent_config(), device)
-    return Learners(ofenet, aux, features, agent)
+    return Learners(ofenet, aux_learner, features, agent)

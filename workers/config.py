@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from workers.agents import AGENTS, check_algo
 from workers.auxiliary import check_task
-from workers.envs import EnvPreset, preset_for, resolve_env_id
+from workers.envs import EnvDefaults, defaults_for, resolve_env_id
 from workers.her import HERConfig
 from workers.ofenet import OFENetConfig
 from workers.presets import PRESET_HELP, PresetName, apply_preset
@@ -147,8 +147,8 @@ class TrialConfig(BaseModel):
         return [problem for problem, explicit in self._step_problems() if not explicit]
 
     @property
-    def env_preset(self) -> EnvPreset:
-        return preset_for(self.env)
+    def env_defaults(self) -> EnvDefaults:
+        return defaults_for(self.env)
 
     @property
     def resolved_env(self) -> str:
@@ -157,7 +157,7 @@ class TrialConfig(BaseModel):
     @property
     def score_name(self) -> str:
         """What the run is scored by: the trial's ``score``, else the env's (success_any on FetchSlide)."""
-        return self.score or self.env_preset.score
+        return self.score or self.env_defaults.score
 
     @property
     def score_metric(self) -> str:
@@ -165,11 +165,11 @@ class TrialConfig(BaseModel):
 
     @property
     def make_kwargs(self) -> dict[str, Any]:
-        return dict(self.env_preset.make_kwargs if self.env_kwargs is None else self.env_kwargs)
+        return dict(self.env_defaults.make_kwargs if self.env_kwargs is None else self.env_kwargs)
 
     @property
     def warmup(self) -> int:
-        return self.env_preset.warmup_steps if self.warmup_steps is None else self.warmup_steps
+        return self.env_defaults.warmup_steps if self.warmup_steps is None else self.warmup_steps
 
     @property
     def pretrain(self) -> int:
@@ -177,11 +177,11 @@ class TrialConfig(BaseModel):
 
     @property
     def ofenet_layers(self) -> int:
-        return self.ofenet.layers or self.env_preset.layers
+        return self.ofenet.layers or self.env_defaults.layers
 
     @property
     def ofenet_units(self) -> int:
-        return self.ofenet.units or self.env_preset.units
+        return self.ofenet.units or self.env_defaults.units
 
     @property
     def uses_ofenet(self) -> bool:

@@ -36,7 +36,7 @@ GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
 
 
 @dataclass(frozen=True, kw_only=True)
-class EnvPreset:
+class EnvDefaults:
     """What the paper fixes per environment."""
 
     layers: int
@@ -59,15 +59,15 @@ class EnvPreset:
 # FetchSlide is scored, as the authors did, by success at any step of the episode (success_any).
 # FetchSlide: only the 25-dim 'observation' part moves; achieved_goal repeats the puck position
 # and desired_goal is constant within an episode, so neither is worth predicting.
-PRESETS: dict[str, EnvPreset] = {
-    "Pendulum-v1": EnvPreset(layers=2, units=10, warmup_steps=1_000, target_dim=None),
-    "Hopper-v5": EnvPreset(layers=6, units=40, warmup_steps=10_000, target_dim=None),
-    "HalfCheetah-v5": EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=None),
-    "Humanoid-v5": EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=270,
+ENV_DEFAULTS: dict[str, EnvDefaults] = {
+    "Pendulum-v1": EnvDefaults(layers=2, units=10, warmup_steps=1_000, target_dim=None),
+    "Hopper-v5": EnvDefaults(layers=6, units=40, warmup_steps=10_000, target_dim=None),
+    "HalfCheetah-v5": EnvDefaults(layers=8, units=30, warmup_steps=10_000, target_dim=None),
+    "Humanoid-v5": EnvDefaults(layers=8, units=30, warmup_steps=10_000, target_dim=270,
                              make_kwargs={"include_cfrc_ext_in_observation": False}),
-    "FetchSlideDense-v4": EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=25, score="success_any"),
+    "FetchSlideDense-v4": EnvDefaults(layers=8, units=30, warmup_steps=10_000, target_dim=25, score="success_any"),
 }
-DEFAULT_PRESET = EnvPreset(layers=8, units=30, warmup_steps=10_000, target_dim=None)
+FALLBACK_DEFAULTS = EnvDefaults(layers=8, units=30, warmup_steps=10_000, target_dim=None)
 
 
 class UnknownEnvError(ValueError):
@@ -109,7 +109,7 @@ def resolve_env_id(env_id: str) -> str:
     if resolved not in known:
         close = difflib.get_close_matches(env_id, known + list(PAPER_ALIASES), n=3, cutoff=0.6)
         hint = f" Did you mean: {', '.join(close)}?" if close else ""
-        paper = ", ".join([*PRESETS, *PAPER_ALIASES])
+        paper = ", ".join([*ENV_DEFAULTS, *PAPER_ALIASES])
         raise UnknownEnvError(
             f"unknown environment {env_id!r}.{hint} The paper's environments are: {paper}; "
             f"any of the {len(known)} registered gymnasium ids works too (`auxrl envs` lists them)."
@@ -152,8 +152,8 @@ def catalogue() -> list[CatalogueEntry]:
     return out
 
 
-def preset_for(env_id: str) -> EnvPreset:
-    return PRESETS.get(resolve_env_id(env_id), DEFAULT_PRESET)
+def defaults_for(env_id: str) -> EnvDefaults:
+    return ENV_DEFAULTS.get(resolve_env_id(env_id), FALLBACK_DEFAULTS)
 
 
 class FlattenGoalObservation(gym.ObservationWrapper):
@@ -195,17 +195,17 @@ class EnvInfo:
     target_dim: int
     """Leading observation entries that fsp/fsdp predict."""
     goal_env: bool
-    preset: EnvPreset
+    defaults: EnvDefaults
 
 
 def make_env(env_id: str, kwargs: Mapping[str, Any] | None = None) -> tuple[gym.Env, EnvInfo]:
     """Build ``env_id`` (paper ids accepted) with a flat float32 Box observation; ``kwargs`` go to
-    ``gymnasium.make`` (None: the env's preset ones, e.g. Humanoid without contact forces)."""
+    ``gymnasium.make`` (None: the env's default ones, e.g. Humanoid without contact forces)."""
     resolved = resolve_env_id(env_id)
     if resolved != env_id:
         log.info("environment %s is not on today's stack: using %s instead", env_id, resolved)
-    preset = PRESETS.get(resolved, DEFAULT_PRESET)
-    env = gym.make(resolved, **(preset.make_kwargs if kwargs is None else kwargs))
+    defaults = ENV_DEFAULTS.get(resolved, FALLBACK_DEFAULTS)
+    env = gym.make(resolved, **(defaults.make_kwargs if kwargs is None else kwargs))
     if not isinstance(env.action_space, gym.spaces.Box):
         env.close()
         raise UnknownEnvError(f"environment {env_id!r} has a {type(env.action_space).__name__} action "
@@ -224,9 +224,9 @@ def make_env(env_id: str, kwargs: Mapping[str, Any] | None = None) -> tuple[gym.
         env_id=resolved,
         obs_dim=obs_dim,
         act_dim=int(env.action_space.shape[0]),
-        target_dim=min(preset.target_dim or obs_dim, obs_dim),
+        target_dim=min(defaults.target_dim or obs_dim, obs_dim),
         goal_env=goal_env,
-        preset=preset,
+        defaults=defaults,
     )
     return env, info
 

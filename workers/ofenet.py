@@ -28,12 +28,12 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {"swish": nn.SiLU, "relu": nn.ReLU, "t
 
 
 class OFENetConfig(BaseModel):
-    """OFENet hyperparameters; layers/units default to the environment's Table 1 preset."""
+    """OFENet hyperparameters; layers/units default to the environment's Table 1 defaults."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    layers: int | None = Field(None, ge=1, le=64, description="DenseNet blocks per part (None: Table 1 preset)")
-    units: int | None = Field(None, ge=1, le=4096, description="width of each block (None: Table 1 preset)")
+    layers: int | None = Field(None, ge=1, le=64, description="DenseNet blocks per part (None: Table 1 defaults)")
+    units: int | None = Field(None, ge=1, le=4096, description="width of each block (None: Table 1 defaults)")
     activation: Literal["swish", "relu", "tanh"] = Field("swish", description="block activation")
     batch_norm: bool = Field(True, description="BatchNorm after each block's Linear")
     # Defaults: the original TF code (Keras BatchNormalization momentum 0.99 == torch 0.01, eps 1e-3;

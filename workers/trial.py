@@ -108,7 +108,7 @@ class Trial:
         info = self.info
         self.learners = build_learners(cfg, info.obs_dim, info.act_dim, info.target_dim, self.device)
         self.ofenet: OFENet | None = self.learners.ofenet
-        self.aux: AuxLearner | None = self.learners.aux
+        self.aux_learner: AuxLearner | None = self.learners.aux_learner
         self.features: Features = self.learners.features
         self.agent: Agent = self.learners.agent
         capacity = min(cfg.buffer_size, cfg.steps)  # nothing beyond what the trial can fill
@@ -175,13 +175,13 @@ class Trial:
         step starts from other weights). The second step reaches TD3's actor (policy_freq 2). The
         trial's weights, optimiser states and RNG are left as they were."""
         batch, context = self._probe_batch(), update_context(precision, self.device)
-        saved = copy.deepcopy((self.agent.state_dict(), self.aux.state_dict() if self.aux else None))
+        saved = copy.deepcopy((self.agent.state_dict(), self.aux_learner.state_dict() if self.aux_learner else None))
         steps: list[dict[str, float]] = []
         with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
             torch.manual_seed(0)
             for _ in range(2):
                 with context():
-                    metrics = self._aux_update(batch) if self.aux is not None else {}
+                    metrics = self._aux_update(batch) if self.aux_learner is not None else {}
                     metrics |= self.agent.update(batch)
                 steps.append(metrics)
             try:
@@ -190,8 +190,8 @@ class Trial:
             except Diverged:
                 steps[1]["parameters"] = math.nan
         self.agent.load_state_dict(saved[0])
-        if self.aux is not None:
-            self.aux.load_state_dict(saved[1])
+        if self.aux_learner is not None:
+            self.aux_learner.load_state_dict(saved[1])
         for module in self.modules().values():
             for p in [module] if isinstance(module, torch.Tensor) else module.parameters():
                 p.grad = None  # as if the probe never ran
@@ -220,8 +220,8 @@ class Trial:
         return out
 
     def _aux_update(self, batch) -> dict[str, float]:
-        target = self.aux.objective.target(batch, self.info.target_dim)
-        return self.aux.update(batch.obs, batch.act, target)
+        target = self.aux_learner.objective.target(batch, self.info.target_dim)
+        return self.aux_learner.update(batch.obs, batch.act, target)
 
     def _pretrain(self) -> dict[str, float]:
         """OFENet pre-training on the warm-up data (reference code: one update per warm-up step)."""
@@ -252,7 +252,7 @@ class Trial:
     def _train_step(self) -> None:
         batch = self.buffer.sample(self.cfg.batch)
         with self._update_context():
-            if self.aux is not None:
+            if self.aux_learner is not None:
                 self._accumulate(self._aux_update(batch))
             self._accumulate(self.agent.update(batch))
 
@@ -328,7 +328,7 @@ class Trial:
             self.step += 1
             if self.step >= start_training:
                 if not self.pretrained:
-                    if self.aux is not None:
+                    if self.aux_learner is not None:
                         emit(self.step, self._pretrain())
                     self.pretrained = True
                 self._train_step()
@@ -362,7 +362,7 @@ class Trial:
             "obs": self.obs,
             "metric_sums": (dict(self._sums), dict(self._counts)),
             "agent": self.agent.state_dict(),
-            "aux": self.aux.state_dict() if self.aux else None,
+            "aux": self.aux_learner.state_dict() if self.aux_learner else None,
             "buffer": self.buffer.state_dict(segments),
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
@@ -378,8 +378,8 @@ class Trial:
         self.curve = [Evaluation(**e) for e in state["curve"]]
         self._sums, self._counts = (dict(d) for d in state["metric_sums"])
         self.agent.load_state_dict(state["agent"])
-        if self.aux is not None:
-            self.aux.load_state_dict(state["aux"])
+        if self.aux_learner is not None:
+            self.aux_learner.load_state_dict(state["aux"])
         self.buffer.load_state_dict(state["buffer"], segments)
         rng = state["rng"]
         self.rng.bit_generator.state = rng["numpy"]
