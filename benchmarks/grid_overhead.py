@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from orchestrator.spec import load_spec  # noqa: E402
+from workers.device import machine  # noqa: E402
 
 
 def timed(cmd: list[str], cwd: Path) -> float:
@@ -36,6 +37,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--spec", default=str(ROOT / "experiments" / "smoke.yaml"))
     args = parser.parse_args()
+    print(machine(), flush=True)
     spec = load_spec(args.spec)
     auxrl = [sys.executable, "-m", "commands"]
 

@@ -19,6 +19,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from workers.config import TrialConfig
+from workers.device import machine
 from workers.trial import run_trial
 
 
@@ -49,6 +50,7 @@ def main() -> None:
     parser.add_argument("--throughput-steps", type=int, default=2_000)
     parser.add_argument("--one-throughput", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    print(machine(), flush=True)
     if args.one_throughput:
         algo, aux, steps = args.one_throughput
         print(throughput(algo, aux, int(steps)))

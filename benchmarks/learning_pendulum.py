@@ -16,6 +16,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from workers.config import TrialConfig
+from workers.device import machine
 from workers.trial import run_trial
 
 SOLVED = -200.0
@@ -43,6 +44,7 @@ def main() -> None:
     parser.add_argument("--aux", nargs="+", default=["none", "rwp", "fsp", "fsdp"])
     parser.add_argument("--jobs", type=int, default=2, help="trials in parallel (one core each)")
     args = parser.parse_args()
+    print(machine(), flush=True)
 
     cells = list(itertools.product(args.algos, args.aux, args.seeds))
     with ProcessPoolExecutor(args.jobs) as pool:

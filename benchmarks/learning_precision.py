@@ -17,10 +17,9 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
-import torch
 
 from workers.config import TrialConfig
-from workers.device import cpu_isa, cpu_model
+from workers.device import machine
 from workers.trial import run_trial
 
 CELLS = [("Pendulum-v1", algo, aux, 15_000, 1_000) for algo in ("td3", "sac") for aux in ("none", "fsp")] + [
@@ -47,7 +46,7 @@ def main() -> None:
                   key=lambda j: (j[0] != "HalfCheetah-v5", j[-1]))
     with ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(one, *zip(*jobs, strict=True)))
-    print(f"machine: {cpu_model()}, bf16 ISA {cpu_isa()}, torch {torch.__version__}, 1 thread per trial\n")
+    print(f"{machine()}, 1 thread per trial\n")
     print(f"{'env':<15} {'algo':<4} {'aux':<5} {'seed':>4} {'prec':<5} {'step-0':>9} {'best':>9} {'final':>9} "
           f"{'minutes':>8}")
     for r in sorted(results, key=lambda r: (r["env"], r["algo"], r["aux"], r["seed"], r["precision"])):

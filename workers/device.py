@@ -52,6 +52,11 @@ def cpu_has_bf16() -> bool:
     return cpu_isa() != "none"
 
 
+def machine() -> str:
+    """One line naming the machine a benchmark ran on: its figures hold for that CPU kind only."""
+    return f"machine: {cpu_model()}, bf16 ISA {cpu_isa()}, torch {torch.__version__}"
+
+
 def hardware(device: torch.device) -> dict[str, str]:
     """What chose the precision, for the run's params: the CPU model and its bf16 ISA (and the GPU)."""
     out = {"cpu_model": cpu_model(), "cpu_isa": cpu_isa()}
