@@ -135,14 +135,14 @@ def test_the_preallocated_feature_pass_equals_the_concatenating_one():
     net.eval()
     x = torch.randn(32, 17)
     with torch.no_grad():
-        assert torch.equal(run_stack(net.phi_o, x), net.phi_o(x))
+        assert torch.equal(run_stack(net.phi_o, x.T), net.phi_o(x.T))
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            fast, plain = run_stack(net.phi_o, x), net.phi_o(x)
+            fast, plain = run_stack(net.phi_o, x.T), net.phi_o(x.T)
     assert fast.dtype == torch.bfloat16
     assert torch.allclose(fast.float(), plain.float(), atol=0.05, rtol=0.02)
     with torch.enable_grad():  # with autograd the concatenating pass runs (gradients reach the input)
         x.requires_grad_(True)
-        run_stack(net.phi_o, x).sum().backward()
+        run_stack(net.phi_o, x.T).sum().backward()
     assert x.grad is not None
 
 
@@ -170,10 +170,12 @@ def poison_allocator(shape: tuple[int, int], dtype: torch.dtype) -> None:
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_the_feature_pass_never_computes_from_uninitialised_memory(obs, act, layers, units, precision):
     """The preallocated feature pass equals the concatenating one when the allocator hands out memory
-    full of NaN bit patterns. Can fail only on a CPU with AMX (amx_bf16 in /proc/cpuinfo: Sapphire
-    Rapids and later), in bf16: oneDNN's AMX matmul reads past each row of a strided input whose width
-    is not a multiple of 32 (issue #5717); with ``torch.empty`` in workers/ofenet.run_stack it failed
-    there for every shape here. Elsewhere it holds either way."""
+    full of NaN bit patterns: no block reads a row before it is written. In the batch-major layout
+    this one replaced, each block's input was a strided column slice, and oneDNN's AMX bf16 matmul
+    (amx_bf16 in /proc/cpuinfo: Sapphire Rapids and later) reads past each strided row whose width is
+    not a multiple of 32 (issue #5717): with ``torch.empty`` this failed there for every shape here.
+    Features-major, each input is a contiguous block of rows and ``torch.empty`` is safe; a pass that
+    read an unwritten row would fail here on any CPU."""
     from workers.ofenet import run_stack
 
     torch.manual_seed(0)
@@ -181,10 +183,10 @@ def test_the_feature_pass_never_computes_from_uninitialised_memory(obs, act, lay
     x, a = torch.randn(256, obs), torch.rand(256, act) * 2 - 1
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-        for blocks, inputs in ((net.phi_o, x), (net.phi_oa, torch.cat([net.phi_o(x), a], dim=-1))):
+        for blocks, inputs in ((net.phi_o, x.T), (net.phi_oa, torch.cat([net.phi_o(x.T), a.T]))):
             plain = blocks(inputs).float()
-            width = plain.shape[1]
-            poison_allocator((inputs.shape[0], width), dtype)
+            width = plain.shape[0]
+            poison_allocator((width, inputs.shape[1]), dtype)
             fast = run_stack(blocks, inputs).float()
             assert torch.isfinite(fast).all(), f"non-finite features from the preallocated pass ({precision})"
             assert torch.allclose(fast, plain, atol=0.05, rtol=0.02), (fast - plain).abs().max()

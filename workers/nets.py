@@ -44,9 +44,23 @@ def critic_step(critic: TwinQ, optimizer: torch.optim.Optimizer, z_oa: torch.Ten
     q1, q2 = critic(z_oa)
     loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
     optimizer.zero_grad(set_to_none=True)
-    loss.backward()
+    backward(loss)
     optimizer.step()
     return {"train/critic_loss": loss.item(), "train/q": q1.mean().item()}
+
+
+def backward(loss: torch.Tensor, inputs: list[torch.Tensor] | None = None) -> None:
+    """``loss.backward(inputs=...)`` with autocast off, the only way the updates call backward.
+
+    The autograd engine runs a backward under the autocast state of the thread that calls it, so a
+    backward inside the updates' bf16 region recast every fp32 gradient matmul to bf16: OFENet's
+    fp32 forward (``OFENet._fp32``) got gradients computed in bf16 (0.3% off for one Linear), with
+    two casts per matmul (OFENet's update took 10.7 ms instead of 8.7 on an Intel Xeon with AMX).
+    With autocast off every backward op runs in its forward's dtype: bf16 where autocast made the
+    forward bf16, fp32 elsewhere (PyTorch's AMP notes: "backward passes under autocast are not
+    recommended")."""
+    with torch.autocast(loss.device.type, enabled=False):
+        loss.backward(inputs=inputs)
 
 
 def adam(params, lr: float) -> torch.optim.Adam:

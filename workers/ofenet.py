@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 from torch.nn import functional as F
 
-from workers.nets import adam
+from workers.nets import adam, backward
 
 if TYPE_CHECKING:
     from workers.auxiliary import Objective
@@ -57,14 +57,22 @@ class OFENetConfig(BaseModel):
 
 
 class DenseBlock(nn.Module):
+    """One MLP-DenseNet block on features-major input: ``x`` is (features, batch), and the block
+    returns ``[act(norm(linear(x))); x]``, its new features stacked above its input."""
+
     def __init__(self, in_dim: int, units: int, cfg: OFENetConfig):
         super().__init__()
         self.linear = nn.Linear(in_dim, units)
         self.norm = nn.BatchNorm1d(units, momentum=cfg.bn_momentum, eps=cfg.bn_eps) if cfg.batch_norm else nn.Identity()
         self.act = ACTIVATIONS[cfg.activation]()
 
+    def new_features(self, x: torch.Tensor) -> torch.Tensor:
+        pre = torch.addmm(self.linear.bias.unsqueeze(1), self.linear.weight, x)  # (units, batch)
+        # BatchNorm1d's (N, C, L) form with N = 1: statistics per unit over the batch, as on (batch, units)
+        return self.act(self.norm(pre.unsqueeze(0)).squeeze(0))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.act(self.norm(self.linear(x))), x], dim=-1)
+        return torch.cat([self.new_features(x), x], dim=0)
 
 
 def dense_stack(in_dim: int, layers: int, units: int, cfg: OFENetConfig) -> nn.Sequential:
@@ -72,33 +80,36 @@ def dense_stack(in_dim: int, layers: int, units: int, cfg: OFENetConfig) -> nn.S
 
 
 def run_stack(blocks: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
-    """The blocks' output, [out_L, ..., out_1, x]: the same as ``blocks(x)``.
+    """The blocks' output [out_L; ...; out_1; x] for an input ``x`` of shape (features, batch).
 
-    Without autograd (the agent's feature passes, acting) every block writes its output once into
-    one preallocated feature tensor, right to left, instead of copying all earlier features again
-    in a ``torch.cat`` per block (O(layers^2) copies). With autograd the blocks run as they are:
-    writing into a tensor that earlier blocks saved for backward is not allowed.
+    OFENet computes features-major (its methods transpose at the boundary; a matmul reads either
+    layout at no cost). In that layout each block's input, the features below it, is one
+    contiguous piece of memory, and so is its output and every gradient autograd hands a block:
+    the elementwise kernels and their backwards take their contiguous fast paths (``silu_backward``
+    on the batch-major concatenation's column slices took 30 us per block, on contiguous rows 9 us),
+    and no matmul reads a strided slice (the AMX bf16 kernels of oneDNN #5717 read past the end of
+    each strided row: NaN from uninitialised memory in the batch-major layout this replaced).
 
-    The feature tensor is zero-filled, never ``torch.empty``: each block reads the column slice
-    ``z[:, start:]``, whose rows are followed in memory by the next row's columns that later blocks
-    have not written yet. oneDNN's AMX bf16 matmul (torch 2.13 CPU) reads past the end of each row
-    when the input width is not a multiple of 32 and cancels those bytes with zero weights, which
-    holds for finite bytes only: a NaN bit pattern left in uninitialised memory came out as NaN
-    (oneDNN issue #5717; tests/test_ofenet.py poisons the allocator to prove it cannot recur).
+    Without autograd (the agent's feature passes, acting) every block writes its rows once into
+    one preallocated tensor, bottom to top, instead of copying all earlier features again in a
+    ``torch.cat`` per block (O(layers^2) copies); the rows above a block's input are never read,
+    so the tensor is not initialised (tests/test_ofenet.py poisons the allocator to prove it).
+    With autograd the blocks concatenate: writing into a tensor that earlier blocks saved for
+    backward is not allowed.
     """
     if torch.is_grad_enabled() or not blocks:
         return blocks(x)
     units = blocks[0].linear.out_features
-    n, width = x.shape[0], x.shape[1] + len(blocks) * units
+    width = x.shape[0] + len(blocks) * units
     device = x.device.type
     dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else x.dtype
-    z = torch.zeros(n, width, dtype=dtype, device=x.device)
-    start = width - x.shape[1]
-    z[:, start:] = x
+    z = torch.empty(width, x.shape[1], dtype=dtype, device=x.device)
+    start = width - x.shape[0]
+    z[start:] = x
     for block in blocks:
-        inputs = z[:, start:]
+        features = block.new_features(z[start:])
         start -= units
-        z[:, start:start + units] = block.act(block.norm(block.linear(inputs)))
+        z[start:start + units] = features
     return z
 
 
@@ -122,13 +133,15 @@ class OFENet(nn.Module):
     def _fp32(self) -> contextlib.AbstractContextManager:
         return torch.autocast(self.head.weight.device.type, enabled=False)
 
+    # z_o, z_oa: (batch, features) in and out; the results are transposed views of features-major
+    # tensors (run_stack), which the next z_oa, the head and the agents' Linear layers read as they are.
     def z_o(self, obs: torch.Tensor) -> torch.Tensor:
         with self._fp32():
-            return run_stack(self.phi_o, obs.float())
+            return run_stack(self.phi_o, obs.float().T).T
 
     def z_oa(self, z_o: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         with self._fp32():
-            return run_stack(self.phi_oa, torch.cat([z_o.float(), act.float()], dim=-1))
+            return run_stack(self.phi_oa, torch.cat([z_o.float().T, act.float().T])).T
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         with self._fp32():
@@ -206,7 +219,7 @@ class AuxLearner:
         else:  # one task: its MSE; a combination: the weighted sum of each part's MSE
             loss, parts = self.objective.loss(prediction, target, self.target_dim)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        backward(loss)
         self.optimizer.step()
         self.net.eval()
         return {"aux/loss": loss.item(), **{f"aux/loss/{name}": part.item() for name, part in parts.items()}}

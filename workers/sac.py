@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 from torch.nn import functional as F
 
-from workers.nets import TwinQ, adam, critic_step, mlp, orthogonal_init, soft_update
+from workers.nets import TwinQ, adam, backward, critic_step, mlp, orthogonal_init, soft_update
 from workers.ofenet import Features
 from workers.replay import Batch
 
@@ -116,10 +116,11 @@ class SAC:
             alpha = self.alpha
             with torch.no_grad():
                 # One pass over obs and next_obs together: exact, since BatchNorm is in eval mode.
-                z_o, z_next = self.features.z_o(torch.cat([batch.obs, batch.next_obs])).split(n)
+                z_both = self.features.z_o(torch.cat([batch.obs, batch.next_obs]))
+                z_o, z_next = z_both.split(n)
                 next_act, next_log_prob = self.actor.sample(z_next)
                 z_oa, z_oa_next = self.features.z_oa(
-                    torch.cat([z_o, z_next]), torch.cat([batch.act, next_act])
+                    z_both, torch.cat([batch.act, next_act])
                 ).split(n)
                 target_v = torch.min(*self.critic_target(z_oa_next)) - alpha * next_log_prob
                 target_q = batch.rew + batch.not_done * cfg.gamma * target_v
@@ -133,14 +134,14 @@ class SAC:
                 actor_loss = (alpha * log_prob - q).mean()
                 self.actor_optimizer.zero_grad(set_to_none=True)
                 # Only actor gradients: no critic or OFENet weight gradient is computed at all.
-                actor_loss.backward(inputs=list(self.actor.parameters()))
+                backward(actor_loss, inputs=list(self.actor.parameters()))
                 self.actor_optimizer.step()
                 metrics["train/actor_loss"] = actor_loss.item()
                 metrics["train/entropy"] = -log_prob.mean().item()
                 if cfg.autotune:
                     alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
                     self.alpha_optimizer.zero_grad(set_to_none=True)
-                    alpha_loss.backward(inputs=[self.log_alpha])
+                    backward(alpha_loss, inputs=[self.log_alpha])
                     self.alpha_optimizer.step()
                 metrics["train/alpha"] = self.alpha.item()
             if self.updates % cfg.target_freq == 0:

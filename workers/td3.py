@@ -14,7 +14,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
-from workers.nets import TwinQ, adam, critic_step, mlp, soft_update
+from workers.nets import TwinQ, adam, backward, critic_step, mlp, soft_update
 from workers.ofenet import Features
 from workers.replay import Batch
 
@@ -75,11 +75,12 @@ class TD3:
         with self.features.agent_view():
             with torch.no_grad():
                 # One pass over obs and next_obs together: exact, since BatchNorm is in eval mode.
-                z_o, z_next = self.features.z_o(torch.cat([batch.obs, batch.next_obs])).split(n)
+                z_both = self.features.z_o(torch.cat([batch.obs, batch.next_obs]))
+                z_o, z_next = z_both.split(n)
                 noise = (torch.randn_like(batch.act) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
                 next_act = (self.actor_target(z_next) + noise).clamp(-1.0, 1.0)
                 z_oa, z_oa_next = self.features.z_oa(
-                    torch.cat([z_o, z_next]), torch.cat([batch.act, next_act])
+                    z_both, torch.cat([batch.act, next_act])
                 ).split(n)
                 target_q = torch.min(*self.critic_target(z_oa_next))
                 target_q = batch.rew + batch.not_done * cfg.gamma * target_q
@@ -91,7 +92,7 @@ class TD3:
                 actor_loss = -self.critic.q1(self.features.z_oa(z_o, self.actor(z_o))).mean()
                 self.actor_optimizer.zero_grad(set_to_none=True)
                 # Only actor gradients: no critic or OFENet weight gradient is computed at all.
-                actor_loss.backward(inputs=list(self.actor.parameters()))
+                backward(actor_loss, inputs=list(self.actor.parameters()))
                 self.actor_optimizer.step()
                 soft_update(self.critic_target, self.critic, cfg.tau)
                 soft_update(self.actor_target, self.actor, cfg.tau)
