@@ -10,6 +10,7 @@ import argparse
 import time
 
 from workers.config import TrialConfig
+from workers.device import machine
 from workers.trial import Trial
 
 
@@ -26,26 +27,35 @@ def main() -> None:
                       eval_episodes=1, warmup_steps=warmup, pretrain_steps=0, device="cpu", threads=1)
     trial = Trial(cfg)
     trial.run(progress=False, until=warmup + 50)  # fill the buffer; first updates outside the clock
-    phases = {"env step + buffer": 0.0, "OFENet update": 0.0, "agent update": 0.0}
+    # Each phase runs as the trial runs it: the updates inside the trial's update context (bf16
+    # autocast under precision auto where bf16 passed its check). CPU time as well as wall time:
+    # on a shared machine the wall clock also counts the time other processes had the core.
+    phases = {"env step + buffer": [0.0, 0.0], "OFENet update": [0.0, 0.0], "agent update": [0.0, 0.0]}
+
+    def clocks() -> tuple[float, float]:
+        return time.perf_counter(), time.process_time()
+
     for _ in range(args.steps):
-        t0 = time.perf_counter()
+        t0 = clocks()
         trial._env_step()
         trial.step += 1
-        t1 = time.perf_counter()
-        batch = trial.buffer.sample(cfg.batch)
-        if trial.aux_learner is not None:
-            trial._aux_update(batch)
-        t2 = time.perf_counter()
-        trial.agent.update(batch)
-        t3 = time.perf_counter()
-        phases["env step + buffer"] += t1 - t0
-        phases["OFENet update"] += t2 - t1
-        phases["agent update"] += t3 - t2
-    total = sum(phases.values())
-    print(f"{args.env} {args.algo} {args.aux}: {1000 * total / args.steps:.2f} ms per training step "
-          f"({args.steps / total:.1f} steps/s)")
-    for name, seconds in phases.items():
-        print(f"  {name:<18} {1000 * seconds / args.steps:7.2f} ms  {100 * seconds / total:5.1f}%")
+        t1 = clocks()
+        with trial._update_context():
+            batch = trial.buffer.sample(cfg.batch)
+            if trial.aux_learner is not None:
+                trial._aux_update(batch)
+            t2 = clocks()
+            trial.agent.update(batch)
+        t3 = clocks()
+        for name, (a, b) in zip(phases, ((t0, t1), (t1, t2), (t2, t3)), strict=True):
+            phases[name][0] += b[0] - a[0]
+            phases[name][1] += b[1] - a[1]
+    print(machine())
+    wall, cpu = (sum(v[i] for v in phases.values()) for i in (0, 1))
+    print(f"{args.env} {args.algo} {args.aux}, precision {trial.precision}: {1000 * wall / args.steps:.2f} ms wall "
+          f"({args.steps / wall:.1f} steps/s), {1000 * cpu / args.steps:.2f} ms CPU per training step")
+    for name, (w, c) in phases.items():
+        print(f"  {name:<18} {1000 * w / args.steps:7.2f} ms wall {1000 * c / args.steps:7.2f} ms CPU  {100 * c / cpu:5.1f}%")
     if args.ops:
         from torch.profiler import ProfilerActivity, profile
 
