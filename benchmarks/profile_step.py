@@ -1,13 +1,18 @@
 """Where the time of one training step goes: per phase (env step + buffer, OFENet update, agent
-update) and, with --ops, torch.profiler's per-op table. HalfCheetah-v5, 1 torch thread.
+update), with --parts the pieces of one update on one fixed batch (medians of CPU time over
+rounds that alternate the pieces, so a shared machine slows them alike), and with --ops
+torch.profiler's per-op table. HalfCheetah-v5, 1 torch thread.
 
-    .venv/bin/python benchmarks/profile_step.py --algo td3 --aux fsp --steps 300 --ops
+    .venv/bin/python benchmarks/profile_step.py --algo td3 --aux fsp --steps 300 --parts --ops
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
+
+import torch
 
 from workers.config import TrialConfig
 from workers.device import machine
@@ -20,6 +25,7 @@ def main() -> None:
     parser.add_argument("--algo", default="td3")
     parser.add_argument("--aux", default="fsp")
     parser.add_argument("--steps", type=int, default=300, help="timed training steps")
+    parser.add_argument("--parts", action="store_true", help="time the pieces of one update too")
     parser.add_argument("--ops", action="store_true", help="print torch.profiler's per-op table too")
     args = parser.parse_args()
     warmup = 1_000
@@ -56,6 +62,8 @@ def main() -> None:
           f"({args.steps / wall:.1f} steps/s), {1000 * cpu / args.steps:.2f} ms CPU per training step")
     for name, (w, c) in phases.items():
         print(f"  {name:<18} {1000 * w / args.steps:7.2f} ms wall {1000 * c / args.steps:7.2f} ms CPU  {100 * c / cpu:5.1f}%")
+    if args.parts:
+        print_parts(trial)
     if args.ops:
         from torch.profiler import ProfilerActivity, profile
 
@@ -66,6 +74,47 @@ def main() -> None:
                 trial._train_step()
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=18))
     trial.close()
+
+
+def print_parts(trial: Trial, rounds: int = 7, repeats: int = 20) -> None:
+    """CPU ms of each piece of an update, on one batch, inside the trial's update context. The
+    actor's share is what the agent update spends beyond its critic step and feature passes."""
+    from workers.nets import critic_step
+
+    agent, features, batch = trial.agent, trial.agent.features, trial.buffer.sample(trial.cfg.batch)
+    both_obs = torch.cat([batch.obs, batch.next_obs])
+    both_act = torch.cat([batch.act, batch.act])
+    with torch.no_grad(), features.agent_view():
+        z_both = features.z_o(both_obs)
+        z_oa = features.z_oa(z_both[:batch.obs.shape[0]], batch.act)
+
+    def passes(fn):
+        def run() -> None:
+            with torch.no_grad(), features.agent_view():
+                fn()
+        return run
+
+    parts = {
+        "OFENet update": lambda: trial._aux_update(batch) if trial.aux_learner is not None else None,
+        "z_o pass (2 batches)": passes(lambda: features.z_o(both_obs)),
+        "z_oa pass (2 batches)": passes(lambda: features.z_oa(z_both, both_act)),
+        "target critic": passes(lambda: agent.critic_target(z_oa)),
+        "critic step": lambda: critic_step(agent.critic, agent.critic_optimizer, z_oa, batch.rew),
+        "agent update": lambda: agent.update(batch),
+        "training step": trial._train_step,
+    }
+    times: dict[str, list[float]] = {name: [] for name in parts}
+    with trial._update_context():
+        for _ in range(rounds):
+            for name, fn in parts.items():
+                fn()
+                start = time.process_time()
+                for _ in range(repeats):
+                    fn()
+                times[name].append(1000 * (time.process_time() - start) / repeats)
+    print(f"pieces, CPU ms (median of {rounds} alternating rounds x {repeats}):")
+    for name, values in times.items():
+        print(f"  {name:<22} {statistics.median(values):7.2f} ms")
 
 
 if __name__ == "__main__":
