@@ -61,7 +61,8 @@ def main() -> None:
     print(f"{args.env} {args.algo} {args.aux}, precision {trial.precision}: {1000 * wall / args.steps:.2f} ms wall "
           f"({args.steps / wall:.1f} steps/s), {1000 * cpu / args.steps:.2f} ms CPU per training step")
     for name, (w, c) in phases.items():
-        print(f"  {name:<18} {1000 * w / args.steps:7.2f} ms wall {1000 * c / args.steps:7.2f} ms CPU  {100 * c / cpu:5.1f}%")
+        wall_ms, cpu_ms = 1000 * w / args.steps, 1000 * c / args.steps
+        print(f"  {name:<18} {wall_ms:7.2f} ms wall {cpu_ms:7.2f} ms CPU  {100 * c / cpu:5.1f}%")
     if args.parts:
         print_parts(trial)
     if args.ops:
