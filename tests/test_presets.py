@@ -68,13 +68,19 @@ def test_every_field_of_a_preset_stays_overridable():
     assert TrialConfig(**cfg.model_dump()) == cfg  # a dumped config reloads to itself
 
 
-def test_auxrl_run_preset_authors_records_the_preset_and_its_values(tmp_path):
+def _tiny_sac_run(tmp_path, preset: str):
+    """A 200-step SAC + fsp ``auxrl run`` under ``preset`` into a fresh store: its MLflow run."""
     uri = f"sqlite:///{tmp_path}/store.db"
     assert cli.main(["run", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "fsp", "--seed", "0", "--steps", "200",
                      "--eval-every", "200", "--warmup-steps", "100", "--pretrain-steps", "5", "--layers", "2",
-                     "--units", "4", "--preset", "authors", "--tracking-uri", uri, "--no-progress"]) == 0
+                     "--units", "4", "--preset", preset, "--tracking-uri", uri, "--no-progress"]) == 0
     client = MlflowClient(tracking_uri=uri)
     run = client.search_runs([client.get_experiment_by_name("auxrl").experiment_id])[0]
+    return run
+
+
+def test_auxrl_run_preset_authors_records_the_preset_and_its_values(tmp_path):
+    run = _tiny_sac_run(tmp_path, "authors")
     params = run.data.params
     assert params["preset"] == "authors" and run.data.tags["preset"] == "authors"
     assert params["sac.autotune"] == "false" and params["sac.log_std_min"] == "-20"
@@ -188,12 +194,7 @@ def test_new_fields_refuse_bad_values_naming_the_field(field, value, message):
 
 
 def test_auxrl_run_records_the_new_fields_as_params(tmp_path):
-    uri = f"sqlite:///{tmp_path}/store.db"
-    assert cli.main(["run", "--env", "Pendulum-v1", "--algo", "sac", "--aux", "fsp", "--seed", "0", "--steps", "200",
-                     "--eval-every", "200", "--warmup-steps", "100", "--pretrain-steps", "5", "--layers", "2",
-                     "--units", "4", "--preset", "authors-code", "--tracking-uri", uri, "--no-progress"]) == 0
-    client = MlflowClient(tracking_uri=uri)
-    run = client.search_runs([client.get_experiment_by_name("auxrl").experiment_id])[0]
+    run = _tiny_sac_run(tmp_path, "authors-code")
     params = run.data.params
     assert run.data.tags["preset"] == "authors-code"
     assert (params["ofenet.batch"], params["ofenet.predict_goals"], params["sac.max_action"]) == \
