@@ -41,13 +41,19 @@ def log_run(client, exp_id, parent, env, aux, seed, values, status="FINISHED", t
     client.set_terminated(run.info.run_id, status=status)
 
 
-@pytest.fixture
-def store(tmp_path):
+def new_grid(tmp_path, name: str, spec: str) -> tuple[str, MlflowClient, str, str]:
+    """An empty store holding one grid's parent run with its spec: (uri, client, experiment, parent)."""
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     client = MlflowClient(tracking_uri=uri)
-    exp_id = client.create_experiment("synth")
-    parent = client.create_run(exp_id, run_name="synth", tags={"auxrl.kind": "grid"}).info.run_id
-    client.log_text(parent, SPEC, "spec.yaml")
+    exp_id = client.create_experiment(name)
+    parent = client.create_run(exp_id, run_name=name, tags={"auxrl.kind": "grid"}).info.run_id
+    client.log_text(parent, spec, "spec.yaml")
+    return uri, client, exp_id, parent
+
+
+@pytest.fixture
+def store(tmp_path):
+    uri, client, exp_id, parent = new_grid(tmp_path, "synth", SPEC)
     log_run(client, exp_id, parent, "Pendulum-v1", "none", 0, BASE)
     log_run(client, exp_id, parent, "Pendulum-v1", "none", 1, BASE)
     log_run(client, exp_id, parent, "Pendulum-v1", "fsp", 0, 2 * BASE)  # SE80 0.4, norm 2.0
@@ -373,11 +379,7 @@ READING_SPEC = "name: readings\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [no
 
 @pytest.fixture
 def readings_store(tmp_path):
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
-    client = MlflowClient(tracking_uri=uri)
-    exp_id = client.create_experiment("readings")
-    parent = client.create_run(exp_id, run_name="readings", tags={"auxrl.kind": "grid"}).info.run_id
-    client.log_text(parent, READING_SPEC, "spec.yaml")
+    uri, client, exp_id, parent = new_grid(tmp_path, "readings", READING_SPEC)
     for seed in (0, 1):
         log_run(client, exp_id, parent, "Pendulum-v1", "none", seed, SPIKY_BASE)
     log_run(client, exp_id, parent, "Pendulum-v1", "fsp", 0, PLATEAU)
