@@ -55,7 +55,7 @@ def backward(loss: torch.Tensor, inputs: list[torch.Tensor] | None = None) -> No
     The autograd engine runs a backward under the autocast state of the thread that calls it, so a
     backward inside the updates' bf16 region recast every fp32 gradient matmul to bf16: OFENet's
     fp32 forward (``OFENet._fp32``) got gradients computed in bf16 (0.3% off for one Linear), with
-    two casts per matmul (OFENet's update took 10.7 ms instead of 8.7 on an Intel Xeon with AMX).
+    two casts per matmul (OFENet's update took 10.7 ms instead of 8.4 on an Intel Xeon with AMX).
     With autocast off every backward op runs in its forward's dtype: bf16 where autocast made the
     forward bf16, fp32 elsewhere (PyTorch's AMP notes: "backward passes under autocast are not
     recommended")."""

@@ -182,6 +182,17 @@ class Features:
             return torch.cat([z_o, act], dim=-1)
         return self.net.z_oa(z_o, act)
 
+    def z_o_pair(self, obs: torch.Tensor, next_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(z_o, z_next, both) of a batch's observations and next observations in one pass: exact, as
+        BatchNorm is in eval mode here. ``both`` is what ``z_oa_pair`` reads them from."""
+        both = self.z_o(torch.cat([obs, next_obs]))
+        return (*both.split(obs.shape[0]), both)
+
+    def z_oa_pair(self, both: torch.Tensor, act: torch.Tensor, next_act: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(z_oa, z_oa_next) in one pass, from ``z_o_pair``'s ``both``."""
+        return self.z_oa(both, torch.cat([act, next_act])).split(act.shape[0])
+
 
 class AuxLearner:
     """Trains OFENet on its auxiliary loss (MSE between prediction and target).

@@ -110,18 +110,13 @@ class SAC:
 
     def update(self, batch: Batch) -> dict[str, float]:
         cfg = self.cfg
-        n = batch.obs.shape[0]
         metrics: dict[str, float] = {}
         with self.features.agent_view():
             alpha = self.alpha
             with torch.no_grad():
-                # One pass over obs and next_obs together: exact, since BatchNorm is in eval mode.
-                z_both = self.features.z_o(torch.cat([batch.obs, batch.next_obs]))
-                z_o, z_next = z_both.split(n)
+                z_o, z_next, z_both = self.features.z_o_pair(batch.obs, batch.next_obs)
                 next_act, next_log_prob = self.actor.sample(z_next)
-                z_oa, z_oa_next = self.features.z_oa(
-                    z_both, torch.cat([batch.act, next_act])
-                ).split(n)
+                z_oa, z_oa_next = self.features.z_oa_pair(z_both, batch.act, next_act)
                 target_v = torch.min(*self.critic_target(z_oa_next)) - alpha * next_log_prob
                 target_q = batch.rew + batch.not_done * cfg.gamma * target_v
 

@@ -70,18 +70,13 @@ class TD3:
 
     def update(self, batch: Batch) -> dict[str, float]:
         cfg = self.cfg
-        n = batch.obs.shape[0]
         metrics: dict[str, float] = {}
         with self.features.agent_view():
             with torch.no_grad():
-                # One pass over obs and next_obs together: exact, since BatchNorm is in eval mode.
-                z_both = self.features.z_o(torch.cat([batch.obs, batch.next_obs]))
-                z_o, z_next = z_both.split(n)
+                z_o, z_next, z_both = self.features.z_o_pair(batch.obs, batch.next_obs)
                 noise = (torch.randn_like(batch.act) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
                 next_act = (self.actor_target(z_next) + noise).clamp(-1.0, 1.0)
-                z_oa, z_oa_next = self.features.z_oa(
-                    z_both, torch.cat([batch.act, next_act])
-                ).split(n)
+                z_oa, z_oa_next = self.features.z_oa_pair(z_both, batch.act, next_act)
                 target_q = torch.min(*self.critic_target(z_oa_next))
                 target_q = batch.rew + batch.not_done * cfg.gamma * target_q
 
