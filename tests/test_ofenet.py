@@ -124,26 +124,40 @@ def test_auxiliary_loss_decreases_on_a_fixed_batch():
     assert last < 0.2 * first
 
 
-def test_the_preallocated_feature_pass_equals_the_concatenating_one():
-    """Without autograd the blocks write into one feature tensor: the very same numbers, fp32 and bf16."""
+@pytest.mark.parametrize("cfg", [OFENetConfig(), OFENetConfig(activation="relu"), OFENetConfig(activation="tanh"),
+                                 OFENetConfig(batch_norm=False)], ids=["swish", "relu", "tanh", "no-batchnorm"])
+def test_the_eval_mode_pass_on_folded_weights_equals_the_modules(cfg):
+    """In eval mode each block is one addmm on its Linear with BatchNorm folded in (and, without
+    autograd, writes into one preallocated tensor): the modules' features to float rounding, the
+    same gradients to the input, none to a weight, and fp32 inside a bf16 autocast region too."""
     from workers.ofenet import run_stack
 
     torch.manual_seed(0)
-    net = OFENet(17, 6, 17, layers=8, units=30, cfg=OFENetConfig())
+    net = OFENet(17, 6, 17, layers=8, units=30, cfg=cfg)
     net.train()
-    net(torch.randn(64, 17), torch.randn(64, 6))  # running statistics away from their initial values
+    for _ in range(3):  # running statistics away from their initial values
+        net(torch.randn(64, 17) * 3 + 1, torch.randn(64, 6))
     net.eval()
     x = torch.randn(32, 17)
+    plain = net.phi_o(x.T)
     with torch.no_grad():
-        assert torch.equal(run_stack(net.phi_o, x.T), net.phi_o(x.T))
+        fast = run_stack(net.phi_o, x.T)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            fast, plain = run_stack(net.phi_o, x.T), net.phi_o(x.T)
-    assert fast.dtype == torch.bfloat16
-    assert torch.allclose(fast.float(), plain.float(), atol=0.05, rtol=0.02)
-    with torch.enable_grad():  # with autograd the concatenating pass runs (gradients reach the input)
-        x.requires_grad_(True)
-        run_stack(net.phi_o, x.T).sum().backward()
-    assert x.grad is not None
+            inside = run_stack(net.phi_o, x.T)
+    assert not torch.equal(net.phi_o.folded()[0][0], net.phi_o[0].linear.weight) or not cfg.batch_norm
+    assert fast.dtype == inside.dtype == torch.float32
+    assert torch.allclose(fast, plain, atol=1e-5) and torch.equal(fast, inside)
+    grads = []
+    for run in (run_stack, lambda blocks, inputs: blocks(inputs)):  # with autograd: the concatenating pass
+        leaf = x.clone().requires_grad_(True)
+        features = run(net.phi_o, leaf.T)
+        assert torch.allclose(features, plain, atol=1e-5)
+        (features ** 2).sum().backward()
+        grads.append(leaf.grad)
+    assert torch.allclose(*grads, atol=1e-4, rtol=1e-5)
+    net.zero_grad(set_to_none=True)
+    run_stack(net.phi_o, x.T.requires_grad_(True)).sum().backward()
+    assert all(p.grad is None for p in net.parameters())  # frozen: the folded weights are not OFENet's
 
 
 def poison_allocator(shape: tuple[int, int], dtype: torch.dtype) -> None:

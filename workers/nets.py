@@ -34,7 +34,25 @@ class TwinQ(nn.Module):
         self.q2 = mlp(in_dim, hidden, 1)
 
     def forward(self, z_oa: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        z_oa = autocast_once(z_oa)
         return self.q1(z_oa).squeeze(-1), self.q2(z_oa).squeeze(-1)
+
+
+def autocast_once(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in autocast's dtype (bf16 inside the updates' region) for networks that read it more
+    than once or from a strided view; as it is where autocast is off.
+
+    Autocast casts a Linear's fp32 input at every call, so both heads of a ``TwinQ`` cast the same
+    features. And a batch's half of a features-major pair (``Features.z_oa_pair``) is a (batch,
+    features) view with column stride 2 x batch: ``to`` cannot keep that layout and copied it
+    transposed, element by element (125 us for the 256 x 503 critic input on an Intel Xeon with
+    AMX, 11 of them a TD3 step). Cast here through its transpose, rows of contiguous memory, it
+    is one fast copy, and the result is a transposed view a matmul reads as it is.
+    """
+    device = x.device.type
+    if not torch.is_autocast_enabled(device) or x.dim() != 2:
+        return x
+    return x.T.to(torch.get_autocast_dtype(device)).T
 
 
 def critic_step(critic: TwinQ, optimizer: torch.optim.Optimizer, z_oa: torch.Tensor,

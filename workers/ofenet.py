@@ -75,12 +75,41 @@ class DenseBlock(nn.Module):
         return torch.cat([self.new_features(x), x], dim=0)
 
 
-def dense_stack(in_dim: int, layers: int, units: int, cfg: OFENetConfig) -> nn.Sequential:
-    return nn.Sequential(*(DenseBlock(in_dim + i * units, units, cfg) for i in range(layers)))
+# The activations once more, as functions: in place where the eval pass writes into its feature tensor.
+_ACT = {"swish": F.silu, "relu": torch.relu, "tanh": torch.tanh}
+_ACT_ = {"swish": lambda x: F.silu(x, inplace=True), "relu": torch.relu_, "tanh": torch.tanh_}
 
 
-def run_stack(blocks: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
-    """The blocks' output [out_L; ...; out_1; x] for an input ``x`` of shape (features, batch).
+class DenseStack(nn.Sequential):
+    """``layers`` DenseNet blocks, each reading every feature below it (the blocks of one OFENet part)."""
+
+    def __init__(self, in_dim: int, layers: int, units: int, cfg: OFENetConfig):
+        super().__init__(*(DenseBlock(in_dim + i * units, units, cfg) for i in range(layers)))
+        self.activation = cfg.activation
+
+    @torch.no_grad()
+    def folded(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Each block's Linear with its eval-mode BatchNorm folded in: ``W' = s W`` and
+        ``b' = s (b - mean) + beta`` with ``s = gamma / sqrt(var + eps)``, so that one ``addmm``
+        computes what Linear, BatchNorm and their reshapes did in five calls. Folded anew on every
+        pass (a handful of ``_foreach`` calls for all blocks), so they can never be stale: a cache
+        would need to see every change to the weights and running statistics, and neither fused
+        Adam nor BatchNorm's update of its statistics bumps a tensor's version counter."""
+        weights = [block.linear.weight.detach() for block in self]  # no BatchNorm: the weights themselves
+        biases = [block.linear.bias.detach() for block in self]
+        norms = [block.norm for block in self]
+        if isinstance(norms[0], nn.BatchNorm1d):
+            variance = torch._foreach_add([norm.running_var for norm in norms], norms[0].eps)
+            scale = torch._foreach_mul(torch._foreach_rsqrt(variance), [norm.weight for norm in norms])
+            weights = torch._foreach_mul(weights, [s.unsqueeze(1) for s in scale])
+            centred = torch._foreach_sub(biases, [norm.running_mean for norm in norms])
+            biases = torch._foreach_add(torch._foreach_mul(centred, scale), [norm.bias for norm in norms])
+        return weights, [bias.unsqueeze(1) for bias in biases]
+
+
+def run_stack(blocks: DenseStack, *inputs: torch.Tensor) -> torch.Tensor:
+    """The blocks' output [out_L; ...; out_1; x] for the input ``x``, the ``inputs`` stacked
+    (each of shape (features, batch)).
 
     OFENet computes features-major (its methods transpose at the boundary; a matmul reads either
     layout at no cost). In that layout each block's input, the features below it, is one
@@ -90,27 +119,39 @@ def run_stack(blocks: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     and no matmul reads a strided slice (the AMX bf16 kernels of oneDNN #5717 read past the end of
     each strided row: NaN from uninitialised memory in the batch-major layout this replaced).
 
-    Without autograd (the agent's feature passes, acting) every block writes its rows once into
-    one preallocated tensor, bottom to top, instead of copying all earlier features again in a
-    ``torch.cat`` per block (O(layers^2) copies); the rows above a block's input are never read,
-    so the tensor is not initialised (tests/test_ofenet.py poisons the allocator to prove it).
-    With autograd the blocks concatenate: writing into a tensor that earlier blocks saved for
-    backward is not allowed.
+    In training mode (OFENet's own update) the modules run: BatchNorm on batch statistics, with
+    autograd to every weight. In eval mode, where OFENet is frozen (the agent's feature passes and
+    its loss through z_oa, acting, evaluation), each block is one ``addmm`` on its folded weights
+    (``DenseStack.folded``) and its activation: gradients still reach the input, never a weight.
+    Without autograd every block writes its rows once into one preallocated tensor, bottom to top,
+    instead of copying all earlier features again in a ``torch.cat`` per block (O(layers^2)
+    copies): the matmul writes them (``out=``) and the activation runs in place. The rows above a
+    block's input are never read, so the tensor is not initialised (tests/test_ofenet.py poisons
+    the allocator to prove it). With autograd the blocks concatenate: writing into a tensor that
+    earlier blocks saved for backward is not allowed.
     """
-    if torch.is_grad_enabled() or not blocks:
-        return blocks(x)
-    units = blocks[0].linear.out_features
-    width = x.shape[0] + len(blocks) * units
-    device = x.device.type
-    dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else x.dtype
-    z = torch.empty(width, x.shape[1], dtype=dtype, device=x.device)
-    start = width - x.shape[0]
-    z[start:] = x
-    for block in blocks:
-        features = block.new_features(z[start:])
+    if blocks.training or not len(blocks):
+        return blocks(_stacked(inputs))
+    weights, biases = blocks.folded()
+    if torch.is_grad_enabled():
+        x, act = _stacked(inputs), _ACT[blocks.activation]
+        for weight, bias in zip(weights, biases, strict=True):
+            x = torch.cat([act(torch.addmm(bias, weight, x)), x])
+        return x
+    act_, units = _ACT_[blocks.activation], weights[0].shape[0]
+    start = width = sum(piece.shape[0] for piece in inputs) + len(blocks) * units
+    z = torch.empty(width, inputs[0].shape[1], dtype=weights[0].dtype, device=inputs[0].device)
+    for piece in reversed(inputs):  # each written where it goes, not concatenated first
+        z[start - piece.shape[0]:start] = piece
+        start -= piece.shape[0]
+    for weight, bias in zip(weights, biases, strict=True):
+        act_(torch.addmm(bias, weight, z[start:], out=z[start - units:start]))
         start -= units
-        z[start:start + units] = features
     return z
+
+
+def _stacked(inputs: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    return inputs[0] if len(inputs) == 1 else torch.cat(inputs)
 
 
 class OFENet(nn.Module):
@@ -120,8 +161,8 @@ class OFENet(nn.Module):
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.z_o_dim = obs_dim + layers * units
         self.z_oa_dim = self.z_o_dim + act_dim + layers * units
-        self.phi_o = dense_stack(obs_dim, layers, units, cfg)
-        self.phi_oa = dense_stack(self.z_o_dim + act_dim, layers, units, cfg)
+        self.phi_o = DenseStack(obs_dim, layers, units, cfg)
+        self.phi_oa = DenseStack(self.z_o_dim + act_dim, layers, units, cfg)
         self.head = nn.Linear(self.z_oa_dim, target_size)
 
     # OFENet computes in fp32 even inside the updates' bf16 autocast; bf16 is for the agent's 256-wide
@@ -141,7 +182,7 @@ class OFENet(nn.Module):
 
     def z_oa(self, z_o: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         with self._fp32():
-            return run_stack(self.phi_oa, torch.cat([z_o.float().T, act.float().T])).T
+            return run_stack(self.phi_oa, z_o.float().T, act.float().T).T
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         with self._fp32():

@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 from torch.nn import functional as F
 
-from workers.nets import TwinQ, adam, backward, critic_step, mlp, orthogonal_init, soft_update
+from workers.nets import TwinQ, adam, autocast_once, backward, critic_step, mlp, orthogonal_init, soft_update
 from workers.ofenet import Features
 from workers.replay import Batch
 
@@ -57,7 +57,7 @@ class Actor(nn.Module):
         self.log_std_min, self.log_std_max = cfg.log_std_min, cfg.log_std_max
 
     def forward(self, z_o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mu, log_std = self.net(z_o).chunk(2, dim=-1)
+        mu, log_std = self.net(autocast_once(z_o)).chunk(2, dim=-1)
         # Smooth bound of the log-std into [min, max] (pytorch_sac).
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1)
         return mu, log_std

@@ -14,7 +14,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
-from workers.nets import TwinQ, adam, backward, critic_step, mlp, soft_update
+from workers.nets import TwinQ, adam, autocast_once, backward, critic_step, mlp, soft_update
 from workers.ofenet import Features
 from workers.replay import Batch
 
@@ -38,7 +38,7 @@ class Actor(nn.Module):
         self.net = mlp(in_dim, hidden, act_dim)
 
     def forward(self, z_o: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(z_o))
+        return torch.tanh(self.net(autocast_once(z_o)))
 
 
 class TD3:
