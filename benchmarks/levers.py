@@ -21,18 +21,14 @@ import statistics
 import time
 
 import torch
+from speed_config import WARMUP, speed_config
 
-from workers.config import TrialConfig
 from workers.device import machine
 from workers.trial import Trial
 
-WARMUP = 1_000
-
 
 def trial(algo: str, aux: str, *, fresh: bool = True, ofe32: bool = True) -> Trial:
-    cfg = TrialConfig(env="HalfCheetah-v5", algo=algo, aux=aux, seed=0, steps=WARMUP + 10**6, eval_every=10**9,
-                      eval_episodes=1, warmup_steps=WARMUP, pretrain_steps=0, device="cpu", threads=1)
-    t = Trial(cfg)
+    t = Trial(speed_config(algo=algo, aux=aux))
     agent = t.agent
     if not ofe32 and t.ofenet is not None:
         t.ofenet._fp32 = contextlib.nullcontext

@@ -13,8 +13,8 @@ import statistics
 import time
 
 import torch
+from speed_config import WARMUP, speed_config
 
-from workers.config import TrialConfig
 from workers.device import machine
 from workers.trial import Trial
 
@@ -28,11 +28,9 @@ def main() -> None:
     parser.add_argument("--parts", action="store_true", help="time the pieces of one update too")
     parser.add_argument("--ops", action="store_true", help="print torch.profiler's per-op table too")
     args = parser.parse_args()
-    warmup = 1_000
-    cfg = TrialConfig(env=args.env, algo=args.algo, aux=args.aux, seed=0, steps=warmup + 10**6, eval_every=10**9,
-                      eval_episodes=1, warmup_steps=warmup, pretrain_steps=0, device="cpu", threads=1)
+    cfg = speed_config(args.env, args.algo, args.aux)
     trial = Trial(cfg)
-    trial.run(progress=False, until=warmup + 50)  # fill the buffer; first updates outside the clock
+    trial.run(progress=False, until=WARMUP + 50)  # fill the buffer; first updates outside the clock
     # Each phase runs as the trial runs it: the updates inside the trial's update context (bf16
     # autocast under precision auto where bf16 passed its check). CPU time as well as wall time:
     # on a shared machine the wall clock also counts the time other processes had the core.

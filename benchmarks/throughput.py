@@ -40,10 +40,11 @@ import sys
 import time
 from pathlib import Path
 
+from speed_config import WARMUP, speed_config
+
 from workers.device import cpu_model
 
 ENV = "HalfCheetah-v5"
-WARMUP = 1_000
 LOG_EVERY = 500  # divides WARMUP: every interval after it is made of training steps only
 AUTHORS_AUX = ("none", "fsp")  # the authors' rows of each algo: their plain agent and their OFENet (fsp)
 RATE_ENVS = ("Pendulum-v1", "Hopper-v5", "HalfCheetah-v5", "Humanoid-v5", "FetchSlideDense-v4")
@@ -52,12 +53,10 @@ RATE_ENVS = ("Pendulum-v1", "Hopper-v5", "HalfCheetah-v5", "Humanoid-v5", "Fetch
 def training_rate(env: str, algo: str, aux: str, steps: int, *, threads: int = 1, her: bool = False,
                   precision: str | None = None, compile: bool = False) -> float:
     """Env steps/s over ``steps`` training steps after an untimed random warm-up (no pre-training)."""
-    from workers.config import TrialConfig
     from workers.trial import Trial
 
-    cfg = TrialConfig(env=env, algo=algo, aux=aux, seed=0, her=her, steps=WARMUP + steps, eval_every=10**9,
-                      eval_episodes=1, warmup_steps=WARMUP, pretrain_steps=0, log_every=LOG_EVERY, device="cpu",
-                      threads=threads, compile=compile, **({"precision": precision} if precision else {}))
+    cfg = speed_config(env, algo, aux, steps=steps, her=her, log_every=LOG_EVERY, threads=threads, compile=compile,
+                       **({"precision": precision} if precision else {}))
     rates: list[tuple[int, float]] = []
     trial = Trial(cfg)
     trial.run(lambda step, m: rates.append((step, m["time/steps_per_sec"])) if "time/steps_per_sec" in m else None,
