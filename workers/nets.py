@@ -45,9 +45,9 @@ def autocast_once(x: torch.Tensor) -> torch.Tensor:
     Autocast casts a Linear's fp32 input at every call, so both heads of a ``TwinQ`` cast the same
     features. And a batch's half of a features-major pair (``Features.z_oa_pair``) is a (batch,
     features) view with column stride 2 x batch: ``to`` cannot keep that layout and copied it
-    transposed, element by element (125 us for the 256 x 503 critic input on an Intel Xeon with
-    AMX, 11 of them a TD3 step). Cast here through its transpose, rows of contiguous memory, it
-    is one fast copy, and the result is a transposed view a matmul reads as it is.
+    transposed, element by element. Cast here through its transpose, rows of contiguous memory, it
+    is one contiguous copy, and the result is a transposed view a matmul reads as it is. (The
+    weights' casts stay autocast's: one per step and network, cached within the step.)
     """
     device = x.device.type
     if not torch.is_autocast_enabled(device) or x.dim() != 2:
