@@ -46,8 +46,9 @@ def autocast_once(x: torch.Tensor) -> torch.Tensor:
     features. And a batch's half of a features-major pair (``Features.z_oa_pair``) is a (batch,
     features) view with column stride 2 x batch: ``to`` cannot keep that layout and copied it
     transposed, element by element. Cast here through its transpose, rows of contiguous memory, it
-    is one contiguous copy, and the result is a transposed view a matmul reads as it is. (The
-    weights' casts stay autocast's: one per step and network, cached within the step.)
+    is one contiguous copy, and the result is a transposed view a matmul reads as it is. (Weights
+    are still cast by autocast: a trainable one once until its optimiser steps, a target network's
+    at every call.)
     """
     device = x.device.type
     if not torch.is_autocast_enabled(device) or x.dim() != 2:
