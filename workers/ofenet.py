@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import Iterator
-from typing import TYPE_CHECKING, Literal
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -24,7 +24,22 @@ if TYPE_CHECKING:
     from workers.auxiliary import Objective
 
 log = logging.getLogger(__name__)
-ACTIVATIONS: dict[str, type[nn.Module]] = {"swish": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+class Activation(NamedTuple):
+    """A block activation: the module the training pass runs, the function and the in-place form the
+    eval pass runs (``run_stack``), one entry per ``OFENetConfig.activation``."""
+
+    module: type[nn.Module]
+    function: Callable[[torch.Tensor], torch.Tensor]
+    in_place: Callable[[torch.Tensor], torch.Tensor]
+
+
+ACTIVATIONS: dict[str, Activation] = {
+    "swish": Activation(nn.SiLU, F.silu, lambda x: F.silu(x, inplace=True)),
+    "relu": Activation(nn.ReLU, torch.relu, torch.relu_),
+    "tanh": Activation(nn.Tanh, torch.tanh, torch.tanh_),
+}
 
 
 class OFENetConfig(BaseModel):
@@ -64,7 +79,7 @@ class DenseBlock(nn.Module):
         super().__init__()
         self.linear = nn.Linear(in_dim, units)
         self.norm = nn.BatchNorm1d(units, momentum=cfg.bn_momentum, eps=cfg.bn_eps) if cfg.batch_norm else nn.Identity()
-        self.act = ACTIVATIONS[cfg.activation]()
+        self.act = ACTIVATIONS[cfg.activation].module()
 
     def new_features(self, x: torch.Tensor) -> torch.Tensor:
         pre = torch.addmm(self.linear.bias.unsqueeze(1), self.linear.weight, x)  # (units, batch)
@@ -75,17 +90,12 @@ class DenseBlock(nn.Module):
         return torch.cat([self.new_features(x), x], dim=0)
 
 
-# The activations once more, as functions: in place where the eval pass writes into its feature tensor.
-_ACT = {"swish": F.silu, "relu": torch.relu, "tanh": torch.tanh}
-_ACT_ = {"swish": lambda x: F.silu(x, inplace=True), "relu": torch.relu_, "tanh": torch.tanh_}
-
-
 class DenseStack(nn.Sequential):
     """``layers`` DenseNet blocks, each reading every feature below it (the blocks of one OFENet part)."""
 
     def __init__(self, in_dim: int, layers: int, units: int, cfg: OFENetConfig):
         super().__init__(*(DenseBlock(in_dim + i * units, units, cfg) for i in range(layers)))
-        self.activation = cfg.activation
+        self.activation = ACTIVATIONS[cfg.activation]
 
     @torch.no_grad()
     def folded(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -134,11 +144,11 @@ def run_stack(blocks: DenseStack, *inputs: torch.Tensor) -> torch.Tensor:
         return blocks(_stacked(inputs))
     weights, biases = blocks.folded()
     if torch.is_grad_enabled():
-        x, act = _stacked(inputs), _ACT[blocks.activation]
+        x, act = _stacked(inputs), blocks.activation.function
         for weight, bias in zip(weights, biases, strict=True):
             x = torch.cat([act(torch.addmm(bias, weight, x)), x])
         return x
-    act_, units = _ACT_[blocks.activation], weights[0].shape[0]
+    act_, units = blocks.activation.in_place, weights[0].shape[0]
     start = width = sum(piece.shape[0] for piece in inputs) + len(blocks) * units
     z = torch.empty(width, inputs[0].shape[1], dtype=weights[0].dtype, device=inputs[0].device)
     for piece in reversed(inputs):  # each written where it goes, not concatenated first
