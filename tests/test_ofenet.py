@@ -1,6 +1,4 @@
-import contextlib
 import copy
-import ctypes
 
 import pytest
 import torch
@@ -166,16 +164,7 @@ def poison_allocator(shape: tuple[int, int], dtype: torch.dtype) -> None:
     """Leave NaN bit patterns (all ones) in the memory the next allocation of ``shape`` gets, as an
     earlier computation may, and check that it does (glibc hands the last freed chunk of a size out
     again; the check's own ``torch.empty`` writes nothing, so the chunk it frees is still poisoned):
-    without that check a test built on it could pass without testing anything.
-
-    glibc would return such a chunk to the system on free where it is mmapped (above the mmap
-    threshold) or borders the top of the heap (above the trim threshold), and fresh pages read as
-    zeros: in the whole suite that happened here for one shape. So the thresholds are raised first
-    (``mallopt``; a no-op outside glibc, where the check below still guards the test)."""
-    with contextlib.suppress(OSError, AttributeError):
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD: chunks up to 32 MiB from the heap
-        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD: keep up to 1 GiB of freed top of heap
+    without that check a test built on it could pass without testing anything."""
     ints = torch.int16 if dtype.itemsize == 2 else torch.int32
     for _ in range(20):  # a large chunk may be mmapped and unmapped on free; later ones are reused
         junk = [torch.full(shape, -1, dtype=ints) for _ in range(3)]
