@@ -160,18 +160,21 @@ def test_the_eval_mode_pass_on_folded_weights_equals_the_modules(cfg):
     assert all(p.grad is None for p in net.parameters())  # frozen: the folded weights are not OFENet's
 
 
-def poison_allocator(shape: tuple[int, int], dtype: torch.dtype) -> None:
-    """Leave NaN bit patterns (all ones) in the memory the next allocation of ``shape`` gets, as an
-    earlier computation may, and check that it does (glibc hands the last freed chunk of a size out
-    again; the check's own ``torch.empty`` writes nothing, so the chunk it frees is still poisoned):
-    without that check a test built on it could pass without testing anything."""
-    ints = torch.int16 if dtype.itemsize == 2 else torch.int32
-    for _ in range(20):  # a large chunk may be mmapped and unmapped on free; later ones are reused
-        junk = [torch.full(shape, -1, dtype=ints) for _ in range(3)]
-        del junk
-        if torch.empty(shape, dtype=dtype).isnan().any():
-            return
-    raise AssertionError("could not poison the allocator")
+def nan_filled_empty(monkeypatch) -> list[torch.Size]:
+    """``torch.empty`` hands out tensors full of NaN, as uninitialised memory may hold after an
+    earlier computation; returns the shapes it was asked for, so a test can check that the pass
+    under test did allocate through it (and so tested something). Patched, not poisoned through
+    glibc's allocator: which freed chunk malloc hands out next depends on the whole process's
+    history, and in the full suite that made the poisoning itself fail now and then."""
+    empty, shapes = torch.empty, []
+
+    def filled(*size, **kwargs):
+        out = empty(*size, **kwargs)
+        shapes.append(out.shape)
+        return out.fill_(float("nan"))
+
+    monkeypatch.setattr(torch, "empty", filled)
+    return shapes
 
 
 @pytest.mark.parametrize(("obs", "act", "layers", "units"), [
@@ -182,9 +185,10 @@ def poison_allocator(shape: tuple[int, int], dtype: torch.dtype) -> None:
     (31, 4, 8, 30),    # FetchSlideDense
 ])
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_the_feature_pass_never_computes_from_uninitialised_memory(obs, act, layers, units, precision):
-    """The preallocated feature pass equals the concatenating one when the allocator hands out memory
-    full of NaN bit patterns: no block reads a row before it is written. In the batch-major layout
+def test_the_feature_pass_never_computes_from_uninitialised_memory(obs, act, layers, units, precision,
+                                                                   monkeypatch):
+    """The preallocated feature pass equals the concatenating one when ``torch.empty`` hands out
+    memory full of NaN: no block reads a row before it is written. In the batch-major layout
     this one replaced, each block's input was a strided column slice, and oneDNN's AMX bf16 matmul
     (amx_bf16 in /proc/cpuinfo: Sapphire Rapids and later) reads past each strided row whose width is
     not a multiple of 32 (issue #5717): with ``torch.empty`` this failed there for every shape here.
@@ -195,13 +199,13 @@ def test_the_feature_pass_never_computes_from_uninitialised_memory(obs, act, lay
     torch.manual_seed(0)
     net = OFENet(obs, act, obs, layers=layers, units=units, cfg=OFENetConfig()).eval()
     x, a = torch.randn(256, obs), torch.rand(256, act) * 2 - 1
-    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
         for blocks, inputs in ((net.phi_o, x.T), (net.phi_oa, torch.cat([net.phi_o(x.T), a.T]))):
             plain = blocks(inputs).float()
-            width = plain.shape[0]
-            poison_allocator((width, inputs.shape[1]), dtype)
-            fast = run_stack(blocks, inputs).float()
+            with monkeypatch.context() as patch:
+                shapes = nan_filled_empty(patch)
+                fast = run_stack(blocks, inputs).float()
+            assert plain.shape in shapes  # the pass's feature tensor came from the NaN-filled torch.empty
             assert torch.isfinite(fast).all(), f"non-finite features from the preallocated pass ({precision})"
             assert torch.allclose(fast, plain, atol=0.05, rtol=0.02), (fast - plain).abs().max()
 
