@@ -136,8 +136,8 @@ def run_stack(blocks: DenseStack, *inputs: torch.Tensor) -> torch.Tensor:
     Without autograd every block writes its rows once into one preallocated tensor, bottom to top,
     instead of copying all earlier features again in a ``torch.cat`` per block (O(layers^2)
     copies): the matmul writes them (``out=``) and the activation runs in place. The rows above a
-    block's input are never read, so the tensor is not initialised (tests/test_ofenet.py poisons
-    the allocator to prove it). With autograd the blocks concatenate: writing into a tensor that
+    block's input are never read, so the tensor is not initialised (tests/test_ofenet.py fills it with NaN
+    to prove it). With autograd the blocks concatenate: writing into a tensor that
     earlier blocks saved for backward is not allowed.
     """
     if blocks.training or not len(blocks):
