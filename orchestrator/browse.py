@@ -14,7 +14,7 @@ from pathlib import Path
 
 from orchestrator import http_ok
 from orchestrator.errors import UserError
-from orchestrator.tracking.store import client_for, store_error, unreachable
+from orchestrator.tracking.store import NOT_PERMITTED, client_for, refusal, store_error, unreachable
 from orchestrator.tracking.views import VIEW_TAG_PREFIX, TaskGroup, runs_url, view_url, write_task_views
 from workers.config import SCORES
 
@@ -54,7 +54,7 @@ def experiment_links(uri: str, base: str) -> list[ExperimentLink]:
             try:
                 groups = write_task_views(client, e.experiment_id, groups)
             except Exception as err:  # a login that may read only: the views the grid's driver wrote still open
-                if getattr(err, "error_code", None) != "PERMISSION_DENIED":
+                if refusal(err) != NOT_PERMITTED:
                     raise
                 groups = sorted((g for g in groups if VIEW_TAG_PREFIX + g.view_id in e.tags),
                                 key=lambda g: (g.env, g.algo, g.her))

@@ -224,3 +224,81 @@ def test_auxrl_ui_stops_its_mlflow_ui_on_sigterm_and_sighup(tmp_path, sig):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+@contextlib.contextmanager
+def basic_auth_server(root: Path):
+    """A real ``mlflow server --app-name basic-auth`` (the cluster's command and auth config) on a SQLite
+    store: its URI and admin login. Logged-in users may read every experiment (``auth_ini``)."""
+    import secrets
+
+    from orchestrator import http_ok
+    from orchestrator.cluster.processes import stop_tree, wait_until_ready, which
+    from orchestrator.cluster.services import auth_ini, mlflow_command
+
+    port, admin = free_port(), ("auxrl-admin", secrets.token_urlsafe(16))
+    ini = root / "basic_auth.ini"
+    ini.write_text(auth_ini(f"sqlite:///{root / 'auth.db'}"))
+    argv = mlflow_command(backend_uri=f"sqlite:///{root / 'mlflow.db'}", artifacts=str(root / "artifacts"),
+                          host="127.0.0.1", port=port, allowed_hosts=f"127.0.0.1:{port},localhost:{port}")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_TRACKING_")}
+    env |= {"MLFLOW_AUTH_CONFIG_PATH": str(ini), "MLFLOW_AUTH_ADMIN_USERNAME": admin[0],
+            "MLFLOW_AUTH_ADMIN_PASSWORD": admin[1], "MLFLOW_FLASK_SERVER_SECRET_KEY": secrets.token_hex(16)}
+    uri, log = f"http://127.0.0.1:{port}", root / "server.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([which("mlflow"), *argv[1:]], stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True, env=env)
+    try:
+        if not wait_until_ready(proc, lambda: http_ok(f"{uri}/health"), 180):
+            pytest.fail(f"mlflow server not ready:\n{log.read_text()[-2000:]}")
+        yield uri, admin
+    finally:
+        stop_tree(proc.pid)
+
+
+def test_a_login_that_may_only_read_opens_the_views_the_grid_wrote_and_cannot_record(tmp_path, monkeypatch):
+    """A shared server where a colleague's login may only read: ``auxrl ui`` lists the task views the grid's
+    driver wrote (it cannot write views for groups recorded since, and does not list them), and ``auxrl
+    submit`` into that experiment fails in one line saying the login may only read, recording nothing."""
+    from mlflow.server.auth.client import AuthServiceClient
+
+    from orchestrator.tracking.store import trial_tags
+    from workers.config import TrialConfig
+
+    def login(user: str, password: str) -> None:
+        monkeypatch.setenv("MLFLOW_TRACKING_USERNAME", user)
+        monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", password)
+
+    with basic_auth_server(tmp_path) as (uri, admin):
+        login(*admin)
+        client = MlflowClient(uri)
+        experiment_id = client.create_experiment("shared")
+
+        def record(algo: str, aux: str) -> None:
+            cfg = TrialConfig(env="Pendulum-v1", algo=algo, aux=aux, seed=0, steps=300)
+            client.create_run(experiment_id, tags=trial_tags(cfg))
+
+        for aux in ("none", "fsp"):
+            record("td3", aux)
+        base = "http://127.0.0.1:5000"
+        (written,) = experiment_links(uri, base)  # the admin's auxrl ui (or the grid's driver) writes the views
+        assert [label for label, _ in written.views] == ["Pendulum-v1 td3"]
+        record("sac", "fsp")
+        AuthServiceClient(uri).create_user("reader", "a-readers-password")
+
+        login("reader", "a-readers-password")
+        (read,) = experiment_links(uri, base)
+        assert read.views == written.views  # the SAC group has no view yet, and this login cannot write one
+        assert read.url == written.url
+
+        spec = tmp_path / "spec.yaml"
+        spec.write_text("name: shared\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [1]}\n"
+                        f"train: {{steps: 300}}\nexecution: {{storage_path: {tmp_path / 'ray'}}}\n")
+        done = subprocess.run([sys.executable, "-m", "commands", "submit", str(spec), "--no-progress",
+                               "--tracking-uri", uri], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+        assert done.returncode == 2, done.stderr[-2000:]
+        assert "Traceback" not in done.stderr
+        last = done.stderr.strip().splitlines()[-1]
+        assert "does not allow this login (reader)" in last and "may only read" in last, last
+        login(*admin)
+        assert len(client.search_runs([experiment_id])) == 3  # nothing recorded by the reader

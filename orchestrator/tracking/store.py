@@ -136,13 +136,30 @@ def check_store(uri: str) -> None:
         raise store_error(uri, err) from None
 
 
-def store_error(uri: str, err: Exception) -> TrackingError:
-    """What went wrong with the store, said as such: unreachable, refused login, or an error it answered."""
+LOGIN_REFUSED, NOT_PERMITTED = "UNAUTHENTICATED", "PERMISSION_DENIED"
+
+
+def refusal(err: Exception) -> str | None:
+    """Why a tracking server refused this client, in MLflow's error code: LOGIN_REFUSED (no login, or a wrong
+    one) or NOT_PERMITTED (a login the request is not allowed for: one that may only read, writing); None
+    for any other error."""
     code = getattr(err, "error_code", None)
-    if code in ("UNAUTHENTICATED", "PERMISSION_DENIED"):
+    return code if code in (LOGIN_REFUSED, NOT_PERMITTED) else None
+
+
+def store_error(uri: str, err: Exception) -> TrackingError:
+    """What went wrong with the store, said as such: unreachable, refused login, a login not allowed what
+    was asked, or an error it answered."""
+    code = refusal(err)
+    if code == LOGIN_REFUSED:
         return TrackingError(f"the tracking server {uri} refused this client's login ({code}): set "
                              f"MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD (for the local cluster: "
                              f"eval \"$(scripts/local-cluster env)\")")
+    if code == NOT_PERMITTED:
+        user = os.environ.get("MLFLOW_TRACKING_USERNAME")
+        return TrackingError(f"the tracking server {uri} does not allow this login ({user or 'no user'}) what was "
+                             f"asked ({first_line(err, 120)}): a login that may only read cannot record "
+                             f"runs; ask the server's admin for EDIT on the experiment, or log in as another user")
     if error := unreachable(uri):
         return error
     return TrackingError(f"the tracking store {uri} answered with an error: {first_line(err)}")
