@@ -39,6 +39,9 @@ class RecordingCallback(tune.Callback):
     def __init__(self, grid: str, digest: str):
         self.grid, self.digest = grid, digest
         self._steps: dict[str, int] = {}
+        self._before: dict[str, int] = {}
+        """Each trial's env steps when this session took it up: all of them for one finished in an earlier
+        session, its checkpoint's for one resumed from it, 0 for one started afresh."""
         self._bar = None
 
     def __getstate__(self) -> dict:
@@ -71,13 +74,19 @@ class RecordingCallback(tune.Callback):
                          dynamic_ncols=True, mininterval=1.0, smoothing=0.1)
         for row in self.recorder.score():  # trials finished in an earlier session
             if row["status"] == "FINISHED":
-                self._steps[row["key"]] = self.recorder.trials[row["key"]].steps
+                self._steps[row["key"]] = self._before[row["key"]] = self.recorder.trials[row["key"]].steps
         self._refresh()
+
+    def progress(self) -> tuple[int, int]:
+        """Env steps of the grid done, and of those, done before this session: the bar's rate and time left
+        count only what this session trained (after --resume, the steps restored from checkpoints and the
+        trials finished earlier made a grid of hours look like minutes)."""
+        return min(sum(self._steps.values()), self.total_steps), sum(self._before.values())
 
     def _refresh(self) -> None:
         if self._bar is None:
             return
-        self._bar.n = min(sum(self._steps.values()), self.total_steps)
+        self._bar.n, self._bar.initial = self.progress()  # tqdm's rate: (n - initial) / elapsed
         # The counts `auxrl status` prints, from the same record (Tune lists only the trials it has created).
         counts = self.recorder.counts()
         self._bar.set_postfix_str(" ".join(f"{v} {k}" for k, v in counts.items() if v or k != "diverged"),
@@ -103,6 +112,8 @@ class RecordingCallback(tune.Callback):
         for note in result.get("notes", ()):  # e.g. the checkpoint it skipped as unreadable
             log.warning("trial %s: %s", key, note)
         self.recorder.log_records(key, result.get("records", []))
+        if "resumed_from" in result:  # the first result of each start (a retry in this session keeps the first)
+            self._before.setdefault(key, int(result["resumed_from"]))
         if reason := result.get("diverged"):
             self.recorder.diverged(key, int(result["diverged_at"]), reason)
             log.error("trial %s failed for good: %s (not retried: it would diverge again)", key, reason)

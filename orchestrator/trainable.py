@@ -43,7 +43,8 @@ def run_trial_on_tune(config: dict[str, Any]) -> None:
     trial, notes = (Trial(cfg), []) if checkpoint is None else _restored(cfg, checkpoint, segments)
     records: list[tuple[int, dict[str, float]]] = []
     last_checkpoint = trial.step
-    described = {"run_params": trial.run_params, "run_tags": trial.run_tags, "notes": notes}
+    described = {"run_params": trial.run_params, "run_tags": trial.run_tags, "notes": notes,
+                 "resumed_from": trial.step}
 
     def on_evaluation(current: Trial, evaluation: Evaluation) -> None:
         nonlocal records, last_checkpoint, described

@@ -203,3 +203,48 @@ def test_the_progress_bar_and_status_count_the_same_pending_trials(tmp_path):
     assert counts == {"finished": 1, "running": 1, "failed": 0, "diverged": 1, "pending": 3}
     status = grid_status(load_experiment("live", tracking_uri=uri))
     assert {k: sum(getattr(c, k) for c in status.cells) for k in counts} == counts
+
+
+def test_the_progress_bar_counts_its_rate_from_what_this_session_trains(tmp_path):
+    """After --resume, the bar's rate and time left count only the steps this session trains: not the
+    trials finished earlier, nor the steps a resumed trial restored from its checkpoint (the 200k
+    HalfCheetah grid's bar said 1 h 40 min left where 4 h were)."""
+    from types import SimpleNamespace
+
+    from orchestrator.grid_callback import _LIVE, RecordingCallback, _LiveGrid
+    from orchestrator.spec import parse_spec
+    from orchestrator.tracking.grid import GridRecorder
+
+    spec = parse_spec(SPEC, check_envs=False)
+    trials = {c.key: c for c in spec.trials()}
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    recorder = GridRecorder(tracking_uri=uri, experiment="live", grid_name="live", digest=spec.digest(),
+                            trials=trials)
+    recorder.open_parent(spec_text=SPEC, resume=False)
+    finished, resumed, fresh, _ = trials
+    recorder.start(finished)  # an earlier session: one trial finished, one checkpointed at 600
+    recorder.log_records(finished, [(s, {"eval/return": 1.0}) for s in STEPS])
+    recorder.finish(finished, "FINISHED")
+    recorder.start(resumed)
+    recorder.log_records(resumed, [(s, {"eval/return": 1.0}) for s in STEPS if s <= 600])
+    assert recorder.flush(wait=10)
+
+    _LIVE[("live", spec.digest())] = _LiveGrid(recorder, total_steps=4000, progress=False)
+    try:
+        callback = RecordingCallback("live", spec.digest())
+        callback.setup()
+        assert callback.progress() == (1000, 1000)
+
+        def report(key: str, step: int, **extra) -> None:  # what Tune hands the callback: the trial's config
+            trial = SimpleNamespace(config={"grid": {"key": key}})
+            callback.on_trial_result(0, [], trial, {"env_step": step, "records": [], **extra})
+
+        report(resumed, 700, resumed_from=600)  # restored at 600, its first evaluation since at 700
+        report(fresh, 100, resumed_from=0)
+        assert callback.progress() == (1800, 1600)  # 200 steps trained in this session
+        report(resumed, 900)
+        report(resumed, 800, resumed_from=700)  # retried in this session from its checkpoint at 700
+        assert callback.progress() == (1900, 1600)
+    finally:
+        del _LIVE[("live", spec.digest())]
+        recorder.close(failed=0)
