@@ -234,7 +234,7 @@ def basic_auth_server(root: Path):
 
     from orchestrator import http_ok
     from orchestrator.cluster.processes import stop_tree, wait_until_ready, which
-    from orchestrator.cluster.services import auth_ini, mlflow_command
+    from orchestrator.cluster.services import auth_ini, mlflow_auth_env, mlflow_command
 
     port, admin = free_port(), ("auxrl-admin", secrets.token_urlsafe(16))
     ini = root / "basic_auth.ini"
@@ -242,8 +242,7 @@ def basic_auth_server(root: Path):
     argv = mlflow_command(backend_uri=f"sqlite:///{root / 'mlflow.db'}", artifacts=str(root / "artifacts"),
                           host="127.0.0.1", port=port, allowed_hosts=f"127.0.0.1:{port},localhost:{port}")
     env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_TRACKING_")}
-    env |= {"MLFLOW_AUTH_CONFIG_PATH": str(ini), "MLFLOW_AUTH_ADMIN_USERNAME": admin[0],
-            "MLFLOW_AUTH_ADMIN_PASSWORD": admin[1], "MLFLOW_FLASK_SERVER_SECRET_KEY": secrets.token_hex(16)}
+    env |= mlflow_auth_env(ini, *admin, secret_key=secrets.token_hex(16))
     uri, log = f"http://127.0.0.1:{port}", root / "server.log"
     with open(log, "wb") as out:
         proc = subprocess.Popen([which("mlflow"), *argv[1:]], stdout=out, stderr=subprocess.STDOUT,

@@ -33,6 +33,7 @@ from orchestrator.cluster.services import (
     credentials,
     ensure_secrets,
     log,
+    mlflow_auth_env,
     mlflow_command,
     postgres_uri,
     ray_head_command,
@@ -126,10 +127,9 @@ class LocalCluster:
                 backend_uri=postgres_uri(self.creds, "127.0.0.1", self.ports.postgres),
                 artifacts=str(self.root / "mlartifacts"), host="127.0.0.1", port=self.ports.mlflow,
                 allowed_hosts=f"localhost:{self.ports.mlflow},127.0.0.1:{self.ports.mlflow}")
-            env = {"MLFLOW_AUTH_CONFIG_PATH": str(self.root / "basic_auth.ini"),
-                   "MLFLOW_AUTH_ADMIN_USERNAME": self.secrets["MLFLOW_TRACKING_USERNAME"],
-                   "MLFLOW_AUTH_ADMIN_PASSWORD": self.secrets["MLFLOW_TRACKING_PASSWORD"],
-                   "MLFLOW_FLASK_SERVER_SECRET_KEY": self.secrets["MLFLOW_FLASK_SERVER_SECRET_KEY"]}
+            env = mlflow_auth_env(self.root / "basic_auth.ini", self.secrets["MLFLOW_TRACKING_USERNAME"],
+                                  self.secrets["MLFLOW_TRACKING_PASSWORD"],
+                                  self.secrets["MLFLOW_FLASK_SERVER_SECRET_KEY"])
             return Service(name, [which("mlflow"), *argv[1:]], f"http:{self.tracking_uri}/health", env=env)
         if name == "ray-head":
             argv = ray_head_command(port=self.ports.ray, dashboard_host="127.0.0.1",

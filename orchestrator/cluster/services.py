@@ -67,6 +67,13 @@ def auth_ini(database_uri: str) -> str:
             "authorization_function = mlflow.server.auth:authenticate_request_basic_auth\n")
 
 
+def mlflow_auth_env(config_path: str | os.PathLike, username: str, password: str, secret_key: str) -> dict[str, str]:
+    """The environment of the basic-auth MLflow server: its config (``auth_ini``), the admin it creates on
+    the first start, and the CSRF key of its Flask app."""
+    return {"MLFLOW_AUTH_CONFIG_PATH": str(config_path), "MLFLOW_AUTH_ADMIN_USERNAME": username,
+            "MLFLOW_AUTH_ADMIN_PASSWORD": password, "MLFLOW_FLASK_SERVER_SECRET_KEY": secret_key}
+
+
 def ray_head_command(*, port: int, dashboard_host: str, dashboard_port: int, num_cpus: int | str) -> list[str]:
     return ["ray", "start", "--head", "--port", str(port), "--dashboard-host", dashboard_host,
             "--dashboard-port", str(dashboard_port), "--num-cpus", str(num_cpus), "--disable-usage-stats", "--block"]

@@ -197,13 +197,17 @@ def trial_tags(cfg: TrialConfig) -> dict[str, str]:
     }
 
 
+AUXRL_ROOT = Path(__file__).resolve().parents[2]
+
+
 @functools.cache
-def code_commit() -> dict[str, str]:
+def code_commit(root: Path = AUXRL_ROOT) -> dict[str, str]:
     """The commit tags of the code submitting runs: ``auxrl.commit`` (and ``auxrl.commit_dirty`` when tracked
-    files were changed), taken once per process from the git checkout auxrl runs from; {} when it runs from
-    none (an installed package, an image without .git). A repository that merely contains an installed auxrl
-    (a virtual environment inside some checkout) is not auxrl's: its top level must be auxrl's root."""
-    root = Path(__file__).resolve().parents[2]
+    files were changed), taken once per process from the git checkout auxrl runs from (or the checkout
+    ``root``, e.g. a worktree a grid ran from); {} when it runs from none (an installed package, an image
+    without .git). A repository that merely contains an installed auxrl (a virtual environment inside some
+    checkout) is not auxrl's: its top level must be ``root``."""
+    root = Path(root).resolve()
 
     def git(*args: str) -> str:
         return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10,

@@ -5,8 +5,8 @@ bf16 ISA, precision and commit (6fb7720 and later log them as each run starts). 
 known of each of its trial runs and its parent run, so that the report's "Machine and code" section
 says it, and marks every run it wrote with ``auxrl.provenance`` saying how it was known:
 
-- ``auxrl.commit``: the commit the grid's worktree was at (``git -C WORKTREE rev-parse HEAD``, refused
-  if the worktree has uncommitted changes to tracked files);
+- ``auxrl.commit``: the commit the grid's worktree was at (``store.code_commit`` of the worktree, refused
+  if it has uncommitted changes to tracked files);
 - ``precision_used``: read from the run's own ``train/bf16_matmuls`` metric (1: bf16, 0: fp32), which
   f53f612 logged as what ``precision: auto`` chose; a run without it is left without the param;
 - ``cpu_model`` and ``cpu_isa``: this machine's, given only with ``--this-machine-ran-it`` (the whole
@@ -21,23 +21,23 @@ Run once, with the repository's virtual environment, after the grid has ended::
 from __future__ import annotations
 
 import argparse
-import subprocess
+from pathlib import Path
 
 from mlflow.tracking import MlflowClient
 
-from orchestrator.tracking.store import COMMIT_TAG
+from orchestrator.tracking.store import COMMIT_TAG, DIRTY_TAG, code_commit
 from workers.device import cpu_isa, cpu_model
 
 EXPERIMENT = "halfcheetah_cpu"
 
 
 def worktree_commit(path: str) -> str:
-    def git(*args: str) -> str:
-        return subprocess.run(["git", "-C", path, *args], capture_output=True, text=True, check=True).stdout.strip()
-
-    if git("status", "--porcelain", "--untracked-files=no"):
+    tags = code_commit(Path(path))
+    if COMMIT_TAG not in tags:
+        raise SystemExit(f"{path} is not the top of a git checkout")
+    if DIRTY_TAG in tags:
         raise SystemExit(f"{path} has uncommitted changes: its commit alone does not say what ran")
-    return git("rev-parse", "HEAD")
+    return tags[COMMIT_TAG]
 
 
 def main() -> None:
