@@ -62,10 +62,23 @@ MARKERS = {"td3": "o", "sac": "s"}
 SIDES = {"td3": -1, "sac": 1}
 
 
+COINCIDE = (0.03, 0.04)  # markers closer than this (SE80 units; fraction of the panel's y span) hide each other
+
+
 def offset(algo: str, aux: str) -> float:
-    """Screen offset (points) of an algorithm x task marker, so that coinciding cells (both baselines near
-    (SE80, 1.0), tasks that tie) stay side by side: TD3 to the left, SAC to the right, a step per task."""
+    """Screen offset (points) of an algorithm x task marker that would coincide with another (both baselines
+    near (SE80, 1.0), tasks that tie), so that they stay side by side: TD3 to the left, SAC to the right, a
+    step per task."""
     return SIDES.get(algo, 0) * 2.5 * (1 + task_rank(aux))
+
+
+def coinciding(points: Sequence[tuple[float, float, float, float]]) -> list[bool]:
+    """For each marker (x, y, y_low, y_high) of one panel: whether another marker lies within COINCIDE of it.
+    Only those are shifted on screen; every other marker sits at its values, so the map reads as the table."""
+    lows, highs = [p[2] for p in points], [p[3] for p in points]
+    span = (max(highs) - min(lows)) or 1.0
+    return [any(j != i and abs(x - q[0]) < COINCIDE[0] and abs(y - q[1]) < COINCIDE[1] * span
+                for j, q in enumerate(points)) for i, (x, y, _, _) in enumerate(points)]
 
 
 def _title(fig: plt.Figure, text: str) -> None:
@@ -186,6 +199,7 @@ def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.
     fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.4), squeeze=False)
     notes = []
     for ax, (env, her) in zip(axes[0], panels, strict=True):
+        markers = []
         for cell in [c for c in cells if (c.group.env, c.group.her) == (env, her)]:
             where = f"{cell.group.label} / {cell.aux}"
             norm = np.array([n for n in cell.norm if n is not None])
@@ -209,9 +223,16 @@ def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.
                 x, xerr = reached.min(), [[0.0], [1.0 - reached.min()]]
                 notes.append(f"{where}: {reached.size} of {norm.size} seeds reached the threshold; the SE80 marker "
                              "is the best seed's, its bar runs to the end of training (no mean)")
-            # TD3 and SAC markers of one task can coincide (both baselines sit near (SE80, 1.0)): shift them
-            # apart by a few points on screen, so that every cell stays visible.
-            shift = transforms.offset_copy(ax.transData, fig=fig, x=offset(cell.group.algo, cell.aux), units="points")
+            markers.append((cell, where, x, xerr, y, norm))
+        # Markers that would coincide (TD3's and SAC's baselines both sit near (SE80, 1.0); tasks that tie) are
+        # shifted apart by a few points on screen, so that every cell stays visible; the others sit at their values.
+        hidden = coinciding([(x, y, norm.min(), norm.max()) for _, _, x, _, y, norm in markers]) if markers else []
+        for (cell, where, x, xerr, y, norm), shifted in zip(markers, hidden, strict=True):
+            points = offset(cell.group.algo, cell.aux) if shifted else 0.0
+            if points:
+                notes.append(f"{where}: marker shifted {abs(points):g} pt {'left' if points < 0 else 'right'} on "
+                             "screen, beside another it would hide (its values are in the table)")
+            shift = transforms.offset_copy(ax.transData, fig=fig, x=points, units="points")
             bars = ax.errorbar([x], [y], xerr=xerr, yerr=[[y - norm.min()], [norm.max() - y]],
                                fmt=MARKERS.get(cell.group.algo, "o"), color=color(cell.aux), capsize=3,
                                label=f"{cell.group.algo}/{LABELS.get(cell.aux, cell.aux)}",

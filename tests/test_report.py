@@ -499,6 +499,36 @@ def test_every_efficiency_map_legend_entry_has_its_marker_inside_the_axes(tmp_pa
     close(report)
 
 
+def test_efficiency_map_markers_sit_at_their_values_unless_they_would_hide_another(tmp_path):
+    """Only markers that would coincide are shifted on screen (and a note says so): the others sit at their
+    SE80 and normalised max return, so the map reads as the table (a 200k HalfCheetah map drew every TD3
+    task shifted left by up to 10 pt, fsdp's SE80 0.225 at about 0.18)."""
+    uri, client, exp_id, parent = new_grid(tmp_path, "ties", "name: ties\ngrid: {env: [Pendulum-v1], algo: [td3], "
+                                                          "aux: [none, rwp, fsp, fsdp], seed: [0, 1]}\n")
+    ramps = {"none": BASE, "rwp": np.linspace(0, 120, 11), "fsp": np.minimum(2 * BASE, 150),
+             "fsdp": np.minimum(2 * BASE, 150)}  # fsp and fsdp tie at (0.4, 1.5)
+    for aux, values in ramps.items():
+        for seed in (0, 1):
+            log_run(client, exp_id, parent, "Pendulum-v1", aux, seed, values)
+    report = build(load_experiment("ties", tracking_uri=uri), smooth_k=1, reps=50)
+    fig = report.figures["efficiency_map"]
+    fig.canvas.draw()
+    (ax,) = fig.axes
+    drift = {}
+    for container in ax.containers:
+        marker = container.lines[0]
+        data = (marker.get_xdata()[0], marker.get_ydata()[0])
+        drift[container.get_label()] = (marker.get_transform().transform(data) - ax.transData.transform(data))[0]
+    assert {label: round(data, 2) for label, data in
+            ((c.get_label(), c.lines[0].get_xdata()[0]) for c in ax.containers)} == \
+        {"td3/baseline": 0.8, "td3/rwp": 0.7, "td3/fsp": 0.4, "td3/fsdp": 0.4}
+    assert drift["td3/baseline"] == 0 and drift["td3/rwp"] == 0
+    assert drift["td3/fsdp"] < drift["td3/fsp"] < 0  # shifted apart, TD3 to the left, a step per task
+    shifted = [n for n in report.notes if "marker shifted" in n]
+    assert len(shifted) == 2 and all("fsp" in n for n in shifted[:1]) and "fsdp" in shifted[1], shifted
+    close(report)
+
+
 def test_each_table_row_names_its_runs_and_the_page_links_them(store, tmp_path):
     """Table rows give seed:run-id (table.csv the whole ids); index.html links each run and the row's compare
     page (kept in MLflow's ML workflow), absolute where a tracking server is known, else by data-path for the
