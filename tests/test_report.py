@@ -485,14 +485,9 @@ def test_every_efficiency_map_legend_entry_has_its_marker_inside_the_axes(tmp_pa
                                                                                                  strict=True)])
             client.set_terminated(run)
     report = build(load_experiment("edges", tracking_uri=uri), smooth_k=1, reps=50)
-    fig = report.figures["efficiency_map"]
-    fig.canvas.draw()
-    (ax,) = fig.axes
-    seen = {}
-    for container in ax.containers:
-        marker = container.lines[0]
-        x, y = marker.get_transform().transform((marker.get_xdata()[0], marker.get_ydata()[0]))
-        seen[container.get_label()] = ax.bbox.x0 < x < ax.bbox.x1 and ax.bbox.y0 < y < ax.bbox.y1
+    ax, markers = map_markers(report)
+    seen = {label: ax.bbox.x0 < x < ax.bbox.x1 and ax.bbox.y0 < y < ax.bbox.y1
+            for label, (_, (x, y)) in markers.items()}
     assert seen == {"td3/baseline": True, "td3/fsdp": True, "sac/baseline": True, "sac/fsdp": True,
                     "sac/fsp+rwp": True}
     assert [t.get_text() for t in ax.get_legend().get_texts()] == list(seen)
@@ -511,22 +506,28 @@ def test_efficiency_map_markers_sit_at_their_values_unless_they_would_hide_anoth
         for seed in (0, 1):
             log_run(client, exp_id, parent, "Pendulum-v1", aux, seed, values)
     report = build(load_experiment("ties", tracking_uri=uri), smooth_k=1, reps=50)
-    fig = report.figures["efficiency_map"]
-    fig.canvas.draw()
-    (ax,) = fig.axes
-    drift = {}
-    for container in ax.containers:
-        marker = container.lines[0]
-        data = (marker.get_xdata()[0], marker.get_ydata()[0])
-        drift[container.get_label()] = (marker.get_transform().transform(data) - ax.transData.transform(data))[0]
-    assert {label: round(data, 2) for label, data in
-            ((c.get_label(), c.lines[0].get_xdata()[0]) for c in ax.containers)} == \
+    ax, markers = map_markers(report)
+    assert {label: round(float(data[0]), 2) for label, (data, _) in markers.items()} == \
         {"td3/baseline": 0.8, "td3/rwp": 0.7, "td3/fsp": 0.4, "td3/fsdp": 0.4}
+    drift = {label: (shown - ax.transData.transform(data))[0] for label, (data, shown) in markers.items()}
     assert drift["td3/baseline"] == 0 and drift["td3/rwp"] == 0
     assert drift["td3/fsdp"] < drift["td3/fsp"] < 0  # shifted apart, TD3 to the left, a step per task
     shifted = [n for n in report.notes if "marker shifted" in n]
-    assert len(shifted) == 2 and all("fsp" in n for n in shifted[:1]) and "fsdp" in shifted[1], shifted
+    assert [n.split(":")[0] for n in shifted] == ["Pendulum-v1 / td3 / fsp", "Pendulum-v1 / td3 / fsdp"], shifted
     close(report)
+
+
+def map_markers(report) -> tuple:
+    """The efficiency map's (one) axes and each marker's label -> (its data point, where it is drawn on screen)."""
+    fig = report.figures["efficiency_map"]
+    fig.canvas.draw()
+    (ax,) = fig.axes
+    markers = {}
+    for container in ax.containers:
+        marker = container.lines[0]
+        data = np.array([marker.get_xdata()[0], marker.get_ydata()[0]])
+        markers[container.get_label()] = (data, marker.get_transform().transform(data))
+    return ax, markers
 
 
 def test_each_table_row_names_its_runs_and_the_page_links_them(store, tmp_path):
