@@ -48,7 +48,7 @@ from dashboards.analysis import (
     seed_band,
     task_rank,
 )
-from orchestrator.tracking.readback import COMMIT_TAG, DIRTY_TAG, ExperimentRecord, RunRecord
+from orchestrator.tracking.readback import COMMIT_TAG, DIRTY_TAG, MACHINE_PARAMS, ExperimentRecord, RunRecord
 from orchestrator.tracking.views import compare_url, run_url
 from workers.auxiliary import color
 from workers.auxiliary import order as order_tasks
@@ -75,8 +75,7 @@ def offset(algo: str, aux: str) -> float:
 def coinciding(points: Sequence[tuple[float, float, float, float]]) -> list[bool]:
     """For each marker (x, y, y_low, y_high) of one panel: whether another marker lies within COINCIDE of it.
     Only those are shifted on screen; every other marker sits at its values, so the map reads as the table."""
-    lows, highs = [p[2] for p in points], [p[3] for p in points]
-    span = (max(highs) - min(lows)) or 1.0
+    span = (max((p[3] for p in points), default=0) - min((p[2] for p in points), default=0)) or 1.0
     return [any(j != i and abs(x - q[0]) < COINCIDE[0] and abs(y - q[1]) < COINCIDE[1] * span
                 for j, q in enumerate(points)) for i, (x, y, _, _) in enumerate(points)]
 
@@ -226,7 +225,7 @@ def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.
             markers.append((cell, where, x, xerr, y, norm))
         # Markers that would coincide (TD3's and SAC's baselines both sit near (SE80, 1.0); tasks that tie) are
         # shifted apart by a few points on screen, so that every cell stays visible; the others sit at their values.
-        hidden = coinciding([(x, y, norm.min(), norm.max()) for _, _, x, _, y, norm in markers]) if markers else []
+        hidden = coinciding([(x, y, norm.min(), norm.max()) for _, _, x, _, y, norm in markers])
         for (cell, where, x, xerr, y, norm), shifted in zip(markers, hidden, strict=True):
             points = offset(cell.group.algo, cell.aux) if shifted else 0.0
             if points:
@@ -418,7 +417,7 @@ def machine_rows(runs: Sequence[RunRecord]) -> list[dict]:
         commit = info.get(COMMIT_TAG)
         if commit and info.get(DIRTY_TAG) == "true":
             commit += " (with uncommitted changes)"
-        key = (*(info.get(name) for name in ("cpu_model", "cpu_isa", "precision_used", "gpu_model")), commit)
+        key = (*(info.get(name) for name in MACHINE_PARAMS), commit)
         counts[key] = counts.get(key, 0) + 1
     gpu = any(key[3] for key in counts)
     rows = []

@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -23,6 +22,7 @@ from mlflow.tracking import MlflowClient
 from commands import main as cli
 from orchestrator.browse import experiment_links, start_ui, stop_ui
 from orchestrator.tracking.views import runs_url
+from tests.servers import MlflowServer, free_port
 from tests.test_grid import spec_text, write_spec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,12 +55,6 @@ def chromium():
         yield driver
     finally:
         driver.quit()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(driver, condition, what: str):
@@ -226,35 +220,6 @@ def test_auxrl_ui_stops_its_mlflow_ui_on_sigterm_and_sighup(tmp_path, sig):
             proc.kill()
 
 
-@contextlib.contextmanager
-def basic_auth_server(root: Path):
-    """A real ``mlflow server --app-name basic-auth`` (the cluster's command and auth config) on a SQLite
-    store: its URI and admin login. Logged-in users may read every experiment (``auth_ini``)."""
-    import secrets
-
-    from orchestrator import http_ok
-    from orchestrator.cluster.processes import stop_tree, wait_until_ready, which
-    from orchestrator.cluster.services import auth_ini, mlflow_auth_env, mlflow_command
-
-    port, admin = free_port(), ("auxrl-admin", secrets.token_urlsafe(16))
-    ini = root / "basic_auth.ini"
-    ini.write_text(auth_ini(f"sqlite:///{root / 'auth.db'}"))
-    argv = mlflow_command(backend_uri=f"sqlite:///{root / 'mlflow.db'}", artifacts=str(root / "artifacts"),
-                          host="127.0.0.1", port=port, allowed_hosts=f"127.0.0.1:{port},localhost:{port}")
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_TRACKING_")}
-    env |= mlflow_auth_env(ini, *admin, secret_key=secrets.token_hex(16))
-    uri, log = f"http://127.0.0.1:{port}", root / "server.log"
-    with open(log, "wb") as out:
-        proc = subprocess.Popen([which("mlflow"), *argv[1:]], stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True, env=env)
-    try:
-        if not wait_until_ready(proc, lambda: http_ok(f"{uri}/health"), 180):
-            pytest.fail(f"mlflow server not ready:\n{log.read_text()[-2000:]}")
-        yield uri, admin
-    finally:
-        stop_tree(proc.pid)
-
-
 def test_a_login_that_may_only_read_opens_the_views_the_grid_wrote_and_cannot_record(tmp_path, monkeypatch):
     """A shared server where a colleague's login may only read: ``auxrl ui`` lists the task views the grid's
     driver wrote (it cannot write views for groups recorded since, and does not list them), and ``auxrl
@@ -268,7 +233,8 @@ def test_a_login_that_may_only_read_opens_the_views_the_grid_wrote_and_cannot_re
         monkeypatch.setenv("MLFLOW_TRACKING_USERNAME", user)
         monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", password)
 
-    with basic_auth_server(tmp_path) as (uri, admin):
+    with MlflowServer(tmp_path, basic_auth=True) as server:
+        uri, admin = server.uri, server.admin
         login(*admin)
         client = MlflowClient(uri)
         experiment_id = client.create_experiment("shared")

@@ -2,12 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import socket
-import subprocess
-import sys
-import time
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -17,51 +11,19 @@ from orchestrator.spec import load_spec
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.outbox import Outbox
 from orchestrator.tracking.recorders import StudyRecorder
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-class Server:
-    """``mlflow server`` on a SQLite file, started and killed as a real process."""
-
-    def __init__(self, root: Path):
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            self.port = sock.getsockname()[1]
-        self.root, self.proc = root, None
-        self.uri = f"http://127.0.0.1:{self.port}"
-
-    def start(self) -> None:
-        mlflow = Path(sys.executable).parent / "mlflow"
-        self.proc = subprocess.Popen(
-            [str(mlflow), "server", "--backend-store-uri", f"sqlite:///{self.root}/mlflow.db",
-             "--artifacts-destination", str(self.root / "artifacts"), "--host", "127.0.0.1",
-             "--port", str(self.port), "--workers", "1"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            try:
-                with urllib.request.urlopen(f"{self.uri}/health", timeout=2):
-                    return
-            except OSError:
-                time.sleep(0.5)
-        raise RuntimeError("mlflow server did not start")
-
-    def kill(self) -> None:
-        os.killpg(self.proc.pid, 9)
-        self.proc.wait()
+from tests.servers import MlflowServer
 
 
 @pytest.fixture
 def server(tmp_path):
-    srv = Server(tmp_path)
+    srv = MlflowServer(tmp_path)
     srv.start()
     yield srv
     if srv.proc.poll() is None:
         srv.kill()
 
 
-def recorder_for(server: Server, tmp_path: Path) -> tuple[GridRecorder, list[str]]:
+def recorder_for(server: MlflowServer, tmp_path: Path) -> tuple[GridRecorder, list[str]]:
     spec_path = tmp_path / "spec.yaml"
     spec_path.write_text("name: outage\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0, 1]}\n"
                          "train: {steps: 300, eval_every: 100, warmup_steps: 100}\n")

@@ -23,10 +23,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import torch
 from mlflow.tracking import MlflowClient
 
 from orchestrator.tracking.store import COMMIT_TAG, DIRTY_TAG, code_commit
-from workers.device import cpu_isa, cpu_model
+from workers.device import hardware
 
 EXPERIMENT = "halfcheetah_cpu"
 
@@ -75,7 +76,7 @@ def main() -> None:
                 raise SystemExit(f"run {run.info.run_id} logged both precisions: {sorted(values)}")
             client.log_param(run.info.run_id, "precision_used", "bf16" if values == {1.0} else "fp32")
         if args.this_machine_ran_it:
-            for key, value in (("cpu_model", cpu_model()), ("cpu_isa", cpu_isa())):
+            for key, value in hardware(torch.device("cpu")).items():  # the params a trial logs of its CPU
                 if key not in params:
                     client.log_param(run.info.run_id, key, value)
         print(run.info.run_name, run.info.status)
