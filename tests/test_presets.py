@@ -159,7 +159,9 @@ def test_authors_keeps_the_protocol_the_text_states_and_authors_code_takes_the_c
         fetch_td3 = _cfg("FetchSlideDense-v1", "td3", preset)
         widths = (fetch_sac.ofenet_layers, fetch_sac.ofenet_units)
         assert widths == ((8, 30) if preset == "authors" else (6, 40))  # row 3: agent/sac.py lacks Fetch
-        assert (fetch_her.ofenet_layers, fetch_td3.ofenet_layers) == (8, 8)  # Table 1 elsewhere
+        # HER runs take the code's values too (the paper's HER code is not public): SAC+HER as SAC
+        assert (fetch_her.ofenet_layers, fetch_her.ofenet_units) == widths
+        assert fetch_td3.ofenet_layers == 8  # TD3's main.py lists Fetch: Table 1
         assert fetch_sac.ofenet.predict_goals  # row 2
         pendulum, humanoid = _cfg("Pendulum-v1", "sac", preset), _cfg("Humanoid-v2", "sac", preset)
         assert (pendulum.sac.max_action, humanoid.sac.max_action) == \
@@ -168,6 +170,17 @@ def test_authors_keeps_the_protocol_the_text_states_and_authors_code_takes_the_c
         assert (pendulum.warmup, pendulum.pretrain) == (1_000, 1_000)  # row 4: the text (and runs.sh)
     plain = _cfg("Humanoid-v2", "sac", None)
     assert (plain.ofenet.batch, plain.sac.max_action, plain.buffer_size) == ("shared", None, 1_000_000)
+
+
+def test_fetchslide_is_evaluated_over_100_episodes_under_every_preset_and_agent_unless_the_trial_says():
+    """Sect. 5 ("in how many cases out of 100") and the authors' code: the env's count wins over a preset's
+    per-agent one (TD3's 10 elsewhere), so success moves in steps of 0.01, not 0.1; a trial's own value wins."""
+    for preset in (None, *PRESETS):
+        for algo in ("td3", "sac"):
+            for her in (False, True):
+                assert _cfg("FetchSlideDense-v1", algo, preset, her=her).eval_episodes == 100, (preset, algo, her)
+        assert _cfg("HalfCheetah-v5", "td3", preset).eval_episodes == 10
+    assert _cfg("FetchSlideDense-v4", "td3", "authors", eval_episodes=20).eval_episodes == 20
 
 
 def test_a_spec_or_flag_still_wins_over_the_conditional_values():

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from workers.agents import AGENTS, check_algo
 from workers.auxiliary import check_task
-from workers.envs import EnvDefaults, EnvInfo, defaults_for, resolve_env_id
+from workers.envs import EnvDefaults, EnvInfo, defaults_for, protocol_fields, resolve_env_id
 from workers.her import HERConfig
 from workers.ofenet import OFENetConfig
 from workers.presets import PRESET_HELP, PresetName, apply_preset
@@ -93,7 +93,11 @@ class TrialConfig(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _fill_from_preset(cls, data: Any) -> Any:
-        return apply_preset(data) if isinstance(data, dict) else data
+        """The env's protocol (workers.envs.protocol_fields) first, then the preset, each only where the trial
+        sets nothing: the paper's per-env count wins over a preset's per-agent one."""
+        if not isinstance(data, dict):
+            return data
+        return apply_preset({**protocol_fields(data.get("env")), **data})
 
     @field_validator("env")
     @classmethod

@@ -51,12 +51,16 @@ class EnvDefaults:
     """Keyword arguments of ``gymnasium.make`` that give the paper's observation (Table 1)."""
     score: str = "return"
     """What runs are scored by (SE80, normalised max return): return, success_any, success_rate."""
+    eval_episodes: int | None = None
+    """Episodes per evaluation where the paper fixes them for the env (it wins over a preset's per-agent
+    count; a trial's own value wins over it); None: the preset's or the model's."""
 
 
 # Humanoid: Table 1's dim(o) = 292 is the v2 observation without its contact forces (cfrc_ext); the
 # same observation on v5 is 270 dims (348 with the contact forces, gymnasium's default). target_dim
 # 270 keeps fsp/fsdp on that part when a spec turns the contact forces back on (env_kwargs).
-# FetchSlide is scored, as the authors did, by success at any step of the episode (success_any).
+# FetchSlide is scored, as the authors did, by success at any step of the episode (success_any), over 100
+# evaluation episodes ("in how many cases out of 100", Sect. 5; the authors' code too), for every agent and preset.
 # FetchSlide's fsp/fsdp predict all 31 dims (the paper's o_t, Table 1; the authors' misc.py target 31);
 # ofenet.predict_goals false keeps them to the 25-dim 'observation' part (docs/fidelity.md, row 2).
 ENV_DEFAULTS: dict[str, EnvDefaults] = {
@@ -65,7 +69,8 @@ ENV_DEFAULTS: dict[str, EnvDefaults] = {
     "HalfCheetah-v5": EnvDefaults(layers=8, units=30, warmup_steps=10_000, target_dim=None),
     "Humanoid-v5": EnvDefaults(layers=8, units=30, warmup_steps=10_000, target_dim=270,
                              make_kwargs={"include_cfrc_ext_in_observation": False}),
-    "FetchSlideDense-v4": EnvDefaults(layers=8, units=30, warmup_steps=10_000, target_dim=None, score="success_any"),
+    "FetchSlideDense-v4": EnvDefaults(layers=8, units=30, warmup_steps=10_000, target_dim=None, score="success_any",
+                                         eval_episodes=100),
 }
 FALLBACK_DEFAULTS = EnvDefaults(layers=8, units=30, warmup_steps=10_000, target_dim=None)
 
@@ -154,6 +159,15 @@ def catalogue() -> list[CatalogueEntry]:
 
 def defaults_for(env_id: str) -> EnvDefaults:
     return ENV_DEFAULTS.get(resolve_env_id(env_id), FALLBACK_DEFAULTS)
+
+
+def protocol_fields(env_id: Any) -> dict[str, Any]:
+    """The trial fields the paper fixes for this env whatever the agent or preset (FetchSlide: 100 evaluation
+    episodes); empty for an env without any, or an id that is not one (its validation says why)."""
+    defaults = ENV_DEFAULTS.get(PAPER_ALIASES.get(env_id, env_id)) if isinstance(env_id, str) else None
+    if defaults is None or defaults.eval_episodes is None:
+        return {}
+    return {"eval_episodes": defaults.eval_episodes}
 
 
 class FlattenGoalObservation(gym.ObservationWrapper):

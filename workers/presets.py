@@ -3,7 +3,8 @@ a preset picks one column, and every field stays overridable. docs/fidelity.md d
 
 ``authors``: the authors' public code's settings (MoritzLange/NK_MA_Code at a607bf0: its ``sac.yaml``,
 ``train.yaml`` and OFENet port) on the protocol the paper's text states. Settings: SAC with a fixed
-temperature 0.05, log-std in [-20, 2], orthogonal initialisation, 100 evaluation episodes (TD3: 10) and
+temperature 0.05, log-std in [-20, 2], orthogonal initialisation, 100 evaluation episodes (TD3: 10; on
+FetchSlide every agent gets the env's 100, ``workers.envs.protocol_fields``, under every preset) and
 a replay that keeps every step (``buffer_size`` 3M: the code sizes SAC's buffer to the run's steps);
 OFENet trained by Adam at 1e-3 with torch's BatchNorm defaults (momentum 0.1, eps 1e-5). Protocol, as
 Sect. 5 and Table 1 state it: OFENet and the agent on one shared batch per step, Table 1's OFENet widths
@@ -12,10 +13,10 @@ what every reproduction in the README ran.
 
 ``authors-code``: ``authors`` plus the authors' code where it departs from the paper's text: separate
 batches for OFENet and the agent, SAC's actions scaled by ``max_action`` 1.0 (0.4 on Humanoid) and
-OFENet 6 x 40 for SAC on FetchSlide without HER (the env is missing from ``agent/sac.py``'s list). Not
-copied: SAC's episodes reset only at evaluations (a defect, docs/fidelity.md row 6). Where the code
-has no HER (the paper's HER runs used a modified Stable-Baselines3 that is not published), HER runs get
-the same values.
+OFENet 6 x 40 for SAC on FetchSlide (the env is missing from ``agent/sac.py``'s list). Not copied: SAC's
+episodes reset only at evaluations (a defect, docs/fidelity.md row 6). Where the code has no HER (the
+paper's HER runs used a modified Stable-Baselines3 that is not published), HER runs get the same values:
+SAC+HER on FetchSlide is 6 x 40 too.
 
 ``ota2020``: the original OFENet (Ota et al., 2020, TensorFlow): Adam 3e-4 and Keras' BatchNorm
 (momentum 0.99, i.e. torch 0.01, eps 1e-3); SAC with an auto-tuned temperature from 0.1 and
@@ -61,7 +62,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ofenet": {"batch": "separate"},
         "sac": {"max_action": 1.0},
         "when": [({"env": "Humanoid-v5", "algo": "sac"}, {"sac": {"max_action": 0.4}}),
-                 ({"env": "FetchSlideDense-v4", "algo": "sac", "her": False}, {"ofenet": {"layers": 6, "units": 40}})],
+                 ({"env": "FetchSlideDense-v4", "algo": "sac"}, {"ofenet": {"layers": 6, "units": 40}})],
     }),
     "ota2020": {
         "ofenet": {"lr": 3e-4, "bn_momentum": 0.01, "bn_eps": 1e-3},
