@@ -98,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "MLflow's se80 metrics) or smoothed (the curves under the --smooth trailing mean, as drawn); "
                     "docs/scoring.md")
     rp.add_argument("--no-attach", action="store_true", help="do not attach the report to the parent run")
+    rp.add_argument("--curves", metavar="DIR", default=None,
+                    help="read the runs from a report directory's curves.csv and spec.yaml (every report writes them) "
+                    "instead of MLflow: the same tables and figures, redrawn from the repository")
     rp.set_defaults(handler=cmd_report)
 
     tn = _spec_command(

@@ -15,12 +15,20 @@ def cmd_report(args: argparse.Namespace) -> int:
     bad = [f for f in formats if f not in ("png", "svg", "pdf")]
     if bad or not formats:
         raise UsageError(f"--format: choose from png, svg, pdf (got {args.format!r})")
-    record = load_experiment(args.experiment, tracking_uri=args.tracking_uri)
+    if args.curves:
+        from dashboards.raw_curves import CurvesError, read_record
+
+        try:
+            record = read_record(Path(args.curves), args.experiment)
+        except CurvesError as err:
+            raise UsageError(f"--curves: {err}") from None
+    else:
+        record = load_experiment(args.experiment, tracking_uri=args.tracking_uri)
     from dashboards.report import build, close, write
 
     report = build(record, smooth_k=args.smooth, se80_reference=args.se80_reference)
     out = Path(args.out or Path("reports") / args.experiment)
-    written = write(report, out, formats=formats, title=f"auxrl report: {args.experiment}")
+    written = write(report, out, formats=formats, title=f"auxrl report: {args.experiment}", record=record)
     close(report)
     for note in report.notes:
         print(f"note: {note}")

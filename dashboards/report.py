@@ -48,6 +48,7 @@ from dashboards.analysis import (
     seed_band,
     task_rank,
 )
+from dashboards.raw_curves import write_curves
 from orchestrator.tracking.readback import COMMIT_TAG, DIRTY_TAG, MACHINE_PARAMS, ExperimentRecord, RunRecord
 from orchestrator.tracking.views import compare_url, run_url
 from workers.auxiliary import color
@@ -529,12 +530,14 @@ def _embedded_png(fig: plt.Figure) -> str:
     return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
-def write(report: Report, out: Path, *, formats: Sequence[str] = ("png",), title: str = "auxrl report") -> list[Path]:
+def write(report: Report, out: Path, *, formats: Sequence[str] = ("png",), title: str = "auxrl report",
+          record: ExperimentRecord | None = None) -> list[Path]:
     """Figures (every format, DPI dots per inch), tables (CSV with numbers, Markdown formatted) and a
     self-contained index.html: its figures are embedded, so it reads the same from disk, in a browser and
-    in MLflow's artifact viewer (a sandboxed frame where relative links load nothing)."""
+    in MLflow's artifact viewer (a sandboxed frame where relative links load nothing). With the ``record``
+    it was built from, its raw curves and spec too (dashboards.raw_curves), so its numbers can be recomputed."""
     out.mkdir(parents=True, exist_ok=True)
-    written = []
+    written = write_curves(record, out) if record is not None else []
     for name, fig in report.figures.items():
         for fmt in formats:
             path = out / f"{name}.{fmt}"
