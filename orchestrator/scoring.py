@@ -7,7 +7,8 @@ The driver (``summary.csv`` and the ``se80`` / ``norm_max_return`` metrics), ``a
 One rule for the baseline: a group is scored once none of its baseline runs (aux ``none``) is still
 to come (pending or running). The reference R0 / Rmax is made from the baseline runs that finished;
 failed seeds are left out and the note says how many. No finished baseline run, or one that never
-improved on its step-0 score by more than 5% of |R0| (degenerate), and the group is not scored. Only
+improved on its step-0 score by more than 5% of |R0| (a success score: by more than 0.1, ten points of
+success) (degenerate), and the group is not scored. Only
 finished runs are scored: a failed run's curve stops early and has no SE80 over the whole training.
 
 A diverged run (a non-finite loss, action, parameter or score: ``diverged_at`` set, or a non-finite
@@ -23,7 +24,15 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from workers.config import SCORES
-from workers.metrics import DEGENERATE_FRACTION, Curve, Reference, baseline_reference, normalized_max_return, se80
+from workers.metrics import (
+    DEGENERATE_FRACTION,
+    SUCCESS_MIN_RANGE,
+    Curve,
+    Reference,
+    baseline_reference,
+    normalized_max_return,
+    se80,
+)
 
 # What a run can be scored by (its ``score`` tag names one; workers.config.SCORES).
 SCORE_METRICS = tuple(SCORES.values())
@@ -108,10 +117,13 @@ def group_reference(baseline: Sequence[RunData]) -> tuple[Reference | None, str]
     if not finished:
         why = f" ({diverged} diverged)" if diverged else ""
         return None, f"no finished baseline run{why}: not scored"
-    ref = baseline_reference([r.curve for r in finished])
+    success = finished[0].metric != SCORES["return"]
+    ref = baseline_reference([r.curve for r in finished], success=success)
     if ref.degenerate:
-        return None, (f"baseline range Rmax - R0 = {ref.rmax - ref.r0:.3g} is below {DEGENERATE_FRACTION:.0%} of "
-                      f"|R0| = {abs(ref.r0):.3g} (degenerate): not scored")
+        floor = (f"{SUCCESS_MIN_RANGE:g} (a success score's least range: within it is its evaluations' noise)"
+                 if ref.min_range >= DEGENERATE_FRACTION * abs(ref.r0) else
+                 f"{DEGENERATE_FRACTION:.0%} of |R0| = {abs(ref.r0):.3g}")
+        return None, f"baseline range Rmax - R0 = {ref.rmax - ref.r0:.3g} is not above {floor} (degenerate): not scored"
     left_out = len(baseline) - len(finished)
     why = ", ".join(part for part, n in ((f"{left_out - diverged} did not finish", left_out - diverged),
                                          (f"{diverged} diverged", diverged)) if n)

@@ -52,7 +52,21 @@ def test_a_baseline_range_below_5_percent_of_r0_is_degenerate_never_a_huge_ratio
     ref = baseline_reference([Curve.of([0, 10], [-10.0, -9.8])])
     assert ref.degenerate and normalized_max_return(Curve.of([0, 10], [-10.0, -8.0]), ref) is None
     assert not baseline_reference([Curve.of([0, 10], [-10.0, -9.0])]).degenerate  # 10%: a real range
-    assert not baseline_reference([Curve.of([0, 10], [0.0, 0.02])]).degenerate  # success from 0: any gain counts
+    assert not baseline_reference([Curve.of([0, 10], [0.0, 0.02])]).degenerate  # a return from 0: any gain counts
+
+
+def test_a_success_baseline_within_its_evaluation_noise_is_degenerate():
+    """FetchSlide without HER: the baseline's success wanders a few points around its start (0.03 at step 0
+    here); a ratio by that range would turn a task's 0.2 into a normalised 8. Ten points of success or less
+    normalise nothing; more do."""
+    noise = baseline_reference([Curve.of([0, 10, 20], [0.03, 0.07, 0.05])], success=True)
+    assert noise.degenerate and se80(Curve.of([0, 10], [0.0, 0.2]), noise, 20) is None
+    assert normalized_max_return(Curve.of([0, 10], [0.0, 0.2]), noise) is None
+    assert baseline_reference([Curve.of([0, 10], [0.03, 0.13])], success=True).degenerate  # not above 0.1
+    learned = baseline_reference([Curve.of([0, 10], [0.03, 0.35])], success=True)
+    assert not learned.degenerate and normalized_max_return(Curve.of([0, 10], [0.0, 0.67]), learned) == \
+        pytest.approx(2.0)
+    assert not baseline_reference([Curve.of([0, 10], [0.03, 0.07])]).degenerate  # the same numbers as a return
 
 
 def test_baseline_seed_mean_uses_shared_evaluation_steps():

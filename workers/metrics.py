@@ -23,6 +23,12 @@ SE80_FRACTION = 0.8
 # A baseline whose range Rmax - R0 is below this fraction of |R0| normalises nothing: every ratio by it
 # would be noise blown up (FetchSlideDense's dense return without HER moves by a few percent at most).
 DEGENERATE_FRACTION = 0.05
+# A success score (a fraction of evaluation episodes) starts near 0, where a fraction of |R0| is no floor at
+# all: a baseline that gains fewer than 10 points of success over its start (10 of FetchSlide's 100
+# episodes; one lucky episode of 10) is within its evaluation's noise (at 3% success over 100 episodes one
+# evaluation's sd is 1.7 points, and the best of 30 of them lands a few points up by chance), and a ratio by
+# that range would rank tasks by noise. So a success score's baseline must gain more than this, too.
+SUCCESS_MIN_RANGE = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,6 +75,9 @@ class Reference:
 
     r0: float
     rmax: float
+    min_range: float = 0.0
+    """The least Rmax - R0 that normalises anything besides DEGENERATE_FRACTION of |R0| (success scores:
+    SUCCESS_MIN_RANGE)."""
 
     @property
     def threshold(self) -> float:
@@ -77,12 +86,18 @@ class Reference:
     @property
     def degenerate(self) -> bool:
         """The baseline's range is (next to) nothing: it never improved on its untrained score by more
-        than DEGENERATE_FRACTION of |R0|, so nothing can be normalised by it."""
-        return not self.rmax - self.r0 > DEGENERATE_FRACTION * abs(self.r0)
+        than DEGENERATE_FRACTION of |R0| (and ``min_range``), so nothing can be normalised by it."""
+        return not self.rmax - self.r0 > self.floor
+
+    @property
+    def floor(self) -> float:
+        """The range Rmax - R0 must exceed to normalise anything."""
+        return max(DEGENERATE_FRACTION * abs(self.r0), self.min_range)
 
 
-def baseline_reference(baseline: Sequence[Curve]) -> Reference:
-    """R0 and Rmax from the baseline runs (seed-mean over the evaluation steps they share)."""
+def baseline_reference(baseline: Sequence[Curve], *, success: bool = False) -> Reference:
+    """R0 and Rmax from the baseline runs (seed-mean over the evaluation steps they share); ``success``: the
+    curves are success scores (fractions of episodes), whose range must exceed SUCCESS_MIN_RANGE."""
     if not baseline:
         raise ValueError("no baseline runs: SE80 and normalised return need the group's 'none' runs")
     if any(c.steps[0] != 0 for c in baseline):
@@ -92,7 +107,7 @@ def baseline_reference(baseline: Sequence[Curve]) -> Reference:
         common = np.intersect1d(common, c.steps)
     mean_curve = np.mean([c.values[np.searchsorted(c.steps, common)] for c in baseline], axis=0)
     r0 = float(np.mean([c.values[0] for c in baseline]))
-    return Reference(r0=r0, rmax=float(mean_curve.max()))
+    return Reference(r0=r0, rmax=float(mean_curve.max()), min_range=SUCCESS_MIN_RANGE if success else 0.0)
 
 
 def se80(curve: Curve, ref: Reference, total_steps: float) -> float | None:
