@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from tests.conftest import tiny
-from workers.auxiliary import aux_target
+from workers.auxiliary import aux_target, parse_objective
 from workers.ofenet import AuxLearner, Features, OFENet, OFENetConfig
 from workers.trial import Trial
 
@@ -122,6 +122,29 @@ def test_auxiliary_loss_decreases_on_a_fixed_batch():
     for _ in range(200):
         last = learner.update(obs, act, target)["aux/loss"]
     assert last < 0.2 * first
+
+
+def test_the_auxiliary_loss_is_logged_beside_the_loss_of_predicting_the_mean():
+    """aux/target_var is the MSE a prediction of the batch's mean target would have (the biased variance,
+    averaged over dimensions; a combination's weighted sum, each part's too): aux/loss near it means OFENet
+    learned nothing beyond the mean, as rwp would on a constant reward."""
+    torch.manual_seed(0)
+    obs, act = torch.randn(64, 3), torch.randn(64, 1)
+    learner = AuxLearner(OFENet(3, 1, 3, layers=2, units=10, cfg=OFENetConfig()), OFENetConfig())
+    target = torch.cat([obs[:, :2] * 3.0, torch.full((64, 1), -0.2)], dim=1)
+    metrics = learner.update(obs, act, target)
+    assert metrics["aux/target_var"] == pytest.approx(target.var(dim=0, unbiased=False).mean().item())
+    assert metrics["aux/target_var"] == pytest.approx((obs[:, :2] * 3).var(dim=0, unbiased=False).sum().item() / 3)
+    constant = AuxLearner(OFENet(3, 1, 1, layers=2, units=10, cfg=OFENetConfig()), OFENetConfig(),
+                          objective=parse_objective("rwp"), target_dim=3)
+    assert constant.update(obs, act, torch.full((64, 1), -0.2))["aux/target_var"] == pytest.approx(0.0, abs=1e-12)
+    combo = AuxLearner(OFENet(3, 1, 4, layers=2, units=10, cfg=OFENetConfig()), OFENetConfig(),
+                       objective=parse_objective("fsp+0.5*rwp"), target_dim=3)
+    reward = torch.randn(64, 1)
+    metrics = combo.update(obs, act, torch.cat([obs, reward], dim=1))
+    fsp, rwp = obs.var(dim=0, unbiased=False).mean().item(), reward.var(unbiased=False).item()
+    assert (metrics["aux/target_var/fsp"], metrics["aux/target_var/rwp"]) == (pytest.approx(fsp), pytest.approx(rwp))
+    assert metrics["aux/target_var"] == pytest.approx(fsp + 0.5 * rwp)
 
 
 @pytest.mark.parametrize("cfg", [OFENetConfig(), OFENetConfig(activation="relu"), OFENetConfig(activation="tanh"),

@@ -112,6 +112,22 @@ class Objective:
         return total, parts
 
 
+    def mean_loss(self, target: torch.Tensor, target_dim: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """What ``loss`` would be for a prediction of the batch's mean target (each dimension's variance,
+        weighted and averaged as ``loss`` is), and each part's for a combination: the yardstick of the
+        auxiliary loss (loss / mean_loss near 1: OFENet predicts nothing beyond the mean, as rwp would on a
+        constant reward; near 0: it predicts the target)."""
+        if not self.combined:
+            return target.var(dim=0, unbiased=False).mean(), {}
+        parts, total, start = {}, 0.0, 0
+        for task, weight in self.parts:
+            width = task.width(target_dim)
+            parts[task.name] = target[:, start:start + width].var(dim=0, unbiased=False).mean()
+            total = total + weight * parts[task.name]
+            start += width
+        return total, parts
+
+
 def parse_objective(spelling: str) -> Objective:
     """``fsp``, ``fsp+rwp`` or ``fsp+0.5*rwp`` (any order, spaces allowed) as an Objective; a bad part
     (refused, unknown, repeated, ``none``, a weight that is not a positive number) is refused in one line."""

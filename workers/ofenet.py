@@ -284,7 +284,13 @@ class AuxLearner:
         backward(loss)
         self.optimizer.step()
         self.net.eval()
-        return {"aux/loss": loss.item(), **{f"aux/loss/{name}": part.item() for name, part in parts.items()}}
+        with torch.no_grad():  # the loss of predicting the batch's mean: what aux/loss is read against
+            if self.objective is None:
+                spread, spreads = target.var(dim=0, unbiased=False).mean(), {}
+            else:
+                spread, spreads = self.objective.mean_loss(target, self.target_dim)
+        return {"aux/loss": loss.item(), **{f"aux/loss/{name}": part.item() for name, part in parts.items()},
+                "aux/target_var": spread.item(), **{f"aux/target_var/{name}": v.item() for name, v in spreads.items()}}
 
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}
