@@ -53,7 +53,7 @@ from orchestrator.tracking.readback import COMMIT_TAG, DIRTY_TAG, MACHINE_PARAMS
 from orchestrator.tracking.views import compare_url, run_url
 from workers.auxiliary import color
 from workers.auxiliary import order as order_tasks
-from workers.metrics import SE80_READINGS
+from workers.metrics import SE80_READINGS, Curve
 
 RUNS_COLUMN = "runs (seed:run id)"
 LINESTYLES = {"td3": "-", "sac": ":"}
@@ -188,6 +188,48 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
                          "diverged)" if diverged else ""))
     fig.tight_layout()
     return fig
+
+
+def aux_loss_figure(runs: Sequence[RunRecord], algo: str, her: bool) -> plt.Figure | None:
+    """OFENet's auxiliary loss per task (seed mean, min-max band, log scale): over the loss of predicting
+    the batch's mean target where every run of the task logged it (1: OFENet predicts nothing beyond the
+    mean, as rwp would on a constant reward), else as logged. None when no run trains an OFENet."""
+    learners = [r for r in runs if r.aux_loss is not None and not has_diverged(r)]
+    if not learners:
+        return None
+    envs = sorted({r.env for r in learners})
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.4), squeeze=False)
+    for ax, env in zip(axes[0], envs, strict=True):
+        env_runs = [r for r in learners if r.env == env]
+        relative_anywhere = False
+        for aux in order_tasks(r.aux for r in env_runs):
+            task_runs = [r for r in env_runs if r.aux == aux]
+            relative = all(r.aux_target_var is not None for r in task_runs)
+            curves = [_unexplained(r) if relative else r.aux_loss for r in task_runs]
+            steps, mean, low, high = seed_band(curves)
+            label = f"{LABELS.get(aux, aux)} ({len(curves)})" + ("" if relative else ", MSE as logged")
+            ax.plot(steps, mean, color=color(aux), label=label)
+            ax.fill_between(steps, low, high, color=color(aux), alpha=0.2, linewidth=0)
+            relative_anywhere |= relative
+        ax.set_yscale("log")
+        ax.set_title(env)
+        ax.set_xlabel("training steps")
+        ax.set_ylabel("aux loss / loss of predicting the mean" if relative_anywhere else "aux loss (MSE)")
+        if relative_anywhere:
+            ax.axhline(1.0, color="#888888", linewidth=0.8, linestyle="--")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8, title="task (seeds)", title_fontsize=8)
+    _title(fig, f"{algo.upper()}{' + HER' if her else ''}: OFENet's auxiliary loss, seed mean, band = min-max; "
+                "over the loss of predicting the batch's mean target (dashed: 1, nothing learned beyond the mean)")
+    fig.tight_layout()
+    return fig
+
+
+def _unexplained(run: RunRecord) -> Curve:
+    """aux/loss over aux/target_var at the steps both were logged (the same reports)."""
+    loss, spread = run.aux_loss, run.aux_target_var
+    common, i, j = np.intersect1d(loss.steps, spread.steps, return_indices=True)
+    return Curve(common, loss.values[i] / np.maximum(spread.values[j], 1e-12))
 
 
 def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.Figure, list[str]]:
@@ -368,6 +410,8 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80
         runs = [r for r in record.runs if (r.algo, r.her) == (algo, her)]
         figures[f"curves_{algo}{'_her' if her else ''}"] = curves_figure(runs, algo, her, smooth_k,
                                                                           all_runs=record.runs)
+        if (aux_fig := aux_loss_figure(runs, algo, her)) is not None:
+            figures[f"aux_loss_{algo}{'_her' if her else ''}"] = aux_fig
     figures["efficiency_map"], map_notes = efficiency_figure(cells, se80_reference)
     unfinished = [r for r in record.runs if r.status != "FINISHED" and not has_diverged(r)]
     if unfinished:
@@ -491,6 +535,9 @@ def heading(name: str) -> str:
     """A figure's heading: curves_sac_her -> 'Learning curves: SAC + HER'."""
     if name == "efficiency_map":
         return "Efficiency map (Fig. 5)"
+    if name.startswith("aux_loss_"):
+        algo, _, her = name.removeprefix("aux_loss_").partition("_")
+        return f"OFENet's auxiliary loss: {algo.upper()}{' + HER' if her else ''}"
     if name.startswith("curves_"):
         algo, _, her = name.removeprefix("curves_").partition("_")
         return f"Learning curves: {algo.upper()}{' + HER' if her else ''} (Figs. 3, 4)"

@@ -567,3 +567,31 @@ def test_the_ui_address_of_a_record_never_carries_a_login():
     assert base("http://admin:secret@mlflow.example:5000/") == "http://mlflow.example:5000"
     assert base("https://mlflow.example/prefix/") == "https://mlflow.example/prefix"
     assert base("sqlite:////tmp/mlflow.db") is None
+
+
+def test_the_aux_loss_figure_draws_each_task_loss_over_the_loss_of_predicting_the_mean(tmp_path):
+    """rwp on a constant reward learns nothing beyond the mean: its curve sits at 1; fsp at a tenth. A task
+    whose runs predate aux/target_var is drawn as logged, and its legend says so; the baseline is not drawn."""
+    uri, client, exp_id, parent = new_grid(tmp_path, "auxloss", SPEC)
+    log_run(client, exp_id, parent, "Pendulum-v1", "none", 0, BASE)
+    now = int(time.time() * 1000)
+    for aux, loss, spread in (("fsp", 0.02, 0.2), ("rwp", 0.5, 0.5)):
+        log_run(client, exp_id, parent, "Pendulum-v1", aux, 0, BASE)
+        run = client.search_runs([exp_id], f"tags.aux = '{aux}'")[0].info.run_id
+        client.log_batch(run, metrics=[Metric(name, value, now, step) for step in (100, 200, 300)
+                                       for name, value in (("aux/loss", loss), ("aux/target_var", spread))])
+    report = build(load_experiment("auxloss", tracking_uri=uri), smooth_k=1, reps=50)
+    fig = report.figures["aux_loss_td3"]
+    lines = {line.get_label(): line.get_ydata().tolist() for line in fig.axes[0].get_lines()
+             if not line.get_label().startswith("_")}
+    assert lines == {"fsp (1)": pytest.approx([0.1] * 3), "rwp (1)": pytest.approx([1.0] * 3)}
+    assert fig.axes[0].get_yscale() == "log"
+    close(report)
+    log_run(client, exp_id, parent, "Hopper-v5", "fsp", 0, BASE)  # recorded before aux/target_var existed
+    hopper = client.search_runs([exp_id], "tags.env = 'Hopper-v5'")[0].info.run_id
+    client.log_batch(hopper, metrics=[Metric("aux/loss", 0.3, now, step) for step in (100, 200)])
+    report = build(load_experiment("auxloss", tracking_uri=uri), smooth_k=1, reps=50)
+    panels = {ax.get_title(): ax for ax in report.figures["aux_loss_td3"].axes}
+    assert [line.get_label() for line in panels["Hopper-v5"].get_lines()] == ["fsp (1), MSE as logged"]
+    assert panels["Hopper-v5"].get_lines()[0].get_ydata().tolist() == pytest.approx([0.3, 0.3])
+    close(report)

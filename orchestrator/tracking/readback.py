@@ -30,6 +30,7 @@ from workers.config import CellKey, TrialConfig
 from workers.metrics import Curve
 
 RATE = "time/steps_per_sec"
+AUX_LOSS, AUX_TARGET_VAR = "aux/loss", "aux/target_var"  # workers.ofenet.AuxLearner.update
 MACHINE_PARAMS = ("cpu_model", "cpu_isa", "precision_used", "gpu_model")  # workers.trial.Trial.run_params
 
 
@@ -59,6 +60,11 @@ class RunRecord:
     """Env step at which it diverged (tag ``auxrl.diverged_at``); see ``data().diverged`` for old runs."""
     failure_reason: str | None = None
     """Why it failed (tag ``failure_reason``): "diverged at step N: <metric> is nan" for a diverged run."""
+    aux_loss: Curve | None = None
+    """OFENet's auxiliary loss as logged (``aux/loss``, every log_every steps); None for a baseline."""
+    aux_target_var: Curve | None = None
+    """The loss of predicting the batch's mean target beside it (``aux/target_var``; None for runs recorded
+    before it was logged): aux_loss over it is the fraction of the target OFENet does not explain."""
     machine: tuple[tuple[str, str], ...] = ()
     """Where and how it computed: the params ``cpu_model``, ``cpu_isa``, ``precision_used`` (and
     ``gpu_model``) its trial logged, and the tags ``auxrl.commit`` / ``auxrl.commit_dirty`` of the code that
@@ -191,7 +197,10 @@ def _record(client, run) -> RunRecord:
         done = total
     elif RATE in run.data.metrics:  # logged every log_every steps: closer to now than the last evaluation
         done = max(done, max(m.step for m in client.get_metric_history(run.info.run_id, RATE)))
+    aux = {name: history_curve(client, run.info.run_id, name) if name in run.data.metrics else None
+           for name in (AUX_LOSS, AUX_TARGET_VAR)}
     return RunRecord(
+        aux_loss=aux[AUX_LOSS], aux_target_var=aux[AUX_TARGET_VAR],
         run_id=run.info.run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
         her=tags.get("her", "false") == "true", status=run.info.status, total_steps=total, metric=metric,
         curve=curve, steps_done=done, steps_per_sec=run.data.metrics.get(RATE),
