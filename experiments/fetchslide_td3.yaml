@@ -26,4 +26,8 @@ grid:
   her: [false]
 train: {steps: 300000, eval_every: 10000, eval_episodes: 100}
 score: success_any
-execution: {max_concurrent: 2, checkpoint_every: 10000}
+# All four at once, half a core each (torch keeps 1 thread): on 2 cores the grid's throughput is the same
+# as two at a time, and every task's curve grows from the start, so a grid cut short (a session's machine
+# gone) still holds all four cells as far as they got, the baseline's included.
+resources: {cpu: 0.5}
+execution: {max_concurrent: 4, checkpoint_every: 10000}
