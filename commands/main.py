@@ -29,6 +29,9 @@ def _add_tracking_uri(parser, *, spec: bool = False) -> None:
                         help=f"MLflow tracking URI (default: {first}$MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)")
 
 
+ALL_RUNS_HELP = ("every run of the experiment, pooled (default: one result per trial of its newest grid: the "
+                 "newest finished run of each seed, never runs of another spec; what is left out is said in a line)")
+
 def _spec_command(sub, name: str, *, help: str, description: str, spec_help: str, resume_help: str, handler):
     """A command that runs a spec's trials on Ray: SPEC, --address, --tracking-uri and --resume."""
     parser = sub.add_parser(name, help=help, description=description, formatter_class=HelpFormatter)
@@ -98,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "MLflow's se80 metrics) or smoothed (the curves under the --smooth trailing mean, as drawn); "
                     "docs/scoring.md")
     rp.add_argument("--no-attach", action="store_true", help="do not attach the report to the parent run")
+    rp.add_argument("--all-runs", action="store_true", help=ALL_RUNS_HELP)
     rp.add_argument("--curves", metavar="DIR", default=None,
                     help="read the runs from a report directory's curves.csv and spec.yaml (every report writes them) "
                     "instead of MLflow: the same tables and figures, redrawn from the repository")
@@ -159,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_tracking_uri(st)
     st.add_argument("--watch", type=positive, nargs="?", const=30, default=None, metavar="SECONDS",
                     help="refresh every SECONDS (30 when given alone) until nothing is left to run; Ctrl-C stops")
+    st.add_argument("--all-runs", action="store_true", help=ALL_RUNS_HELP)
     st.set_defaults(handler=cmd_status)
 
     envs = sub.add_parser("envs", formatter_class=HelpFormatter,

@@ -23,7 +23,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         except CurvesError as err:
             raise UsageError(f"--curves: {err}") from None
     else:
-        record = load_experiment(args.experiment, tracking_uri=args.tracking_uri)
+        record = load_experiment(args.experiment, tracking_uri=args.tracking_uri, all_runs=args.all_runs)
     from dashboards.report import build, close, write
 
     report = build(record, smooth_k=args.smooth, se80_reference=args.se80_reference)

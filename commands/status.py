@@ -12,7 +12,8 @@ def cmd_status(args: argparse.Namespace) -> int:
     from orchestrator.tracking.readback import load_experiment
 
     while True:
-        status = grid_status(load_experiment(args.grid, tracking_uri=args.tracking_uri, allow_empty=True))
+        status = grid_status(load_experiment(args.grid, tracking_uri=args.tracking_uri, allow_empty=True,
+                                             all_runs=args.all_runs))
         text = render(status)
         if args.watch is None:
             print(text)

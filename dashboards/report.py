@@ -405,7 +405,7 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80
     smoothing = smoothing_for(record.runs, smooth_k)  # one trailing mean for every figure and the smoothed scores
     cells = score_cells(record.runs, expected, smooth_k=smoothing if se80_reference == "smoothed" else 1)
     figures: dict[str, plt.Figure] = {}
-    notes: list[str] = []
+    notes: list[str] = list(record.left_out)
     for algo, her in sorted({(r.algo, r.her) for r in record.runs}):
         runs = [r for r in record.runs if (r.algo, r.her) == (algo, her)]
         figures[f"curves_{algo}{'_her' if her else ''}"] = curves_figure(runs, algo, her, smooth_k,

@@ -98,6 +98,7 @@ def _se80_text(values: Sequence[float | None], note: str, scored: int) -> str:
 def grid_status(record: ExperimentRecord) -> GridStatus:
     trials = record.trials()
     notes = [] if trials is not None else ["no grid spec on a parent run: pending trials and totals unknown"]
+    notes += record.left_out
     by_cell: dict[tuple, list[RunRecord]] = {}
     for run in record.runs:
         by_cell.setdefault(run.cell, []).append(run)

@@ -65,6 +65,10 @@ class RunRecord:
     aux_target_var: Curve | None = None
     """The loss of predicting the batch's mean target beside it (``aux/target_var``; None for runs recorded
     before it was logged): aux_loss over it is the fraction of the target OFENet does not explain."""
+    parent_run_id: str | None = None
+    """The grid run it belongs to (``mlflow.parentRunId``); None for a run outside any grid."""
+    start_time: int = 0
+    """When it started (ms since the epoch): which of several runs of one trial is the newer."""
     machine: tuple[tuple[str, str], ...] = ()
     """Where and how it computed: the params ``cpu_model``, ``cpu_isa``, ``precision_used`` (and
     ``gpu_model``) its trial logged, and the tags ``auxrl.commit`` / ``auxrl.commit_dirty`` of the code that
@@ -73,6 +77,11 @@ class RunRecord:
     @property
     def cell(self) -> CellKey:
         return CellKey(self.env, self.algo, self.her, self.aux)
+
+    @property
+    def trial(self) -> tuple[CellKey, int]:
+        """Which trial of a grid it is a result of: its cell and seed (one result each)."""
+        return self.cell, self.seed
 
     def data(self) -> RunData:
         """The run as the scorer sees it (orchestrator.scoring)."""
@@ -91,6 +100,8 @@ class ExperimentRecord:
     """Trials per (env, algo, her, aux) in the grid's spec; None without a readable spec."""
     experiment_id: str = ""
     tracking_uri: str = ""
+    left_out: tuple[str, ...] = ()
+    """What ``one_run_per_trial`` left out of ``runs``, in a line each (empty: nothing, or ``all_runs``)."""
 
     @property
     def ui_base(self) -> str | None:
@@ -115,9 +126,56 @@ class ExperimentRecord:
         return spec.execution.max_concurrent if spec is not None else 0
 
 
-def load_experiment(experiment: str, *, tracking_uri: str | None = None, allow_empty: bool = False) -> ExperimentRecord:
-    """Every auxrl trial run of ``experiment`` with its curve, and the grid's parent run and spec
-    (``allow_empty``: a grid whose trials have no run yet is a record too, not an error)."""
+ALL_RUNS_FLAG = "--all-runs"
+
+
+def one_run_per_trial(runs: list[RunRecord], parents: list[Any]) -> tuple[list[RunRecord], tuple[str, ...]]:
+    """One result per trial of the grid, and a line for each thing left out. The rule every reader shares
+    (status, report, scoring, tuning): the grid is the newest parent run of the experiment; runs of a parent
+    of another spec digest are never pooled with it; of several runs of one trial (cell and seed: a grid run
+    afresh, a second parent of the same spec) the newest finished one is used, else the newest. Runs outside
+    any grid (no parent) count only where the experiment holds no grid."""
+    if parents:
+        newest = parents[-1]
+        digest = newest.data.tags.get("auxrl.spec_digest")
+        same = {p.info.run_id for p in parents if p.data.tags.get("auxrl.spec_digest") == digest}
+        other = [r for r in runs if r.parent_run_id not in same]
+        runs = [r for r in runs if r.parent_run_id in same]
+    else:
+        other = []
+    by_trial: dict[tuple, list[RunRecord]] = {}
+    for run in runs:
+        by_trial.setdefault(run.trial, []).append(run)
+    chosen, twice = [], []
+    for trial, candidates in by_trial.items():
+        candidates.sort(key=lambda r: (r.status == "FINISHED", r.start_time), reverse=True)
+        chosen.append(candidates[0])
+        if len(candidates) > 1:
+            twice.append((trial, candidates))
+    lines = []
+    for (cell, seed), candidates in sorted(twice, key=lambda t: (t[0][0], t[0][1]))[:3]:
+        ids = ", ".join(r.parent_run_id[:8] if r.parent_run_id else r.run_id[:8] for r in candidates)
+        what = "the newest finished run" if candidates[0].status == "FINISHED" else "the newest run (none finished)"
+        lines.append(f"seed {seed} of {cell.aux} {cell.algo}{'+her' if cell.her else ''} {cell.env} was run "
+                     f"{len(candidates)} times (grid runs {ids}): using {what}; {ALL_RUNS_FLAG} to see all")
+    if len(twice) > 3:
+        lines.append(f"... and {len(twice) - 3} more trials run more than once (the grid run afresh?): each uses its "
+                     f"newest finished run; {ALL_RUNS_FLAG} to see all")
+    if other:
+        grids = sorted({r.parent_run_id[:8] for r in other if r.parent_run_id})
+        loose = sum(r.parent_run_id is None for r in other)
+        where = ", ".join(part for part in (f"grid runs {', '.join(grids)}" if grids else "",
+                                            f"{loose} outside any grid" if loose else "") if part)
+        lines.append(f"{len(other)} runs not of the spec of this experiment's newest grid run "
+                     f"{parents[-1].info.run_id[:8]} ({where}) are not pooled with it; {ALL_RUNS_FLAG} to see all")
+    return chosen, tuple(lines)
+
+
+def load_experiment(experiment: str, *, tracking_uri: str | None = None, allow_empty: bool = False,
+                    all_runs: bool = False) -> ExperimentRecord:
+    """The auxrl trial runs of ``experiment``, one per trial of its newest grid (``one_run_per_trial``; every
+    run with ``all_runs``), each with its curve, and the grid's parent run and spec (``allow_empty``: a grid
+    whose trials have no run yet is a record too, not an error)."""
     uri = resolve_tracking_uri(tracking_uri)
     if error := unreachable(uri):
         raise error
@@ -147,9 +205,12 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None, allow_e
         except Exception:  # an older or hand-made parent without the spec
             spec_text = None
     records = [_record(client, run) for run in trials]
+    left_out: tuple[str, ...] = ()
+    if not all_runs:
+        records, left_out = one_run_per_trial(records, parents)
     return ExperimentRecord(experiment=experiment, runs=records, parent_run_id=parent.info.run_id if parent else None,
                             spec_text=spec_text, expected=expected_counts(spec_text),
-                            experiment_id=exp.experiment_id, tracking_uri=uri)
+                            experiment_id=exp.experiment_id, tracking_uri=uri, left_out=left_out)
 
 
 @functools.lru_cache(maxsize=8)
@@ -201,6 +262,7 @@ def _record(client, run) -> RunRecord:
            for name in (AUX_LOSS, AUX_TARGET_VAR)}
     return RunRecord(
         aux_loss=aux[AUX_LOSS], aux_target_var=aux[AUX_TARGET_VAR],
+        parent_run_id=tags.get("mlflow.parentRunId"), start_time=int(run.info.start_time or 0),
         run_id=run.info.run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
         her=tags.get("her", "false") == "true", status=run.info.status, total_steps=total, metric=metric,
         curve=curve, steps_done=done, steps_per_sec=run.data.metrics.get(RATE),
@@ -224,7 +286,10 @@ def baseline_runs(experiment: str, cfg: TrialConfig, *, tracking_uri: str | None
     runs = client.search_runs([exp.experiment_id], filter_string=(
         f"tags.`auxrl.kind` = 'trial' and tags.env = '{cfg.env}' and tags.algo = '{cfg.algo}' "
         f"and tags.aux = 'none' and tags.her = '{her}'"))
-    return [_record(client, run).data() for run in runs]
+    parents = client.search_runs([exp.experiment_id], filter_string="tags.`auxrl.kind` = 'grid'",
+                                 order_by=["attributes.start_time ASC"])
+    chosen, _ = one_run_per_trial([_record(client, run) for run in runs], parents)
+    return [run.data() for run in chosen]
 
 
 def log_figures(run_id: str, figures: dict[str, Any], *, tracking_uri: str | None = None) -> None:
