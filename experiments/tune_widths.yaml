@@ -12,7 +12,7 @@ tune:
     layers: [1, 2, 4]
     units: [5, 10, 20]
     lr: {low: 1.0e-4, high: 1.0e-3, log: true}
-  objective: auc        # normalised by the cell's baseline when this experiment has finished 'none' runs
+  objective: auc        # normalised by the cell's baseline; auxrl tune runs it first where the experiment has none
   asha: {grace_period: 3000, reduction_factor: 3}
 resources: {cpu: 1, gpu: 0}
 # Full size (HalfCheetah, the paper's protocol; ~1 GPU-day or many CPU-days):

@@ -201,8 +201,9 @@ class TuneSpec(_Strict):
     space: dict[str, list | Range] = Field(min_length=1, description="layers, units, lr: a list = choices, "
                                            "a mapping {low, high, log} = a range")
     objective: Literal["auc", "final"] = Field("auc", description="auc: area under the seed-mean curve normalised "
-                                               "by the cell's baseline when MLflow has one (else as final); final: "
-                                               "mean of the last last_k evaluations")
+                                               "by the cell's baseline (auxrl tune runs it first, tune.seeds, where "
+                                               "the experiment has none; a degenerate one falls back to final, said "
+                                               "in the output); final: mean of the last last_k evaluations")
     last_k: int = Field(3, gt=0, description="evaluations averaged by the 'final' objective")
     storage: str | None = Field(None, description="Optuna storage: an RDB URL, or None for a JournalStorage file "
                                 "under the Tune storage path")

@@ -11,8 +11,11 @@ Objective (maximised), documented in the spec's ``tune.objective``:
 - ``auc``: mean over evaluation points of the seed-mean curve normalised by the cell's
   baseline, (v - R0) / (Rmax - R0), i.e. the normalised area divided by the curve's length
   (1.0: as good as the baseline's best throughout). R0 and Rmax come from finished
-  ``aux: none`` runs of the same env x algo x her in the spec's MLflow experiment; without
-  such a baseline (or with a degenerate one) it falls back to ``final``;
+  ``aux: none`` runs of the same env x algo x her in the spec's MLflow experiment. Where the
+  experiment holds none, ``auxrl tune`` first runs them (a grid of the cell's baseline trials, once per
+  seed of ``tune.seeds``, recorded in the same experiment: ``run_missing_baselines``). A baseline that
+  is degenerate (docs/scoring.md) normalises nothing: that study falls back to ``final`` and says so in
+  its final lines, the snippet and its parent run's tags (``objective_used``, ``objective_note``);
 - ``final``: mean of the seed-mean curve's last ``last_k`` evaluations.
 """
 
@@ -31,7 +34,7 @@ from ray.tune.search.optuna import OptunaSearch
 from orchestrator.errors import UserError, writable_dir_problem
 from orchestrator.ray_runtime import init_ray
 from orchestrator.scoring import group_reference
-from orchestrator.spec import GridSpec, Range, TuneSpec
+from orchestrator.spec import GridSpec, Range, TuneSpec, parse_spec
 from orchestrator.tracking.readback import baseline_runs
 from orchestrator.tracking.recorders import StudyRecorder
 from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri
@@ -125,6 +128,49 @@ class StudyResult:
     trials: int
     parent_run_id: str
     optuna_study: Any  # the optuna.Study, for the dashboards' figures
+    objective: str = "auc"
+    """The objective the study maximised: ``auc`` or ``final`` (the one asked, or the fallback)."""
+    objective_note: str = ""
+    """What the objective was normalised by, or why it fell back (said where its number is shown)."""
+
+
+def baseline_spec_text(spec_text: str, spec: GridSpec, cells_: list[TrialConfig]) -> str:
+    """A grid of the baseline trials (``aux: none``, each seed of ``tune.seeds``) of the cells' groups, with
+    the spec's own settings, in its experiment; its Tune state under the storage root's ``tune-baselines``."""
+    data = yaml.safe_load(spec_text)
+    data.pop("tune", None)
+    data["grid"] = [{"env": [c.env], "algo": [c.algo], "aux": ["none"], "seed": list(spec.tune.seeds), "her": [c.her]}
+                    for c in cells_]
+    data.setdefault("execution", {})["storage_path"] = str(spec.storage_root / "tune-baselines")
+    return yaml.safe_dump(data, sort_keys=False)
+
+
+def run_missing_baselines(spec: GridSpec, spec_text: str, *, address: str | None, uri: str) -> list[TrialConfig]:
+    """Runs the baselines ``auc`` needs where the experiment holds no finished one (once: a later
+    ``auxrl tune`` finds them), and returns the cells it ran them for. A baseline trial that fails stops
+    the tuning before any study starts, with what failed."""
+    if spec.tune.objective != "auc":
+        return []
+    groups: dict[tuple, TrialConfig] = {}
+    for cell in cells(spec):
+        if group_reference(baseline_runs(spec.name, cell, tracking_uri=uri))[0] is None:
+            groups.setdefault((cell.env, cell.algo, cell.her), cell)
+    if not groups:
+        return []
+    from orchestrator.driver import submit
+
+    text = baseline_spec_text(spec_text, spec, list(groups.values()))
+    baseline = parse_spec(text, "the tuner's baseline grid", check_envs=False)
+    labels = ", ".join(f"{c.env} {c.algo}{'+her' if c.her else ''}" for c in groups.values())
+    log.info("tune: objective auc needs a finished baseline of %s in experiment %s: running its aux: none trials "
+             "(seeds %s) first", labels, spec.name, list(spec.tune.seeds))
+    resume = (baseline.storage_root / baseline.name / "tuner.pkl").exists()
+    result = submit(baseline, text, address=address, tracking_uri=uri, resume=resume, progress=True)
+    if result.failed or result.interrupted:
+        raise UserError(f"auxrl tune: the baseline trials objective auc needs ({labels}) did not all finish "
+                        f"({result.failed} failed{', interrupted' if result.interrupted else ''}); see experiment "
+                        f"{spec.name}, or set tune.objective: final")
+    return list(groups.values())
 
 
 def cells(spec: GridSpec) -> list[TrialConfig]:
@@ -158,11 +204,20 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         journal.parent.mkdir(parents=True, exist_ok=True)
         optuna_storage_url = str(journal)
     init_ray(address)
+    run_missing_baselines(spec, spec_text, address=address, uri=uri)
     results = []
     for cell in cells(spec):
         name = study_name(spec, cell)
         storage = _optuna_storage(optuna_storage_url)
-        ref, _ = group_reference(baseline_runs(spec.name, cell, tracking_uri=uri))
+        ref, why = group_reference(baseline_runs(spec.name, cell, tracking_uri=uri))
+        objective, note = tspec.objective, ""
+        if objective == "auc":
+            if ref is None:  # run_missing_baselines ran it, so only a degenerate one is left
+                objective, note = "final", f"auc could not be normalised ({why}): the last {tspec.last_k} evaluations"
+                log.warning("tune: study %s: objective final, not auc: %s", name, note)
+            else:
+                note = f"normalised by the baseline: R0 {ref.r0:.4g}, Rmax {ref.rmax:.4g}"
+        ref = ref if objective == "auc" else None
         recorder = StudyRecorder(tracking_uri=uri, experiment=spec.name, study=name, cell=cell,
                                  spill_path=storage_root / "optuna" / f"{name}.outbox.jsonl")
         recorder.open(spec_text=spec_text, wait=spec.tracking.outage_wait)
@@ -175,7 +230,7 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         base = cell.model_dump(mode="json")
         tuner = tune.Tuner(
             tune.with_resources(run_tuning_trial, {"cpu": spec.resources.cpu, "gpu": spec.resources.gpu}),
-            param_space={"base": base, "tune": tspec.model_dump(mode="json"),
+            param_space={"base": base, "tune": {**tspec.model_dump(mode="json"), "objective": objective},
                          "ref": {"r0": ref.r0, "rmax": ref.rmax} if ref else None, **search_space(tspec.space)},
             tune_config=tune.TuneConfig(search_alg=searcher, scheduler=scheduler, metric="objective", mode="max",
                                         num_samples=tspec.n_trials, max_concurrent_trials=tspec.max_concurrent or None,
@@ -187,10 +242,12 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         tuner.fit()
         study = _load_study(storage, name)
         best = study.best_trial
-        recorder.close(study, normalised=ref is not None and tspec.objective == "auc", wait=spec.tracking.outage_wait)
+        recorder.close(study, normalised=objective == "auc", wait=spec.tracking.outage_wait,
+                       tags={"objective_used": objective, "objective_note": note})
         results.append(StudyResult(study=name, cell=cell, best=dict(best.params), best_objective=float(best.value),
                                    trials=len(_completed_trials(storage, name)),
-                                   parent_run_id=recorder.parent_run_id, optuna_study=study))
+                                   parent_run_id=recorder.parent_run_id, optuna_study=study,
+                                   objective=objective, objective_note=note))
     return results
 
 
@@ -224,7 +281,8 @@ def snippet(results: list[StudyResult]) -> str:
     """Best settings as YAML to paste into a grid spec: per env, the best of its studies."""
     lines = ["# best OFENet settings found by auxrl tune (objective per study in the comments)"]
     for r in results:
-        lines.append(f"#   {r.study}: {r.best} -> objective {r.best_objective:.4f} over {r.trials} trials")
+        lines.append(f"#   {r.study}: {r.best} -> objective {r.objective} {r.best_objective:.4f} over {r.trials} "
+                     f"trials ({r.objective_note})")
     per_env: dict[str, StudyResult] = {}
     for r in results:
         if r.cell.env not in per_env or r.best_objective > per_env[r.cell.env].best_objective:

@@ -42,6 +42,12 @@ def test_study_runs_resumes_and_records(tmp_path, monkeypatch):
     spec.write_text(SPEC.format(space=GOOD_SPACE, storage=tmp_path / "ray"))
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     assert cli.main(["tune", str(spec), "--tracking-uri", uri]) == 0
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name("tt")
+    baselines = client.search_runs([exp.experiment_id], "tags.`auxrl.kind` = 'trial' and tags.aux = 'none'")
+    # objective auc needs the cell's baseline: the experiment had none, so tune ran it first, once per seed
+    assert sorted(int(r.data.tags["seed"]) for r in baselines) == [0, 1]
+    assert {r.info.status for r in baselines} == {"FINISHED"}
     journal = tmp_path / "ray" / "optuna" / "tt.journal"
     storage = optuna.storages.JournalStorage(JournalFileBackend(str(journal)))
     study = optuna.load_study(study_name="tt.Pendulum-v1.td3.fsp", storage=storage)
@@ -49,14 +55,15 @@ def test_study_runs_resumes_and_records(tmp_path, monkeypatch):
     assert set(study.best_params) == {"layers", "units", "lr"}
     snippet = (tmp_path / "tt.best.yaml").read_text()
     assert "overrides:" in snippet and "Pendulum-v1:" in snippet and "layers:" in snippet
+    used = "auc" if "normalised by the baseline: R0" in snippet else "final"  # a 300-step baseline may not improve
+    assert f"-> objective {used} " in snippet
 
     assert cli.main(["tune", str(spec), "--tracking-uri", uri, "--resume"]) == 0
     study = optuna.load_study(study_name="tt.Pendulum-v1.td3.fsp", storage=storage)
     assert len(study.trials) == 6  # resume added trials to the same study
 
-    client = MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name("tt")
     runs = client.search_runs([exp.experiment_id])
+    assert len([r for r in runs if r.data.tags.get("aux") == "none"]) == 2  # the resume found them: not run again
     parents = [r for r in runs if r.data.tags.get("auxrl.kind") == "study"]
     trials = [r for r in runs if r.data.tags.get("auxrl.kind") == "tuning-trial"]
     assert len(parents) == 1 and len(trials) == 6
@@ -67,6 +74,8 @@ def test_study_runs_resumes_and_records(tmp_path, monkeypatch):
         assert "objective" in run.data.metrics and "tune_params.layers" in run.data.params
     parent = parents[0]
     assert {"best.layers", "best.units", "best.lr"} <= set(parent.data.params) & set(parent.data.tags)
+    assert parent.data.tags["objective_used"] == used and parent.data.tags["objective_normalised"] == \
+        str(used == "auc").lower()
     artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
     assert "optimization_history.png" in artifacts and "spec.yaml" in artifacts
 
@@ -155,3 +164,50 @@ def test_optuna_dashboard_opens_the_journal_auxrl_tune_writes(tmp_path, monkeypa
             driver.save_screenshot(str(shots / "tune_dashboard.png"))
     finally:
         stop_ui(server)
+
+
+def test_auc_on_a_degenerate_baseline_falls_back_to_final_and_says_so_where_the_number_is_shown(
+        tmp_path, monkeypatch, capsys, local_ray):
+    """A baseline that learns nothing (constant reward) normalises nothing: the study maximises the last
+    evaluations instead, and the final lines, the snippet and the study's tags say so."""
+    monkeypatch.chdir(tmp_path)
+    spec = tmp_path / "spec.yaml"
+    text = SPEC.format(space="{units: [4, 8]}", storage=tmp_path / "ray").replace(
+        "env: [Pendulum-v1]", "env: ['tests.envs.faulty:ConstantReward-v0']").replace("n_trials: 3", "n_trials: 2")
+    spec.write_text(text)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert cli.main(["tune", str(spec), "--tracking-uri", uri]) == 0
+    out = capsys.readouterr().out
+    assert "objective final (auc could not be normalised (baseline range Rmax - R0 = 0" in out
+    assert "-> objective final " in (tmp_path / "tt.best.yaml").read_text()
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name("tt")
+    study = client.search_runs([exp.experiment_id], "tags.`auxrl.kind` = 'study'")[0]
+    assert study.data.tags["objective_used"] == "final" and study.data.tags["objective_normalised"] == "false"
+    assert "degenerate" in study.data.tags["objective_note"]
+
+
+def test_auc_is_normalised_by_a_baseline_the_experiment_already_holds_and_none_is_run(tmp_path, monkeypatch):
+    from mlflow.entities import Metric
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("tt")
+    parent = client.create_run(exp_id, run_name="tt", tags={"auxrl.kind": "grid"}).info.run_id
+    for seed in (0, 1):
+        run = client.create_run(exp_id, tags={"auxrl.kind": "trial", "env": "Pendulum-v1", "algo": "td3",
+                                              "aux": "none", "seed": str(seed), "her": "false",
+                                              "mlflow.parentRunId": parent}).info.run_id
+        client.log_param(run, "steps", "300")
+        client.log_batch(run, metrics=[Metric("eval/return", v, 0, step)
+                                       for step, v in ((0, -1500.0), (150, -1000.0), (300, -500.0))])
+        client.set_terminated(run, "FINISHED")
+    spec = tmp_path / "spec.yaml"
+    text = SPEC.format(space="{units: [4, 8]}", storage=tmp_path / "ray")
+    spec.write_text(text.replace("n_trials: 3", "n_trials: 1"))
+    assert cli.main(["tune", str(spec), "--tracking-uri", uri]) == 0
+    assert "-> objective auc " in (tmp_path / "tt.best.yaml").read_text()
+    assert "R0 -1500, Rmax -500" in (tmp_path / "tt.best.yaml").read_text()
+    runs = client.search_runs([exp_id], "tags.aux = 'none'")
+    assert len(runs) == 2  # the experiment's own baseline: nothing run

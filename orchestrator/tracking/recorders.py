@@ -315,7 +315,7 @@ class StudyRecorder:
         log_params(self.client, run_id, flatten({**cfg.resolved(), "tune_params": dict(params)}).items())
         self._runs[key] = run_id
 
-    def close(self, study, *, normalised: bool, wait: float = 300.0) -> bool:
+    def close(self, study, *, normalised: bool, wait: float = 300.0, tags: dict[str, str] | None = None) -> bool:
         """Best parameters as params of the study's parent (its figures are drawn by dashboards/).
 
         First delivers what is queued (waiting up to ``wait`` s for a server that does not
@@ -336,6 +336,7 @@ class StudyRecorder:
                          metrics=[Metric("best_objective", float(best.value), int(time.time() * 1000),
                                          len(study.trials))],
                          tags=[RunTag("objective_normalised", str(normalised).lower()),
+                               *(RunTag(k, v[:5000]) for k, v in (tags or {}).items()),
                                RunTag("best_trial", str(best.number)),
                                *(RunTag(f"best.{k}", str(v)) for k, v in best.params.items())])
         client.set_terminated(run_id, status="FINISHED")

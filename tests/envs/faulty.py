@@ -88,3 +88,19 @@ class BlowsUpWhileFlagged(gym.Wrapper):
 
 if "BlowsUpWhileFlagged-v0" not in gym.registry:
     gym.register("BlowsUpWhileFlagged-v0", entry_point=BlowsUpWhileFlagged)
+
+
+class ConstantReward(gym.Wrapper):
+    """Pendulum whose reward is always -1: every policy's return is the same, so a baseline learns nothing
+    that could normalise a score (a degenerate reference, as FetchSlide's success without HER)."""
+
+    def __init__(self):
+        super().__init__(gym.make("Pendulum-v1"))
+
+    def step(self, action):
+        obs, _, terminated, truncated, info = self.env.step(action)
+        return obs, -1.0, terminated, truncated, info
+
+
+if "ConstantReward-v0" not in gym.registry:
+    gym.register("ConstantReward-v0", entry_point=ConstantReward)
