@@ -86,8 +86,19 @@ def _training_left(total: int, done: int, warmup: int) -> int:
     return max(0, total - max(done, warmup))
 
 
+# Why a cell has no SE80, in the column's width (the whole reason is a note under the table).
+UNSCORED = (("degenerate", "degenerate"), ("no baseline", "no baseline"), ("not finished yet", "baseline runs"),
+            ("no finished baseline", "no baseline run"))
+
+
+def unscored_label(note: str) -> str:
+    return next((label for key, label in UNSCORED if key in note), "not scored")
+
+
 def _se80_text(values: Sequence[float | None], note: str, scored: int) -> str:
-    if note or not scored:
+    if note:
+        return unscored_label(note)
+    if not scored:
         return "-"
     reached = [v for v in values if v is not None]
     if not reached:
@@ -109,7 +120,12 @@ def grid_status(record: ExperimentRecord) -> GridStatus:
     ratios = [r.steps_per_sec / benchmarked[r.cell] for r in record.runs
               if r.steps_per_sec and r.cell in benchmarked and not has_diverged(r)]
     pace = float(np.median(ratios)) if ratios else None
-    scores = {c.key: c for c in score_cells(record.runs, record.expected)}
+    scored_cells = score_cells(record.runs, record.expected)
+    scores = {c.key: c for c in scored_cells}
+    for group in dict.fromkeys(c.group for c in scored_cells):  # each unscored group's reason, once
+        reason = next(c.unscored_reason for c in scored_cells if c.group == group)
+        if reason and "not finished yet" not in reason:
+            notes.append(f"{group.label}: SE80 {unscored_label(reason)}: {reason}")
     keys = sorted(set(by_cell) | set(planned), key=lambda k: (k[0], k[1], k[2], task_rank(k[3])))
     cells = []
     for key in keys:

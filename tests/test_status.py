@@ -248,3 +248,22 @@ def test_the_progress_bar_counts_its_rate_from_what_this_session_trains(tmp_path
     finally:
         del _LIVE[("live", spec.digest())]
         recorder.close(failed=0)
+
+
+def test_a_cell_without_an_se80_says_why_in_its_column_and_a_note(tmp_path, capsys):
+    """A baseline that never gets clear of its start normalises nothing: the SE80 column says "degenerate"
+    (not a bare "-") and a note under the table gives the reason in full."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("live")
+    parent = client.create_run(exp_id, tags={"auxrl.kind": "grid"}).info.run_id
+    client.log_text(parent, SPEC, "spec.yaml")
+    flat = np.full(11, -200.0)
+    for seed in (0, 1):
+        log_run(client, exp_id, parent, "none", seed, flat, "FINISHED")
+        log_run(client, exp_id, parent, "fsp", seed, BASE, "FINISHED")
+    assert cli.main(["status", "live", "--tracking-uri", uri]) == 0
+    out = capsys.readouterr().out
+    rows = {line.split()[2]: line.split()[3:] for line in out.splitlines() if line.startswith("Pendulum-v1 td3")}
+    assert rows["none"][-1] == rows["fsp"][-1] == "degenerate"
+    assert "note: Pendulum-v1 / td3: SE80 degenerate: baseline range Rmax - R0 = 0 is not above 5% of |R0|" in out
