@@ -19,9 +19,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from orchestrator.tracking.readback import (
-    COMMIT_TAG,
-    DIRTY_TAG,
     MACHINE_PARAMS,
+    MACHINE_TAGS,
     ExperimentRecord,
     RunRecord,
     expected_counts,
@@ -31,7 +30,7 @@ from workers.metrics import Curve
 CURVES_FILE, SPEC_FILE = "curves.csv", "spec.yaml"
 CURVES_FORMAT = 1
 FORMAT_LINE = f"# auxrl curves format {CURVES_FORMAT}: one row per evaluation of each run (dashboards/raw_curves.py)"
-MACHINE = (*MACHINE_PARAMS, COMMIT_TAG, DIRTY_TAG)  # where and on which code each run computed (empty: not recorded)
+MACHINE = (*MACHINE_PARAMS, *MACHINE_TAGS)  # where and on which code each run computed (empty: not recorded)
 CURVE_COLUMNS = ("run_id", "env", "algo", "her", "aux", "seed", "status", "total_steps", "metric", "diverged_at",
                  "step", "value", *MACHINE)
 

@@ -49,7 +49,14 @@ from dashboards.analysis import (
     task_rank,
 )
 from dashboards.raw_curves import write_curves
-from orchestrator.tracking.readback import COMMIT_TAG, DIRTY_TAG, MACHINE_PARAMS, ExperimentRecord, RunRecord
+from orchestrator.tracking.readback import (
+    COMMIT_TAG,
+    DIRTY_TAG,
+    FALLBACK_TAG,
+    MACHINE_PARAMS,
+    ExperimentRecord,
+    RunRecord,
+)
 from orchestrator.tracking.views import compare_url, run_url
 from workers.auxiliary import color
 from workers.auxiliary import order as order_tasks
@@ -462,7 +469,10 @@ def machine_rows(runs: Sequence[RunRecord]) -> list[dict]:
         commit = info.get(COMMIT_TAG)
         if commit and info.get(DIRTY_TAG) == "true":
             commit += " (with uncommitted changes)"
-        key = (*(info.get(name) for name in MACHINE_PARAMS), commit)
+        precision = info.get("precision_used")
+        if precision and info.get(FALLBACK_TAG):  # auto's bf16 self-check failed: fp32, and why
+            precision += f" (bf16 refused: {info[FALLBACK_TAG][:120]})"
+        key = (*(precision if name == "precision_used" else info.get(name) for name in MACHINE_PARAMS), commit)
         counts[key] = counts.get(key, 0) + 1
     gpu = any(key[3] for key in counts)
     rows = []

@@ -595,3 +595,17 @@ def test_the_aux_loss_figure_draws_each_task_loss_over_the_loss_of_predicting_th
     assert [line.get_label() for line in panels["Hopper-v5"].get_lines()] == ["fsp (1), MSE as logged"]
     assert panels["Hopper-v5"].get_lines()[0].get_ydata().tolist() == pytest.approx([0.3, 0.3])
     close(report)
+
+
+def test_a_precision_fallback_is_said_where_the_precision_is_shown(tmp_path):
+    """precision auto that refused bf16 (its self-check failed) trained in fp32: the Machine and code table
+    says fp32 and why, not a plain fp32 beside runs that chose it."""
+    uri, client, exp_id, parent = new_grid(tmp_path, "fallback", SPEC)
+    log_run(client, exp_id, parent, "Pendulum-v1", "none", 0, BASE,
+            tags={"precision_fallback": "bf16 self-check failed on Intel Xeon: critic_loss is nan in bf16"})
+    run = client.search_runs([exp_id], "tags.aux = 'none'")[0].info.run_id
+    client.log_param(run, "precision_used", "fp32")
+    report = build(load_experiment("fallback", tracking_uri=uri), reps=50)
+    assert report.machines[0]["precision"] == \
+        "fp32 (bf16 refused: bf16 self-check failed on Intel Xeon: critic_loss is nan in bf16)"
+    close(report)

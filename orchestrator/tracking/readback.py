@@ -32,6 +32,8 @@ from workers.metrics import Curve
 RATE = "time/steps_per_sec"
 AUX_LOSS, AUX_TARGET_VAR = "aux/loss", "aux/target_var"  # workers.ofenet.AuxLearner.update
 MACHINE_PARAMS = ("cpu_model", "cpu_isa", "precision_used", "gpu_model")  # workers.trial.Trial.run_params
+FALLBACK_TAG = "precision_fallback"  # workers.trial.Trial.run_tags: why precision auto trained in fp32
+MACHINE_TAGS = (COMMIT_TAG, DIRTY_TAG, FALLBACK_TAG)
 
 
 @dataclass(frozen=True)
@@ -270,7 +272,7 @@ def _record(client, run) -> RunRecord:
         diverged_at=int(tags[DIVERGED_TAG]) if tags.get(DIVERGED_TAG, "").isdigit() else None,
         failure_reason=tags.get("failure_reason"),
         machine=tuple((name, value) for name, value in [*((p, params.get(p)) for p in MACHINE_PARAMS),
-                                                          *((t, tags.get(t)) for t in (COMMIT_TAG, DIRTY_TAG))]
+                                                          *((t, tags.get(t)) for t in MACHINE_TAGS)]
                       if value is not None),
     )
 
