@@ -101,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "MLflow's se80 metrics) or smoothed (the curves under the --smooth trailing mean, as drawn); "
                     "docs/scoring.md")
     rp.add_argument("--no-attach", action="store_true", help="do not attach the report to the parent run")
+    rp.add_argument("--band", choices=("minmax", "se", "ci"), default="minmax",
+                    help="what the curves' band spans: minmax (worst to best seed), se (the seed mean +- its standard "
+                    "error) or ci (a bootstrap 95%% interval of the seed mean, from 3 seeds on)")
     rp.add_argument("--all-runs", action="store_true", help=ALL_RUNS_HELP)
     rp.add_argument("--curves", metavar="DIR", default=None,
                     help="read the runs from a report directory's curves.csv and spec.yaml (every report writes them) "

@@ -26,7 +26,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         record = load_experiment(args.experiment, tracking_uri=args.tracking_uri, all_runs=args.all_runs)
     from dashboards.report import build, close, write
 
-    report = build(record, smooth_k=args.smooth, se80_reference=args.se80_reference)
+    report = build(record, smooth_k=args.smooth, se80_reference=args.se80_reference, band=args.band)
     out = Path(args.out or Path("reports") / args.experiment)
     written = write(report, out, formats=formats, title=f"auxrl report: {args.experiment}", record=record)
     close(report)

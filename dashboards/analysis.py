@@ -89,16 +89,43 @@ def divergence_step(run: RunRecord) -> int | None:
     return run.data().divergence_step
 
 
-def seed_band(curves: Sequence[Curve], k: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(steps, mean, min, max) over seeds on the evaluation steps all of them reached (finite curves
-    only: a diverged run's is not drawn as a result)."""
+MIN_INTERVAL_SEEDS = 3
+"""Below this many seeds, a spread is shown as its values, never as an interval (a bootstrap of 2 seeds has
+at most 3 distinct resamples: its "95% CI" is the two values themselves)."""
+
+BANDS = {"minmax": "min-max across seeds", "se": "mean +- standard error of the seeds",
+         "ci": "bootstrap 95% CI of the seed mean"}
+"""What a curve's band can span (``auxrl report --band``): se and ci need 2 and 3 seeds, below which no band
+is drawn (the legend's seed count says why)."""
+
+
+def seed_band(curves: Sequence[Curve], k: int = 1, band: str = "minmax", *, reps: int = 1000, seed: int = 0
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, mean, low, high) over seeds on the evaluation steps all of them reached (finite curves
+    only: a diverged run's is not drawn as a result); the band as ``band`` says (BANDS), low = high = mean
+    where too few seeds make one."""
     if any(not np.isfinite(c.values).all() for c in curves):
         raise ValueError("seed_band: a curve holds NaN or inf (a diverged run): leave it out")
+    if band not in BANDS:
+        raise ValueError(f"band: choose from {', '.join(BANDS)} (got {band!r})")
     common = curves[0].steps
     for c in curves[1:]:
         common = np.intersect1d(common, c.steps)
     stacked = np.array([smooth(c.values[np.searchsorted(c.steps, common)], k) for c in curves])
-    return common, stacked.mean(0), stacked.min(0), stacked.max(0)
+    mean, n = stacked.mean(0), len(curves)
+    if band == "minmax":
+        return common, mean, stacked.min(0), stacked.max(0)
+    if band == "se":
+        if n < 2:
+            return common, mean, mean, mean
+        se = stacked.std(0, ddof=1) / np.sqrt(n)
+        return common, mean, mean - se, mean + se
+    if n < MIN_INTERVAL_SEEDS:
+        return common, mean, mean, mean
+    rng = np.random.default_rng(seed)
+    means = stacked[rng.integers(0, n, (reps, n))].mean(1)  # (reps, steps): each resample's seed mean
+    low, high = np.quantile(means, [0.025, 0.975], axis=0)
+    return common, mean, low, high
 
 
 def groups_of(runs: Sequence[RunRecord]) -> dict[Group, dict[str, list[RunRecord]]]:
@@ -188,22 +215,34 @@ class Aggregate:
     p_high: float | None
     diverged: int = 0
     """This task's runs that diverged, in the cells aggregated over: left out of IQM and P(improvement)."""
+    pooled: str = ""
+    """What the row pools: its algorithms and how many env groups (``td3 + sac over 5 envs``)."""
+    fewest: int = 0
+    """The fewest seeds of one stratum (a cell) behind the IQM interval (MIN_INTERVAL_SEEDS: below it, none)."""
+    fewest_pair: int = 0
+    """The fewest seeds on either side of one task-baseline pair behind P(improvement)'s interval."""
+
 
 
 def aggregate(cells: Sequence[Cell], *, reps: int = 2000, seed: int = 0) -> list[Aggregate]:
     """Across environments, per auxiliary task: IQM of normalised max return (stratified
     bootstrap 95% CI) and the probability of improvement over the baseline in the same groups. Diverged
-    runs have no score, so they are in neither; ``diverged`` counts them."""
+    runs have no score, so they are in neither; ``diverged`` counts them. ``pooled`` says what each row
+    pools (every algorithm of ``cells``: call it per algorithm for rows that pool none)."""
+    algos = sorted({c.group.algo for c in cells})
+    envs = {(c.group.env, c.group.her) for c in cells}
+    pooled = f"{' + '.join(algos)} over {len(envs)} env{'s' if len(envs) != 1 else ''}"
     out = []
     for aux in order_tasks(c.aux for c in cells):
         strata = _strata(cells, aux)
         diverged = sum(len(c.diverged) for c in cells if c.aux == aux)
         if not strata:
             if diverged:  # a row that says why there is no number
-                out.append(Aggregate(aux, 0, None, None, None, None, None, None, diverged))
+                out.append(Aggregate(aux, 0, None, None, None, None, None, None, diverged, pooled))
             continue
         point, lo, hi = stratified_bootstrap(strata, lambda s: iqm(np.concatenate(s)), reps=reps, seed=seed)
         p = p_lo = p_hi = None
+        fewest_pair = 0
         if aux != "none":
             pairs = [(np.array([v for v in c.norm if v is not None]), np.array([v for v in b.norm if v is not None]))
                      for c in cells if c.aux == aux
@@ -212,7 +251,9 @@ def aggregate(cells: Sequence[Cell], *, reps: int = 2000, seed: int = 0) -> list
             if pairs:
                 xs, ys = [a for a, _ in pairs], [b for _, b in pairs]
                 n = len(xs)
+                fewest_pair = min(min(len(a), len(b)) for a, b in pairs)
                 p, p_lo, p_hi = stratified_bootstrap(
                     xs + ys, lambda s, n=n: probability_of_improvement(s[:n], s[n:]), reps=reps, seed=seed)
-        out.append(Aggregate(aux, sum(len(s) for s in strata), point, lo, hi, p, p_lo, p_hi, diverged))
+        out.append(Aggregate(aux, sum(len(s) for s in strata), point, lo, hi, p, p_lo, p_hi, diverged, pooled,
+                             fewest=min(len(s) for s in strata), fewest_pair=fewest_pair))
     return out

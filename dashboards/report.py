@@ -37,6 +37,8 @@ import numpy as np
 from matplotlib import transforms
 
 from dashboards.analysis import (
+    BANDS,
+    MIN_INTERVAL_SEEDS,
     Aggregate,
     Cell,
     Group,
@@ -163,7 +165,7 @@ def smoothing_text(runs: Sequence[RunRecord], asked: int) -> str:
 
 
 def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int,
-                  all_runs: Sequence[RunRecord] | None = None) -> plt.Figure:
+                  all_runs: Sequence[RunRecord] | None = None, band: str = "minmax") -> plt.Figure:
     """Seed mean and min-max band of the runs that did not diverge; diverged runs are left out of both,
     and their legend entry (and the caption) says how many. The trailing mean is ``smooth_k`` capped at a
     third of the shortest curve of ``all_runs`` (the report's: one smoothing for every figure and score)."""
@@ -180,7 +182,7 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
             if not curves:  # every seed diverged: a legend entry only, so that the panel says so
                 ax.plot([], [], color=color(aux), marker="x", linestyle="none", label=label)
                 continue
-            steps, mean, low, high = seed_band(curves, smooth_k)
+            steps, mean, low, high = seed_band(curves, smooth_k, band)
             ax.plot(steps, mean, color=color(aux), label=label)
             ax.fill_between(steps, low, high, color=color(aux), alpha=0.2, linewidth=0)
         ax.set_title(env)
@@ -188,7 +190,9 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
         ax.set_ylabel(_ylabel(env_runs))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, title="task (seeds)", title_fontsize=8)
-    title = f"{algo.upper()}{' + HER' if her else ''}: seed mean, band = min-max across seeds, " + \
+    fewest = {"se": 2, "ci": MIN_INTERVAL_SEEDS}.get(band, 1)
+    few = f" (none where fewer than {fewest} seeds)" if fewest > 1 else ""
+    title = f"{algo.upper()}{' + HER' if her else ''}: seed mean, band = {BANDS[band]}{few}, " + \
         smoothing_text(all_runs, asked)
     diverged = sum(has_diverged(r) for r in runs)
     _title(fig, title + (f"; {diverged} diverged run{'s' if diverged > 1 else ''} not drawn (legend: seeds drawn; "
@@ -311,15 +315,25 @@ def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.
 
 
 def _fmt(values: Sequence[float | None], scored: Sequence[bool], *, lower_is_better: bool) -> str:
-    """mean [worst, best] of the scored seeds' values; ``(k never)``: scored seeds without one (SE80 not
-    reached). Unscored seeds (running, failed, diverged) are neither."""
-    mean, worst, best = _stats(values, lower_is_better=lower_is_better)
+    """mean [lowest, highest] (n) of the scored seeds' values, so SE80 reads [fastest, slowest] and normalised
+    max return [worst, best]; from fewer than MIN_INTERVAL_SEEDS seeds their values, not an interval;
+    ``(k never)``: scored seeds without one (SE80 not reached). Unscored seeds (running, failed, diverged) are
+    neither."""
+    mean, _, best = _stats(values, lower_is_better=lower_is_better)
     if mean is None:
         return "never reached" if any(scored) else "-"
+    defined = sorted(v for v in values if v is not None)
     undefined = sum(v is None and s for v, s in zip(values, scored, strict=True))
     missing = f" ({undefined} never)" if undefined else ""
     at_start = " (threshold met before training)" if lower_is_better and best == 0.0 else ""
-    return f"{mean:.3f} [{worst:.3f}, {best:.3f}]{missing}{at_start}"
+    n = len(defined)
+    if n == 1:
+        spread = " (n=1)"
+    elif n < MIN_INTERVAL_SEEDS:
+        spread = f" (n={n}: {', '.join(f'{v:.3f}' for v in defined)}; not an interval)"
+    else:
+        spread = f" [{defined[0]:.3f}, {defined[-1]:.3f}] (n={n})"
+    return f"{mean:.3f}{spread}{missing}{at_start}"
 
 
 def _stats(values: Sequence[float | None], *, lower_is_better: bool) -> tuple[float | None, ...]:
@@ -369,13 +383,15 @@ def table_rows(cells: Sequence[Cell]) -> list[dict]:
     rows = []
     for c in cells:
         finals, sd = c.finals, _sd(c.finals)
-        final = "-" if not finals else f"{np.mean(finals):.3f}" + (f" +- {sd:.3f}" if sd is not None else "")
+        final = "-" if not finals else f"{np.mean(finals):.3f}" + (f" +- {sd:.3f}" if sd is not None else "") + \
+            f" (n={len(finals)})"
         scored = [v is not None for v in c.norm]
         rows.append({
             "env": c.group.env, "algo": c.group.algo, "her": str(c.group.her).lower(), "aux": c.aux,
-            "se80 mean [worst, best]": c.unscored_reason or _fmt(c.se80, scored, lower_is_better=True),
-            "norm max return mean [worst, best]": c.unscored_reason or _fmt(c.norm, scored, lower_is_better=False),
-            "final mean +- sd": final,
+            "se80 mean [fastest, slowest] (n)": c.unscored_reason or _fmt(c.se80, scored, lower_is_better=True),
+            "norm max return mean [worst, best] (n)": c.unscored_reason or _fmt(c.norm, scored,
+                                                                                 lower_is_better=False),
+            "final mean +- sd (n)": final,
             "runs / expected": f"{len(c.runs)} / {c.expected if c.expected is not None else '?'}",
             "seeds diverged": diverged_text(c),
             RUNS_COLUMN: " ".join(f"s{r.seed}:{r.run_id[:8]}" for r in c.runs),
@@ -403,7 +419,8 @@ def numeric_rows(cells: Sequence[Cell]) -> list[dict]:
     return rows
 
 
-def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80_reference: str = "raw") -> Report:
+def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80_reference: str = "raw",
+          band: str = "minmax") -> Report:
     """The report of ``record``: curves smoothed by a trailing mean over ``smooth_k`` evaluations (at most a
     third of the shortest curve); scores read from the raw or the smoothed curves (``se80_reference``)."""
     if se80_reference not in SE80_READINGS:
@@ -416,7 +433,7 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80
     for algo, her in sorted({(r.algo, r.her) for r in record.runs}):
         runs = [r for r in record.runs if (r.algo, r.her) == (algo, her)]
         figures[f"curves_{algo}{'_her' if her else ''}"] = curves_figure(runs, algo, her, smooth_k,
-                                                                          all_runs=record.runs)
+                                                                          all_runs=record.runs, band=band)
         if (aux_fig := aux_loss_figure(runs, algo, her)) is not None:
             figures[f"aux_loss_{algo}{'_her' if her else ''}"] = aux_fig
     figures["efficiency_map"], map_notes = efficiency_figure(cells, se80_reference)
@@ -447,6 +464,9 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80
                          "the threshold was met at step 0, before any training (a weak baseline range, not a fast "
                          "learner)")
     aggregates = aggregate(cells, reps=reps)
+    algos = sorted({c.group.algo for c in cells})
+    if len(algos) > 1:  # the pooled rows, then a set per algorithm, which pools none
+        aggregates += [a for algo in algos for a in aggregate([c for c in cells if c.group.algo == algo], reps=reps)]
     if left_out := {a.aux: a.diverged for a in aggregates if a.diverged}:
         notes.append(f"IQM and P(improvement over baseline) leave out {sum(left_out.values())} diverged runs ("
                      + ", ".join(f"{aux}: {n}" for aux, n in left_out.items()) + "): computed from the scored "
@@ -504,10 +524,17 @@ def aggregate_rows(aggregates: Sequence[Aggregate]) -> list[dict]:
     def fmt(x: float | None) -> str:
         return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"
 
-    return [{"aux": a.aux, "runs": a.runs, "IQM norm max return": fmt(a.iqm),
-             "IQM 95% CI": "-" if a.iqm is None else f"[{fmt(a.iqm_low)}, {fmt(a.iqm_high)}]",
+    def interval(low: float | None, high: float | None, fewest: int) -> str:
+        if low is None:
+            return "-"
+        if fewest < MIN_INTERVAL_SEEDS:
+            return f"n={fewest} per cell: not an interval"
+        return f"[{fmt(low)}, {fmt(high)}]"
+
+    return [{"pooled": a.pooled, "aux": a.aux, "runs": a.runs, "IQM norm max return": fmt(a.iqm),
+             "IQM 95% CI": interval(a.iqm_low, a.iqm_high, a.fewest),
              "P(improvement over baseline)": fmt(a.p_improve),
-             "P 95% CI": "-" if a.p_improve is None else f"[{fmt(a.p_low)}, {fmt(a.p_high)}]",
+             "P 95% CI": interval(a.p_low, a.p_high, a.fewest_pair) if a.p_improve is not None else "-",
              "diverged (left out)": a.diverged} for a in aggregates]
 
 
@@ -515,7 +542,9 @@ DPI = 150  # print resolution: a 4-panel figure is 2,500 px wide
 HOW_TO_READ = (
     ("Learning curves", "one panel per environment, one line per auxiliary task: the mean over seeds of each "
      "run's evaluation score (deterministic policy) against training steps; the band spans the worst to the best "
-     "seed. Curves may be smoothed by a trailing mean (the caption says over how many evaluations)."),
+     "seed by default (--band se: the mean +- its standard error; --band ci: a bootstrap 95% interval of the mean, "
+     "from 3 seeds on; the caption says which). Curves may be smoothed by a trailing mean (the caption says over "
+     "how many evaluations)."),
     ("Normalised max return", "(max of a run's curve - R0) / (Rmax - R0), where R0 is the baseline's (aux none) "
      "mean score at step 0 and Rmax the maximum of the baseline's seed-mean curve, within the same environment x "
      "algorithm. 1.0 is the baseline's best; above 1 beats it. Raw or smoothed curves: see 'Scores read from'."),

@@ -27,6 +27,7 @@ grid: {env: [Pendulum-v1, Hopper-v5], algo: [td3], aux: [none, fsp], seed: [0, 1
 train: {steps: 1000}
 """
 STEPS = list(range(0, 1001, 100))
+SE80, NORM, FINAL = "se80 mean [fastest, slowest] (n)", "norm max return mean [worst, best] (n)", "final mean +- sd (n)"
 BASE = np.linspace(0, 100, 11)  # R0 = 0, Rmax = 100, threshold 80 reached at step 800
 
 
@@ -66,18 +67,19 @@ def test_tables_hold_exactly_the_constructed_scores(store, tmp_path):
     uri, _, _ = store
     report = build(load_experiment("synth", tracking_uri=uri), smooth_k=1, reps=200)
     rows = {(r["env"], r["aux"]): r for r in report.table_rows}
-    assert rows[("Pendulum-v1", "none")]["se80 mean [worst, best]"] == "0.800 [0.800, 0.800]"
-    assert rows[("Pendulum-v1", "none")]["norm max return mean [worst, best]"] == "1.000 [1.000, 1.000]"
-    assert rows[("Pendulum-v1", "fsp")]["se80 mean [worst, best]"] == "0.400 [0.400, 0.400] (1 never)"
-    assert rows[("Pendulum-v1", "fsp")]["norm max return mean [worst, best]"] == "1.250 [0.500, 2.000]"
-    assert rows[("Pendulum-v1", "fsp")]["final mean +- sd"] == "125.000 +- 106.066"  # sample sd of 200, 50
+    # 2 seeds: their values and n, never an interval; SE80 ascending (fastest first)
+    assert rows[("Pendulum-v1", "none")][SE80] == "0.800 (n=2: 0.800, 0.800; not an interval)"
+    assert rows[("Pendulum-v1", "none")][NORM] == "1.000 (n=2: 1.000, 1.000; not an interval)"
+    assert rows[("Pendulum-v1", "fsp")][SE80] == "0.400 (n=1) (1 never)"
+    assert rows[("Pendulum-v1", "fsp")][NORM] == "1.250 (n=2: 0.500, 2.000; not an interval)"
+    assert rows[("Pendulum-v1", "fsp")][FINAL] == "125.000 +- 106.066 (n=2)"  # sample sd of 200, 50
     numbers = {(r["env"], r["aux"]): r for r in report.numbers}["Pendulum-v1", "fsp"]
     assert (numbers["norm_max_return_mean"], numbers["norm_max_return_worst"], numbers["norm_max_return_best"]) \
         == pytest.approx((1.25, 0.5, 2.0))
     assert numbers["se80_reached"] == 1 and numbers["final_sd"] == pytest.approx(106.066, abs=1e-3)
     assert rows[("Pendulum-v1", "fsp")]["runs / expected"] == "2 / 2"
     # Hopper's two baseline seeds have no run yet: the one scorer leaves the group unscored until they end.
-    assert rows[("Hopper-v5", "fsp")]["se80 mean [worst, best]"] == "baseline not finished yet: not scored"
+    assert rows[("Hopper-v5", "fsp")][SE80] == "baseline not finished yet: not scored"
     assert rows[("Hopper-v5", "fsp")]["runs / expected"] == "1 / 2"
     text = " ".join(report.notes)
     assert "1 runs are not finished (RUNNING)" in text
@@ -137,7 +139,7 @@ def test_an_se80_of_zero_is_noted_as_met_before_training(tmp_path):
     log_run(client, exp_id, parent, "Pendulum-v1", "fsp", 0, BASE + 90)  # above the threshold at step 0
     report = build(load_experiment("z", tracking_uri=uri), reps=50)
     row = next(r for r in report.table_rows if r["aux"] == "fsp")
-    assert row["se80 mean [worst, best]"].endswith("(threshold met before training)")
+    assert row[SE80].endswith("(threshold met before training)")
     assert any("SE80 = 0 for 1 of 1 scored seeds" in n for n in report.notes)
     close(report)
 
@@ -268,14 +270,14 @@ def test_diverged_runs_are_named_and_left_out_of_every_number(diverged_store):
     uri, _, _ = diverged_store
     report = build(load_experiment("nan", tracking_uri=uri), smooth_k=1, reps=200)
     rows = {r["aux"]: r for r in report.table_rows}
-    assert rows["none"]["se80 mean [worst, best]"] == "0.800 [0.800, 0.800]"  # reference from seeds 0, 1
+    assert rows["none"][SE80] == "0.800 (n=2: 0.800, 0.800; not an interval)"  # reference from seeds 0, 1
     assert rows["none"]["seeds diverged"] == "1 of 3 at step 300"
     # fsp: only seed 0 is a result; the diverged seeds are not "never reached", nor "met before training".
-    assert rows["fsp"]["se80 mean [worst, best]"] == "0.400 [0.400, 0.400]"
-    assert rows["fsp"]["norm max return mean [worst, best]"] == "2.000 [2.000, 2.000]"
-    assert rows["fsp"]["final mean +- sd"] == "200.000"
+    assert rows["fsp"][SE80] == "0.400 (n=1)"
+    assert rows["fsp"][NORM] == "2.000 (n=1)"
+    assert rows["fsp"][FINAL] == "200.000 (n=1)"
     assert rows["fsp"]["seeds diverged"] == "2 of 3 at steps 500, 700"
-    assert rows["rwp"]["se80 mean [worst, best]"] == "-" and rows["rwp"]["final mean +- sd"] == "-"
+    assert rows["rwp"][SE80] == "-" and rows["rwp"][FINAL] == "-"
     assert rows["rwp"]["seeds diverged"] == "1 of 1 at step 300"
     assert all(shown(v) for r in report.table_rows for v in r.values())
     numbers = {r["aux"]: r for r in report.numbers}
@@ -609,3 +611,42 @@ def test_a_precision_fallback_is_said_where_the_precision_is_shown(tmp_path):
     assert report.machines[0]["precision"] == \
         "fp32 (bf16 refused: bf16 self-check failed on Intel Xeon: critic_loss is nan in bf16)"
     close(report)
+
+
+def test_intervals_need_three_seeds_and_pooled_rows_say_what_they_pool():
+    """The aggregate across environments: an interval only from 3 or more seeds per cell (2 seeds' bootstrap
+    has 3 distinct resamples: its "95% CI" is the seeds themselves); each row says what it pools, and with two
+    algorithms a set of rows per algorithm follows the pooled ones."""
+    from orchestrator.tracking.readback import ExperimentRecord, RunRecord
+
+    def run(algo: str, aux: str, seed: int, top: float) -> RunRecord:
+        return RunRecord(run_id=f"{algo}{aux}{seed}", env="Pendulum-v1", algo=algo, aux=aux, seed=seed, her=False,
+                         status="FINISHED", total_steps=1000, metric="eval/return",
+                         curve=Curve.of(STEPS, np.linspace(0, top, len(STEPS))))
+
+    runs = [run(algo, aux, seed, (100 if aux == "none" else 150) + 10 * seed)
+            for algo, seeds in (("td3", (0, 1, 2)), ("sac", (0, 1))) for aux in ("none", "fsp") for seed in seeds]
+    report = build(ExperimentRecord(experiment="x", runs=runs, parent_run_id=None, spec_text=None), reps=200)
+    rows = {(r["pooled"], r["aux"]): r for r in aggregate_rows(report.aggregates)}
+    assert list(dict.fromkeys(pooled for pooled, _ in rows)) == ["sac + td3 over 1 env", "sac over 1 env",
+                                                                 "td3 over 1 env"]
+    assert rows["sac + td3 over 1 env", "fsp"]["IQM 95% CI"] == "n=2 per cell: not an interval"  # SAC: 2 seeds
+    assert rows["sac over 1 env", "fsp"]["P 95% CI"] == "n=2 per cell: not an interval"
+    td3 = rows["td3 over 1 env", "fsp"]
+    assert td3["IQM 95% CI"].startswith("[") and td3["P 95% CI"].startswith("[") and td3["runs"] == 3
+    assert rows["td3 over 1 env", "none"]["P 95% CI"] == "-"
+    close(report)
+
+
+def test_curve_bands_span_min_max_or_the_standard_error_or_a_bootstrap_interval_of_the_mean():
+    a, b, c = (Curve.of([0, 10], [v, v]) for v in (0.0, 3.0, 6.0))
+    _, mean, low, high = seed_band([a, b, c])
+    assert mean.tolist() == [3.0, 3.0] and (low.tolist(), high.tolist()) == ([0.0, 0.0], [6.0, 6.0])
+    _, mean, low, high = seed_band([a, b, c], band="se")
+    assert high.tolist() == pytest.approx([3.0 + 3.0 / np.sqrt(3)] * 2)  # sd 3 (ddof 1) over sqrt(3)
+    _, mean, low, high = seed_band([a, b, c], band="ci")
+    assert 0.0 <= low[0] < 3.0 < high[0] <= 6.0  # resampled means stay within the seeds' range
+    _, mean, low, high = seed_band([a, b], band="ci")  # 2 seeds: no interval, the band collapses on the mean
+    assert low.tolist() == high.tolist() == mean.tolist()
+    with pytest.raises(ValueError, match="band: choose from minmax, se, ci"):
+        seed_band([a], band="iqr")
