@@ -243,6 +243,9 @@ def _unexplained(run: RunRecord) -> Curve:
     return Curve(common, loss.values[i] / np.maximum(spread.values[j], 1e-12))
 
 
+STEP0_LABEL = "x: SE80 0, met at step 0"  # before training: a weak baseline range, not a fast learner
+
+
 def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.Figure, list[str]]:
     """Fig. 5 as its caption reads: per task, the normalised max return averaged over all seeds (y,
     bars from the worst to the best seed) against SE80 (x). The SE80 marker is the seed mean only when
@@ -288,12 +291,19 @@ def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.
             shift = transforms.offset_copy(ax.transData, fig=fig, x=points, units="points")
             bars = ax.errorbar([x], [y], xerr=xerr, yerr=[[y - norm.min()], [norm.max() - y]],
                                fmt=MARKERS.get(cell.group.algo, "o"), color=color(cell.aux), capsize=3,
-                               label=f"{cell.group.algo}/{LABELS.get(cell.aux, cell.aux)}",
+                               label=f"{cell.group.algo}/{LABELS.get(cell.aux, cell.aux)} (n={norm.size})",
                                markerfacecolor="none" if cell.group.algo == "sac" else None)
             for line in bars[2]:
                 line.set_linestyle(LINESTYLES.get(cell.group.algo, "-"))
+            artists = [bars[0], *bars[1], *bars[2]]
+            if any(v == 0.0 for v in cell.se80 if v is not None):
+                # SE80 0: the threshold was met at step 0, before any training: a weak baseline range, not a
+                # fast learner; crossed out so that it never reads as the best point of the map.
+                first = not any(line.get_label() == STEP0_LABEL for line in ax.get_lines())
+                artists += ax.plot([0.0], [y], marker="x", color="black", markersize=9, linestyle="none",
+                                   label=STEP0_LABEL if first else "_nolegend_")  # at the bar's SE80-0 end
             # Drawn in data coordinates (so the axes fit them), then moved by the screen offset.
-            for artist in (bars[0], *bars[1], *bars[2]):
+            for artist in artists:
                 artist.set_transform(shift)
         ax.axhline(1.0, color="#999999", linewidth=0.8)
         # SE80 lies in [0, 1]; the margins keep the markers shifted left or right of 0 and 1 inside the axes (a
@@ -304,7 +314,8 @@ def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.
         ax.set_ylabel(f"normalised max {_score_name([c for c in cells if (c.group.env, c.group.her) == (env, her)])}")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # below the axes: never over a marker; only cells drawn have one
-            ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.22), frameon=False,
+            ax.legend(fontsize=7, ncol=2 if len(panels) == 1 else 4, loc="upper center", bbox_to_anchor=(0.5, -0.22),
+                      frameon=False,
                       title="algorithm/task: mean over seeds (cells with no point are in the notes)", title_fontsize=7)
     left_out = sum(len(c.diverged) for c in cells)
     diverged = f"; {left_out} diverged run{'s' if left_out > 1 else ''} left out (see the notes)" if left_out else ""

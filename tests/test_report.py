@@ -111,7 +111,7 @@ def test_figures_have_the_expected_panels_lines_and_bands(store):
     fsp = next(c for c in report.cells if (c.group.env, c.aux) == ("Pendulum-v1", "fsp"))
     best = min(v for v in fsp.se80 if v is not None)
     emap_panel = next(ax for ax in emap.axes if ax.get_title() == "Pendulum-v1")
-    container = next(c for c in emap_panel.containers if c.get_label() == "td3/fsp")
+    container = next(c for c in emap_panel.containers if c.get_label() == "td3/fsp (n=2)")
     marker = container.lines[0]
     assert marker.get_ydata()[0] == pytest.approx(1.25) and marker.get_xdata()[0] == pytest.approx(best)
     xbar = container.lines[2][0].get_segments()[0]
@@ -141,6 +141,13 @@ def test_an_se80_of_zero_is_noted_as_met_before_training(tmp_path):
     row = next(r for r in report.table_rows if r["aux"] == "fsp")
     assert row[SE80].endswith("(threshold met before training)")
     assert any("SE80 = 0 for 1 of 1 scored seeds" in n for n in report.notes)
+    # on the map it is crossed out, never a plain marker that reads as the fastest learner
+    (ax,) = report.figures["efficiency_map"].axes
+    crosses = [line for line in ax.get_lines() if line.get_marker() == "x"]
+    assert len(crosses) == 1 and crosses[0].get_xdata()[0] == 0.0  # at the bar end of the seed at 0
+    assert crosses[0].get_label().startswith("x: SE80 0")
+    labels = {c.get_label() for c in ax.containers}
+    assert labels == {"td3/baseline (n=1)", "td3/fsp (n=1)"}  # each marker says how many seeds it rests on
     close(report)
 
 
@@ -492,7 +499,8 @@ def test_every_efficiency_map_legend_entry_has_its_marker_inside_the_axes(tmp_pa
             for label, (_, (x, y)) in markers.items()}
     assert seen == {"td3/baseline": True, "td3/fsdp": True, "sac/baseline": True, "sac/fsdp": True,
                     "sac/fsp+rwp": True}
-    assert [t.get_text() for t in ax.get_legend().get_texts()] == list(seen)
+    assert [t.get_text().split(" (n=")[0] for t in ax.get_legend().get_texts()
+            if not t.get_text().startswith("x: ")] == list(seen)
     close(report)
 
 
@@ -528,7 +536,7 @@ def map_markers(report) -> tuple:
     for container in ax.containers:
         marker = container.lines[0]
         data = np.array([marker.get_xdata()[0], marker.get_ydata()[0]])
-        markers[container.get_label()] = (data, marker.get_transform().transform(data))
+        markers[container.get_label().split(" (n=")[0]] = (data, marker.get_transform().transform(data))
     return ax, markers
 
 
