@@ -10,10 +10,24 @@ def cmd_status(args: argparse.Namespace) -> int:
 
     from dashboards.status import grid_status, render
     from orchestrator.tracking.readback import load_experiment
+    from orchestrator.tracking.store import TrackingError
 
     while True:
-        status = grid_status(load_experiment(args.grid, tracking_uri=args.tracking_uri, allow_empty=True,
-                                             all_runs=args.all_runs))
+        try:
+            record = load_experiment(args.grid, tracking_uri=args.tracking_uri, allow_empty=True,
+                                     all_runs=args.all_runs)
+        except TrackingError as err:
+            # --watch on a grid still starting: its experiment (or the store itself) is created by its driver
+            if args.watch is None or not ("unknown experiment" in str(err) or "no MLflow store" in str(err)):
+                raise
+            print(f"\033[H\033[Jwaiting for grid {args.grid!r}: {err}\n(checking every {args.watch} s; Ctrl-C "
+                  "stops)", flush=True)
+            try:
+                time.sleep(args.watch)
+            except KeyboardInterrupt:
+                return 0
+            continue
+        status = grid_status(record)
         text = render(status)
         if args.watch is None:
             print(text)

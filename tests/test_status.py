@@ -267,3 +267,28 @@ def test_a_cell_without_an_se80_says_why_in_its_column_and_a_note(tmp_path, caps
     rows = {line.split()[2]: line.split()[3:] for line in out.splitlines() if line.startswith("Pendulum-v1 td3")}
     assert rows["none"][-1] == rows["fsp"][-1] == "degenerate"
     assert "note: Pendulum-v1 / td3: SE80 degenerate: baseline range Rmax - R0 = 0 is not above 5% of |R0|" in out
+
+
+def test_watch_waits_for_a_grid_that_has_not_started_yet(tmp_path, capsys):
+    """`auxrl status GRID --watch` right after `auxrl submit` (its driver still starting): it waits for the
+    store and the experiment to appear instead of exiting, then follows the grid to its end."""
+    import threading
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    result = {}
+    watcher = threading.Thread(target=lambda: result.setdefault(
+        "rc", cli.main(["status", "live", "--tracking-uri", uri, "--watch", "1"])), daemon=True)
+    watcher.start()
+    time.sleep(2.5)
+    assert watcher.is_alive()  # no store yet: waiting, not failed
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("live")
+    parent = client.create_run(exp_id, tags={"auxrl.kind": "grid"}).info.run_id
+    client.log_text(parent, SPEC, "spec.yaml")
+    for aux in ("none", "fsp"):
+        for seed in (0, 1):
+            log_run(client, exp_id, parent, aux, seed, BASE, "FINISHED")
+    watcher.join(timeout=60)
+    assert not watcher.is_alive() and result["rc"] == 0
+    out = capsys.readouterr().out
+    assert "waiting for grid 'live'" in out and "nothing left to run" in out

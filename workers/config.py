@@ -83,7 +83,7 @@ class TrialConfig(BaseModel):
     precision: Literal["fp32", "bf16", "auto"] = Field(
         "auto", description="matmuls of the training updates: fp32, bf16 (autocast; weights, gradients and optimiser "
         "state stay fp32) or auto (bf16 where the CPU has AVX512-BF16/AMX or the GPU bf16, else fp32); the one used "
-        "is logged as train/bf16_matmuls")
+        "is the run's precision_used param")
     compile: bool = Field(False, description="torch.compile OFENet's training pass (inductor, dynamic=False; seconds "
                           "to compile once per process; eager if no compiler works here)")
     ofenet: OFENetConfig = Field(default_factory=OFENetConfig)

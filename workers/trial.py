@@ -340,8 +340,7 @@ class Trial:
 
         bar = tqdm(total=cfg.steps, initial=self.step, desc=cfg.run_name, unit="step", disable=not progress,
                    mininterval=1.0, smoothing=0.05, dynamic_ncols=True)
-        if not self.curve:
-            emit(self.step, {"train/bf16_matmuls": float(self.precision == "bf16")})  # what "auto" chose
+        if not self.curve:  # (what "auto" chose is the run's precision_used param, not a metric to plot against)
             record_evaluation()
         start_training = max(cfg.warmup, 1)
         tick, tick_step = time.perf_counter(), self.step
