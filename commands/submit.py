@@ -41,10 +41,24 @@ def cmd_submit(args: argparse.Namespace) -> int:
     print(f"grid {spec.name}{already}: {result.finished} trials finished, {result.failed} failed{diverged} "
           f"(MLflow parent run {result.parent_run_id} in {redact(result.tracking_uri)})")
     if result.already_finished:
-        print(f"nothing to run; to run it afresh, remove {result.experiment_path} (its MLflow runs stay)")
+        print(f"nothing to run; to run it afresh, remove {result.experiment_path} (its MLflow runs stay; every "
+              "number still counts each seed once: README)")
+    print_scores(spec.name, result.tracking_uri)
     uri = f" --tracking-uri {result.tracking_uri}" if args.tracking_uri else ""
     print(f"figures and tables:  auxrl report {spec.name}{uri}\n"
           f"browse the runs:     auxrl ui{uri}" + ("" if result.task_views else "   (it prints the task views' links)"))
     for label, url in result.task_views:
         print(f"tasks vs baseline, {label}: {url}")
     return 1 if result.failed else 0
+
+
+def print_scores(grid: str, tracking_uri: str) -> None:
+    """The grid's score table, as ``auxrl status`` prints it (read back from MLflow: one result per trial)."""
+    from dashboards.status import grid_status, render
+    from orchestrator.errors import UserError
+    from orchestrator.tracking.readback import load_experiment
+
+    try:
+        print(render(grid_status(load_experiment(grid, tracking_uri=tracking_uri, allow_empty=True))))
+    except UserError as err:  # the grid ran; only its summary could not be read back
+        print(f"(the score table could not be read back: {err}; auxrl status {grid} prints it)")

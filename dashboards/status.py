@@ -47,6 +47,8 @@ class CellStatus:
     se80: str
     seconds_left: float | None
     """CPU-seconds of training left in the cell (training steps left / training rate); None: no rate known."""
+    norm: str = "-"
+    """Normalised max return: mean of the scored seeds and how many, or why there is none."""
 
     @property
     def label(self) -> str:
@@ -93,6 +95,13 @@ UNSCORED = (("degenerate", "degenerate"), ("no baseline", "no baseline"), ("not 
 
 def unscored_label(note: str) -> str:
     return next((label for key, label in UNSCORED if key in note), "not scored")
+
+
+def _norm_text(values: Sequence[float | None], note: str) -> str:
+    if note:
+        return unscored_label(note)
+    scored = [v for v in values if v is not None]
+    return f"{np.mean(scored):.2f} (n={len(scored)})" if scored else "-"
 
 
 def _se80_text(values: Sequence[float | None], note: str, scored: int) -> str:
@@ -156,6 +165,7 @@ def grid_status(record: ExperimentRecord) -> GridStatus:
             failed=sum(r.status in ("FAILED", "KILLED") and r.run_id not in diverged for r in runs),
             diverged=len(diverged), pending=missing, steps_done=done, steps_total=total, best=best,
             se80=_se80_text(cell.se80, cell.unscored_reason, scored) if cell else "-",
+            norm=_norm_text(cell.norm, cell.unscored_reason) if cell else "-",
             seconds_left=seconds,
         ))
     parallel = running = sum(c.running for c in cells)
@@ -173,17 +183,18 @@ def _duration(seconds: float) -> str:
 
 def render(status: GridStatus) -> str:
     header = (f"{'cell':<36} {'done':>4} {'run':>4} {'fail':>4} {'div':>4} {'pend':>4} {'env steps':>21} "
-              f"{'best eval':>10} {'SE80 (reached)':>15}")
+              f"{'best eval':>10} {'norm max':>15} {'SE80 (reached)':>15}")
     legend = ("best eval: the best evaluation of the cell's score (return; on goal envs success, a fraction of "
-              "episodes); SE80: the fraction of its training steps a seed took to get 80% of the way from the "
-              "untrained baseline to the baseline's best (lower is better), mean of the seeds that got there "
-              "(reached/scored)")
+              "episodes); norm max: normalised max return, the best evaluation on the scale where the untrained "
+              "baseline is 0 and the baseline's best 1, mean of the scored seeds (n); SE80: the fraction of its "
+              "training steps a seed took to get 80% of the way from the untrained baseline to the baseline's best "
+              "(lower is better), mean of the seeds that got there (reached/scored)")
     lines = [f"grid {status.grid}", header, "-" * len(header)]
     for c in status.cells:
         share = f"{c.steps_done:,}/{c.steps_total:,}"
         best = "-" if c.best is None else f"{c.best:,.1f}" if abs(c.best) >= 100 else f"{c.best:.3g}"
         lines.append(f"{c.label:<36} {c.finished:>4} {c.running:>4} {c.failed:>4} {c.diverged:>4} {c.pending:>4} "
-                     f"{share:>21} {best:>10} {c.se80:>15}")
+                     f"{share:>21} {best:>10} {c.norm:>15} {c.se80:>15}")
     done = sum(c.steps_done for c in status.cells)
     total = sum(c.steps_total for c in status.cells)
     counts = {k: sum(getattr(c, k) for c in status.cells)
@@ -207,9 +218,11 @@ def render(status: GridStatus) -> str:
     else:
         at_once = f"{status.parallel} trials at once" + (
             f" (execution.max_concurrent; {status.running} running now)" if status.parallel > status.running else "")
+        # No pace: every trial left has its own rate, or (a run that logged its last step, not yet ended) none left.
+        others = (f"trials without one at orchestrator/costs.py's rates x {status.pace:.2f}, this grid's pace"
+                  if status.pace is not None else "no trial left without one")
         lines.append(f"ETA: about {_duration(eta)} at {at_once}: training steps left at the "
-                     f"training rates {status.measured} runs logged (trials without one at orchestrator/costs.py's "
-                     f"rates x {status.pace:.2f}, this grid's pace)")
+                     f"training rates {status.measured} runs logged ({others})")
     lines.append(legend)
     lines += [f"note: {n}" for n in status.notes]
     return "\n".join(lines)

@@ -55,7 +55,9 @@ def test_status_prints_each_cell_with_counts_steps_best_se80_and_eta(store, caps
     # done, run, fail, div, pend, steps done/total, best, SE80 (reached)
     assert rows["none"][:7] == ["2", "0", "0", "0", "0", "2,000/2,000", "100.0"]
     assert rows["fsp"][:7] == ["1", "1", "0", "0", "0", "1,500/2,000", "200.0"]  # the running seed logged step 500
-    assert rows["none"][7:] == ["0.80", "(2/2)"] and rows["fsp"][7:] == ["0.40", "(1/1)"]
+    # norm max (n), then SE80 (reached): fsp's finished seed is 2x the baseline, its running seed not scored yet
+    assert rows["none"][7:] == ["1.00", "(n=2)", "0.80", "(2/2)"] and rows["fsp"][7:] == ["2.00", "(n=1)", "0.40",
+                                                                                            "(1/1)"]
     assert "3 finished, 1 running, 0 failed, 0 diverged, 0 pending; 3,500 of 4,000 env steps (88%)" in out
     assert "ETA: about under a minute at 1 trials at once" in out  # 500 steps left at 50 steps/s: 10 s
     assert "SE80: the fraction of its training steps" in out  # the columns' units, under the table
@@ -170,8 +172,9 @@ def test_status_counts_diverged_runs_apart_and_its_best_eval_is_finite(tmp_path,
     out = capsys.readouterr().out
     assert "div" in out.splitlines()[1].split()  # the header
     rows = {line.split()[2]: line.split()[3:] for line in out.splitlines() if line.startswith("Pendulum-v1 td3")}
-    assert rows["none"] == ["2", "0", "0", "1", "0", "3,000/3,000", "100.0", "0.80", "(2/2)"]
-    assert rows["fsp"] == ["1", "0", "0", "1", "1", "1,400/3,000", "200.0", "0.40", "(1/1)"]  # diverged at 400 logged
+    assert rows["none"] == ["2", "0", "0", "1", "0", "3,000/3,000", "100.0", "1.00", "(n=2)", "0.80", "(2/2)"]
+    assert rows["fsp"] == ["1", "0", "0", "1", "1", "1,400/3,000", "200.0", "2.00", "(n=1)", "0.40",
+                           "(1/1)"]  # diverged at 400 logged
     assert "nan" not in out.lower()
     assert "3 finished, 0 running, 0 failed, 2 diverged, 1 pending; 4,400 of 6,000 env steps (73%)" in out
 
@@ -292,3 +295,17 @@ def test_watch_waits_for_a_grid_that_has_not_started_yet(tmp_path, capsys):
     assert not watcher.is_alive() and result["rc"] == 0
     out = capsys.readouterr().out
     assert "waiting for grid 'live'" in out and "nothing left to run" in out
+
+
+def test_a_run_that_logged_its_last_step_but_has_not_ended_has_an_eta_without_a_pace(tmp_path, capsys):
+    """Between a trial's last evaluation and its end its run is RUNNING with nothing left to train and, where
+    it never logged a rate, the grid has no pace: the ETA line must still print (it raised a TypeError)."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("live")
+    parent = client.create_run(exp_id, tags={"auxrl.kind": "grid"}).info.run_id
+    client.log_text(parent, SPEC.replace("seed: [0, 1]", "seed: [0]").replace("aux: [none, fsp]", "aux: [none]"),
+                    "spec.yaml")
+    log_run(client, exp_id, parent, "none", 0, BASE, "RUNNING")  # every step logged, no rate, not ended
+    assert cli.main(["status", "live", "--tracking-uri", uri]) == 0
+    assert "ETA: about under a minute at 1 trials at once" in capsys.readouterr().out
