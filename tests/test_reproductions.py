@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from commands import main as cli
 from dashboards.raw_curves import CURVES_FILE, FORMAT_LINE, CurvesError, read_record, same_numbers
 from dashboards.report import aggregate_rows, build, close, write
 from orchestrator.tracking.readback import load_experiment
@@ -82,6 +83,10 @@ def test_a_report_redrawn_from_its_curves_has_the_same_numbers_as_from_mlflow(tm
     assert aggregate_rows(first.aggregates) == aggregate_rows(second.aggregates)
     assert first.machines == second.machines and first.notes == second.notes
     close(first), close(second)
+    # the same through the command a reader runs on a committed report directory
+    assert cli.main(["report", "synth", "--curves", str(out), "--out", str(tmp_path / "again"), "--smooth", "1"]) == 0
+    assert (tmp_path / "again" / "curves.csv").read_text() == (out / "curves.csv").read_text()
+    assert _csv_rows(tmp_path / "again" / "table.csv") == _csv_rows(out / "table.csv")
     # the recompute check is not blind: a changed number in the table is found
     rows = _csv_rows(out / "table.csv")
     rows[0]["norm_max_return_mean"] = str(float(rows[0]["norm_max_return_mean"] or 0) + 0.001)
