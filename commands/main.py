@@ -90,7 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
         "environments (IQM with stratified-bootstrap CIs, probability of improvement) and index.html; "
         "everything is also attached to the grid's parent run under report/.",
     )
-    rp.add_argument("experiment", help="MLflow experiment name (a grid spec's name:)")
+    rp.add_argument("experiment", nargs="+", help="MLflow experiment name (a grid spec's name:); two or more: the "
+                    "grids compared side by side on the cells they share (each against its own baseline)")
+    rp.add_argument("--pool", action="store_true", help="with two or more grids of one spec digest: one report of "
+                    "all their runs, seeds pooled (never across spec digests)")
     _add_tracking_uri(rp)
     rp.add_argument("--out", default=None, help="output directory (default: reports/EXPERIMENT)")
     rp.add_argument("--format", default="png", help="figure formats, comma-separated: png, svg, pdf")

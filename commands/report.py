@@ -15,15 +15,23 @@ def cmd_report(args: argparse.Namespace) -> int:
     bad = [f for f in formats if f not in ("png", "svg", "pdf")]
     if bad or not formats:
         raise UsageError(f"--format: choose from png, svg, pdf (got {args.format!r})")
+    names = args.experiment
+    if len(names) > 1 and args.curves:
+        raise UsageError("--curves reads one report directory: name one experiment")
+    if len(names) > 1 and not args.pool:
+        return compare_grids(args, formats)
     if args.curves:
         from dashboards.raw_curves import CurvesError, read_record
 
         try:
-            record = read_record(Path(args.curves), args.experiment)
+            record = read_record(Path(args.curves), names[0])
         except CurvesError as err:
             raise UsageError(f"--curves: {err}") from None
+    elif len(names) > 1:
+        record = pooled([load_experiment(n, tracking_uri=args.tracking_uri, all_runs=args.all_runs) for n in names])
     else:
-        record = load_experiment(args.experiment, tracking_uri=args.tracking_uri, all_runs=args.all_runs)
+        record = load_experiment(names[0], tracking_uri=args.tracking_uri, all_runs=args.all_runs)
+    args.experiment = record.experiment
     from dashboards.report import build, close, write
 
     report = build(record, smooth_k=args.smooth, se80_reference=args.se80_reference, band=args.band)
@@ -37,4 +45,42 @@ def cmd_report(args: argparse.Namespace) -> int:
     if record.parent_run_id and not args.no_attach:
         attach_artifacts(record.parent_run_id, out, tracking_uri=args.tracking_uri)
         print(f"attached to the grid's parent run {record.parent_run_id} under report/")
+    return 0
+
+
+def pooled(records: list) -> object:
+    """One record of several grids' runs (``--pool``): only grids of one spec digest, else one line."""
+    from dataclasses import replace
+
+    digests = {r.spec_digest for r in records}
+    if len(digests) != 1 or None in digests:
+        listed = ", ".join(f"{r.experiment} {r.spec_digest or '(no spec digest)'}" for r in records)
+        raise UsageError(f"--pool: the grids are of different specs ({listed}); seeds are pooled only across grids of "
+                         "one spec digest (compare them without --pool)")
+    expected: dict = {}
+    for r in records:
+        for key, n in (r.expected or {}).items():
+            expected[key] = expected.get(key, 0) + n
+    first = records[0]
+    return replace(first, experiment="+".join(r.experiment for r in records), runs=[x for r in records for x in r.runs],
+                   expected=expected or None, parent_run_id=None,
+                   left_out=(*(line for r in records for line in r.left_out),
+                             f"seeds pooled from {len(records)} grids of spec digest {first.spec_digest} (--pool)"))
+
+
+def compare_grids(args: argparse.Namespace, formats: list[str]) -> int:
+    """``auxrl report A B ...``: the grids side by side (dashboards.compare), written to --out."""
+    from dashboards.compare import compare, write_comparison
+    from dashboards.report import markdown_table
+    from orchestrator.tracking.readback import load_experiment
+
+    records = [load_experiment(n, tracking_uri=args.tracking_uri, all_runs=args.all_runs) for n in args.experiment]
+    result = compare(records)
+    if not result.shared:
+        raise UsageError(f"{' and '.join(args.experiment)} share no cell (env x algo x her x task): nothing to compare")
+    out = Path(args.out or Path("reports") / "-vs-".join(args.experiment))
+    for note in write_comparison(result, records, out, formats=formats):
+        print(f"note: {note}")
+    print(markdown_table(result.rows))
+    print(f"wrote the comparison of {len(result.shared)} shared cells to {out} (open {out / 'index.html'})")
     return 0

@@ -515,7 +515,7 @@ def machine_rows(runs: Sequence[RunRecord]) -> list[dict]:
     return rows
 
 
-def _markdown(rows: Sequence[dict]) -> str:
+def markdown_table(rows: Sequence[dict]) -> str:
     if not rows:
         return "(nothing to show)\n"
     keys = list(rows[0])
@@ -524,7 +524,7 @@ def _markdown(rows: Sequence[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _csv(path: Path, rows: Sequence[dict]) -> None:
+def write_csv(path: Path, rows: Sequence[dict]) -> None:
     with path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["empty"])
         writer.writeheader()
@@ -621,7 +621,7 @@ def _run_links(report: Report, cell: Cell) -> str:
     return " ".join(out)
 
 
-def _embedded_png(fig: plt.Figure) -> str:
+def embedded_png(fig: plt.Figure) -> str:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=DPI)
     return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode("ascii")
@@ -643,8 +643,8 @@ def write(report: Report, out: Path, *, formats: Sequence[str] = ("png",), title
     agg = aggregate_rows(report.aggregates)
     for stem, numbers, rows in (("table", report.numbers, report.table_rows), ("aggregate", agg, agg),
                                 ("machine", report.machines, report.machines)):
-        _csv(out / f"{stem}.csv", numbers)
-        (out / f"{stem}.md").write_text(_markdown(rows))
+        write_csv(out / f"{stem}.csv", numbers)
+        (out / f"{stem}.md").write_text(markdown_table(rows))
         written += [out / f"{stem}.csv", out / f"{stem}.md"]
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
              "<style>body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse}"
@@ -656,7 +656,7 @@ def write(report: Report, out: Path, *, formats: Sequence[str] = ("png",), title
     if report.notes:
         parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in report.notes) + "</ul>")
     for name, fig in report.figures.items():
-        parts.append(f"<h2>{html.escape(heading(name))}</h2><img src='{_embedded_png(fig)}' "
+        parts.append(f"<h2>{html.escape(heading(name))}</h2><img src='{embedded_png(fig)}' "
                      f"alt='{html.escape(heading(name))}'>")
     links = {RUNS_COLUMN: [_run_links(report, c) for c in report.cells]}
     for name, rows, html_cells in (("Per environment x algorithm x task", report.table_rows, links),

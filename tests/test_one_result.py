@@ -4,6 +4,7 @@ and the tuner's baseline read the same runs, and what they leave out is said in 
 
 from __future__ import annotations
 
+import csv
 import shutil
 
 from mlflow.tracking import MlflowClient
@@ -78,3 +79,51 @@ def test_a_resumed_grid_stays_one_run_per_trial_with_nothing_left_out(tmp_path, 
     _, kids = children(MlflowClient(tracking_uri=uri), "again")
     record = load_experiment("again", tracking_uri=uri)
     assert len(kids) == 2 and len(record.runs) == 2 and record.left_out == ()
+
+
+def _synthetic(client, exp_name: str, digest: str, scale: float, seeds=(0, 1, 2)) -> None:
+    """A grid (parent run with a spec digest) of Pendulum td3 none / fsp, fsp's curve ``scale`` x the baseline's."""
+    import numpy as np
+    from mlflow.entities import Metric
+
+    exp_id = client.create_experiment(exp_name)
+    spec = f"name: {exp_name}\ngrid: {{env: [Pendulum-v1], algo: [td3], aux: [none, fsp], seed: [0, 1, 2]}}\n" \
+           "train: {steps: 1000}\n"
+    parent = client.create_run(exp_id, run_name=exp_name, tags={"auxrl.kind": "grid",
+                                                                "auxrl.spec_digest": digest}).info.run_id
+    client.log_text(parent, spec, "spec.yaml")
+    for aux, factor in (("none", 1.0), ("fsp", scale)):
+        for seed in seeds:
+            run = client.create_run(exp_id, tags={"auxrl.kind": "trial", "env": "Pendulum-v1", "algo": "td3",
+                                                  "aux": aux, "seed": str(seed), "her": "false",
+                                                  "mlflow.parentRunId": parent}).info.run_id
+            client.log_param(run, "steps", "1000")
+            values = np.linspace(0, 100, 11) * factor * (1 + 0.02 * seed)
+            client.log_batch(run, metrics=[Metric("eval/return", float(v), 0, s)
+                                           for s, v in zip(range(0, 1001, 100), values, strict=True)])
+            client.set_terminated(run)
+
+
+def test_two_grids_side_by_side_on_their_shared_cells_and_pooled_only_for_one_digest(tmp_path, capsys):
+    from commands import main as cli
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    _synthetic(client, "old", "d1", 1.5)
+    _synthetic(client, "new", "d2", 2.0)
+    out = tmp_path / "cmp"
+    assert cli.main(["report", "old", "new", "--tracking-uri", uri, "--out", str(out)]) == 0
+    rows = {r["aux"]: r for r in csv.DictReader((out / "compare.csv").open())}
+    # each grid against its own baseline: fsp 1.5x and 2x (seed factors cancel within a grid's own reference)
+    assert rows["fsp"]["old: norm max return"] == "1.500 (n=3)" and rows["fsp"]["new: norm max return"] == "2.000 (n=3)"
+    diff = rows["fsp"]["new - old: norm max return"]
+    assert diff.startswith("+0.500 [") and rows["none"]["new - old: norm max return"].startswith("+0.000")
+    assert (out / "compare_td3.png").is_file() and "no seed is pooled" in (out / "index.html").read_text()
+    # pooling two specs is refused in one line; one spec digest is one report of all their seeds
+    assert cli.main(["report", "old", "new", "--pool", "--tracking-uri", uri, "--no-attach"]) == 2
+    assert "--pool: the grids are of different specs" in capsys.readouterr().err
+    _synthetic(client, "again", "d1", 1.5, seeds=(3, 4))
+    pooled_out = tmp_path / "pooled"
+    assert cli.main(["report", "old", "again", "--pool", "--tracking-uri", uri, "--out", str(pooled_out)]) == 0
+    table = {r["aux"]: r for r in csv.DictReader((pooled_out / "table.csv").open())}
+    assert table["fsp"]["runs"] == "5" and "seeds pooled from 2 grids" in (pooled_out / "index.html").read_text()

@@ -104,6 +104,8 @@ class ExperimentRecord:
     tracking_uri: str = ""
     left_out: tuple[str, ...] = ()
     """What ``one_run_per_trial`` left out of ``runs``, in a line each (empty: nothing, or ``all_runs``)."""
+    spec_digest: str | None = None
+    """The spec digest of the grid (its newest parent run's ``auxrl.spec_digest``); None without a parent."""
 
     @property
     def ui_base(self) -> str | None:
@@ -212,7 +214,8 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None, allow_e
         records, left_out = one_run_per_trial(records, parents)
     return ExperimentRecord(experiment=experiment, runs=records, parent_run_id=parent.info.run_id if parent else None,
                             spec_text=spec_text, expected=expected_counts(spec_text),
-                            experiment_id=exp.experiment_id, tracking_uri=uri, left_out=left_out)
+                            experiment_id=exp.experiment_id, tracking_uri=uri, left_out=left_out,
+                            spec_digest=parent.data.tags.get("auxrl.spec_digest") if parent else None)
 
 
 @functools.lru_cache(maxsize=8)
