@@ -8,6 +8,7 @@ links. ``auxrl ui`` stops its ``mlflow ui`` (and that one's workers) on Ctrl-C, 
 
 from __future__ import annotations
 
+import os
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,8 +82,11 @@ def start_ui(uri: str, *, host: str = "127.0.0.1", port: int = 5000, workers: in
     argv = [which("mlflow"), "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port),
             "--workers", str(workers)]
     log = open(log_path, "ab") if log_path else None  # noqa: SIM115 - the child owns it
+    # MLflow 3.18's job runner (GenAI jobs: nothing auxrl's runs use) starts 8 huey consumers, about 2 GB of
+    # the UI's footprint here; off unless the user turned it on (tests/test_browse.py measures it).
+    env = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", **os.environ}
     proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT if log else None, stdin=subprocess.DEVNULL,
-                            start_new_session=True)
+                            start_new_session=True, env=env)
     try:
         ready = wait_until_ready(proc, lambda: http_ok(f"{base}/health"), READY_TIMEOUT_S)
     except BaseException:  # Ctrl-C, or SIGTERM / SIGHUP turned into one by the command

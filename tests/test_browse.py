@@ -163,6 +163,24 @@ def test_runs_page_and_report_inside_mlflow(local_ray, browser, tmp_path):
         stop_ui(ui)
 
 
+def test_auxrl_ui_runs_without_mlflows_job_runner_and_its_footprint_is_measured(tmp_path):
+    """MLflow 3.18's job runner starts 8 huey consumers (about 2 GB here) for GenAI jobs auxrl never uses:
+    `auxrl ui` turns it off. Measured: the UI's whole process tree (resident memory), and no huey consumer."""
+    import psutil
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    experiment_links(uri, "http://127.0.0.1")  # creates the store, as `auxrl ui` does before it starts the UI
+    ui = start_ui(uri, port=free_port(), log_path=str(tmp_path / "ui.log"))
+    try:
+        tree = [psutil.Process(ui.pid), *psutil.Process(ui.pid).children(recursive=True)]
+        commands = [" ".join(p.cmdline()) for p in tree]
+        rss = sum(p.memory_info().rss for p in tree) / 2**20
+        print(f"auxrl ui: {len(tree)} processes, {rss:.0f} MiB resident")
+        assert not any("huey" in c for c in commands), commands
+        assert rss < 1024, f"{rss:.0f} MiB over {len(tree)} processes"
+    finally:
+        stop_ui(ui)
+
 if __name__ == "__main__":
     import argparse
 
