@@ -25,3 +25,23 @@ class HelpFormatter(argparse.HelpFormatter):
                 or not action.option_strings or action.nargs == 0):
             return text
         return f"{text} (default: %(default)s)"
+
+
+TAG_HELP = ("a tag KEY=VALUE set on the runs (repeatable; beside a spec's tags:); keys of MLflow's or auxrl's own "
+            "tags are refused")
+
+
+def parse_tags(values: list[str] | None) -> dict[str, str]:
+    """``--tag KEY=VALUE`` flags as a dict, each checked as a spec's ``tags:`` are (one line where one is not)."""
+    from orchestrator.spec import check_tags
+
+    tags = {}
+    for value in values or []:
+        key, sep, text = value.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--tag {value!r}: give KEY=VALUE")
+        tags[key.strip()] = text
+    try:
+        return check_tags(tags, "--tag")
+    except ValueError as err:
+        raise UsageError(str(err)) from None

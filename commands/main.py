@@ -9,7 +9,7 @@ import sys
 from collections.abc import Sequence
 
 from commands.cluster import cmd_cluster
-from commands.common import HelpFormatter
+from commands.common import TAG_HELP, HelpFormatter
 from commands.envs import cmd_envs
 from commands.report import cmd_report
 from commands.run import cmd_run
@@ -63,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_tracking_uri(x)
     x.add_argument("--experiment", default="auxrl", help="MLflow experiment name (default: auxrl)")
+    x.add_argument("--tag", action="append", metavar="KEY=VALUE", help=TAG_HELP)
     run.set_defaults(handler=cmd_run)
 
     sm = _spec_command(
@@ -72,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
         "under one parent run for the grid. Ctrl-C stops cleanly; --resume finishes what is missing.",
         spec_help="grid spec file (see experiments/)", resume_help="finish an interrupted grid (same MLflow runs)",
         handler=cmd_submit)
+    sm.add_argument("--tag", action="append", metavar="KEY=VALUE", help=TAG_HELP)
     sm.add_argument("--dry-run", action="store_true",
                     help="print the grid's cells (or --trials), CPU-hours, wall clock, memory, storage; start nothing")
     sm.add_argument("--trials", action="store_true", help="with --dry-run: a row per trial, not per cell")

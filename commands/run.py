@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from commands.common import UsageError, log
+from commands.common import UsageError, log, parse_tags
 from orchestrator.run_flags import trial_config_from_args
 
 
@@ -59,6 +59,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.resume and not args.checkpoint_dir:
         raise UsageError("--resume needs --checkpoint-dir (where the checkpoint is)")
     cfg = trial_config_from_args(args)
+    tags = parse_tags(args.tag)
     for warning in cfg.warnings:
         print(f"auxrl run: warning: {warning}", file=sys.stderr)
     uri = resolve_tracking_uri(args.tracking_uri)
@@ -87,7 +88,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                           resume_run=resume_run, supersedes=supersedes)
         if resume_run:
             log.info("continuing MLflow run %s", resume_run)
-        run.describe(trial.run_params, trial.run_tags)
+        run.describe(trial.run_params, {**tags, **trial.run_tags})
 
         def sink(step: int, metrics) -> None:
             run.log(step, metrics)

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from commands.common import parse_tags
 from orchestrator.errors import redact
 
 
@@ -13,6 +14,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
     from orchestrator.spec import load_spec
 
     spec = load_spec(args.spec)  # a SpecError is a UserError: one line, exit 2
+    tags = parse_tags(args.tag)
     for warning in spec.warnings():
         print(f"auxrl submit: warning: {warning}", file=sys.stderr)
     if args.dry_run:
@@ -27,7 +29,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
     from orchestrator.driver import submit
 
     result = submit(spec, Path(args.spec).read_text(), address=args.address, tracking_uri=args.tracking_uri,
-                    resume=args.resume, max_concurrent=args.max_concurrent, progress=not args.no_progress)
+                    resume=args.resume, max_concurrent=args.max_concurrent, progress=not args.no_progress,
+                    tags=tags)
     if result.undelivered:
         print(f"auxrl submit: the tracking server did not take {result.undelivered} writes (saved with the grid); "
               f"once it answers, deliver them with:\n  auxrl submit {args.spec} --resume", file=sys.stderr)

@@ -69,7 +69,7 @@ class SubmitResult:
 
 def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracking_uri: str | None = None,
            resume: bool = False, max_concurrent: int | None = None, progress: bool = True,
-           ray_init_kwargs: dict | None = None) -> SubmitResult:
+           ray_init_kwargs: dict | None = None, tags: dict[str, str] | None = None) -> SubmitResult:
     """Run (or, with ``resume``, finish) the spec's grid. Everything that can be checked before a
     trial starts is checked first (tracking URI and store, storage, the resumed directory, the Ray
     cluster): each failure is a SubmitError with nothing started and nothing recorded."""
@@ -109,7 +109,8 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     init_ray(address, **(ray_init_kwargs or {}))
     check_resources_fit(spec, requests)  # before anything is recorded: a grid that cannot start leaves nothing
     recorder = GridRecorder(tracking_uri=uri, experiment=spec.name, grid_name=spec.name, digest=digest,
-                            trials=trials, spill_path=os.path.join(experiment_path, SPILL_FILE))
+                            trials=trials, spill_path=os.path.join(experiment_path, SPILL_FILE),
+                            tags={**spec.tags, **(tags or {})}, description=spec.description)
     parent = recorder.open_parent(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
     state = GridState(grid=spec.name, digest=digest, tracking_uri=uri, parent_run_id=parent)
     state.write(experiment_path)

@@ -229,8 +229,33 @@ class TuneSpec(_Strict):
         return space
 
 
+TAG_KEY = re.compile(r"[A-Za-z0-9_.\-/ ]{1,250}")  # what MLflow takes as a tag key
+RESERVED_TAG_PREFIXES = ("mlflow.", "auxrl.")  # MLflow's own and auxrl's: a user's tag never overwrites them
+# The tags auxrl's readers group and score runs by (orchestrator.tracking.store.trial_tags and the trial's own).
+RESERVED_TAGS = frozenset({"env", "algo", "aux", "seed", "her", "env_resolved", "preset", "score", "failure_reason",
+                           "precision_fallback", "study", "trial", "stopped_by"})
+DESCRIPTIVE = {"description": True, "tags": True}  # what the runs say, not what they compute: not in the digest
+
+
+def check_tags(tags: dict[str, str], where: str = "tags") -> dict[str, str]:
+    """User tags for the runs: keys MLflow takes and that none of MLflow's or auxrl's own tags use."""
+    for key, value in tags.items():
+        if not TAG_KEY.fullmatch(key):
+            raise ValueError(f"{where}: {cut(key, 60)!r} is not a tag key (1 to 250 letters, digits, '_', '-', '.', "
+                             "'/', ' ')")
+        if key.startswith(RESERVED_TAG_PREFIXES) or key in RESERVED_TAGS:
+            raise ValueError(f"{where}: {key!r} is a tag auxrl or MLflow sets itself; choose another key")
+        if len(value) > 5000:
+            raise ValueError(f"{where}: the value of {key!r} is {len(value):,} characters (at most 5,000)")
+    return tags
+
+
 class GridSpec(_Strict):
     name: str = Field(min_length=1, description="MLflow experiment name and Tune run name")
+    description: str | None = Field(None, max_length=5000, description="what the grid is for: the description of "
+                                    "its MLflow experiment and parent run (not part of the spec's digest)")
+    tags: dict[str, str] = Field(default_factory=dict, description="tags set on the grid's parent and trial runs "
+                                 "(not part of the spec's digest; `auxrl submit --tag KEY=VALUE` adds more)")
     preset: PresetName | None = Field(None, description=PRESET_HELP)
     score: ScoreName | None = Field(None, description=SCORE_HELP)
     tracking: TrackingSpec = Field(default_factory=TrackingSpec)
@@ -256,6 +281,11 @@ class GridSpec(_Strict):
             raise ValueError(f"{cut(name, 60)!r}: a name is 1 to 100 letters, digits, '-', '_' and '.', starting "
                              "with a letter or digit (it names a directory: Tune's and the replay segments')")
         return name
+
+    @field_validator("tags")
+    @classmethod
+    def _tags(cls, tags: dict[str, str]) -> dict[str, str]:
+        return check_tags(tags)
 
     @field_validator("grid", mode="before")
     @classmethod
@@ -334,12 +364,13 @@ class GridSpec(_Strict):
     def digest(self) -> str:
         """Identifies the grid: what its trials compute and how they are scheduled (resources, checkpoints,
         storage, the tracking store); only RESUMABLE_CHANGES may differ when it is resumed."""
-        return _sha(self._without_added_defaults(self.model_dump(mode="json", exclude=RESUMABLE_CHANGES)))
+        return _sha(self._without_added_defaults(self.model_dump(mode="json",
+                                                                  exclude={**RESUMABLE_CHANGES, **DESCRIPTIVE})))
 
     def legacy_digest(self) -> str:
         """The digest of auxrl before resources were part of it (grids started then still resume)."""
-        return _sha(self._without_added_defaults(self.model_dump(mode="json",
-                                                                  exclude={"resources", "execution", "tracking"})))
+        return _sha(self._without_added_defaults(self.model_dump(
+            mode="json", exclude={"resources": True, "execution": True, "tracking": True, **DESCRIPTIVE})))
 
     def _without_added_defaults(self, data: dict[str, Any]) -> dict[str, Any]:
         """The spec's data without the fields added since grids became resumable (ADDED_FIELDS) where they

@@ -127,3 +127,35 @@ def test_two_grids_side_by_side_on_their_shared_cells_and_pooled_only_for_one_di
     assert cli.main(["report", "old", "again", "--pool", "--tracking-uri", uri, "--out", str(pooled_out)]) == 0
     table = {r["aux"]: r for r in csv.DictReader((pooled_out / "table.csv").open())}
     assert table["fsp"]["runs"] == "5" and "seeds pooled from 2 grids" in (pooled_out / "index.html").read_text()
+
+
+def test_a_specs_description_and_tags_and_tag_flags_land_on_the_runs(tmp_path, local_ray, capsys):
+    from commands import main as cli
+    from orchestrator.spec import SpecError, parse_spec
+
+    plain = spec_text("described", algos="[td3]", aux="[none]", seeds="[0]")
+    text = plain + "description: the pilot of a width sweep\ntags: {sweep: widths, owner: ada}\n"
+    # they say what the runs are, not what they compute: the digest (and so --resume) ignores them
+    assert parse_spec(text, check_envs=False).digest() == parse_spec(plain, check_envs=False).digest()
+    path = write_spec(tmp_path, text)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert cli.main(["submit", str(path), "--tracking-uri", uri, "--no-progress",
+                     "--tag", "commit note=first try"]) == 0
+    client = MlflowClient(tracking_uri=uri)
+    parents, kids = children(client, "described")
+    for run in (*parents, *kids):
+        assert (run.data.tags["sweep"], run.data.tags["owner"], run.data.tags["commit note"]) == \
+            ("widths", "ada", "first try")
+    assert parents[0].data.tags["mlflow.note.content"] == "the pilot of a width sweep"
+    assert client.get_experiment_by_name("described").tags["mlflow.note.content"] == "the pilot of a width sweep"
+    capsys.readouterr()
+    assert cli.main(["submit", str(path), "--tracking-uri", uri, "--tag", "aux=fsp"]) == 2
+    assert "--tag: 'aux' is a tag auxrl or MLflow sets itself" in capsys.readouterr().err
+    assert cli.main(["submit", str(path), "--tracking-uri", uri, "--tag", "novalue"]) == 2
+    assert "--tag 'novalue': give KEY=VALUE" in capsys.readouterr().err
+    try:
+        parse_spec(plain + "tags: {mlflow.runName: x}\n", check_envs=False)
+    except SpecError as err:
+        assert "'mlflow.runName' is a tag auxrl or MLflow sets itself" in str(err)
+    else:
+        raise AssertionError("a reserved tag key in a spec was accepted")

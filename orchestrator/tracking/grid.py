@@ -58,6 +58,9 @@ class _TrialState:
 
 
 
+NOTE_TAG = "mlflow.note.content"  # MLflow's own tag for a run's (and an experiment's) description
+
+
 class GridRecorder:
     """Records a grid in MLflow from the driver: one parent run, one child run per trial key.
 
@@ -73,7 +76,11 @@ class GridRecorder:
     """
 
     def __init__(self, *, tracking_uri: str, experiment: str, grid_name: str, digest: str,
-                 trials: Mapping[str, TrialConfig], spill_path: str | os.PathLike | None = None):
+                 trials: Mapping[str, TrialConfig], spill_path: str | os.PathLike | None = None,
+                 tags: Mapping[str, str] | None = None, description: str | None = None):
+        self.tags = dict(tags or {})
+        """The user's tags (the spec's ``tags:`` and ``--tag``): on the parent and every trial run."""
+        self.description = description
         self.tracking_uri = tracking_uri
         self.experiment = experiment
         self.grid_name = grid_name
@@ -143,7 +150,7 @@ class GridRecorder:
             state.run_id = found[0].info.run_id
             return
         cfg = self.trials[key]
-        tags = {**trial_tags(cfg), "auxrl.trial_key": key, "mlflow.parentRunId": self.parent_run_id,
+        tags = {**self.tags, **trial_tags(cfg), "auxrl.trial_key": key, "mlflow.parentRunId": self.parent_run_id,
                 "auxrl.grid": self.grid_name}
         run_id = self.client.create_run(self.experiment_id, run_name=cfg.run_name, tags=tags).info.run_id
         log_params(self.client, run_id, flatten(cfg.resolved()).items())
@@ -196,11 +203,16 @@ class GridRecorder:
             self.client.update_run(self.parent_run_id, status="RUNNING")
         else:
             run = self.client.create_run(self.experiment_id, run_name=self.grid_name, tags={
-                "auxrl.kind": "grid", "auxrl.grid": self.grid_name, "auxrl.spec_digest": self.digest,
+                **self.tags, "auxrl.kind": "grid", "auxrl.grid": self.grid_name, "auxrl.spec_digest": self.digest,
                 "auxrl.trials": str(len(self.trials)), **code_commit(),
             })
             self.parent_run_id = run.info.run_id
             self.client.log_text(self.parent_run_id, spec_text, "spec.yaml")
+        for key, value in self.tags.items():  # a resumed grid takes the tags this session was given too
+            self.client.set_tag(self.parent_run_id, key, value)
+        if self.description:  # MLflow's UI shows this tag as the run's and the experiment's description
+            self.client.set_tag(self.parent_run_id, NOTE_TAG, self.description)
+            self.client.set_experiment_tag(self.experiment_id, NOTE_TAG, self.description)
         self.task_groups = write_task_views(self.client, self.experiment_id, (
             TaskGroup(c.env, c.algo, c.her, c.score_metric) for c in self.trials.values()))
         return self.parent_run_id
