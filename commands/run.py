@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from commands.common import UsageError, log, parse_tags
-from orchestrator.run_flags import trial_config_from_args
+from orchestrator.run_flags import config_source, trial_config_from_args
 
 
 def _run_handle(args: argparse.Namespace, cfg, uri: str):
@@ -60,6 +60,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError("--resume needs --checkpoint-dir (where the checkpoint is)")
     cfg = trial_config_from_args(args)
     tags = parse_tags(args.tag)
+    if source := config_source(getattr(args, "config", None)):
+        tags["reproduced_from"] = source  # the run whose config.yaml this reruns
     for warning in cfg.warnings:
         print(f"auxrl run: warning: {warning}", file=sys.stderr)
     uri = resolve_tracking_uri(args.tracking_uri)

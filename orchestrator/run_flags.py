@@ -128,21 +128,40 @@ def add_trial_flags(parser: argparse.ArgumentParser) -> None:
             _add(group, f"{part}.{name}", info, flags)
 
 
+SOURCE_LINE = "# source run: "  # config.yaml's line naming the run it was recorded with (reproduced_from)
+SOURCE_RUN = "{run_id}"  # what a grid's queued config.yaml holds there until its run exists (tracking.grid)
+
+
 def run_config(cfg: TrialConfig) -> dict[str, Any]:
-    """The trial as ``auxrl run --config`` reads it: every field of what it computes (where it ran, the
-    EXECUTION fields, left out); a null is the env's default, as on the command line."""
-    return cfg.model_dump(mode="json", exclude=set(EXECUTION))
+    """The trial as ``auxrl run --config`` reads it: every field of what it computes, resolved (the env's
+    defaults written out: warm-up, pre-training, OFENet's widths, score), without the blocks it does not use
+    (the other agent's, OFENet's for a baseline, HER's without HER) and without where it ran (EXECUTION)."""
+    data = cfg.resolved()
+    for name in EXECUTION:
+        data.pop(name, None)
+    if cfg.preset is None:
+        data.pop("preset")  # resolved() says "none"; the field takes a preset's name or nothing
+    return data
 
 
-def run_config_yaml(cfg: TrialConfig) -> str:
-    """``run_config`` as the YAML file each trial's run holds (artifact ``config.yaml``)."""
-    filled = ", ".join(f"{k} {v}" for k, v in (("warmup_steps", cfg.warmup), ("pretrain_steps", cfg.pretrain),
-                                                ("score", cfg.score_name)))
-    if cfg.uses_ofenet:
-        filled += f", ofenet {cfg.ofenet_layers} x {cfg.ofenet_units}"
+def run_config_yaml(cfg: TrialConfig, source_run: str | None = None) -> str:
+    """``run_config`` as the YAML file each trial's run holds (artifact ``config.yaml``), naming that run."""
+    source = f"{SOURCE_LINE}{source_run}\n" if source_run else ""
     return (f"# trial {cfg.key}: auxrl run --config config.yaml runs it again (same seed, same curve on CPU)\n"
-            f"# null: the env's default, here {filled}\n"
-            + yaml.safe_dump(run_config(cfg), sort_keys=False))
+            f"{source}" + yaml.safe_dump(run_config(cfg), sort_keys=False))
+
+
+def config_source(path: str | None) -> str | None:
+    """The run a config.yaml was recorded with (its ``# source run:`` line), or None."""
+    if not path:
+        return None
+    from orchestrator.spec import read_yaml_text
+
+    for line in read_yaml_text(path, "trial config", "a run's config.yaml").splitlines():
+        if line.startswith(SOURCE_LINE):
+            run_id = line.removeprefix(SOURCE_LINE).strip()
+            return run_id if run_id and run_id != SOURCE_RUN else None
+    return None
 
 
 def _file_data(path: str) -> dict[str, Any]:

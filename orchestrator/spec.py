@@ -233,7 +233,7 @@ TAG_KEY = re.compile(r"[A-Za-z0-9_.\-/ ]{1,250}")  # what MLflow takes as a tag 
 RESERVED_TAG_PREFIXES = ("mlflow.", "auxrl.")  # MLflow's own and auxrl's: a user's tag never overwrites them
 # The tags auxrl's readers group and score runs by (orchestrator.tracking.store.trial_tags and the trial's own).
 RESERVED_TAGS = frozenset({"env", "algo", "aux", "seed", "her", "env_resolved", "preset", "score", "failure_reason",
-                           "precision_fallback", "study", "trial", "stopped_by"})
+                           "precision_fallback", "study", "trial", "stopped_by", "reproduced_from"})
 DESCRIPTIVE = {"description": True, "tags": True}  # what the runs say, not what they compute: not in the digest
 
 

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import pytest
+import yaml
 from mlflow.tracking import MlflowClient
 
 from commands import main as cli
@@ -126,12 +127,18 @@ def test_a_run_holds_its_curve_and_the_config_that_reproduces_it_with_auxrl_run_
     assert [(int(r.split(",")[0]), float(r.split(",")[1])) for r in lines[1:]] == history
     config = tmp_path / "config.yaml"
     config.write_text(artifact(client, run, "config.yaml"))
-    assert config.read_text().startswith("# trial Pendulum-v1/sac/fsdp/seed3/her0: auxrl run --config")
+    text = config.read_text()
+    assert text.startswith("# trial Pendulum-v1/sac/fsdp/seed3/her0: auxrl run --config")
+    assert f"# source run: {run.info.run_id}\n" in text
+    recorded = yaml.safe_load(text)  # resolved values, only the blocks the trial uses
+    assert (recorded["warmup_steps"], recorded["ofenet"]["layers"], recorded["score"]) == (100, 2, "return")
+    assert "td3" not in recorded and "her_config" not in recorded and "device" not in recorded
     again = auxrl("run", "--config", str(config), "--no-progress", "--tracking-uri", uri, "--experiment", "again",
                   cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     _, rerun = only_run(uri, "again")
     assert rerun.data.params == run.data.params
+    assert rerun.data.tags["reproduced_from"] == run.info.run_id
     assert sorted((m.step, m.value) for m in client.get_metric_history(rerun.info.run_id, "eval/return")) == history
     longer = auxrl("run", "--config", str(config), "--steps", "450", "--no-progress", "--tracking-uri", uri,
                    "--experiment", "longer", cwd=tmp_path)  # a flag given beside the file wins

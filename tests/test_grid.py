@@ -90,7 +90,9 @@ def test_tiny_grid_end_to_end(tmp_path, local_ray):
         curve = mlflow.artifacts.load_text(f"{run.info.artifact_uri}/curve.csv").splitlines()
         assert curve[0] == "step,eval/return,eval/episode_length"
         assert [float(r.split(",")[1]) for r in curve[1:]] == list(curve_of(client, run).values)
-        config = yaml.safe_load(mlflow.artifacts.load_text(f"{run.info.artifact_uri}/config.yaml"))
+        config_text = mlflow.artifacts.load_text(f"{run.info.artifact_uri}/config.yaml")
+        assert f"# source run: {run.info.run_id}\n" in config_text  # filled in once the run existed
+        config = yaml.safe_load(config_text)
         assert TrialConfig(**config).key == tags["auxrl.trial_key"] and config["steps"] == 300
         assert tags["mlflow.runColor"] == color(tags["aux"])
     assert parent.data.tags["auxrl.commit"] == head

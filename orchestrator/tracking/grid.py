@@ -8,12 +8,12 @@ import io
 import os
 import time
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from mlflow.tracking import MlflowClient
 
-from orchestrator.run_flags import run_config_yaml
+from orchestrator.run_flags import SOURCE_LINE, SOURCE_RUN, run_config_yaml
 from orchestrator.scoring import RunData, RunScore, score_runs
 from orchestrator.tracking.outbox import Outbox, Write, metric, send_write
 from orchestrator.tracking.store import (
@@ -135,8 +135,12 @@ class GridRecorder:
     def _send(self, write: Write) -> None:
         if write.op == "create":
             self._create_run(write.key)
-        else:
-            send_write(self.client, self._run_of(write.key), write)
+            return
+        run_id = self._run_of(write.key)
+        if write.op == "log_text" and write.args.get("artifact_file") == CONFIG_FILE:
+            write = replace(write, args={**write.args, "text": write.args["text"].replace(
+                f"{SOURCE_LINE}{SOURCE_RUN}", f"{SOURCE_LINE}{run_id}", 1)})
+        send_write(self.client, run_id, write)
 
     def _create_run(self, key: str) -> None:
         """Find-or-create, so that a creation whose answer was lost is not repeated."""
@@ -248,7 +252,8 @@ class GridRecorder:
         if key not in self._state:
             self._state[key] = _TrialState(run_id=None)
             self._queue("create", key)
-            self._queue("log_text", key, text=run_config_yaml(self.trials[key]), artifact_file=CONFIG_FILE)
+            # its run's id is filled in when the write is sent (_send): the run does not exist yet
+            self._queue("log_text", key, text=run_config_yaml(self.trials[key], SOURCE_RUN), artifact_file=CONFIG_FILE)
         return self._state[key]
 
     def run_id(self, key: str) -> str | None:

@@ -174,7 +174,7 @@ class RunRecorder:
         run_id = self.client.create_run(self.experiment_id, run_name=cfg.run_name, tags=trial_tags(cfg)).info.run_id
         params = flatten(cfg.resolved())
         log_params(self.client, run_id, params.items())
-        self.client.log_text(run_id, run_config_yaml(cfg), CONFIG_FILE)
+        self.client.log_text(run_id, run_config_yaml(cfg, run_id), CONFIG_FILE)
         self._params, self.run_id = params, run_id
         self._write_handle()
         if self.supersedes and run_exists(self.tracking_uri, self.supersedes) and \
@@ -200,7 +200,8 @@ class RunRecorder:
         if "failure_reason" in run.data.tags:  # why the last session ended (Ctrl-C, a crash) no longer holds
             self.client.delete_tag(run.info.run_id, "failure_reason")
         self.client.update_run(run.info.run_id, status="RUNNING")
-        self.client.log_text(run.info.run_id, run_config_yaml(self.cfg), CONFIG_FILE)  # the config it now runs
+        # the config it now runs
+        self.client.log_text(run.info.run_id, run_config_yaml(self.cfg, run.info.run_id), CONFIG_FILE)
         self._params, self.run_id = {**wanted, **held}, run.info.run_id
         self._write_handle()
 
