@@ -21,6 +21,7 @@ COPY pyproject.toml README.md ./
 COPY workers ./workers
 COPY orchestrator ./orchestrator
 COPY dashboards ./dashboards
+COPY commands ./commands
 # [cluster]: Ray's dashboard, the PostgreSQL driver and the basic-auth app of the MLflow server.
 RUN pip install -e ".[cluster]"
 COPY experiments ./experiments

@@ -199,3 +199,20 @@ def test_docker_compose_accepts_the_file():
     done = subprocess.run(["docker", "compose", "-f", str(ROOT / "docker-compose.yml"), "config", "-q"],
                           capture_output=True, text=True, cwd=ROOT)
     assert done.returncode == 0, done.stderr
+
+
+def test_the_image_copies_every_package_pyproject_installs_before_installing_it():
+    """The Dockerfile's `pip install -e .` installs what pyproject.toml's packages.find includes: each of those
+    packages must be copied into the image before it (commands/ was not, so the image's `auxrl` failed on
+    import). Static: it runs in every CI, where no Docker engine may start."""
+    import re
+    import tomllib
+
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    include = pyproject["tool"]["setuptools"]["packages"]["find"]["include"]
+    packages = sorted({pattern.rstrip("*").rstrip(".") for pattern in include})
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    install = dockerfile.index('pip install -e "')
+    copied = set(re.findall(r"^COPY (\S+) \./\S*$", dockerfile[:install], flags=re.MULTILINE))
+    assert packages == ["commands", "dashboards", "orchestrator", "workers"]  # what the check reads, read right
+    assert [p for p in packages if p not in copied] == [], f"not copied before the install: {copied}"
