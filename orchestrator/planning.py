@@ -16,6 +16,7 @@ from orchestrator.costs import (
     GIB,
     KEEP_CHECKPOINTS,
     Footprint,
+    cpu_kind,
     estimate_cpu_hours,
     footprint,
     gib,
@@ -105,6 +106,8 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
     or per trial with ``per_trial``; the trial count, env steps and CPU-hours; the wall-clock time on ``cpus``
     CPUs (``cpus_from`` says whose); the largest trial's memory and the checkpoint storage."""
     out = out or sys.stdout
+    pace = store_pace(spec)
+    scale = 1.0 / pace.ratio if pace else 1.0  # the store's measured pace on this CPU kind, where it has one
     rows = trial_table(spec)
     prints = footprints(spec)
     configs = {cfg.key: cfg for cfg in spec.trials()}
@@ -117,7 +120,7 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
         groups.setdefault((r["key"],) if per_trial else (r["env"], r["algo"], r["her"], r["aux"]), []).append(r)
     for members in groups.values():
         r, f = members[0], prints[members[0]["key"]]
-        hours = sum(trial_seconds(configs[m["key"]]) for m in members) / 3600
+        hours = scale * sum(trial_seconds(configs[m["key"]]) for m in members) / 3600
         seeds = r["seed"] if per_trial else len(members)
         print(f"{r['env']:<20} {r['algo']:<4} {r['aux']:<5} {seeds:>5} {str(r['her']).lower():<5} {r['steps']:>9} "
               f"{r['warmup']:>8} {r['ofenet']:>6} {r['preset']:<8} {r['eval_episodes']:>8} {r['score']:<12} "
@@ -127,8 +130,12 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
               "per trial)", file=out)
     total = sum(r["steps"] for r in rows)
     hours, notes = estimate_cpu_hours(spec.trials())
-    print(f"\n{len(rows)} trials, {total:,} env steps in all, about {hours:,.1f} CPU-hours at 1 core per trial "
-          f"({rates_note()})", file=out)
+    hours *= scale
+    at = (f"{rates_note()}, x {pace.ratio:.2f}: the pace {pace.runs} trial runs of this store ({pace.uri}) "
+          f"measured on this CPU kind ({cpu_kind()}), the median of their last training rate over those rates"
+          if pace else f"{rates_note()}; no run of this store measured a rate on this CPU kind")
+    unit = "trial-hours at the pace measured here" if pace else "CPU-hours at 1 core per trial"
+    print(f"\n{len(rows)} trials, {total:,} env steps in all, about {hours:,.1f} {unit} ({at})", file=out)
     for note in notes:
         print(f"  note: {note}", file=out)
     cpus = cpus or os.cpu_count() or 1
@@ -137,7 +144,8 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
     capped = bool(spec.execution.max_concurrent) and spec.execution.max_concurrent < slots
     if capped:
         slots = spec.execution.max_concurrent
-    longest, wall = max(trial_seconds(cfg) for cfg in configs.values()), wall_clock_seconds(configs.values(), slots)
+    longest = scale * max(trial_seconds(cfg) for cfg in configs.values())
+    wall = scale * wall_clock_seconds(configs.values(), slots)
     print(f"wall clock: about {_duration(wall)} on {cpus_from or f'{cpus} CPUs'} "
           f"({slots} trials at once{' (execution.max_concurrent)' if capped else f' at {per:g} CPU each'}, longest "
           f"first as the driver schedules them; the longest trial alone {_duration(longest)}), at the rates above; "
@@ -152,6 +160,18 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
           f"{gib(largest.checkpoint)}); storage for the grid {gib(sum(f.storage for f in prints.values()))} "
           f"({len(prints)} trials: buffer segments once, model state x {KEEP_CHECKPOINTS} kept checkpoints) under "
           f"{spec.storage_root}", file=out)
+
+
+def store_pace(spec: GridSpec):
+    """The pace the spec's tracking store measured on this CPU kind (readback.measured_pace), or None."""
+    from orchestrator.tracking.readback import measured_pace
+    from orchestrator.tracking.store import resolve_tracking_uri
+
+    try:
+        return measured_pace(resolve_tracking_uri(spec.tracking.uri), cpu_kind())
+    except Exception as err:  # an unreadable store prices nothing: the dry run still answers
+        log.debug("dry run: no measured pace (%s)", err)
+        return None
 
 
 def check_resources_fit(spec: GridSpec, requests: dict[str, int]) -> None:

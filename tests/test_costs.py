@@ -23,3 +23,41 @@ def test_each_kind_prices_with_its_own_rates_and_another_kind_borrows_them_and_s
     assert measured_rates(other) == (RATES[0], False)
     note = rates_note(other)
     assert note.startswith("steps/s borrowed") and other in note and RATES[0].kind in note
+
+
+def test_the_dry_run_prices_at_the_pace_this_store_measured_on_this_cpu_kind(tmp_path):
+    """A store whose trial runs trained at half costs.py's rate on this CPU kind makes the dry run's hours
+    twice as long, and it says which pace it used; runs of another CPU kind do not count."""
+    import io
+
+    import torch
+    from mlflow.tracking import MlflowClient
+
+    from orchestrator.planning import print_dry_run
+    from orchestrator.spec import parse_spec
+    from workers.device import hardware
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    spec = parse_spec(f"name: paced\ngrid: {{env: [HalfCheetah-v5], algo: [td3], aux: [fsp], seed: [0]}}\n"
+                      f"train: {{steps: 100000}}\ntracking: {{uri: '{uri}'}}\n", check_envs=False)
+    before = io.StringIO()
+    print_dry_run(spec, before)
+    assert "no run of this store measured a rate on this CPU kind" in before.getvalue()
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.create_experiment("earlier")
+    cfg = TrialConfig(env="HalfCheetah-v5", algo="td3", aux="fsp", seed=0, steps=1)
+    rate = steps_per_sec(cfg)[0]
+    for model, isa in ((hardware(torch.device("cpu"))["cpu_model"], hardware(torch.device("cpu"))["cpu_isa"]),
+                       ("Some Other CPU", "none")):
+        run = client.create_run(exp, tags={"auxrl.kind": "trial", "env": "HalfCheetah-v5", "algo": "td3",
+                                           "aux": "fsp", "her": "false"}).info.run_id
+        client.log_param(run, "cpu_model", model)
+        client.log_param(run, "cpu_isa", isa)
+        client.log_metric(run, "time/steps_per_sec", rate / 2 if model != "Some Other CPU" else rate * 10)
+    after = io.StringIO()
+    print_dry_run(spec, after)
+    text = after.getvalue()
+    assert "x 0.50: the pace 1 trial runs of this store" in text and "trial-hours at the pace measured here" in text
+    hours = [float(row.split()[-1]) for out in (before.getvalue(), text)
+             for row in out.splitlines() if row.startswith("HalfCheetah-v5")]
+    assert abs(hours[1] - 2 * hours[0]) <= 0.02 * hours[1]  # twice as long, to the table's rounding

@@ -308,3 +308,43 @@ def log_figures(run_id: str, figures: dict[str, Any], *, tracking_uri: str | Non
 
             client.log_figure(run_id, figure, f"{name}.png")
             plt.close(figure)
+
+
+@dataclass(frozen=True)
+class MeasuredPace:
+    """How fast trials trained on this CPU kind in a store, against ``orchestrator.costs``' rates."""
+
+    ratio: float
+    """Median of each run's last time/steps_per_sec over the rate costs.py holds for its cell."""
+    runs: int
+    uri: str
+
+
+def measured_pace(tracking_uri: str, kind: str, *, limit: int = 500) -> MeasuredPace | None:
+    """The pace of the store's newest trial runs (``limit`` at most) that logged a training rate on a CPU of
+    ``kind`` (their cpu_model / cpu_isa params); None where the store holds none, or is a tracking server or a
+    file that does not exist (the dry run starts nothing and waits on nothing)."""
+    from orchestrator.costs import cpu_kind, steps_per_sec
+
+    if not tracking_uri.startswith("sqlite:///") or not Path(tracking_uri.removeprefix("sqlite:///")).is_file():
+        return None
+    client = client_for(tracking_uri)
+    ratios = []
+    experiments = [e.experiment_id for e in client.search_experiments()]
+    if not experiments:
+        return None
+    runs = client.search_runs(experiments, filter_string="tags.`auxrl.kind` = 'trial'", max_results=limit,
+                              order_by=["attributes.start_time DESC"])
+    for run in runs:
+        params, tags, rate = run.data.params, run.data.tags, run.data.metrics.get(RATE)
+        if not rate or cpu_kind(params.get("cpu_model", ""), params.get("cpu_isa", "")) != kind:
+            continue
+        try:
+            cfg = TrialConfig(env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=0, steps=1,
+                              her=tags.get("her") == "true")
+        except (KeyError, ValueError):
+            continue
+        ratios.append(rate / steps_per_sec(cfg, kind)[0])
+    if not ratios:
+        return None
+    return MeasuredPace(float(sorted(ratios)[len(ratios) // 2]), len(ratios), tracking_uri)
