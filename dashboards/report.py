@@ -23,6 +23,7 @@ import base64
 import csv
 import html
 import io
+import json
 import math
 import textwrap
 from collections.abc import Sequence
@@ -598,13 +599,26 @@ def heading(name: str) -> str:
 # relative to MLflow loads nothing and a new tab or the top window is refused (probed in headless Chromium).
 # Its address still names MLflow's origin, so this script makes each run link absolute there; the link then
 # opens in the viewer's frame. Outside MLflow, without a known server, the ids stay text.
+# That frame's sandbox is "allow-scripts" only (probed in headless Chromium, MLflow 3.18): a click can neither open
+# a tab nor leave the frame, so the script also says, above the table, how to follow a link from there.
+VIEWER_NOTE = ("Inside MLflow's artifact viewer these run links cannot open (its frame is sandboxed: no new tab, no "
+               "navigation). Right-click a link and copy its address into a new tab, or open this report outside "
+               "the viewer (auxrl report writes it to reports/NAME/index.html).")
 LINK_SCRIPT = """<script>(function () {
   var m = /^blob:(https?:\\/\\/[^\\/]+)/.exec(location.href);
   if (!m) return;
   document.querySelectorAll("a[data-path]").forEach(function (a) {
     if (!a.getAttribute("href")) a.setAttribute("href", m[1] + a.getAttribute("data-path"));
   });
-})();</script>"""
+  var table = document.getElementById("cells");
+  if (table) {
+    var note = document.createElement("p");
+    note.id = "viewer-note";
+    note.style.border = "2px solid #c60"; note.style.padding = "4px";
+    note.textContent = NOTE_TEXT;
+    table.parentNode.insertBefore(note, table);
+  }
+})();</script>""".replace("NOTE_TEXT", json.dumps(VIEWER_NOTE))
 
 
 def _run_links(report: Report, cell: Cell) -> str:
@@ -617,7 +631,10 @@ def _run_links(report: Report, cell: Cell) -> str:
     out = []
     for text, title, path in links:
         href = f" href='{html.escape(base + path)}'" if base else ""
-        out.append(f"<a data-path='{html.escape(path)}'{href} title='{html.escape(title)}'>{html.escape(text)}</a>")
+        # a new tab: inside MLflow's artifact viewer (a sandboxed frame without localStorage) MLflow's own pages
+        # open blank; in a tab of their own they work (tests/test_browse.py clicks one)
+        out.append(f"<a data-path='{html.escape(path)}'{href} target='_blank' rel='noopener' "
+                   f"title='{html.escape(title)}'>{html.escape(text)}</a>")
     return " ".join(out)
 
 
@@ -662,7 +679,7 @@ def write(report: Report, out: Path, *, formats: Sequence[str] = ("png",), title
     for name, rows, html_cells in (("Per environment x algorithm x task", report.table_rows, links),
                                    ("Across environments (IQM, rliable method)", agg, {}),
                                    ("Machine and code", report.machines, {})):
-        parts.append(f"<h2>{name}</h2><table>")
+        parts.append(f"<h2>{name}</h2><table{' id=cells' if html_cells else ''}>")
         if rows:
             parts.append("<tr>" + "".join(f"<th>{html.escape(k)}</th>" for k in rows[0]) + "</tr>")
             parts += ["<tr>" + "".join(f"<td>{html_cells[k][i] if k in html_cells else html.escape(str(v))}</td>"

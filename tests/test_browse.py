@@ -96,6 +96,7 @@ def check_pages(driver, base: str, experiment_id: str, grid: str, parent_run_id:
     driver.get(f"{base}/#/experiments/{experiment_id}/runs/{parent_run_id}/artifacts/report/index.html"
                "?workflowType=machine_learning")
     frame = wait_for(driver, lambda d: d.find_elements(By.TAG_NAME, "iframe"), "the artifact viewer's frame")[0]
+    print(f"artifact viewer frame sandbox: {frame.get_attribute('sandbox')!r}")
     driver.switch_to.frame(frame)
     wait_for(driver, lambda d: len(d.find_elements(By.TAG_NAME, "img")) >= 2, "the report's figures")
     widths = wait_for(driver, lambda d: d.execute_script(
@@ -108,6 +109,19 @@ def check_pages(driver, base: str, experiment_id: str, grid: str, parent_run_id:
     hrefs = [a.get_attribute("href") or "" for a in driver.find_elements(By.CSS_SELECTOR, "a[data-path]")]
     assert hrefs and all(h.startswith(f"{base}/#/") for h in hrefs), hrefs[:3]
     assert any("/#/compare-runs?" in h and h.endswith("workflowType=machine_learning") for h in hrefs)
+    # Each link asks for a tab of its own (MLflow's pages open blank inside the viewer's frame, which has no
+    # localStorage). The viewer's sandbox does not let a click open one (probed: no new tab), so the page says
+    # where its links work: outside the viewer (docs/browsing.md).
+    for a in driver.find_elements(By.CSS_SELECTOR, "a[data-path]"):
+        assert (a.get_attribute("target"), a.get_attribute("rel")) == ("_blank", "noopener")
+    note = driver.find_element(By.ID, "viewer-note")
+    assert note.is_displayed() and "copy its address into a new tab" in note.text
+    note.screenshot(str(out / "browse_report_links.png"))  # the note itself, where the viewer shows it
+    tabs = list(driver.window_handles)
+    next(a for a in driver.find_elements(By.CSS_SELECTOR, "a[data-path]") if a.text == "compare").click()
+    time.sleep(2)
+    assert driver.window_handles == tabs  # what the note says: the sandbox opens nothing (if MLflow ever allows it,
+    # this fails and the note should go)
     driver.switch_to.default_content()
     close_assistant(driver)
     driver.save_screenshot(str(out / "browse_report.png"))
