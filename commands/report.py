@@ -71,7 +71,7 @@ def pooled(records: list) -> object:
 def compare_grids(args: argparse.Namespace, formats: list[str]) -> int:
     """``auxrl report A B ...``: the grids side by side (dashboards.compare), written to --out."""
     from dashboards.compare import compare, write_comparison
-    from dashboards.report import markdown_table
+    from dashboards.tables import markdown_table
     from orchestrator.tracking.readback import load_experiment
 
     records = [load_experiment(n, tracking_uri=args.tracking_uri, all_runs=args.all_runs) for n in args.experiment]

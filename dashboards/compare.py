@@ -117,7 +117,8 @@ def write_comparison(result: Comparison, records: Sequence[ExperimentRecord], ou
                      formats: Sequence[str] = ("png",)) -> list[str]:
     """compare.csv / .md, the overlaid curves and a self-contained index.html in ``out``; returns its notes
     (what each grid's reader left out, and the cells not in every grid)."""
-    from dashboards.report import DPI, embedded_png, markdown_table, write_csv
+    from dashboards.report import DPI, embedded_png
+    from dashboards.tables import markdown_table, write_csv
 
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "compare.csv", result.rows)
