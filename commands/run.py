@@ -107,13 +107,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         stop_on_signals()  # SIGTERM / SIGHUP end the trial as Ctrl-C does: its run KILLED, with how to resume
 
-        def sink(step: int, metrics) -> None:
-            run.log(step, metrics)
-            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
-                run.flush()  # what precedes a checkpoint is in the store before it is written: a resume misses none
-
-        try:
-            curve = trial.run(sink, progress=not args.no_progress,
+        try:  # what precedes a checkpoint is in the store before it is written: a resume misses none
+            curve = trial.run(run.log, progress=not args.no_progress, before_checkpoint=run.flush,
                               on_evaluation=lambda _trial, _evaluation: run.flush())
         except KeyboardInterrupt as stop:
             by = f"ended by {stop.signal}" if isinstance(stop, Stopped) else "interrupted by the user"

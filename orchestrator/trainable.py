@@ -30,17 +30,9 @@ from orchestrator.checkpoints import name_of, older_checkpoints
 from orchestrator.errors import first_line
 from orchestrator.tracking.schema import Divergence
 from orchestrator.trial_messages import Records, TrialAssignment, TrialReport, TrialStart
-from workers.config import TrialConfig, checkpoint_interval
+from workers.config import TrialConfig, checkpoint_due, checkpoint_interval
 from workers.guards import Diverged
 from workers.trial import CHECKPOINT_FILE, Evaluation, Trial
-
-
-def checkpoint_due(step: int, last: int, every: int | None, total: int) -> bool:
-    """Whether a trial at env step ``step`` saves a checkpoint now: ``every`` env steps (the interval of
-    workers.config.checkpoint_interval) have passed since its last one (at step ``last``: the checkpoint it
-    resumed from, 0 afresh), or it reached its last step ``total``; never at step 0, never without ``every``.
-    The trainable asks at each evaluation (a checkpoint rides on a report)."""
-    return bool(every) and step > 0 and (step - last >= every or step >= total)
 
 
 def run_trial_on_tune(config: dict[str, Any]) -> None:
@@ -53,21 +45,19 @@ def run_trial_on_tune(config: dict[str, Any]) -> None:
     checkpoint = tune.get_checkpoint()
     trial, notes = (Trial(cfg), []) if checkpoint is None else _restored(cfg, checkpoint, segments)
     records: Records = []
-    last_checkpoint = trial.step
     start: TrialStart | None = TrialStart(run_params=trial.run_params, run_tags=trial.run_tags, notes=notes,
                                           resumed_from=trial.step)
 
     def on_evaluation(current: Trial, evaluation: Evaluation) -> None:
-        nonlocal records, last_checkpoint, start
+        nonlocal records, start
         result = TrialReport(env_step=current.step, records=records, eval_return=evaluation.ret,
                              start=start).to_result()
         records, start = [], None
-        if not checkpoint_due(current.step, last_checkpoint, checkpoint_every, cfg.steps):
+        if not checkpoint_due(current.step, current.last_checkpoint, checkpoint_every, cfg.steps):
             tune.report(result)
             return
         with tempfile.TemporaryDirectory() as directory:
             current.save(Path(directory) / CHECKPOINT_FILE, segments=segments)
-            last_checkpoint = current.step
             tune.report(result, checkpoint=tune.Checkpoint.from_directory(directory))
 
     try:

@@ -15,8 +15,8 @@ from orchestrator.tracking.schema import (
     Divergence,
     MachineParams,
 )
-from orchestrator.trainable import checkpoint_due
 from orchestrator.trial_messages import OBJECTIVE, TIME_ATTR, StudyReport, TrialAssignment, TrialReport, TrialStart
+from workers.config import checkpoint_due
 from workers.device import hardware
 from workers.guards import Diverged, check_metrics
 

@@ -44,6 +44,15 @@ def checkpoint_interval(cfg: TrialConfig, every: int | None = None) -> int:
     return int(every or cfg.checkpoint_every or cfg.eval_every)
 
 
+def checkpoint_due(step: int, last: int, every: int | None, total: int) -> bool:
+    """Whether a trial at env step ``step`` saves a checkpoint now: ``every`` env steps (the interval of
+    checkpoint_interval) have passed since its last one (at step ``last``: the checkpoint it resumed
+    from, 0 afresh), or it reached its last step ``total``; never at step 0, never without ``every``.
+    The one rule of auxrl run (asked at every step) and of grids (asked at each evaluation: a
+    checkpoint rides on a report)."""
+    return bool(every) and step > 0 and (step - last >= every or step >= total)
+
+
 class TrialConfig(AgentBlocks):
     """One (env, algo, aux, seed) trial with everything it needs to run. Each registered agent's
     hyperparameters are a block under its name (``td3:``, ``sac:``; workers.agents.AgentBlocks)."""

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from workers.agents import Agent
 from workers.auxiliary import check_objective, parse_objective, probe_batch
-from workers.config import TrialConfig
+from workers.config import TrialConfig, checkpoint_due
 from workers.device import choose_precision, hardware, resolve_device, update_context
 from workers.envs import make_env
 from workers.guards import check_array, check_metrics, check_parameters
@@ -152,6 +152,8 @@ class Trial:
         self.run_tags: dict[str, str] = {"precision_fallback": fallback} if fallback else {}
 
         self.step = 0
+        self.last_checkpoint = 0
+        """The env step of the checkpoint this trial last saved or was restored from (0: none)."""
         self.pretrained = False
         self.curve: list[Evaluation] = []
         self.episode = EpisodeState()
@@ -271,9 +273,11 @@ class Trial:
 
     def run(self, sink: MetricsSink | None = None, *, progress: bool = True,
             on_evaluation: Callable[[Trial, Evaluation], None] | None = None,
+            before_checkpoint: Callable[[], None] | None = None,
             until: int | None = None) -> list[Evaluation]:
         """Train until ``cfg.steps`` (or ``until``, to advance several trials in lockstep); returns
-        the evaluation curve so far (also of earlier, resumed parts)."""
+        the evaluation curve so far (also of earlier, resumed parts). With a ``cfg.checkpoint_dir`` it
+        saves a checkpoint where workers.config.checkpoint_due says, after ``before_checkpoint()``."""
         cfg = self.cfg
         stop = cfg.steps if until is None else min(until, cfg.steps)
         emit = sink or (lambda step, metrics: None)
@@ -314,7 +318,9 @@ class Trial:
                 emit(self.step, metrics)
             if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
                 record_evaluation()
-            if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+            if cfg.checkpoint_dir and checkpoint_due(self.step, self.last_checkpoint, cfg.checkpoint_every, cfg.steps):
+                if before_checkpoint:
+                    before_checkpoint()
                 self.save(Path(cfg.checkpoint_dir) / CHECKPOINT_FILE, segments=Path(cfg.checkpoint_dir) / SEGMENTS)
         bar.update(self.step - bar.n)
         bar.close()
@@ -377,6 +383,7 @@ class Trial:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         save_atomically(self.state_dict(SegmentLog(segments) if segments else None), path, "checkpoint")
+        self.last_checkpoint = self.step
         return path
 
     def load(self, path: str | os.PathLike, *, segments: str | os.PathLike | None = None) -> None:
@@ -385,6 +392,7 @@ class Trial:
         state = torch.load(path, map_location=self.device, weights_only=False)
         where = Path(segments) if segments else Path(path).parent / SEGMENTS
         self.load_state_dict(state, SegmentLog(where))
+        self.last_checkpoint = self.step
 
     @staticmethod
     def checkpoint_step(path: str | os.PathLike) -> int:
