@@ -120,7 +120,7 @@ def test_bf16_updates_run_deterministically(algo):
 def _one_episode_at_a_time(trial: Trial) -> tuple[list[float], list]:
     """The oracle: each evaluation episode alone, one actor forward per step (as before batching)."""
     from workers.envs import make_env
-    from workers.trial import SeedStream, reset_seed
+    from workers.seeding import SeedStream, reset_seed
 
     env = make_env(trial.cfg.env)[0]
     returns_, successes = [], []

@@ -8,20 +8,16 @@ environment steps, warm-up included; only agent updates count as training steps,
 environment step is one training step. Evaluations run at step 0, every ``eval_every`` steps
 and at the last step.
 
-Resuming is exact: a checkpoint holds networks, targets, optimisers, temperature, OFENet, the
-buffer, every RNG and counter, and the actions of the episode in progress, which are replayed
-on a freshly reset environment (reset seeds are derived from (seed, episode index)), so the
-environment is back in the same state without pickling simulator internals.
+Three rooms: this loop; its evaluation (workers.evaluation: episodes stepped together); its
+checkpoint state (workers.trial_checkpoints: resuming is exact, the episode in progress replayed). The
+learners own their targets and losses (workers.learners, workers.ofenet.AuxLearner).
 """
 
 from __future__ import annotations
 
-import enum
 import logging
-import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,65 +29,25 @@ from workers.auxiliary import check_objective, parse_objective, probe_batch
 from workers.config import TrialConfig, checkpoint_due
 from workers.device import choose_precision, hardware, resolve_device, update_context
 from workers.envs import make_env
+from workers.evaluation import Evaluation, Evaluator
 from workers.guards import check_array, check_metrics, check_parameters
 from workers.her import HerReplayBuffer
 from workers.learners import build_learners
 from workers.ofenet import AuxLearner, Features, OFENet
-from workers.replay import Need, ReplayBuffer, SegmentLog, save_atomically
+from workers.replay import Need, ReplayBuffer
+from workers.seeding import SeedStream, reset_seed
+from workers.trial_checkpoints import CHECKPOINT_FILE, SEGMENTS, EpisodeState, TrialCheckpoints
 
 log = logging.getLogger(__name__)
-
-CHECKPOINT_FILE = "checkpoint.pt"
-SEGMENTS = "replay"  # beside a trial's own checkpoint: the buffer's append-only segments (workers/replay.py)
-
-
-EVAL_BATCH = 20  # evaluation episodes stepped together (environments kept for it)
-
-
-class SeedStream(enum.IntEnum):
-    """The independent random streams one ``seed`` feeds (``reset_seed(seed, stream, ...)``)."""
-
-    TRAIN_RESET = 0  # training episode resets (and the episode index)
-    EVAL_RESET = 1  # evaluation resets: apart from training, so evaluation never shifts training
-    WARMUP_ACTIONS = 2  # the random policy of the warm-up
-    REPLAY = 3  # replay sampling (and HER's relabelling)
 
 MetricsSink = Callable[[int, dict[str, float]], None]
 """Receives (env step, metrics) for every train/aux/time report and every evaluation."""
 
 
-def reset_seed(seed: int, *stream: int) -> int:
-    return int(np.random.SeedSequence([seed, *stream]).generate_state(1)[0])
+class Trial(TrialCheckpoints):
+    """One trial: built from its config and run to its last step; saved and restored by its checkpoint
+    half (workers.trial_checkpoints.TrialCheckpoints)."""
 
-
-@dataclass
-class Evaluation:
-    step: int
-    ret: float
-    success_rate: float | None
-    """Fraction of episodes whose last step reports is_success (goal envs)."""
-    length: float
-    success_any: float | None = None
-    """Fraction of episodes with is_success at any step."""
-
-    def metrics(self) -> dict[str, float]:
-        out = {"eval/return": self.ret, "eval/episode_length": self.length}
-        if self.success_rate is not None:
-            out["eval/success_rate"] = self.success_rate
-            out["eval/success_any"] = self.success_any
-        return out
-
-
-@dataclass
-class EpisodeState:
-    """The training episode in progress, enough to rebuild the environment's state."""
-
-    index: int = 0
-    actions: list[np.ndarray] = field(default_factory=list)
-    ret: float = 0.0
-
-
-class Trial:
     def __init__(self, cfg: TrialConfig):
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
@@ -101,7 +57,6 @@ class Trial:
         if cfg.score_name != "return" and not self.info.goal_env:
             self.env.close()
             raise ValueError(f"score {cfg.score_name}: {cfg.env} reports no success; score it by return")
-        self.eval_envs: list = []  # made at the first evaluation, EVAL_BATCH at most
         self.rng = np.random.default_rng(reset_seed(cfg.seed, SeedStream.WARMUP_ACTIONS))
         space = self.env.action_space
         self.act_low, self.act_high = space.low.astype(np.float32), space.high.astype(np.float32)
@@ -159,13 +114,14 @@ class Trial:
         self.episode = EpisodeState()
         self._sums: dict[str, float] = {}
         self._counts: dict[str, int] = {}
-        self.obs = self._reset_episode()
+        self.obs = self.reset_episode()
+        self.evaluator = Evaluator(cfg, self.to_env_action)
 
     def modules(self) -> dict[str, torch.nn.Module | torch.Tensor]:
         """Every network and learned tensor of the trial (what a parameter check walks)."""
         return self.learners.modules()
 
-    def _reset_episode(self) -> np.ndarray:
+    def reset_episode(self) -> np.ndarray:
         obs, _ = self.env.reset(seed=reset_seed(self.cfg.seed, SeedStream.TRAIN_RESET, self.episode.index))
         return obs
 
@@ -215,7 +171,7 @@ class Trial:
         if terminated or truncated:
             self._accumulate({"train/episode_return": self.episode.ret})
             self.episode = EpisodeState(index=self.episode.index + 1)
-            next_obs = self._reset_episode()
+            next_obs = self.reset_episode()
         self.obs = next_obs
 
     def _train_step(self) -> None:
@@ -230,46 +186,8 @@ class Trial:
             self._accumulate(self.agent.update(agent_batch))
 
     def evaluate(self) -> Evaluation:
-        """``eval_episodes`` deterministic episodes, up to EVAL_BATCH of them stepping together with
-        one batched actor forward per step. Episode ``ep`` resets from the same seed, and its
-        return is summed in the same order, as one-at-a-time evaluation would."""
-        n = self.cfg.eval_episodes
-        while len(self.eval_envs) < min(n, EVAL_BATCH):
-            self.eval_envs.append(make_env(self.cfg.env, self.cfg.make_kwargs)[0])
-        episodes = [result for first in range(0, n, EVAL_BATCH)
-                    for result in self._evaluate_together(range(first, min(first + EVAL_BATCH, n)))]
-        returns, lengths, last, anywhere = zip(*episodes, strict=True)
-        goal = last[0] is not None  # is_success reported: scored at the last step (paper Sect. 4.3)
-        return Evaluation(
-            step=self.step, ret=float(np.mean(returns)), length=float(np.mean(lengths)),
-            success_rate=float(np.mean(last)) if goal else None,
-            success_any=float(np.mean(anywhere)) if goal else None,
-        )
-
-    def _evaluate_together(self, episodes: range) -> list[tuple[float, int, float | None, float]]:
-        """(return, length, success at the last step or None, success at any step) per episode."""
-        envs = self.eval_envs[:len(episodes)]
-        obs = [env.reset(seed=reset_seed(self.cfg.seed, SeedStream.EVAL_RESET, ep))[0]
-               for env, ep in zip(envs, episodes, strict=True)]
-        ret, length = [0.0] * len(envs), [0] * len(envs)
-        last: list[float | None] = [None] * len(envs)
-        anywhere = [False] * len(envs)
-        active = list(range(len(envs)))
-        while active:
-            actions = self.agent.policy(np.stack([obs[i] for i in active]))
-            check_array(self.step, "evaluation action", actions)
-            running = []
-            for i, action in zip(active, actions, strict=True):
-                obs[i], reward, terminated, truncated, info = envs[i].step(self.to_env_action(action))
-                ret[i] += float(reward)
-                length[i] += 1
-                anywhere[i] = anywhere[i] or bool(info.get("is_success", False))
-                if terminated or truncated:
-                    last[i] = float(info["is_success"]) if "is_success" in info else None
-                else:
-                    running.append(i)
-            active = running
-        return [(ret[i], length[i], last[i], float(anywhere[i])) for i in range(len(envs))]
+        """The agent's deterministic policy evaluated now (workers.evaluation)."""
+        return self.evaluator.evaluate(self.step, self.agent.policy)
 
     def run(self, sink: MetricsSink | None = None, *, progress: bool = True,
             on_evaluation: Callable[[Trial, Evaluation], None] | None = None,
@@ -326,84 +244,9 @@ class Trial:
         bar.close()
         return self.curve
 
-    def state_dict(self, segments: SegmentLog | None = None) -> dict:
-        """The whole trial state; with ``segments`` the buffer's transitions go to that log (only those
-        added since its last checkpoint) and the state names the segments it needs."""
-        return {
-            "config": self.cfg.model_dump(mode="json"),
-            "step": self.step,
-            "pretrained": self.pretrained,
-            "curve": [vars(e) for e in self.curve],
-            "episode": {"index": self.episode.index, "ret": self.episode.ret,
-                        "actions": np.asarray(self.episode.actions, dtype=np.float32)},
-            "obs": self.obs,
-            "metric_sums": (dict(self._sums), dict(self._counts)),
-            "agent": self.agent.state_dict(),
-            "aux": self.aux_learner.state_dict() if self.aux_learner else None,
-            "buffer": self.buffer.state_dict(segments),
-            "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
-                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
-        }
-
-    def load_state_dict(self, state: dict, segments: SegmentLog | None = None) -> None:
-        saved = TrialConfig.model_validate(state["config"])
-        for key in ("env", "algo", "aux", "seed"):
-            if getattr(saved, key) != getattr(self.cfg, key):
-                raise ValueError(f"checkpoint is of another trial: {key} {getattr(saved, key)!r} "
-                                 f"!= {getattr(self.cfg, key)!r}")
-        self.step, self.pretrained = int(state["step"]), bool(state["pretrained"])
-        self.curve = [Evaluation(**e) for e in state["curve"]]
-        self._sums, self._counts = (dict(d) for d in state["metric_sums"])
-        self.agent.load_state_dict(state["agent"])
-        if self.aux_learner is not None:
-            self.aux_learner.load_state_dict(state["aux"])
-        self.buffer.load_state_dict(state["buffer"], segments)
-        rng = state["rng"]
-        self.rng.bit_generator.state = rng["numpy"]
-        torch.set_rng_state(rng["torch"])
-        if rng["cuda"] is not None and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(rng["cuda"])
-        self._restore_episode(state["episode"], state["obs"])
-
-    def _restore_episode(self, episode: dict, obs: np.ndarray) -> None:
-        self.episode = EpisodeState(index=int(episode["index"]), ret=float(episode["ret"]))
-        self.obs = self._reset_episode()
-        for action in episode["actions"]:
-            self.obs, *_ = self.env.step(self.to_env_action(action))
-            self.episode.actions.append(action)
-        if not np.allclose(self.obs, obs, atol=1e-5):
-            log.warning("replaying the episode in progress did not reproduce its observation: "
-                        "the environment is not deterministic; the resumed run continues from here")
-
-    def save(self, path: str | os.PathLike, *, segments: str | os.PathLike | None = None) -> Path:
-        """Write the whole trial state atomically (a crash mid-write leaves the last one intact). With
-        ``segments`` (a directory that outlives the checkpoint) the buffer is written there in
-        append-only segments: each checkpoint adds only the transitions since the previous one."""
-        check_parameters(self.step, self.modules())  # a checkpoint never holds a diverged trial
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        save_atomically(self.state_dict(SegmentLog(segments) if segments else None), path, "checkpoint")
-        self.last_checkpoint = self.step
-        return path
-
-    def load(self, path: str | os.PathLike, *, segments: str | os.PathLike | None = None) -> None:
-        """Restore a checkpoint; a segmented one reads its buffer from ``segments`` (default: the
-        ``replay`` directory beside the checkpoint file, where ``run`` puts it)."""
-        state = torch.load(path, map_location=self.device, weights_only=False)
-        where = Path(segments) if segments else Path(path).parent / SEGMENTS
-        self.load_state_dict(state, SegmentLog(where))
-        self.last_checkpoint = self.step
-
-    @staticmethod
-    def checkpoint_step(path: str | os.PathLike) -> int:
-        """The env step a checkpoint file was taken at (read without building a trial; any error of
-        an unreadable file is raised)."""
-        return int(torch.load(path, map_location="cpu", weights_only=False, mmap=True)["step"])
-
     def close(self) -> None:
         self.env.close()
-        for env in self.eval_envs:
-            env.close()
+        self.evaluator.close()
 
 
 def run_trial(cfg: TrialConfig, sink: MetricsSink | None = None, *, progress: bool = True) -> list[Evaluation]:

@@ -1,0 +1,95 @@
+"""A trial's evaluation: deterministic episodes stepped together, scored by return and by success.
+
+Episode ``ep`` of every evaluation resets from the same seed (workers.seeding, apart from training),
+and its return is summed in the same order as one-at-a-time evaluation would, so stepping up to
+EVAL_BATCH episodes together with one batched actor forward per step changes no number.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from workers.config import TrialConfig
+from workers.envs import make_env
+from workers.guards import check_array
+from workers.seeding import SeedStream, reset_seed
+
+EVAL_BATCH = 20  # evaluation episodes stepped together (environments kept for it)
+
+Policy = Callable[[np.ndarray], np.ndarray]
+"""Deterministic actions (agent units) for a batch of observations."""
+
+
+@dataclass
+class Evaluation:
+    step: int
+    ret: float
+    success_rate: float | None
+    """Fraction of episodes whose last step reports is_success (goal envs)."""
+    length: float
+    success_any: float | None = None
+    """Fraction of episodes with is_success at any step."""
+
+    def metrics(self) -> dict[str, float]:
+        out = {"eval/return": self.ret, "eval/episode_length": self.length}
+        if self.success_rate is not None:
+            out["eval/success_rate"] = self.success_rate
+            out["eval/success_any"] = self.success_any
+        return out
+
+
+class Evaluator:
+    """Runs one trial's evaluations; keeps its environments (EVAL_BATCH at most, made at the first)."""
+
+    def __init__(self, cfg: TrialConfig, to_env_action: Callable[[np.ndarray], np.ndarray]):
+        self.cfg = cfg
+        self.to_env_action = to_env_action
+        self.envs: list = []
+
+    def evaluate(self, step: int, policy: Policy) -> Evaluation:
+        """``eval_episodes`` deterministic episodes of ``policy`` at env step ``step``."""
+        n = self.cfg.eval_episodes
+        while len(self.envs) < min(n, EVAL_BATCH):
+            self.envs.append(make_env(self.cfg.env, self.cfg.make_kwargs)[0])
+        episodes = [result for first in range(0, n, EVAL_BATCH)
+                    for result in self._together(step, policy, range(first, min(first + EVAL_BATCH, n)))]
+        returns, lengths, last, anywhere = zip(*episodes, strict=True)
+        goal = last[0] is not None  # is_success reported: scored at the last step (paper Sect. 4.3)
+        return Evaluation(
+            step=step, ret=float(np.mean(returns)), length=float(np.mean(lengths)),
+            success_rate=float(np.mean(last)) if goal else None,
+            success_any=float(np.mean(anywhere)) if goal else None,
+        )
+
+    def _together(self, step: int, policy: Policy, episodes: range) -> list[tuple[float, int, float | None, float]]:
+        """(return, length, success at the last step or None, success at any step) per episode."""
+        envs = self.envs[:len(episodes)]
+        obs = [env.reset(seed=reset_seed(self.cfg.seed, SeedStream.EVAL_RESET, ep))[0]
+               for env, ep in zip(envs, episodes, strict=True)]
+        ret, length = [0.0] * len(envs), [0] * len(envs)
+        last: list[float | None] = [None] * len(envs)
+        anywhere = [False] * len(envs)
+        active = list(range(len(envs)))
+        while active:
+            actions = policy(np.stack([obs[i] for i in active]))
+            check_array(step, "evaluation action", actions)
+            running = []
+            for i, action in zip(active, actions, strict=True):
+                obs[i], reward, terminated, truncated, info = envs[i].step(self.to_env_action(action))
+                ret[i] += float(reward)
+                length[i] += 1
+                anywhere[i] = anywhere[i] or bool(info.get("is_success", False))
+                if terminated or truncated:
+                    last[i] = float(info["is_success"]) if "is_success" in info else None
+                else:
+                    running.append(i)
+            active = running
+        return [(ret[i], length[i], last[i], float(anywhere[i])) for i in range(len(envs))]
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+        self.envs = []
