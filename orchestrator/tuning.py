@@ -146,6 +146,8 @@ def baseline_spec_text(spec_text: str, spec: GridSpec, cells_: list[TrialConfig]
     data["grid"] = [{"env": [c.env], "algo": [c.algo], "aux": ["none"], "seed": list(spec.tune.seeds), "her": [c.her]}
                     for c in cells_]
     data.setdefault("execution", {})["storage_path"] = str(spec.storage_root / "tune-baselines")
+    if spec.plugins:  # those --plugin gave as well as the spec's: the baseline trials need them as the studies do
+        data["plugins"] = list(spec.plugins)
     return yaml.safe_dump(data, sort_keys=False)
 
 

@@ -156,6 +156,43 @@ def test_a_grid_with_plugins_records_them_and_resumes_only_with_them(tmp_path, l
     assert "ddpg: no rates measured, priced as td3's" in capsys.readouterr().out
 
 
+def test_auxrl_tune_searches_a_plugin_task_under_a_plugin_agent(tmp_path, monkeypatch, capsys):
+    """``auxrl tune --plugin``: the study's trials run on Ray workers, which import the plugins from the job's
+    runtime_env; the baseline it runs first, the study and its trials all record the plugins' code."""
+    import ray
+
+    monkeypatch.chdir(tmp_path)
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(textwrap.dedent(f"""\
+        name: tp
+        grid: {{env: [Pendulum-v1], algo: [ddpg], aux: [fsp3], seed: [0]}}
+        train: {{steps: 300, eval_every: 150, eval_episodes: 1, warmup_steps: 100, pretrain_steps: 10, batch_size: 32}}
+        ddpg: {{hidden: [32, 32]}}
+        tune: {{n_trials: 2, seeds: [0], space: {{units: [4, 8]}}, asha: {{grace_period: 150}}}}
+        execution: {{storage_path: {tmp_path / "ray"}}}
+        """))
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    try:
+        code = cli.main(["tune", str(spec), "--tracking-uri", uri, *(f"--plugin={m}" for m in EXAMPLES)])
+    finally:
+        ray.shutdown()
+    assert code == 0, capsys.readouterr().err
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("tp").experiment_id])
+    kinds = {}
+    for run in runs:
+        kinds.setdefault(run.data.tags.get("auxrl.kind"), []).append(run)
+    assert len(kinds["study"]) == 1 and len(kinds["tuning-trial"]) == 2
+    baseline, = (r for r in kinds["trial"] if r.data.tags["aux"] == "none")  # ddpg's baseline, run first
+    assert baseline.info.status == "FINISHED" and baseline.data.tags["algo"] == "ddpg"
+    for run in [*kinds["study"], *kinds["tuning-trial"], baseline]:
+        assert run.data.tags["auxrl.plugins"].startswith("examples.kstep_forward sha256:"), run.data.tags
+        assert run.data.tags["auxrl.plugins"].endswith(", examples.ddpg 1.0")
+    assert {r.data.tags["study"] for r in kinds["tuning-trial"]} == {"tp.Pendulum-v1.ddpg.fsp3"}
+    assert all(math.isfinite(r.data.metrics["objective"]) for r in kinds["tuning-trial"])
+    assert "units:" in (tmp_path / "tp.best.yaml").read_text()
+
+
 # --- bad plugins -----------------------------------------------------------------------------------------------
 GOOD_TASK = """
 from workers.auxiliary import AuxTask, register_task
