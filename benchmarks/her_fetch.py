@@ -56,10 +56,10 @@ def main() -> None:
         print(throughput(algo, aux, int(steps)))
         return
 
-    cells = list(itertools.product(["td3", "sac"], args.seeds))
+    trials = list(itertools.product(["td3", "sac"], args.seeds))
     with ProcessPoolExecutor(args.jobs) as pool:
         futures = [pool.submit(learn, algo, seed, args.steps, args.eval_every, args.eval_episodes, args.warmup_steps)
-                   for algo, seed in cells]
+                   for algo, seed in trials]
         results = [f.result() for f in futures]
     steps = [s for s, _ in results[0]["curve"]]
     print(f"\nFetchReachDense-v4 + HER, success rate over {args.eval_episodes} episodes "

@@ -53,10 +53,10 @@ def main() -> None:
     args = parser.parse_args()
     print(machine(), flush=True)
 
-    cells = list(itertools.product(args.algos, args.aux, args.seeds))
+    trials = list(itertools.product(args.algos, args.aux, args.seeds))
     with ProcessPoolExecutor(args.jobs) as pool:
         futures = [pool.submit(one, a, x, s, args.steps, args.eval_every, args.eval_episodes, tuple(args.plugin))
-                   for a, x, s in cells]
+                   for a, x, s in trials]
         results = [f.result() for f in futures]
 
     print(f"\nPendulum-v1, {args.steps} steps, eval every {args.eval_every} over {args.eval_episodes} episodes")

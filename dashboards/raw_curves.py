@@ -99,7 +99,7 @@ def read_record(directory: Path, experiment: str | None = None) -> ExperimentRec
 
 def same_numbers(a: Sequence[dict], b: Sequence[dict], *, rel: float = 1e-9) -> list[str]:
     """Where two tables of the same shape differ (numbers within ``rel``, anything else exactly), as lines;
-    empty when they agree. Cells are compared as the CSV writes them: text."""
+    empty when they agree. Values are compared as the CSV writes them: text."""
     if len(a) != len(b):
         return [f"{len(a)} rows against {len(b)}"]
     out = []

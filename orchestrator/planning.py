@@ -43,16 +43,16 @@ def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
 
 def footprints(spec: GridSpec) -> dict[str, Footprint]:
     """Each trial's memory and checkpoint size (orchestrator.costs) from its env's dims: computed once per
-    distinct cell (trials that differ only in their seed share it), so a large grid answers in seconds."""
+    distinct config but for the seed (a cell's seeds share it), so a large grid answers in seconds."""
     out: dict[str, Footprint] = {}
-    cells: dict[str, Footprint] = {}
+    by_config: dict[str, Footprint] = {}
     for cfg in spec.trials():
-        cell = cfg.model_copy(update={"seed": 0}).model_dump_json()
-        if cell not in cells:
+        unseeded = cfg.model_copy(update={"seed": 0}).model_dump_json()
+        if unseeded not in by_config:
             info = env_info(cfg.env, cfg.make_kwargs)
-            cells[cell] = footprint(cfg, info.obs_dim, info.act_dim, cfg.target_dim(info),
-                                    checkpoint_interval(cfg, spec.execution.checkpoint_every))
-        out[cfg.key] = cells[cell]
+            by_config[unseeded] = footprint(cfg, info.obs_dim, info.act_dim, cfg.target_dim(info),
+                                            checkpoint_interval(cfg, spec.execution.checkpoint_every))
+        out[cfg.key] = by_config[unseeded]
     return out
 
 

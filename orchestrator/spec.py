@@ -286,9 +286,9 @@ class GridSpec(_SpecBlocks):
 
     def _expand(self) -> list[TrialConfig]:
         out = []
-        cells = (cell for axes in self.blocks
-                 for cell in itertools.product(axes.env, axes.algo, axes.her, axes.aux, axes.seed))
-        for env, algo, her, aux, seed in cells:
+        points = (point for axes in self.blocks  # a trial's point on the axes: a cell and a seed
+                  for point in itertools.product(axes.env, axes.algo, axes.her, axes.aux, axes.seed))
+        for env, algo, her, aux, seed in points:
             override = self.overrides.get(env) or Override()
             blocks = [algo, *(name for name in (*self.given_blocks(), *override.given_blocks()) if name != algo)]
             merged = {"ofenet": {**_agent_fields(self.ofenet), **_agent_fields(override.ofenet)},
