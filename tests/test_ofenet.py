@@ -132,12 +132,13 @@ def test_the_auxiliary_loss_is_logged_beside_the_loss_of_predicting_the_mean():
     obs, act = torch.randn(64, 3), torch.randn(64, 1)
     learner = AuxLearner(OFENet(3, 1, 3, layers=2, units=10, cfg=OFENetConfig()), OFENetConfig())
     target = torch.cat([obs[:, :2] * 3.0, torch.full((64, 1), -0.2)], dim=1)
-    metrics = learner.update(obs, act, target)
+    metrics = {k: float(v) for k, v in learner.update(obs, act, target).items()}  # 0-d tensors: read here
     assert metrics["aux/target_var"] == pytest.approx(target.var(dim=0, unbiased=False).mean().item())
     assert metrics["aux/target_var"] == pytest.approx((obs[:, :2] * 3).var(dim=0, unbiased=False).sum().item() / 3)
     constant = AuxLearner(OFENet(3, 1, 1, layers=2, units=10, cfg=OFENetConfig()), OFENetConfig(),
                           objective=parse_objective("rwp"), target_dim=3)
-    assert constant.update(obs, act, torch.full((64, 1), -0.2))["aux/target_var"] == pytest.approx(0.0, abs=1e-12)
+    constant_var = float(constant.update(obs, act, torch.full((64, 1), -0.2))["aux/target_var"])
+    assert constant_var == pytest.approx(0.0, abs=1e-12)
     combo = AuxLearner(OFENet(3, 1, 4, layers=2, units=10, cfg=OFENetConfig()), OFENetConfig(),
                        objective=parse_objective("fsp+0.5*rwp"), target_dim=3)
     reward = torch.randn(64, 1)
@@ -243,8 +244,8 @@ def test_compiled_training_pass_matches_the_eager_one():
     compiled = AuxLearner(compiled_net, OFENetConfig(), compile=True)
     for _ in range(3):
         obs, act, target = torch.randn(64, 17), torch.randn(64, 6), torch.randn(64, 17)
-        a = eager.update(obs, act, target)["aux/loss"]
-        b = compiled.update(obs, act, target)["aux/loss"]
+        a = float(eager.update(obs, act, target)["aux/loss"])
+        b = float(compiled.update(obs, act, target)["aux/loss"])
         assert b == pytest.approx(a, rel=1e-4)
     # Adam's first steps move each weight by about lr * sign(gradient): where a gradient is near zero,
     # rounding can flip its sign, so the weights agree to a few learning rates (3e-4), not to 1e-5.

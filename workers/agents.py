@@ -21,6 +21,7 @@ from pydantic import BaseModel, PrivateAttr, ValidationError, model_serializer, 
 from workers.registry import check_new_name, origin
 from workers.replay import Batch
 from workers.strict import StrictModel
+from workers.tallies import Metrics
 
 
 class Agent(Protocol):
@@ -32,8 +33,9 @@ class Agent(Protocol):
         """Deterministic actions for a batch of observations (evaluation)."""
         ...
 
-    def update(self, batch: Batch) -> dict[str, float]:
-        """One training step; its metrics, namespaced (``train/critic_loss``)."""
+    def update(self, batch: Batch) -> Metrics:
+        """One training step; its metrics, namespaced (``train/critic_loss``): 0-d tensors, detached (read
+        on the host once per report, workers.tallies; floats are accepted too)."""
         ...
 
     def state_dict(self) -> dict: ...

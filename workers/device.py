@@ -7,6 +7,7 @@ import contextlib
 import copy
 import logging
 import math
+import os
 import platform
 from collections.abc import Callable
 from functools import cache
@@ -64,9 +65,17 @@ def cpu_has_bf16() -> bool:
     return cpu_isa() != "none"
 
 
+@cache
+def cpu_vector_isa() -> str:
+    """The CPU's widest fp32 vector ISA: ``avx512f``, ``avx2``, ``avx`` or ``sse`` (what fp32 matmuls run on)."""
+    flags = set(_cpuinfo().split())
+    return next((isa for isa in ("avx512f", "avx2", "avx") if isa in flags), "sse")
+
+
 def machine() -> str:
     """One line naming the machine a benchmark ran on: its figures hold for that CPU kind only."""
-    return f"machine: {cpu_model()}, bf16 ISA {cpu_isa()}, torch {torch.__version__}"
+    return (f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, vector ISA {cpu_vector_isa()}, bf16 ISA "
+            f"{cpu_isa()}, torch {torch.__version__}")
 
 
 def hardware(device: torch.device) -> dict[str, str]:
@@ -156,9 +165,9 @@ def _probe_steps(learners: Learners, batch: Batch, precision: str, device: torch
         torch.manual_seed(0)
         for _ in range(2):
             with context():
-                metrics = aux.learn(batch) if aux is not None else {}
+                metrics = dict(aux.learn(batch)) if aux is not None else {}
                 metrics |= agent.update(batch)
-            steps.append(metrics)
+            steps.append({k: float(v) for k, v in metrics.items()})
         try:
             check_parameters(0, learners.modules())
             steps[1]["parameters"] = 0.0

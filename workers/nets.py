@@ -57,7 +57,7 @@ def autocast_once(x: torch.Tensor) -> torch.Tensor:
 
 
 def critic_step(critic: TwinQ, optimizer: torch.optim.Optimizer, z_oa: torch.Tensor,
-                target_q: torch.Tensor) -> dict[str, float]:
+                target_q: torch.Tensor) -> dict[str, torch.Tensor]:
     """One clipped-double-Q critic update (both heads regress the same target), shared by TD3
     and SAC; returns its metrics."""
     q1, q2 = critic(z_oa)
@@ -65,7 +65,7 @@ def critic_step(critic: TwinQ, optimizer: torch.optim.Optimizer, z_oa: torch.Ten
     optimizer.zero_grad(set_to_none=True)
     backward(loss)
     optimizer.step()
-    return {"train/critic_loss": loss.item(), "train/q": q1.mean().item()}
+    return {"train/critic_loss": loss.detach(), "train/q": q1.detach().mean()}
 
 
 def backward(loss: torch.Tensor, inputs: list[torch.Tensor] | None = None) -> None:

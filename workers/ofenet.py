@@ -272,11 +272,11 @@ class AuxLearner:
             self._forward, self._compiled = self.net.forward, False
             return self._forward(obs, act)
 
-    def learn(self, batch: Batch) -> dict[str, float]:
+    def learn(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One auxiliary step on a sampled batch: its objective's target for the batch, then ``update``."""
         return self.update(batch.obs, batch.act, self.objective.target(batch, self.target_dim))
 
-    def update(self, obs: torch.Tensor, act: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+    def update(self, obs: torch.Tensor, act: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
         """One auxiliary step with batch statistics (training-mode BatchNorm), then back to eval mode."""
         self.net.train()
         prediction = self._predict(obs, act)
@@ -293,8 +293,8 @@ class AuxLearner:
                 spread, spreads = target.var(dim=0, unbiased=False).mean(), {}
             else:
                 spread, spreads = self.objective.mean_loss(target, self.target_dim)
-        return {"aux/loss": loss.item(), **{f"aux/loss/{name}": part.item() for name, part in parts.items()},
-                "aux/target_var": spread.item(), **{f"aux/target_var/{name}": v.item() for name, v in spreads.items()}}
+        return {"aux/loss": loss.detach(), **{f"aux/loss/{name}": part.detach() for name, part in parts.items()},
+                "aux/target_var": spread, **{f"aux/target_var/{name}": v for name, v in spreads.items()}}
 
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}

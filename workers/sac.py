@@ -115,9 +115,9 @@ class SAC:
             mu, _ = self.actor(self.features.z_o(torch.as_tensor(obs, device=self.device)))
             return torch.tanh(mu).cpu().numpy()
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         cfg = self.cfg
-        metrics: dict[str, float] = {}
+        metrics: dict[str, torch.Tensor] = {}
         with self.features.agent_view():
             alpha = self.alpha
             with torch.no_grad():
@@ -138,14 +138,14 @@ class SAC:
                 # Only actor gradients: no critic or OFENet weight gradient is computed at all.
                 backward(actor_loss, inputs=list(self.actor.parameters()))
                 self.actor_optimizer.step()
-                metrics["train/actor_loss"] = actor_loss.item()
-                metrics["train/entropy"] = -log_prob.mean().item()
+                metrics["train/actor_loss"] = actor_loss.detach()
+                metrics["train/entropy"] = -log_prob.detach().mean()
                 if cfg.autotune:
                     alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
                     self.alpha_optimizer.zero_grad(set_to_none=True)
                     backward(alpha_loss, inputs=[self.log_alpha])
                     self.alpha_optimizer.step()
-                metrics["train/alpha"] = self.alpha.item()
+                metrics["train/alpha"] = self.alpha.detach()
             if self.updates % cfg.target_freq == 0:
                 soft_update(self.critic_target, self.critic, cfg.tau)
         return metrics

@@ -67,9 +67,9 @@ class TD3:
         with self.features.agent_view():
             return self.actor(self.features.z_o(torch.as_tensor(obs, device=self.device))).cpu().numpy()
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         cfg = self.cfg
-        metrics: dict[str, float] = {}
+        metrics: dict[str, torch.Tensor] = {}
         with self.features.agent_view():
             with torch.no_grad():
                 z_o, z_next, z_both = self.features.z_o_pair(batch.obs, batch.next_obs)
@@ -90,7 +90,7 @@ class TD3:
                 self.actor_optimizer.step()
                 soft_update(self.critic_target, self.critic, cfg.tau)
                 soft_update(self.actor_target, self.actor, cfg.tau)
-                metrics["train/actor_loss"] = actor_loss.item()
+                metrics["train/actor_loss"] = actor_loss.detach()
         return metrics
 
     def modules(self) -> dict[str, nn.Module]:

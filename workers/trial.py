@@ -36,6 +36,7 @@ from workers.learners import build_learners
 from workers.ofenet import AuxLearner, Features, OFENet
 from workers.replay import Need, ReplayBuffer
 from workers.seeding import SeedStream, reset_seed
+from workers.tallies import Metrics, Tally
 from workers.trial_checkpoints import CHECKPOINT_FILE, SEGMENTS, EpisodeState, TrialCheckpoints
 
 log = logging.getLogger(__name__)
@@ -112,8 +113,8 @@ class Trial(TrialCheckpoints):
         self.pretrained = False
         self.curve: list[Evaluation] = []
         self.episode = EpisodeState()
-        self._sums: dict[str, float] = {}
-        self._counts: dict[str, int] = {}
+        self.tally = Tally(eager=self.device.type != "cuda")
+        """The training metrics since the last report (on a GPU kept there: no host sync per step)."""
         self.obs = self.reset_episode()
         self.evaluator = Evaluator(cfg, self.to_env_action)
 
@@ -137,24 +138,16 @@ class Trial(TrialCheckpoints):
             return self.rng.uniform(-1.0, 1.0, size=self.info.act_dim).astype(np.float32)
         return (self.rng.uniform(self.act_low, self.act_high) / self.max_action).astype(np.float32)
 
-    def _accumulate(self, metrics: dict[str, float]) -> None:
-        check_metrics(self.step, metrics)
-        for k, v in metrics.items():
-            self._sums[k] = self._sums.get(k, 0.0) + v
-            self._counts[k] = self._counts.get(k, 0) + 1
-
-    def _drain(self) -> dict[str, float]:
-        out = {k: self._sums[k] / self._counts[k] for k in self._sums}
-        self._sums, self._counts = {}, {}
-        return out
+    def _accumulate(self, metrics: Metrics) -> None:
+        self.tally.add(self.step, metrics)
 
     def _pretrain(self) -> dict[str, float]:
         """OFENet pre-training on the warm-up data (reference code: one update per warm-up step)."""
-        losses = [self.aux_learner.learn(self.buffer.sample(self.cfg.batch))["aux/loss"]
-                  for _ in range(self.cfg.pretrain)]
-        metrics = {"aux/pretrain_loss": float(np.mean(losses))} if losses else {}
-        check_metrics(self.step, metrics)
-        return metrics
+        losses = Tally(eager=False)  # read once, at the end
+        for _ in range(self.cfg.pretrain):
+            loss = self.aux_learner.learn(self.buffer.sample(self.cfg.batch))["aux/loss"]
+            losses.add(self.step, {"aux/pretrain_loss": loss})
+        return losses.drain(self.step)
 
     def _env_step(self) -> None:
         if self.step < self.cfg.warmup:
@@ -229,7 +222,7 @@ class Trial(TrialCheckpoints):
             if self.step % cfg.log_every == 0:
                 check_parameters(self.step, self.modules())
                 now = time.perf_counter()
-                metrics = self._drain()
+                metrics = self.tally.drain(self.step)
                 if tick_step >= cfg.warmup:  # a training rate only: the interval holds no warm-up step
                     metrics["time/steps_per_sec"] = (self.step - tick_step) / max(now - tick, 1e-9)
                 tick, tick_step = now, self.step

@@ -40,7 +40,7 @@ class EpisodeState:
 
 class TrialCheckpoints:
     """The checkpoint half of workers.trial.Trial (a mixin): its state as a dict, saved atomically, read back.
-    It reads and sets the trial's cfg, step, pretrained, curve, episode, obs, metric sums, agent, aux
+    It reads and sets the trial's cfg, step, pretrained, curve, episode, obs, tally, agent, aux
     learner, buffer, rng, env and device, and keeps ``last_checkpoint``."""
 
     def state_dict(self, segments: SegmentLog | None = None) -> dict:
@@ -54,7 +54,7 @@ class TrialCheckpoints:
             "episode": {"index": self.episode.index, "ret": self.episode.ret,
                         "actions": np.asarray(self.episode.actions, dtype=np.float32)},
             "obs": self.obs,
-            "metric_sums": (dict(self._sums), dict(self._counts)),
+            "metric_sums": self.tally.state(),
             "agent": self.agent.state_dict(),
             "aux": self.aux_learner.state_dict() if self.aux_learner else None,
             "buffer": self.buffer.state_dict(segments),
@@ -71,7 +71,7 @@ class TrialCheckpoints:
                                  f"!= {getattr(self.cfg, key)!r}")
         self.step, self.pretrained = int(state["step"]), bool(state["pretrained"])
         self.curve = [Evaluation(**e) for e in state["curve"]]
-        self._sums, self._counts = (dict(d) for d in state["metric_sums"])
+        self.tally.load(state["metric_sums"])
         self.agent.load_state_dict(state["agent"])
         if self.aux_learner is not None:
             self.aux_learner.load_state_dict(state["aux"])
