@@ -4,6 +4,9 @@ Ratios (default): HalfCheetah-v5, TD3 and SAC. Every round measures SB3's plain 
 256-256 nets, batch 256, one gradient step per env step) and auxrl's {none, fsp} x {fp32, bf16},
 each in a fresh process, one at a time, interleaved; ratios are taken within a round (this VM
 varies ~15% run to run) and the table gives their median over rounds and the spread (min-max).
+Every auxrl row is also read against its matmul ceiling, measured in the same round in a fresh
+process (``x ceiling``: benchmarks/matmul_ceiling.py, every matmul of one step timed alone here in the
+row's precision), and the header names the CPU model, its vector and bf16 ISA.
 
 Rates (``--rates``): auxrl's default path (precision auto) on every paper environment, plain and
 fsp, TD3 and SAC (FetchSlideDense also with HER), the table ``orchestrator/costs.py`` holds.
@@ -42,7 +45,7 @@ from pathlib import Path
 
 from speed_config import ENV, WARMUP, speed_config
 
-from workers.device import cpu_model
+from workers.device import machine
 
 LOG_EVERY = 500  # divides WARMUP: every interval after it is made of training steps only
 AUTHORS_AUX = ("none", "fsp")  # the authors' rows of each algo: their plain agent and their OFENet (fsp)
@@ -80,6 +83,14 @@ def sb3(algo: str, steps: int, threads: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def ceiling(algo: str, aux: str, precision: str, threads: int) -> float:
+    """The matmul ceiling (steps/s) of that trial on this machine, in a fresh process (matmul_ceiling.py)."""
+    out = subprocess.run([sys.executable, str(Path(__file__).with_name("matmul_ceiling.py")), "--json", "--env", ENV,
+                          "--algo", algo, "--aux", aux, "--precision", precision, "--threads", str(threads),
+                          "--measure-steps", "0"], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])["ceiling_steps_per_sec"]
+
+
 def measure(job: dict) -> float:
     """One measurement in a fresh process (no state carried between measurements)."""
     out = subprocess.run([sys.executable, __file__, "--one", json.dumps(job)], check=True, capture_output=True,
@@ -105,6 +116,7 @@ def authors(algo: str, aux: str, steps: int, threads: int, code: Path) -> dict:
 def ratios(args: argparse.Namespace) -> None:
     variants = [tuple(v.split(":")) for v in args.variants]
     rows: dict[tuple, list[float]] = {}
+    ceilings: dict[tuple, list[float]] = {}  # each auxrl row's matmul ceiling, measured in the same round
     commits: set[str] = set()
     for round_ in range(args.rounds):
         for algo in ("td3", "sac"):
@@ -116,8 +128,10 @@ def ratios(args: argparse.Namespace) -> None:
                                 "precision": precision.removesuffix("+compile"), "steps": args.steps,
                                 "threads": args.threads})
                 rows.setdefault((algo, "auxrl", aux, precision), []).append(rate)
-                print(f"round {round_ + 1} {algo} {aux} {precision}: {rate:.1f} steps/s (SB3 {peer:.1f})",
-                      file=sys.stderr, flush=True)
+                top = ceiling(algo, aux, precision.removesuffix("+compile"), args.threads)
+                ceilings.setdefault((algo, "auxrl", aux, precision), []).append(top)
+                print(f"round {round_ + 1} {algo} {aux} {precision}: {rate:.1f} steps/s (SB3 {peer:.1f}, matmul "
+                      f"ceiling {top:.1f})", file=sys.stderr, flush=True)
             for aux in AUTHORS_AUX if args.authors_code else ():
                 result = authors(algo, aux, args.steps, args.threads, args.authors_code)
                 commits.add(result["commit"])
@@ -125,19 +139,26 @@ def ratios(args: argparse.Namespace) -> None:
                 print(f"round {round_ + 1} {algo} {aux} authors: {result['steps_per_sec']:.1f} steps/s "
                       f"(SB3 {peer:.1f})", file=sys.stderr, flush=True)
     print(f"{ENV}, {args.threads} torch thread(s), {args.steps} timed training steps, batch 256, 256-256 nets, "
-          f"OFENet 8 x 30; {args.rounds} interleaved rounds on {cpu_model()}"
+          f"OFENet 8 x 30; {args.rounds} interleaved rounds; {machine()}"
           + (f"; authors: MoritzLange/NK_MA_Code {', '.join(sorted(commits))} (benchmarks/authors_rate.py)"
              if args.authors_code else ""))
     authors_columns = f" {'x authors: median':>18} {'[min, max]':>14}" if args.authors_code else ""
     impl_width = 7 if args.authors_code else 6
     print(f"{'algo':<5} {'impl':<{impl_width}} {'aux':<5} {'prec':<12} {'steps/s (median)':>17} "
-          f"{'x SB3 plain: median':>20} {'[min, max]':>14}{authors_columns}")
+          f"{'x SB3 plain: median':>20} {'[min, max]':>14}{authors_columns} {'x ceiling: median':>18} "
+          f"{'[min, max]':>14}")
     for (algo, impl, aux, precision), rates in rows.items():
         line = (f"{algo:<5} {impl:<{impl_width}} {aux:<5} {precision:<12} {statistics.median(rates):>17.1f} "
                 f"{spread(rates, rows[(algo, 'SB3', 'none', 'fp32')], 20)}")
         if impl == "auxrl" and (algo, "authors", aux, "fp32") in rows:
             line += f" {spread(rates, rows[(algo, 'authors', aux, 'fp32')], 18)}"
+        elif args.authors_code:
+            line += " " * 34
+        if (algo, impl, aux, precision) in ceilings:
+            line += f" {spread(rates, ceilings[(algo, impl, aux, precision)], 18)}"
         print(line)
+    print("x ceiling: the rate over its matmul ceiling (benchmarks/matmul_ceiling.py: every matmul of one training "
+          "step timed alone on this machine, in the row's precision), per round")
 
 
 def spread(rates: list[float], peer: list[float], width: int) -> str:
@@ -148,7 +169,7 @@ def spread(rates: list[float], peer: list[float], width: int) -> str:
 
 def rates(args: argparse.Namespace) -> None:
     print(f"auxrl training rates (default precision: auto), {args.threads} torch thread(s), {args.steps} timed "
-          f"training steps, Table 1 OFENet presets, on {cpu_model()}")
+          f"training steps, Table 1 OFENet presets; {machine()}")
     print(f"{'env':<20} {'algo':<5} {'aux':<5} {'her':<5} {'steps/s':>8}")
     for env in RATE_ENVS:
         for her in ((False, True) if env.startswith("Fetch") else (False,)):
