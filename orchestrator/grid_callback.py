@@ -46,6 +46,11 @@ def live_grid(grid: str, digest: str, live: LiveGrid) -> Iterator[LiveGrid]:
         _LIVE.pop((grid, digest), None)
 
 
+def live_grids() -> list[LiveGrid]:
+    """The grids this process drives now (what a benchmark of the driver samples: their recorders' outboxes)."""
+    return list(_LIVE.values())
+
+
 class RecordingCallback(tune.Callback):
     """Sends every trial report to MLflow (via GridRecorder) and draws the live progress bar.
 

@@ -123,6 +123,11 @@ class GridRecorder:
         return self._outbox.flush(wait)
 
     @property
+    def outbox(self) -> Outbox:
+        """Its queue of writes (``peak``: the longest it has been; ``delivered``: writes the store took)."""
+        return self._outbox
+
+    @property
     def lost(self) -> list[str]:
         """The writes the store refused for good ('op: reason'): the grid's record is incomplete."""
         return list(self._outbox.dropped)

@@ -105,6 +105,8 @@ class Outbox:
         self._backoff = 1.0
         self._outage_since: float | None = None
         self.delivered = 0
+        self.peak = 0
+        """The longest the queue has been (writes waiting for the store at once)."""
         self.last_error: str | None = None  # the store's last refusal or outage, as one line
         self.dropped: list[str] = []
         """Each write the store refused MAX_ATTEMPTS times, as 'op: reason' (its owner says so: a run whose
@@ -115,6 +117,7 @@ class Outbox:
 
     def put(self, write: Write) -> None:
         self._writes.append(write)
+        self.peak = max(self.peak, len(self._writes))
         if self._journal_file is not None:
             self._journal_file.write(write.to_json() + "\n")
             self._journal_file.flush()
