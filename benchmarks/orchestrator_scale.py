@@ -139,6 +139,7 @@ def measure(trials: int, concurrent: int, work: Path) -> Scale:
     uri = f"sqlite:///{db}"
     text = spec_text(name, trials, concurrent, storage)
     spec = parse_spec(text, f"{name}.yaml")
+    ray.shutdown()  # the grid starts its own local Ray, with ``concurrent`` logical CPUs
     peak, delivered, stop = Sample(), [0], threading.Event()
     thread = threading.Thread(target=sampler, args=(stop, peak, delivered), daemon=True)
     thread.start()
