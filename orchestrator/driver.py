@@ -76,20 +76,39 @@ class SubmitResult:
     """(group, link) of the grid's task views in MLflow's UI, where a tracking server serves it."""
 
 
+def _driven(storage: str, grid: str, holder: str) -> SubmitError:
+    return SubmitError(f"grid {grid!r} is being run by another auxrl submit ({holder or 'another process'}) into "
+                       f"{storage}: wait for it (watch it with `auxrl status {grid}`), or give this grid another name")
+
+
+def _lock_path(storage: str, grid: str) -> str:
+    return os.path.join(storage, f".{grid}.driver.lock")
+
+
+def refuse_if_driven(storage: str, grid: str) -> None:
+    """Refuse at once where another driver holds the grid's lock, before anything that driver has written
+    (its Tune state: "already exists") is read; the lock itself is taken later (``one_driver``)."""
+    path = _lock_path(storage, grid)
+    if not os.path.exists(path):
+        return
+    with open(path) as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released when the file closes: a peek
+        except BlockingIOError:
+            raise _driven(storage, grid, lock.read().strip()) from None
+
+
 @contextlib.contextmanager
 def one_driver(storage: str, grid: str) -> Iterator[None]:
     """Hold the grid's driver lock (``<storage>/.<grid>.driver.lock``, an flock) while it runs: a second
     ``auxrl submit`` of the grid into the same storage, at the same moment or later, is refused at once
     instead of running it twice. The lock goes with the process, however it ends."""
-    path = os.path.join(storage, f".{grid}.driver.lock")
-    with open(path, "a+") as lock:
+    with open(_lock_path(storage, grid), "a+") as lock:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             lock.seek(0)
-            holder = lock.read().strip() or "another process"
-            raise SubmitError(f"grid {grid!r} is being run by another auxrl submit ({holder}) into {storage}: wait "
-                              f"for it (watch it with `auxrl status {grid}`), or give this grid another name") from None
+            raise _driven(storage, grid, lock.read().strip()) from None
         lock.seek(0)
         lock.truncate()
         lock.write(f"pid {os.getpid()} on {socket.gethostname()}, since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
@@ -120,6 +139,7 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
     if problem := writable_dir_problem(storage):
         raise SubmitError(f"execution.storage_path {storage}: {problem}")
+    refuse_if_driven(storage, spec.name)  # a running grid is said as such, not as one that "already exists"
     exists = os.path.exists(os.path.join(experiment_path, "tuner.pkl"))
     if resume and not exists:
         raise SubmitError(f"--resume: no interrupted grid {spec.name!r} under {storage}")

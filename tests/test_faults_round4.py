@@ -68,8 +68,11 @@ def test_a_second_driver_of_one_grid_is_refused_while_the_first_runs(tmp_path):
     first = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     lock = tmp_path / "ray" / ".once.driver.lock"
     try:
-        wait_for(lambda: (lock.exists() and lock.read_text().startswith("pid")) or first.poll() is not None,
-                 what="the first driver's lock")
+        # Once the first has written its Tune state too: the second is told the grid is being run, not that
+        # it "already exists" (which would send the user to --resume a grid that is running).
+        wait_for(lambda: (lock.exists() and lock.read_text().startswith("pid")
+                          and (tmp_path / "ray" / "once" / "tuner.pkl").exists()) or first.poll() is not None,
+                 what="the first driver's lock and Tune state")
         second = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
         assert second.returncode == 2, second.stderr
         line = second.stderr.strip().splitlines()[-1]
