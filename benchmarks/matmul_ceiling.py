@@ -90,17 +90,20 @@ class Matmul:
 
 
 class Recorder(TorchDispatchMode):
-    """Counts every matmul dispatched while it is active, under the phase set on it."""
+    """Counts every matmul dispatched while it is active, under the phase set on it, and keeps their order."""
 
     def __init__(self):
         super().__init__()
         self.phase = ""
         self.counts: Counter[Matmul] = Counter()
+        self.order: list[Matmul] = []
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         if func in MATMULS:
-            self.counts[Matmul(self.phase, MATMULS[func], tuple(Operand.of(a) for a in args[:3]
-                                                                  if isinstance(a, torch.Tensor)))] += 1
+            operands = tuple(Operand.of(a) for a in args[:3] if isinstance(a, torch.Tensor))
+            mm = Matmul(self.phase, MATMULS[func], operands)
+            self.counts[mm] += 1
+            self.order.append(mm)
         return func(*args, **(kwargs or {}))
 
 
@@ -153,6 +156,22 @@ def time_alone(mm: Matmul, rounds: int, repeats: int, leading: int = 0) -> float
     return statistics.median(times)
 
 
+def time_in_sequence(order: list[Matmul], steps: int, rounds: int) -> float:
+    """Median seconds per step of the recorded matmuls replayed in their order, each on operands of its own
+    (a step's working set, as the step has it: not the one hot pair a matmul timed alone reuses)."""
+    operands = [[o.make() for o in mm.operands] for mm in order]
+    calls = [(mm, ops) for mm, ops in zip(order, operands, strict=True)]
+    for mm, ops in calls:
+        mm.call(ops)
+    times = []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for mm, ops in calls:
+            mm.call(ops)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) / steps
+
+
 def ceiling(env: str, algo: str, aux: str, *, precision: str | None = None, threads: int = 1, record_steps: int = 4,
             measure_steps: int = 300, rounds: int = 7, repeats: int = 50, seeds: tuple[int, ...] = ()) -> dict:
     """Everything the report prints, as numbers (see the module's docstring); ``measure_steps`` 0: the floor
@@ -180,8 +199,10 @@ def ceiling(env: str, algo: str, aux: str, *, precision: str | None = None, thre
                      "us": 1e6 * seconds, "gflops": mm.flops / seconds / 1e9, "flops": mm.flops, "batched": batched})
     floor = {p: sum(r["per_step"] * r["us"] for r in rows if r["phase"] == p) / 1000 for p in PHASES}
     total_floor = sum(floor.values())
+    in_sequence = 1000 * time_in_sequence(recorder.order, record_steps, rounds)
     out = {"env": env, "algo": algo, "aux": aux, "precision": precision, "threads": threads, "machine": machine(),
-           "rows": rows, "gflop_per_step": sum(r["per_step"] * r["flops"] for r in rows) / 1e9,
+           "sequence_ms": in_sequence, "rows": rows,
+           "gflop_per_step": sum(r["per_step"] * r["flops"] for r in rows) / 1e9,
            "floor_ms": total_floor, "ceiling_steps_per_sec": 1000 / total_floor, "phase_floor_ms": floor}
     if measure_steps:
         step_ms = {p: 1000 * s / measure_steps for p, s in zip(PHASES, measured, strict=True)}
@@ -209,6 +230,8 @@ def report(result: dict) -> str:
                      + "".join(f" {r['batched'][k]:>7.2f}" for k in seeds))
     lines.append(f"  {result['gflop_per_step']:.3f} GFLOP per step; matmul floor {result['floor_ms']:.2f} ms: "
                  f"ceiling {result['ceiling_steps_per_sec']:.1f} steps/s")
+    lines.append(f"  the same matmuls replayed in their order, each on operands of its own: "
+                 f"{result['sequence_ms']:.2f} ms per step (above the floor: what a step's working set costs them)")
     if "phase_ms" in result:
         lines.append(f"  measured: {result['measured_steps_per_sec']:.1f} steps/s = {100 * result['of_ceiling']:.0f}% "
                      "of the ceiling; per phase, ms (matmul floor / measured / the rest):")
