@@ -88,6 +88,34 @@ RATES: tuple[MeasuredRates, ...] = (
         ("FetchSlideDense-v4", "sac", False, True): 82.3,
         ("FetchSlideDense-v4", "sac", True, True): 30.1,
     }),
+    MeasuredRates("AMD EPYC / none", "a 2-core AMD EPYC VM (AVX2 only, no AVX-512, no bf16: fp32), 2026-12-17 "
+                  "17:29-17:41 UTC, 500 timed steps each, an afternoon when the VM ran ~40% slower than its morning "
+                  "(benchmarks/results/throughput_rates_avx2.txt)", {
+        ("Pendulum-v1", "td3", False, False): 70.9,
+        ("Pendulum-v1", "td3", True, False): 54.2,
+        ("Pendulum-v1", "sac", False, False): 52.4,
+        ("Pendulum-v1", "sac", True, False): 38.9,
+        ("Hopper-v5", "td3", False, False): 77.5,
+        ("Hopper-v5", "td3", True, False): 23.2,
+        ("Hopper-v5", "sac", False, False): 46.9,
+        ("Hopper-v5", "sac", True, False): 22.1,
+        ("HalfCheetah-v5", "td3", False, False): 98.1,
+        ("HalfCheetah-v5", "td3", True, False): 21.5,
+        ("HalfCheetah-v5", "sac", False, False): 52.3,
+        ("HalfCheetah-v5", "sac", True, False): 16.1,
+        ("Humanoid-v5", "td3", False, False): 43.4,
+        ("Humanoid-v5", "td3", True, False): 13.2,
+        ("Humanoid-v5", "sac", False, False): 34.4,
+        ("Humanoid-v5", "sac", True, False): 12.6,
+        ("FetchSlideDense-v4", "td3", False, False): 71.5,
+        ("FetchSlideDense-v4", "td3", True, False): 18.0,
+        ("FetchSlideDense-v4", "sac", False, False): 40.4,
+        ("FetchSlideDense-v4", "sac", True, False): 15.3,
+        ("FetchSlideDense-v4", "td3", False, True): 50.2,
+        ("FetchSlideDense-v4", "td3", True, True): 17.1,
+        ("FetchSlideDense-v4", "sac", False, True): 47.0,
+        ("FetchSlideDense-v4", "sac", True, True): 16.5,
+    }),
 )
 FALLBACK_ENV = "HalfCheetah-v5"
 
