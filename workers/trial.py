@@ -36,7 +36,7 @@ from workers.learners import build_learners
 from workers.ofenet import AuxLearner, Features, OFENet
 from workers.replay import Need, ReplayBuffer
 from workers.seeding import SeedStream, reset_seed
-from workers.tallies import Metrics, Tally
+from workers.tallies import Tally
 from workers.trial_checkpoints import CHECKPOINT_FILE, SEGMENTS, EpisodeState, TrialCheckpoints
 
 log = logging.getLogger(__name__)
@@ -138,9 +138,6 @@ class Trial(TrialCheckpoints):
             return self.rng.uniform(-1.0, 1.0, size=self.info.act_dim).astype(np.float32)
         return (self.rng.uniform(self.act_low, self.act_high) / self.max_action).astype(np.float32)
 
-    def _accumulate(self, metrics: Metrics) -> None:
-        self.tally.add(self.step, metrics)
-
     def _pretrain(self) -> dict[str, float]:
         """OFENet pre-training on the warm-up data (reference code: one update per warm-up step)."""
         losses = Tally(eager=False)  # read once, at the end
@@ -162,7 +159,7 @@ class Trial(TrialCheckpoints):
         self.episode.actions.append(action)
         self.episode.ret += float(reward)
         if terminated or truncated:
-            self._accumulate({"train/episode_return": self.episode.ret})
+            self.tally.add(self.step, {"train/episode_return": self.episode.ret})
             self.episode = EpisodeState(index=self.episode.index + 1)
             next_obs = self.reset_episode()
         self.obs = next_obs
@@ -175,8 +172,8 @@ class Trial(TrialCheckpoints):
         agent_batch = self.buffer.sample(self.cfg.batch) if self._agent_draws_own_batch else aux_batch
         with self._update_context():
             if aux_batch is not None:
-                self._accumulate(self.aux_learner.learn(aux_batch))
-            self._accumulate(self.agent.update(agent_batch))
+                self.tally.add(self.step, self.aux_learner.learn(aux_batch))
+            self.tally.add(self.step, self.agent.update(agent_batch))
 
     def evaluate(self) -> Evaluation:
         """The agent's deterministic policy evaluated now (workers.evaluation)."""
