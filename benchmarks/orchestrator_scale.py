@@ -194,12 +194,19 @@ def main() -> None:
     parser.add_argument("--trials", type=int, nargs="+", default=[100, 300, 1000])
     parser.add_argument("--concurrent", type=int, default=32, help="trials at once (Ray's logical CPUs)")
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
+    parser.add_argument("--keep", type=Path, metavar="DIR",
+                        help="keep each size's store and Ray storage under DIR/scaleN (to profile a reader on it)")
     args = parser.parse_args()
     results = []
     for trials in args.trials:
-        with tempfile.TemporaryDirectory(prefix=f"auxrl-scale{trials}-") as work:
-            results.append(measure(trials, args.concurrent, Path(work)))
-            print(table(results[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
+        if args.keep:
+            work = args.keep / f"scale{trials}"
+            work.mkdir(parents=True, exist_ok=False)
+            results.append(measure(trials, args.concurrent, work))
+        else:
+            with tempfile.TemporaryDirectory(prefix=f"auxrl-scale{trials}-") as work:
+                results.append(measure(trials, args.concurrent, Path(work)))
+        print(table(results[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
     print(table(results), flush=True)
     if args.json:
         args.json.write_text(json.dumps([asdict(r) for r in results], indent=1))

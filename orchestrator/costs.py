@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from workers.agents import AGENTS
 from workers.config import TrialConfig
-from workers.device import cpu_isa, cpu_model
+from workers.cpu import cpu_isa, cpu_model
 
 Rates = dict[tuple[str, str, bool, bool], float]
 """(env, algo, uses OFENet, HER) -> training env steps/s, 1 thread, batch 256 (HER: her_config's), the

@@ -18,7 +18,7 @@ from pydantic.fields import FieldInfo
 from orchestrator.errors import UserError
 from workers.agents import AGENTS
 from workers.config import TrialConfig, checkpoint_interval, describe_validation_error
-from workers.ofenet import OFENetConfig
+from workers.hyperparams import OFENetConfig
 
 EXECUTION = ("device", "threads", "checkpoint_dir", "checkpoint_every")  # where it runs, not what it computes
 ALIASES = {"ofenet.layers": "--layers", "ofenet.units": "--units"}  # the short names the README uses

@@ -33,8 +33,7 @@ from workers.config import (
     error_message,
 )
 from workers.envs import env_info, family_of, resolve_env_id
-from workers.her import HERConfig
-from workers.ofenet import OFENetConfig
+from workers.hyperparams import HERConfig, OFENetConfig
 from workers.plugins import PLUGINS_HELP, PluginError, load_plugins
 from workers.presets import PRESET_HELP, PresetName
 from workers.strict import StrictModel, unknown_key

@@ -6,8 +6,7 @@ import pytest
 import ray
 
 from workers.config import TrialConfig
-from workers.sac import SACConfig
-from workers.td3 import TD3Config
+from workers.hyperparams import SACConfig, TD3Config
 
 
 def tiny(**overrides) -> TrialConfig:

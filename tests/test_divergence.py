@@ -24,7 +24,8 @@ from orchestrator.scoring import RunData, group_reference, score_runs
 from orchestrator.spec import load_spec
 from tests.conftest import tiny
 from tests.test_grid import ROOT, children, spec_text, write_spec
-from workers.device import cpu_has_bf16, precision_disagreement
+from workers.cpu import cpu_has_bf16
+from workers.device import precision_disagreement
 from workers.guards import Diverged, check_metrics
 from workers.metrics import Curve
 from workers.trial import Trial

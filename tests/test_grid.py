@@ -100,7 +100,7 @@ def test_tiny_grid_end_to_end(tmp_path, local_ray):
     # The report's "Machine and code": every run's CPU, ISA and precision (its trial's params) and commit.
     from dashboards.report import build, close
     from orchestrator.tracking.readback import load_experiment
-    from workers.device import cpu_isa, cpu_model
+    from workers.cpu import cpu_isa, cpu_model
 
     report = build(load_experiment("tiny", tracking_uri=uri), reps=20)
     assert [(m["CPU"], m["bf16 ISA"], m["code commit"].split()[0], m["runs"]) for m in report.machines] == \

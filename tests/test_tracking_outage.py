@@ -133,3 +133,41 @@ def test_tuning_trials_survive_an_outage_and_a_new_session(server, tmp_path, mon
     steps = client.get_metric_history(by_trial["1"].info.run_id, "eval/return_seed_mean")
     assert sorted((m.step, m.value) for m in steps) == [(0, -1400.0), (100, -900.0)]
     assert by_trial["1"].data.params["tune_params.units"] == "8"
+
+
+def test_a_creation_whose_answer_was_lost_is_not_repeated_and_a_first_one_does_not_search(tmp_path):
+    """The store makes the run, then the answer is lost: the write is sent again, looks for the run first and
+    finds it (one run for the trial). A creation sent the first time makes its run without a search by tag,
+    which reads every run of the experiment (what made each creation slower as a grid grew)."""
+    spec_path = tmp_path / "spec.yaml"
+    spec_path.write_text("name: lost\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0, 1]}\n"
+                         "train: {steps: 300, eval_every: 100, warmup_steps: 100}\n")
+    spec = load_spec(spec_path)
+    trials = {cfg.key: cfg for cfg in spec.trials()}
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    recorder = GridRecorder(tracking_uri=uri, experiment="lost", grid_name="lost", digest=spec.digest(), trials=trials)
+    recorder.open_parent(spec_text="spec", resume=False)
+    client = recorder.client
+    searches, create = [], client.create_run
+
+    def search_runs(*args, **kwargs):
+        query = kwargs.get("filter_string", args[1] if len(args) > 1 else "")
+        if "auxrl.trial_key" in query:  # not the one pass over the grid's runs of a session (sync)
+            searches.append(query)
+        return MlflowClient.search_runs(client, *args, **kwargs)
+
+    def create_then_lose_the_answer(*args, **kwargs):
+        create(*args, **kwargs)
+        client.create_run = create
+        raise ConnectionResetError("the answer was lost on its way back")
+
+    client.search_runs = search_runs
+    first, second = sorted(trials)
+    recorder.start(first)
+    assert recorder.pending == 0 and not searches  # a first creation: no search
+    client.create_run = create_then_lose_the_answer
+    recorder.start(second)
+    recorder.flush()
+    assert recorder.pending == 0 and len(searches) == 1
+    runs = MlflowClient(tracking_uri=uri).search_runs([recorder.experiment_id], "tags.`auxrl.kind` = 'trial'")
+    assert sorted(r.data.tags["auxrl.trial_key"] for r in runs) == [first, second]  # one run each, none doubled

@@ -10,18 +10,22 @@ per-env override) holds one block per registered agent (workers/learners.py buil
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
-import numpy as np
-import torch
 from pydantic import BaseModel, PrivateAttr, ValidationError, model_serializer, model_validator
 
 from workers.registry import check_new_name, origin
-from workers.replay import Batch
 from workers.strict import StrictModel
-from workers.tallies import Metrics
+
+if TYPE_CHECKING:  # the registry imports no torch: a spec is read without it (workers/hyperparams.py)
+    import numpy as np
+    import torch
+
+    from workers.replay import Batch
+    from workers.tallies import Metrics
 
 
 class Agent(Protocol):
@@ -80,8 +84,9 @@ def styles_said(algos) -> str:
 @dataclass(frozen=True)
 class AgentKind:
     name: str
-    cls: type
-    """Built as ``cls(features, act_dim, config, device)``."""
+    cls: type | str
+    """Built as ``cls(features, act_dim, config, device)``; a ``"module:Class"`` string is imported when the
+    first agent is built (``build``), so that naming an agent does not import its networks."""
     config: type[BaseModel]
     """Its hyperparameters (a StrictModel): the ``<name>:`` block of trials and specs, the ``--<name>-FIELD`` flags."""
     style: AgentStyle = AgentStyle()
@@ -96,11 +101,19 @@ class AgentKind:
     origin: str = "auxrl"
     """The module that registered it: auxrl, or a plugin's (workers/plugins.py)."""
 
+    def build(self, features: Any, act_dim: int, config: BaseModel, device: Any) -> Agent:
+        """A new agent of this kind: ``cls(features, act_dim, config, device)``."""
+        cls = self.cls
+        if isinstance(cls, str):
+            module, _, name = cls.partition(":")
+            cls = getattr(importlib.import_module(module), name)
+        return cls(features, act_dim, config, device)
+
 
 AGENTS: dict[str, AgentKind] = {}
 
 
-def register_agent(name: str, cls: type, config: type[BaseModel], *, style: AgentStyle | None = None,
+def register_agent(name: str, cls: type | str, config: type[BaseModel], *, style: AgentStyle | None = None,
                    presets: Mapping[str, Mapping[str, Any]] | None = None, priced_as: str | None = None,
                    always_dumped: bool = False) -> AgentKind:
     """Add an agent: from then on ``algo: <name>``, its ``<name>:`` block and its flags are valid in specs, flags
@@ -225,11 +238,11 @@ class AgentBlocks(StrictModel):
 
 
 def _register_built_ins() -> None:
-    from workers.sac import SAC, SACConfig
-    from workers.td3 import TD3, TD3Config
+    from workers.hyperparams import SACConfig, TD3Config
 
-    register_agent("td3", TD3, TD3Config, style=AgentStyle("-", "o", -1), always_dumped=True)
-    register_agent("sac", SAC, SACConfig, style=AgentStyle(":", "s", 1, hollow=True), always_dumped=True)
+    register_agent("td3", "workers.td3:TD3", TD3Config, style=AgentStyle("-", "o", -1), always_dumped=True)
+    register_agent("sac", "workers.sac:SAC", SACConfig, style=AgentStyle(":", "s", 1, hollow=True),
+                   always_dumped=True)
 
 
 _register_built_ins()

@@ -10,6 +10,9 @@ weighted sum of tasks whose loss is the weighted sum of each part's own mean-squ
 17-dim target does not outweigh a 1-dim one by its width). ``canonical`` gives every combination one
 spelling (parts in alphabetical order, weight 1 left out), the one used in tags, params, trial keys and
 run names.
+
+The registry and the names import no torch (a spec is read without it: workers/hyperparams.py); torch is
+imported where a target or a loss is computed.
 """
 
 from __future__ import annotations
@@ -19,13 +22,14 @@ import math
 import re
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-
-import numpy as np
-import torch
-from torch.nn import functional as F
+from typing import TYPE_CHECKING
 
 from workers.registry import BUILT_IN, check_new_name, origin
-from workers.replay import Batch, Need, ReplayBuffer
+
+if TYPE_CHECKING:
+    import torch
+
+    from workers.replay import Batch, Need
 
 BASELINE = "none"
 
@@ -112,11 +116,17 @@ class Objective:
 
     def target(self, batch: Batch, target_dim: int) -> torch.Tensor:
         targets = [task.target(batch, target_dim) for task, _ in self.parts]
-        return targets[0] if len(targets) == 1 else torch.cat(targets, dim=-1)
+        if len(targets) == 1:
+            return targets[0]
+        import torch
+
+        return torch.cat(targets, dim=-1)
 
     def loss(self, prediction: torch.Tensor, target: torch.Tensor, target_dim: int
              ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The weighted sum of each part's mean-squared error, and each part's (for a combination)."""
+        from torch.nn import functional as F
+
         if not self.combined:
             return F.mse_loss(prediction, target), {}
         parts, total, start = {}, 0.0, 0
@@ -226,6 +236,10 @@ def probe_batch(obs_dim: int, act_dim: int, size: int, needs: tuple[Need, ...] =
     """A batch sampled from a real replay buffer of random transitions (standard normal observations and
     rewards, uniform actions in [-1, 1], episodes of 5 steps), with what ``needs`` asks for in its extras: what
     a target check and the precision self-check (workers.device) compute on. Deterministic."""
+    import numpy as np
+
+    from workers.replay import ReplayBuffer
+
     rng = np.random.default_rng(0)
     capacity = max(64, size)
     buffer = ReplayBuffer(obs_dim, act_dim, capacity, seed=0, device=device, needs=needs)
@@ -242,6 +256,8 @@ def check_objective(objective: Objective, obs_dim: int, act_dim: int, target_dim
     """Each part's target computed on a probe batch (``probe_batch``, with what the parts need): a tensor of
     shape (batch, width) holding finite numbers, else a ValueError naming the task and the plugin that
     registered it. Run before any trial trains."""
+    import torch
+
     batch = probe_batch(obs_dim, act_dim, PROBE_BATCH, objective.needs)
     for task, _ in objective.parts:
         who = f"auxiliary task {task.name}" + ("" if task.origin == BUILT_IN else f" (plugin {task.origin})")

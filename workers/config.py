@@ -11,8 +11,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator, model_v
 from workers.agents import AgentBlocks, check_algo
 from workers.auxiliary import check_task
 from workers.envs import EnvDefaults, EnvInfo, defaults_for, protocol_fields, resolve_env_id
-from workers.her import HERConfig
-from workers.ofenet import OFENetConfig
+from workers.hyperparams import HERConfig, OFENetConfig
 from workers.plugins import PLUGINS_HELP, load_plugins
 from workers.presets import PRESET_HELP, PresetName, apply_preset
 from workers.strict import unknown_key

@@ -8,14 +8,12 @@ import copy
 import logging
 import math
 import os
-import platform
 from collections.abc import Callable
-from functools import cache
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
 
+from workers.cpu import cpu_has_bf16, cpu_isa, cpu_model, cpu_vector_isa
 from workers.guards import Diverged, check_parameters
 
 if TYPE_CHECKING:
@@ -33,43 +31,6 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError(f"device {name!r} requested but CUDA is not available on this machine")
     return device
-
-
-@cache
-def _cpuinfo() -> str:
-    try:
-        return Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return ""
-
-
-@cache
-def cpu_model() -> str:
-    """The CPU's model name ("unknown" where /proc/cpuinfo does not say)."""
-    for line in _cpuinfo().splitlines():
-        if line.startswith("model name"):
-            return line.partition(":")[2].strip()
-    return platform.processor() or "unknown"
-
-
-@cache
-def cpu_isa() -> str:
-    """The CPU's bf16 matmul hardware: ``amx_bf16`` (AMX tiles, Sapphire Rapids and later),
-    ``avx512_bf16`` (AVX512-BF16 only, e.g. AMD Zen 4) or ``none``."""
-    flags = set(_cpuinfo().split())
-    return next((isa for isa in ("amx_bf16", "avx512_bf16") if isa in flags), "none")
-
-
-def cpu_has_bf16() -> bool:
-    """Whether this CPU multiplies bf16 in hardware (AVX512-BF16 or AMX): where bf16 pays on a CPU."""
-    return cpu_isa() != "none"
-
-
-@cache
-def cpu_vector_isa() -> str:
-    """The CPU's widest fp32 vector ISA: ``avx512f``, ``avx2``, ``avx`` or ``sse`` (what fp32 matmuls run on)."""
-    flags = set(_cpuinfo().split())
-    return next((isa for isa in ("avx512f", "avx2", "avx") if isa in flags), "sse")
 
 
 def machine() -> str:

@@ -14,36 +14,11 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
-from pydantic import Field
 
+from workers.hyperparams import HERConfig
 from workers.replay import Batch, CircularBuffer, Need, ObservationStore
-from workers.strict import StrictModel, Widths
 
 RewardFn = Callable[[np.ndarray, np.ndarray, dict | None], np.ndarray]
-
-
-class HERConfig(StrictModel):
-    """HER relabelling plus the agent settings HER runs use instead of the plain ones.
-
-    Agent defaults follow RL Zoo's Fetch settings where they matter for HER (gamma 0.95, tau
-    0.05, lr 1e-3) but keep 256-256 nets and batch 256, which a 2-core machine can train
-    (RL Zoo uses 3 x 512 and batch 2048 on a GPU). ``None`` keeps the agent's own value.
-    """
-
-    n_sampled_goal: int = Field(4, ge=0, description="relabelled goals per real one ('future' strategy)")
-    gamma: float | None = Field(0.95, gt=0, le=1, description="discount of HER runs")
-    tau: float | None = Field(0.05, gt=0, le=1, description="Polyak rate of HER runs")
-    lr: float | None = Field(1e-3, gt=0, le=1, description="actor/critic learning rate of HER runs")
-    hidden: Widths | None = Field(None, description="actor/critic widths of HER runs")
-    batch_size: int | None = Field(None, gt=0, description="batch of HER runs (None: the trial's)")
-
-    @property
-    def relabel_fraction(self) -> float:
-        return self.n_sampled_goal / (self.n_sampled_goal + 1)
-
-    def agent_overrides(self) -> dict:
-        return {k: v for k, v in {"gamma": self.gamma, "tau": self.tau, "lr": self.lr,
-                                  "hidden": self.hidden}.items() if v is not None}
 
 
 def _take(array: np.ndarray, rows: np.ndarray) -> np.ndarray:

@@ -41,5 +41,5 @@ def build_learners(cfg: TrialConfig, obs_dim: int, act_dim: int, target_dim: int
                         units=cfg.ofenet_units, cfg=cfg.ofenet).to(device)
         aux_learner = AuxLearner(ofenet, cfg.ofenet, objective=objective, target_dim=target_dim, compile=cfg.compile)
     features = Features(ofenet, obs_dim, act_dim)
-    agent = AGENTS[cfg.algo].cls(features, act_dim, cfg.agent_config(), device)
+    agent = AGENTS[cfg.algo].build(features, act_dim, cfg.agent_config(), device)
     return Learners(ofenet, aux_learner, features, agent)

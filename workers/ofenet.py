@@ -11,16 +11,15 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING, Literal, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
-from pydantic import Field
 from torch import nn
 from torch.nn import functional as F
 
+from workers.hyperparams import OFENetConfig
 from workers.nets import adam, backward
 from workers.replay import Batch
-from workers.strict import StrictModel
 
 if TYPE_CHECKING:
     from workers.auxiliary import Objective
@@ -42,33 +41,6 @@ ACTIVATIONS: dict[str, Activation] = {
     "relu": Activation(nn.ReLU, torch.relu, torch.relu_),
     "tanh": Activation(nn.Tanh, torch.tanh, torch.tanh_),
 }
-
-
-class OFENetConfig(StrictModel):
-    """OFENet hyperparameters; layers/units default to the environment's Table 1 defaults."""
-
-    layers: int | None = Field(None, ge=1, le=64, description="DenseNet blocks per part (None: Table 1 defaults)")
-    units: int | None = Field(None, ge=1, le=4096, description="width of each block (None: Table 1 defaults)")
-    activation: Literal["swish", "relu", "tanh"] = Field("swish", description="block activation")
-    batch_norm: bool = Field(True, description="BatchNorm after each block's Linear")
-    # Defaults: the original TF code (Keras BatchNormalization momentum 0.99 == torch 0.01, eps 1e-3;
-    # Adam 3e-4). The authors' PyTorch port kept torch's BatchNorm defaults (0.1, 1e-5) and Adam 1e-3:
-    # ``preset: authors`` (workers/presets.py).
-    bn_momentum: float = Field(0.01, gt=0, le=1, description="torch-style BatchNorm momentum (original: 0.01; "
-                               "authors: 0.1)")
-    bn_eps: float = Field(1e-3, gt=0, description="BatchNorm epsilon (original: 1e-3; authors: 1e-5)")
-    lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of the auxiliary loss (original: 3e-4; "
-                      "authors: 1e-3)")
-    # Sect. 5: "In each iteration OFENet and agent are trained on the same sampled observations". The
-    # authors' code samples twice (TD3 with_ofenet/main.py + TD3.py, SAC train.py + agent/sac.py):
-    # docs/fidelity.md, row 1.
-    batch: Literal["shared", "separate"] = Field(
-        "shared", description="batches per training step: shared (OFENet and the agent update on one sampled "
-        "batch, paper Sect. 5) or separate (each draws its own, as the authors' code does)")
-    predict_goals: bool = Field(
-        True, description="on goal envs (FetchSlide) fsp/fsdp predict the whole observation, achieved and desired "
-        "goal included (31 dims: the paper's o_t, Table 1, and the authors' code); false: the 'observation' part "
-        "only (25 dims)")
 
 
 class DenseBlock(nn.Module):

@@ -13,48 +13,16 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import Field, model_validator
 from torch import nn
 from torch.nn import functional as F
 
+from workers.hyperparams import SACConfig
 from workers.nets import TwinQ, adam, autocast_once, backward, critic_step, mlp, orthogonal_init, soft_update
 from workers.ofenet import Features
 from workers.replay import Batch
-from workers.strict import StrictModel, Widths
-
-
-class SACConfig(StrictModel):
-    hidden: Widths = Field((256, 256), min_length=1, description="actor and critic hidden widths")
-    lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of actor and critic")
-    alpha_lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of the temperature")
-    gamma: float = Field(0.99, gt=0, le=1, description="discount factor")
-    tau: float = Field(0.005, gt=0, le=1, description="Polyak rate of the target critic")
-    init_alpha: float = Field(0.1, gt=0, le=1e3, description="initial temperature, the fixed one when autotune is off "
-                              "(pytorch_sac: 0.1; authors: 0.05)")
-    autotune: bool = Field(True, description="learn the temperature towards target entropy -dim(a) (authors: false)")
-    # Bounded so that exp(log_std) stays a usable std in fp32 and bf16 (e^10 = 22,026; e^-30 = 9e-14).
-    log_std_min: float = Field(-5.0, ge=-30, le=10, description="lower bound of the actor's log-std (pytorch_sac: "
-                               "-5; authors: -20)")
-    log_std_max: float = Field(2.0, ge=-30, le=10, description="upper bound of the actor's log-std")
-    init: Literal["torch", "orthogonal"] = Field("torch", description="weights of actor and critics: torch's default "
-                                                 "or orthogonal with zero biases (pytorch_sac, authors)")
-    actor_freq: int = Field(1, ge=1, description="actor and temperature updates every N critic updates")
-    target_freq: int = Field(1, ge=1, description="target critic updates every N critic updates")
-    # The authors' agent/sac.py multiplies the tanh action by max_action = 1.0 (0.4 on Humanoid) and clamps
-    # it to the env's range: Pendulum's torque reaches +-1 of +-2 (docs/fidelity.md, row 5).
-    max_action: float | None = Field(None, gt=0, description="None: the actor's [-1, 1] action is rescaled to "
-                                     "the env's bounds; a number m: the env gets m times it, clipped to the bounds "
-                                     "(the authors' code: 1.0, Humanoid 0.4)")
-
-    @model_validator(mode="after")
-    def _log_std_bounds_ordered(self) -> SACConfig:
-        if self.log_std_min >= self.log_std_max:
-            raise ValueError(f"log_std_min ({self.log_std_min}) must be below log_std_max ({self.log_std_max})")
-        return self
 
 
 class Actor(nn.Module):

@@ -11,24 +11,13 @@ import copy
 
 import numpy as np
 import torch
-from pydantic import Field
 from torch import nn
 
+from workers.hyperparams import TD3Config
 from workers.nets import TwinQ, adam, autocast_once, backward, critic_step, mlp, soft_update
 from workers.ofenet import Features
 from workers.replay import Batch
-from workers.strict import StrictModel, Widths
-
-
-class TD3Config(StrictModel):
-    hidden: Widths = Field((256, 256), min_length=1, description="actor and critic hidden widths")
-    lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of actor and critic")
-    gamma: float = Field(0.99, gt=0, le=1, description="discount factor")
-    tau: float = Field(0.005, gt=0, le=1, description="Polyak rate of the target networks")
-    exploration_noise: float = Field(0.1, ge=0, description="Gaussian action noise std (x max_action)")
-    policy_noise: float = Field(0.2, ge=0, description="target policy smoothing noise std (x max_action)")
-    noise_clip: float = Field(0.5, ge=0, description="clip of the target policy noise (x max_action)")
-    policy_freq: int = Field(2, ge=1, description="actor and target updates every N critic updates")
+from workers.strict import Widths
 
 
 class Actor(nn.Module):

@@ -142,7 +142,7 @@ class GridRecorder:
 
     def _send(self, write: Write) -> None:
         if write.op == "create":
-            self._create_run(write.key)
+            self._create_run(write.key, maybe_made=write.retried)
             return
         if write.op == "recount":
             self._recount(write.key)
@@ -153,12 +153,14 @@ class GridRecorder:
                 f"{SOURCE_LINE}{SOURCE_RUN}", f"{SOURCE_LINE}{run_id}", 1)})
         send_write(self.client, run_id, write)
 
-    def _create_run(self, key: str) -> None:
-        """Find-or-create, so that a creation whose answer was lost is not repeated."""
+    def _create_run(self, key: str, *, maybe_made: bool) -> None:
+        """Create the trial's run; find-or-create when this creation was sent before (``maybe_made``), so that
+        one whose answer was lost is not repeated. A first attempt does not search: a search by tag reads
+        every run of the experiment, which made each creation slower as a grid grew."""
         state = self._state[key]
         if state.run_id is not None:
             return
-        found = self.client.search_runs(
+        found = maybe_made and self.client.search_runs(
             [self.experiment_id], filter_string=tag_filter({PARENT_TAG: self.parent_run_id, TRIAL_KEY_TAG: key}),
             max_results=1)
         if found:

@@ -42,6 +42,10 @@ class Write:
     key: str | None
     args: dict[str, Any] = field(default_factory=dict)
     attempts: int = 0
+    """Refusals so far (an outage is not one)."""
+    retried: bool = False
+    """Sent before, its answer lost or refused, or saved by an earlier session: it may have taken effect (a
+    creation then looks for what it would create first)."""
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), separators=(",", ":"))
@@ -49,7 +53,8 @@ class Write:
     @classmethod
     def from_json(cls, line: str) -> Write:
         data = json.loads(line)
-        return cls(op=data["op"], key=data["key"], args=data["args"], attempts=int(data.get("attempts", 0)))
+        return cls(op=data["op"], key=data["key"], args=data["args"], attempts=int(data.get("attempts", 0)),
+                   retried=True)  # saved undelivered: an earlier session may have sent it
 
 
 def metric(key: str, value: float, step: int, timestamp_ms: int | None = None) -> list:
@@ -83,8 +88,8 @@ class Outbox:
     stay queued and are retried with backoff, each retry after a quick probe of ``/health``;
     ``flush()`` never blocks on an outage unless asked to wait. A write the store answers but
     refuses is dropped, with a warning, after ``MAX_ATTEMPTS``. Owners make their writes safe to
-    repeat (find-or-create for runs; metric points keep their queue-time timestamp, which the
-    store de-duplicates), because a write whose answer was lost is sent again.
+    repeat (find-or-create for runs, on a ``retried`` write; metric points keep their queue-time
+    timestamp, which the store de-duplicates), because a write whose answer was lost is sent again.
 
     With a ``journal`` path, writes that wait for the store are also on disk: at the start of
     an outage the queue is written there, and every write queued after it is appended, so a
@@ -154,6 +159,7 @@ class Outbox:
                 self._send(write)
             except Exception as err:
                 self.last_error = first_line(err)
+                write.retried = True
                 if self._is_outage(err):
                     self._note_outage(err)
                     continue

@@ -5,16 +5,16 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
-import mlflow
-
 from orchestrator.scoring import RunData, score_metric
 from orchestrator.spec import GridSpec, SpecError, parse_spec
 from orchestrator.tracking.counting import one_run_per_trial
+from orchestrator.tracking.reader import Reader, reader_for
 from orchestrator.tracking.schema import (
     FAILURE_TAG,
     KIND_TAG,
@@ -30,12 +30,10 @@ from orchestrator.tracking.schema import (
     diverged_step,
     is_kind,
     kind_filter,
-    tag_filter,
 )
 from orchestrator.tracking.store import (
     TrackingError,
     client_for,
-    history_curve,
     limit_http_retries,
     resolve_tracking_uri,
     store_error,
@@ -153,10 +151,11 @@ class ExperimentRecord:
 
 
 def load_experiment(experiment: str, *, tracking_uri: str | None = None, allow_empty: bool = False,
-                    all_runs: bool = False) -> ExperimentRecord:
+                    all_runs: bool = False, aux_curves: bool = True) -> ExperimentRecord:
     """The auxrl trial runs of ``experiment``, one per trial of its newest grid (``one_run_per_trial``; every
-    run with ``all_runs``), each with its curve, and the grid's parent run and spec (``allow_empty``: a grid
-    whose trials have no run yet is a record too, not an error)."""
+    run with ``all_runs``), each with its curve (and OFENet's loss curves unless ``aux_curves`` is False), and
+    the grid's parent run and spec (``allow_empty``: a grid whose trials have no run yet is a record too, not
+    an error). A database store is read in a few queries (tracking.reader)."""
     uri = resolve_tracking_uri(tracking_uri)
     if error := unreachable(uri):
         raise error
@@ -165,33 +164,30 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None, allow_e
     elif uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).exists():
         raise TrackingError(f"no MLflow store at {uri}")
     try:
-        client = client_for(uri)
-        exp = client.get_experiment_by_name(experiment)
+        reader = reader_for(uri)
+        experiment_id = reader.experiment_id(experiment)
+        if experiment_id is None:
+            names = sorted(reader.experiment_names())
+            raise TrackingError(f"unknown experiment {experiment!r} in {uri}; experiments there: "
+                                f"{', '.join(names) or '(none)'}")
+        runs = reader.runs(experiment_id)
+    except TrackingError:
+        raise
     except Exception as err:  # connection refused, DNS, HTTP errors, a refused login
         raise store_error(uri, err) from None
-    if exp is None:
-        names = sorted(e.name for e in client.search_experiments())
-        raise TrackingError(f"unknown experiment {experiment!r} in {uri}; experiments there: "
-                            f"{', '.join(names) or '(none)'}")
-    runs = client.search_runs([exp.experiment_id], max_results=50_000)
     trials = [r for r in runs if is_kind(r, Kind.TRIAL)]
     if not trials and not allow_empty:
         raise TrackingError(f"experiment {experiment!r} holds no auxrl runs (runs tagged {KIND_TAG}={Kind.TRIAL})")
     parents = sorted((r for r in runs if is_kind(r, Kind.GRID)), key=lambda r: r.info.start_time)
     parent = parents[-1] if parents else None
-    spec_text = None
-    if parent is not None:
-        try:
-            spec_text = mlflow.artifacts.load_text(f"{parent.info.artifact_uri}/spec.yaml")
-        except Exception:  # an older or hand-made parent without the spec
-            spec_text = None
-    records = [_record(client, run) for run in trials]
+    spec_text = reader.text(parent, "spec.yaml") if parent is not None else None  # None: an older parent
+    records = _records(reader, trials, aux_curves=aux_curves)
     left_out: tuple[str, ...] = ()
     if not all_runs:
         records, left_out = one_run_per_trial(records, parents)
     return ExperimentRecord(experiment=experiment, runs=records, parent_run_id=parent.info.run_id if parent else None,
                             spec_text=spec_text, expected=expected_counts(spec_text),
-                            experiment_id=exp.experiment_id, tracking_uri=uri, left_out=left_out,
+                            experiment_id=experiment_id, tracking_uri=uri, left_out=left_out,
                             spec_digest=parent.data.tags.get(SPEC_DIGEST_TAG) if parent else None)
 
 
@@ -229,23 +225,31 @@ def attach_artifacts(parent_run_id: str, directory: str | os.PathLike, *, tracki
         parent_run_id, str(directory), artifact_path)
 
 
-def _record(client, run) -> RunRecord:
+def _records(reader: Reader, runs: Sequence[Any], *, aux_curves: bool = True) -> list[RunRecord]:
+    """Trial runs as RunRecords, their histories read in one go."""
+    scored = {run.info.run_id: score_metric(run.data.metrics, run.data.tags.get(SCORE_TAG)) for run in runs}
+    wanted = [(run.info.run_id, name) for run in runs
+              for name in (scored[run.info.run_id], *((AUX_LOSS, AUX_TARGET_VAR) if aux_curves else ()))
+              if name in run.data.metrics]
+    histories = reader.histories(wanted)
+    return [_record(reader, run, scored[run.info.run_id], histories) for run in runs]
+
+
+def _record(reader: Reader, run: Any, metric: str, histories: dict[tuple[str, str], Curve]) -> RunRecord:
     """One auxrl trial run as a RunRecord, with its scored curve."""
-    tags, params = run.data.tags, run.data.params
-    metric = score_metric(run.data.metrics, tags.get(SCORE_TAG))
-    curve = history_curve(client, run.info.run_id, metric) if metric in run.data.metrics else None
+    tags, params, run_id = run.data.tags, run.data.params, run.info.run_id
+    curve = histories.get((run_id, metric))
     total = int(params.get("steps", curve.steps[-1] if curve else 0))
     done = int(curve.steps[-1]) if curve else 0
     if run.info.status == Status.FINISHED:
         done = total
     elif RATE in run.data.metrics:  # logged every log_every steps: closer to now than the last evaluation
-        done = max(done, max(m.step for m in client.get_metric_history(run.info.run_id, RATE)))
-    aux = {name: history_curve(client, run.info.run_id, name) if name in run.data.metrics else None
-           for name in (AUX_LOSS, AUX_TARGET_VAR)}
+        done = max(done, reader.last_step(run, RATE))
+    aux = {name: histories.get((run_id, name)) for name in (AUX_LOSS, AUX_TARGET_VAR)}
     return RunRecord(
         aux_loss=aux[AUX_LOSS], aux_target_var=aux[AUX_TARGET_VAR],
         parent_run_id=tags.get(PARENT_TAG), start_time=int(run.info.start_time or 0),
-        run_id=run.info.run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
+        run_id=run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
         her=tags.get("her", "false") == "true", status=run.info.status, total_steps=total, metric=metric,
         curve=curve, steps_done=done, steps_per_sec=run.data.metrics.get(RATE),
         warmup=int(params["warmup_steps"]) if params.get("warmup_steps", "").isdigit() else 0,
@@ -260,16 +264,15 @@ def _record(client, run) -> RunRecord:
 def baseline_runs(experiment: str, cfg: TrialConfig, *, tracking_uri: str | None = None) -> list[RunData]:
     """The baseline (aux none) runs of cfg's env x algo x her group in ``experiment``, for the
     scorer's reference (``auxrl tune`` normalises its objective by it)."""
-    client = client_for(resolve_tracking_uri(tracking_uri))
-    exp = client.get_experiment_by_name(experiment)
-    if exp is None:
+    reader = reader_for(resolve_tracking_uri(tracking_uri))
+    experiment_id = reader.experiment_id(experiment)
+    if experiment_id is None:
         return []
-    her = str(cfg.her).lower()
-    runs = client.search_runs([exp.experiment_id], filter_string=tag_filter(
-        {KIND_TAG: Kind.TRIAL, "env": cfg.env, "algo": cfg.algo, "aux": "none", "her": her}))
-    parents = client.search_runs([exp.experiment_id], filter_string=kind_filter(Kind.GRID),
-                                 order_by=["attributes.start_time ASC"])
-    chosen, _ = one_run_per_trial([_record(client, run) for run in runs], parents)
+    runs = reader.runs(experiment_id)
+    wanted = {"env": cfg.env, "algo": cfg.algo, "aux": "none", "her": str(cfg.her).lower()}
+    baselines = [r for r in runs if is_kind(r, Kind.TRIAL) and all(r.data.tags.get(k) == v for k, v in wanted.items())]
+    parents = sorted((r for r in runs if is_kind(r, Kind.GRID)), key=lambda r: r.info.start_time)
+    chosen, _ = one_run_per_trial(_records(reader, baselines, aux_curves=False), parents)
     return [run.data() for run in chosen]
 
 

@@ -316,7 +316,7 @@ class StudyRecorder:
 
     def _send(self, write: Write) -> None:
         if write.op == "create":
-            self._create_run(write.key, **write.args)
+            self._create_run(write.key, maybe_made=write.retried, **write.args)
             return
         if write.key not in self._runs:  # a write saved by an earlier session
             found = self._find(write.key)
@@ -331,11 +331,13 @@ class StudyRecorder:
             max_results=1)
         return found[0].info.run_id if found else None
 
-    def _create_run(self, key: str, *, number: int, params: Mapping[str, Any], seeds: list[int]) -> None:
-        """Find-or-create, so that a creation whose answer was lost is not repeated."""
+    def _create_run(self, key: str, *, maybe_made: bool, number: int, params: Mapping[str, Any],
+                    seeds: list[int]) -> None:
+        """Create the study trial's run; find-or-create when the creation was sent before (``maybe_made``, as
+        the grid's recorder does), so that one whose answer was lost is not repeated."""
         if key in self._runs:
             return
-        existing = self._find(key)
+        existing = self._find(key) if maybe_made else None
         if existing is not None:
             self._runs[key] = existing
             return

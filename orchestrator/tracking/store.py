@@ -11,20 +11,18 @@ import socket
 import subprocess
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
-
-import mlflow
-from mlflow.entities import Param
-from mlflow.tracking import MlflowClient
 
 from orchestrator import http_problem
 from orchestrator.errors import UserError, first_line, redact
 from orchestrator.tracking.schema import COMMIT_TAG, DIRTY_TAG, KIND_TAG, PLUGINS_TAG, RUN_COLOR_TAG, SCORE_TAG, Kind
 from workers.auxiliary import color as task_color
 from workers.config import TrialConfig
-from workers.metrics import Curve
 from workers.plugins import plugins_label
+
+if TYPE_CHECKING:
+    from mlflow.tracking import MlflowClient
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 DEFAULT_EXPERIMENT = "auxrl"
@@ -74,6 +72,8 @@ def client_for(uri: str) -> MlflowClient:
     terminals, a ``submit`` and a ``report``) would otherwise both run MLflow's schema migrations
     and one of them dies ("duplicate column name", alembic errors, half-made tables).
     """
+    from mlflow.tracking import MlflowClient  # here: a reader of a database store never imports mlflow (3.5 s)
+
     if not uri.startswith("sqlite:///") or uri in _READY_STORES:
         return MlflowClient(tracking_uri=uri)
     directory = Path(uri.removeprefix("sqlite:///")).parent
@@ -297,12 +297,6 @@ def curve_csv(curves: Mapping[str, Iterable[tuple[int, float]]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def history_curve(client: MlflowClient, run_id: str, metric: str) -> Curve:
-    """A metric's logged history as a curve ordered by step."""
-    history = sorted(client.get_metric_history(run_id, metric), key=lambda m: m.step)
-    return Curve.of([m.step for m in history], [m.value for m in history])
-
-
 def artifact_location(tracking_uri: str, name: str) -> str | None:
     """Where a new experiment of a SQLite store keeps its artifacts: beside the database file
     (``<its folder>/mlruns/<name>-<8 hex>``), so a store reads the same from any working directory and its
@@ -322,6 +316,8 @@ def get_or_create_experiment(client: MlflowClient, name: str) -> str:
     """The experiment's id, created if missing (and restored if deleted; artifacts where
     ``artifact_location`` says); safe when several processes create it at once (the loser of the race
     reads the winner's)."""
+    import mlflow
+
     experiment = client.get_experiment_by_name(name)
     if experiment is None:
         try:
@@ -336,6 +332,8 @@ def get_or_create_experiment(client: MlflowClient, name: str) -> str:
 
 
 def log_params(client: MlflowClient, run_id: str, params: Iterable[tuple[str, str]]) -> None:
+    from mlflow.entities import Param
+
     items = [Param(k, v) for k, v in params]
     for i in range(0, len(items), MAX_PARAMS_PER_BATCH):
         client.log_batch(run_id, params=items[i:i + MAX_PARAMS_PER_BATCH])
