@@ -183,17 +183,17 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     cpu, gpu = spec.resources.cpu, spec.resources.gpu
     # Per trial: Ray starts a trial only on a node with its memory free, so it never packs more
     # Humanoid trials on a node than fit (resources.memory overrides the estimate).
-    trainable = tune.with_resources(run_trial_on_tune, lambda config: {
-        "cpu": cpu, "gpu": gpu, "memory": requests[TrialAssignment.key_of(config)]})
+    assignments = {key: TrialAssignment(key=key, trial=cfg.model_dump(mode="json"),
+                                        checkpoint_every=spec.execution.checkpoint_every,
+                                        segments_dir=str(Path(experiment_path) / "replay" / key.replace("/", "_"))
+                                        ).to_dict() for key, cfg in trials.items()}
+    trainable = tune.with_resources(tune.with_parameters(run_trial_on_tune, assignments=assignments),
+                                    lambda config: {"cpu": cpu, "gpu": gpu,
+                                                    "memory": requests[TrialAssignment.key_of(config)]})
     # Longest trials first (estimated from measured steps/s): a grid's makespan is then close to
-    # total work / workers instead of ending on one long trial while the other workers idle.
-    ordered = [cfg.key for cfg in longest_first(trials.values())]
-    param_space = {GRID_PARAM: tune.grid_search([
-        TrialAssignment(key=key, trial=trials[key].model_dump(mode="json"),
-                        checkpoint_every=spec.execution.checkpoint_every,
-                        segments_dir=str(Path(experiment_path) / "replay" / key.replace("/", "_"))).to_dict()
-        for key in ordered
-    ])}
+    # total work / workers instead of ending on one long trial while the other workers idle. The search is
+    # over the keys alone (TrialAssignment says why).
+    param_space = {GRID_PARAM: tune.grid_search([cfg.key for cfg in longest_first(trials.values())])}
     held.enter_context(live_grid(spec.name, digest, LiveGrid(  # until submit returns: the callbacks drive it
         recorder, total_steps=sum(c.steps for c in trials.values()), progress=progress)))
     concurrent = spec.execution.max_concurrent if max_concurrent is None else max_concurrent

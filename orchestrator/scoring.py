@@ -86,7 +86,12 @@ class RunData:
 
     @property
     def group(self) -> tuple[str, str, bool]:
-        return self.env, self.algo, self.her
+        return group_of(self.env, self.algo, self.her)
+
+
+def group_of(env: str, algo: str, her: bool) -> tuple[str, str, bool]:
+    """The group a run is scored in: its env x algo x her, against that group's baseline runs."""
+    return env, algo, her
 
 
 @dataclass(frozen=True)

@@ -35,8 +35,8 @@ from workers.guards import Diverged
 from workers.trial import CHECKPOINT_FILE, Evaluation, Trial
 
 
-def run_trial_on_tune(config: dict[str, Any]) -> None:
-    assignment = TrialAssignment.from_config(config)
+def run_trial_on_tune(config: dict[str, Any], assignments: dict[str, dict[str, Any]] | None = None) -> None:
+    assignment = TrialAssignment.from_config(config, assignments)
     cfg = TrialConfig.model_validate(assignment.trial)
     checkpoint_every = checkpoint_interval(cfg, assignment.checkpoint_every)
     # The buffer's segments live beside the grid's Tune storage (the same path on every node), outside

@@ -1,8 +1,8 @@
 """What the driver, the Tune trainable and the driver's callback pass each other, typed and said once.
 
-- ``TrialAssignment``: a trial's entry in the grid's param space (driver -> trainable; the callback reads its
-  key back from Tune's trial config). Tune keeps the param space in its experiment state, so its keys are
-  what a resumed grid reads: they never change.
+- ``TrialAssignment``: a trial as the driver hands it to the trainable (its key is its entry in the grid's param
+  space; the callback reads it back from Tune's trial config). Tune keeps the param space in its experiment
+  state, so its shape is what a resumed grid reads: both shapes it has had are read.
 - ``TrialReport``: each ``tune.report`` of the trainable (trainable -> callback): the metric records made since
   the previous report, in the first report of each start what the trial found out about itself (``TrialStart``),
   and in a diverged trial's last report why (tracking.schema.Divergence).
@@ -21,7 +21,7 @@ from typing import Any
 
 from orchestrator.tracking.schema import Divergence
 
-GRID_PARAM = "grid"  # the param space's one key: each trial's config holds its TrialAssignment under it
+GRID_PARAM = "grid"  # the param space's one key: each trial's config holds its trial key under it
 OBJECTIVE = "objective"  # the result key Optuna's searcher and ASHA maximise (StudyReport)
 TIME_ATTR = "env_step"  # the result key ASHA counts a trial's progress in (StudyReport)
 
@@ -30,7 +30,13 @@ Records = list[tuple[int, dict[str, float]]]
 
 @dataclass(frozen=True)
 class TrialAssignment:
-    """One trial of the grid as the driver hands it to the trainable."""
+    """One trial of the grid as the driver hands it to the trainable.
+
+    The grid's param space searches over the trials' keys alone, and the assignments travel once, beside it
+    (``tune.with_parameters``): Tune deep-copies the whole param space for each trial it makes, so a search
+    over the assignments themselves cost each new trial time in proportion to the grid (a million copies of a
+    trial's config for a 1,000-trial grid). A grid started before holds the whole assignment under
+    ``GRID_PARAM`` in each trial's config: ``from_config`` and ``key_of`` read both."""
 
     key: str
     """The trial's key (workers.config.TrialConfig.key): its MLflow run's and its Tune trial's name."""
@@ -42,24 +48,31 @@ class TrialAssignment:
     """Where its replay buffer's segments live, beside the grid's Tune storage (the same path on every node)."""
 
     def to_dict(self) -> dict[str, Any]:
-        """Its entry in the param space's grid search under ``GRID_PARAM``."""
+        """The assignment as plain data (what ``assignments`` of ``from_config`` holds, by key)."""
         return asdict(self)
 
     def trial_config(self) -> dict[str, Any]:
-        """The config of its Tune trial, as Tune makes it from the param space."""
-        return {GRID_PARAM: self.to_dict()}
+        """The config of its Tune trial, as Tune makes it from the param space (its key under ``GRID_PARAM``)."""
+        return {GRID_PARAM: self.key}
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any]) -> TrialAssignment:
-        """From a Tune trial's config (``{GRID_PARAM: {...}}``)."""
+    def from_config(cls, config: Mapping[str, Any], assignments: Mapping[str, Mapping[str, Any]] | None = None
+                    ) -> TrialAssignment:
+        """From a Tune trial's config (``{GRID_PARAM: key}``, the assignment in ``assignments``; or, for a grid
+        started before, ``{GRID_PARAM: {...}}``)."""
         grid = config[GRID_PARAM]
+        if isinstance(grid, str):
+            if assignments is None or grid not in assignments:
+                raise KeyError(f"no assignment for trial {grid!r}")
+            grid = assignments[grid]
         return cls(key=grid["key"], trial=grid["trial"], checkpoint_every=grid.get("checkpoint_every"),
                    segments_dir=grid.get("segments_dir"))
 
     @staticmethod
     def key_of(config: Mapping[str, Any]) -> str:
         """The trial key of a Tune trial's config."""
-        return config[GRID_PARAM]["key"]
+        grid = config[GRID_PARAM]
+        return grid if isinstance(grid, str) else grid["key"]
 
 
 @dataclass(frozen=True)

@@ -37,10 +37,15 @@ def test_an_assignment_is_the_trial_config_tune_makes():
     assignment = TrialAssignment(key="Pendulum-v1/td3/fsp/seed0", trial={"env": "Pendulum-v1"}, checkpoint_every=500,
                                  segments_dir="/tmp/replay")
     config = assignment.trial_config()
-    assert config == {"grid": {"key": "Pendulum-v1/td3/fsp/seed0", "trial": {"env": "Pendulum-v1"},
-                               "checkpoint_every": 500, "segments_dir": "/tmp/replay"}}  # Tune's saved state
-    assert TrialAssignment.from_config(config) == assignment
+    assert config == {"grid": "Pendulum-v1/td3/fsp/seed0"}  # Tune's saved state: the key alone
+    assert TrialAssignment.from_config(config, {assignment.key: assignment.to_dict()}) == assignment
     assert TrialAssignment.key_of(config) == assignment.key
+    with pytest.raises(KeyError, match="no assignment for trial"):
+        TrialAssignment.from_config(config, {})
+    # A grid started before the search was over keys holds the whole assignment in each trial's config.
+    before = {"grid": {"key": "Pendulum-v1/td3/fsp/seed0", "trial": {"env": "Pendulum-v1"}, "checkpoint_every": 500,
+                       "segments_dir": "/tmp/replay"}}
+    assert TrialAssignment.from_config(before) == assignment and TrialAssignment.key_of(before) == assignment.key
 
 
 @pytest.mark.parametrize(("value", "said"), [(float("nan"), "nan"), (float("inf"), "inf"), (float("-inf"), "-inf")])

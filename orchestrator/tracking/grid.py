@@ -12,7 +12,7 @@ from typing import Any
 from mlflow.tracking import MlflowClient
 
 from orchestrator.run_flags import SOURCE_LINE, SOURCE_RUN, run_config_yaml
-from orchestrator.scoring import RunData, score_runs
+from orchestrator.scoring import RunData, group_of, score_runs
 from orchestrator.tracking.counting import Marker, TrialCounts, recount_experiment
 from orchestrator.tracking.grid_summary import SUMMARY_FILE, SummaryRow, score_batch, summary_csv, summary_row
 from orchestrator.tracking.outbox import Outbox, Write, metric, send_write
@@ -83,6 +83,7 @@ class GridRecorder:
         self.grid_name = grid_name
         self.digest = digest
         self.trials = dict(trials)
+        self._groups: dict[tuple, list[str]] | None = None
         self.spill_path = None if spill_path is None else str(spill_path)
         self.parent_run_id: str | None = None
         self.task_groups: list[TaskGroup] = []
@@ -352,12 +353,13 @@ class GridRecorder:
         self._trial(key)
         self._queue("delete_tag", key, name=name)
 
-    def run_data(self) -> list[RunData]:
-        """Every trial of the grid as the scorer sees it (PENDING: not started in any session)."""
+    def run_data(self, keys: Iterable[str] | None = None) -> list[RunData]:
+        """Every trial of the grid (or those of ``keys``) as the scorer sees it (PENDING: not started in any
+        session)."""
         self.sync()
         out = []
-        for key, cfg in self.trials.items():
-            state = self._state.get(key)
+        for key in self.trials if keys is None else keys:
+            cfg, state = self.trials[key], self._state.get(key)
             out.append(RunData(key=key, env=cfg.env, algo=cfg.algo, her=cfg.her, aux=cfg.aux, seed=cfg.seed,
                                status=state.status if state else Status.PENDING, total_steps=cfg.steps,
                                curve=state.curve(cfg.score_metric) if state else None, metric=cfg.score_metric,
@@ -368,10 +370,9 @@ class GridRecorder:
         """Score the grid with the one scorer (orchestrator.scoring) and log ``se80`` /
         ``norm_max_return`` once per scored run; returns one summary row per trial of the grid
         (or of one trial's group), scored or not, for the parent's summary CSV."""
-        runs = self.run_data()
-        if only_group_of is not None:
-            group = next(r.group for r in runs if r.key == only_group_of)
-            runs = [r for r in runs if r.group == group]
+        # One trial's group only, at each trial's end: the whole grid's run data each time grew as trials x
+        # trials (a 1,000-trial grid built a million of them).
+        runs = self.run_data(None if only_group_of is None else self._group_keys(only_group_of))
         rows = []
         for score in score_runs(runs):
             state = self._state.get(score.run.key)
@@ -380,6 +381,15 @@ class GridRecorder:
                 state.scored = True
             rows.append(summary_row(score, state.run_id if state else None))
         return rows
+
+    def _group_keys(self, key: str) -> list[str]:
+        """The trials scored against the same baseline as ``key`` (scoring's group)."""
+        if self._groups is None:
+            self._groups = {}
+            for other, cfg in self.trials.items():
+                self._groups.setdefault(group_of(cfg.env, cfg.algo, cfg.her), []).append(other)
+        cfg = self.trials[key]
+        return self._groups[group_of(cfg.env, cfg.algo, cfg.her)]
 
     def write_summary(self, rows: list[SummaryRow]) -> None:
         self._queue("log_text", None, text=summary_csv(rows), artifact_file=SUMMARY_FILE)

@@ -1,0 +1,122 @@
+"""A grid of many small trials against its ideal: the trials' own work, run alone, spread over the cores.
+
+The grid is Pendulum-v1 x {td3, sac} x {none, rwp, fsp, fsdp} x ``--seeds`` seeds (30: 240 trials), each
+trial ``--steps`` env steps with a short warm-up and a few one-episode evaluations, run by ``auxrl submit``
+as a user runs it (a fresh process, local Ray, MLflow in a fresh SQLite file) with ``--cores`` trials at once.
+
+- **alone**: ``--alone`` seeds of each cell built and run in this process with ``workers.trial.Trial``, one
+  after another (no Ray, no MLflow, no checkpoint): what each trial has to compute. The ideal wall is the
+  sum over the grid (each cell's median times its trials) divided by ``--cores``.
+- **grid**: the wall of ``auxrl submit``, and where it goes, read back from the store's runs (each trial
+  run's start and end): the start (launch to the first run: imports, Ray, the store, the parent run), each
+  trial's run against its work alone (its actor's set-up, reports, the checkpoint at its end), the gaps
+  between one trial's end and the next one's start on a core (Tune's scheduling, MLflow's run creation), and
+  the end (the last run's end to the process's exit).
+
+    .venv/bin/python benchmarks/grid_ideal.py                   # 240 trials
+    .venv/bin/python benchmarks/grid_ideal.py --seeds 6         # 48 trials, to iterate
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sqlite3
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from orchestrator.spec import parse_spec  # noqa: E402
+from workers.device import machine  # noqa: E402
+from workers.trial import Trial  # noqa: E402
+
+
+def spec_text(seeds: int, steps: int, cores: int, storage: Path) -> str:
+    warmup, every = steps // 3, steps // 3
+    return f"""\
+name: grid_ideal
+grid: {{env: [Pendulum-v1], algo: [td3, sac], aux: [none, rwp, fsp, fsdp], seed: {list(range(seeds))}}}
+train: {{steps: {steps}, eval_every: {every}, eval_episodes: 1, warmup_steps: {warmup}, log_every: {every}}}
+resources: {{cpu: 1}}
+execution: {{max_concurrent: {cores}, storage_path: {storage}}}
+"""
+
+
+def alone(spec, per_cell: int) -> dict[tuple, float]:
+    """Median seconds of ``per_cell`` seeds of each cell, built and run alone in this process."""
+    by_cell: dict[tuple, list] = {}
+    for cfg in spec.trials():
+        by_cell.setdefault(cfg.cell, []).append(cfg)
+    medians = {}
+    for cell, cfgs in by_cell.items():
+        times = []
+        for cfg in cfgs[:per_cell]:
+            start = time.perf_counter()
+            trial = Trial(cfg)
+            trial.run(progress=False)
+            trial.close()
+            times.append(time.perf_counter() - start)
+        medians[cell] = statistics.median(times)
+        print(f"  alone {cell.algo} {cell.aux}: {', '.join(f'{t:.2f}' for t in times)} s", file=sys.stderr, flush=True)
+    return medians
+
+
+def run_spans(db: Path) -> list[tuple[float, float]]:
+    """(start, end) in seconds since the epoch of each trial run."""
+    with sqlite3.connect(db) as con:
+        rows = con.execute("select r.start_time, r.end_time from runs r join tags t on t.run_uuid = r.run_uuid "
+                           "where t.key = 'auxrl.kind' and t.value = 'trial'").fetchall()
+    return sorted((s / 1000, e / 1000) for s, e in rows if e)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, default=30, help="seeds per cell (8 cells)")
+    parser.add_argument("--steps", type=int, default=600, help="env steps per trial")
+    parser.add_argument("--cores", type=int, default=os.cpu_count(), help="trials at once")
+    parser.add_argument("--alone", type=int, default=3, help="seeds of each cell timed alone")
+    args = parser.parse_args()
+    print(machine(), flush=True)
+    with tempfile.TemporaryDirectory(prefix="auxrl-grid-ideal-") as tmp:
+        work = Path(tmp)
+        text = spec_text(args.seeds, args.steps, args.cores, work / "ray")
+        (work / "grid_ideal.yaml").write_text(text)
+        spec = parse_spec(text, "grid_ideal.yaml")
+        trials = spec.trials()
+        medians = alone(spec, args.alone)
+        work_s = sum(medians[cfg.cell] for cfg in trials)
+        ideal = work_s / args.cores
+        launched = time.time()
+        subprocess.run([str(Path(sys.executable).with_name("auxrl")), "submit", "grid_ideal.yaml", "--no-progress",
+                        "--tracking-uri", f"sqlite:///{work}/mlflow.db"], cwd=work, check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        ended = time.time()
+        spans = run_spans(work / "mlflow.db")
+    wall = ended - launched
+    first, last = spans[0][0], max(e for _, e in spans)
+    in_runs = sum(e - s for s, e in spans)
+    mean_alone = work_s / len(trials)
+    gaps = (last - first) * args.cores - in_runs
+    print(f"grid: {len(trials)} trials of Pendulum-v1 ({args.steps} steps; td3, sac x none, rwp, fsp, fsdp), "
+          f"{args.cores} at once on {os.cpu_count()} logical CPUs; {len(spans)} runs ended")
+    print(f"{'':38}{'s':>9}{'per trial s':>13}{'x ideal':>9}")
+    print(f"{'ideal: work alone / cores':38}{ideal:>9.1f}{mean_alone:>13.3f}{1:>9.3f}")
+    print(f"{'auxrl submit wall':38}{wall:>9.1f}{wall * args.cores / len(trials):>13.3f}{wall / ideal:>9.3f}")
+    print("where the wall goes beyond the ideal:")
+    rows = [("start (launch to the first run)", first - launched, None),
+            ("runs beyond their work alone", (in_runs - work_s) / args.cores, (in_runs - work_s) / len(trials)),
+            ("gaps between runs on a core", gaps / args.cores, gaps / len(trials)),
+            ("end (the last run's end to exit)", ended - last, None)]
+    for name, seconds, per_trial in rows:
+        per = f"{per_trial:>13.3f}" if per_trial is not None else f"{'':>13}"
+        print(f"  {name:36}{seconds:>9.1f}{per}{seconds / ideal:>9.3f}")
+
+
+if __name__ == "__main__":
+    main()
