@@ -125,3 +125,24 @@ def test_auxrl_status_imports_neither_mlflow_nor_torch_nor_ray(store):
              f"{store!r}]); print('LOADED', sorted(m for m in ('mlflow', 'torch', 'ray') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert "LOADED []" in out.stdout, out.stdout + out.stderr
+
+
+def test_a_store_auxrl_opens_writes_ahead_so_a_reader_does_not_wait_on_a_writer(store):
+    """tracking.store puts SQLite stores in WAL mode: a commit costs no fsync, and ``auxrl status`` reads the
+    store while the driver holds a write transaction open (in the old rollback journal it waited or failed
+    with "database is locked")."""
+    import sqlite3
+
+    # A fresh process, as a driver is (this one's MLflow keeps the fixture's connections): any connection auxrl
+    # makes sets the mode, which persists in the file.
+    subprocess.run([sys.executable, "-c", "from orchestrator.tracking.store import client_for; "
+                    f"client_for({store!r}).search_experiments()"], cwd=ROOT, check=True, timeout=120)
+    path = store.removeprefix("sqlite:///")
+    assert sqlite3.connect(path).execute("pragma journal_mode").fetchone()[0] == "wal"
+    writer = sqlite3.connect(path, isolation_level=None, timeout=0)
+    writer.execute("begin immediate")  # a write transaction open, as the driver's during a commit
+    writer.execute("update runs set name = 'renamed' where 1 = 0")
+    started = time.perf_counter()
+    fast, _ = records(store, SqlReader)
+    assert len(fast) == 4 and time.perf_counter() - started < 5  # read at once, not after the 30 s busy timeout
+    writer.execute("rollback")

@@ -90,14 +90,16 @@ def _curve(points: Sequence[tuple[int, float]]) -> Curve:
 
 
 class SqlReader:
-    """MLflow's tables read with plain SQL: stdlib ``sqlite3`` for SQLite (read-only), SQLAlchemy Core
+    """MLflow's tables read with plain SQL: stdlib ``sqlite3`` for SQLite, SQLAlchemy Core
     for the others. Raises at construction when the tables are not MLflow's (the client then reads)."""
 
     def __init__(self, uri: str):
         self.uri = uri
         if uri.startswith("sqlite:///"):
             path = Path(uri.removeprefix("sqlite:///"))
-            self._con = sqlite3.connect(f"{path.as_uri()}?mode=ro", uri=True, timeout=30)
+            # read and write, never create: a store in WAL mode (tracking.store) is read through its shared
+            # memory file, which a read-only connection may not make; only selects are sent
+            self._con = sqlite3.connect(f"{path.as_uri()}?mode=rw", uri=True, timeout=30)
             self._query = self._sqlite_query
         else:
             import sqlalchemy

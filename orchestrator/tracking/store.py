@@ -64,6 +64,31 @@ def resolve_tracking_uri(uri: str | None = None) -> str:
 _READY_STORES: set[str] = set()
 
 
+@functools.cache
+def _sqlite_in_wal_mode() -> None:
+    """Every SQLite connection this process opens (MLflow's, through SQLAlchemy) writes ahead to a log
+    (``journal_mode=WAL``) and syncs it at checkpoints only (``synchronous=NORMAL``): a commit then costs
+    0.02 ms instead of an fsync (17 ms on this VM's disk), where a trial's run is ~14 commits made in Tune's
+    loop, and readers (``auxrl status``, ``report``, ``mlflow ui``) no longer wait on the writer or it on
+    them. Safe against a crash of any process; a power cut may lose the last commits, never the file. The
+    log is ``mlflow.db-wal`` beside the file, folded back when the last connection closes (copy a store
+    while nothing has it open). A database on a network filesystem cannot be in WAL mode: keep SQLite
+    stores on local disk (a cluster's tracking is an MLflow server)."""
+    import sqlite3
+
+    from sqlalchemy import event
+    from sqlalchemy.engine import Engine
+
+    def on_connect(dbapi_connection, _record) -> None:
+        if isinstance(dbapi_connection, sqlite3.Connection):
+            cursor = dbapi_connection.cursor()
+            cursor.execute("PRAGMA journal_mode=WAL")
+            cursor.execute("PRAGMA synchronous=NORMAL")
+            cursor.close()
+
+    event.listen(Engine, "connect", on_connect)
+
+
 def client_for(uri: str) -> MlflowClient:
     """A client of ``uri`` (resolved); a SQLite store is created and migrated first, once, under a
     lock on its directory.
@@ -74,7 +99,10 @@ def client_for(uri: str) -> MlflowClient:
     """
     from mlflow.tracking import MlflowClient  # here: a reader of a database store never imports mlflow (3.5 s)
 
-    if not uri.startswith("sqlite:///") or uri in _READY_STORES:
+    if not uri.startswith("sqlite:///"):
+        return MlflowClient(tracking_uri=uri)
+    _sqlite_in_wal_mode()
+    if uri in _READY_STORES:
         return MlflowClient(tracking_uri=uri)
     directory = Path(uri.removeprefix("sqlite:///")).parent
     directory.mkdir(parents=True, exist_ok=True)
