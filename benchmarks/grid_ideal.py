@@ -4,9 +4,10 @@ The grid is Pendulum-v1 x {td3, sac} x {none, rwp, fsp, fsdp} x ``--seeds`` seed
 trial ``--steps`` env steps with a short warm-up and a few one-episode evaluations, run by ``auxrl submit``
 as a user runs it (a fresh process, local Ray, MLflow in a fresh SQLite file) with ``--cores`` trials at once.
 
-- **alone**: ``--alone`` seeds of each cell built and run in this process with ``workers.trial.Trial``, one
-  after another (no Ray, no MLflow, no checkpoint): what each trial has to compute. The ideal wall is the
-  sum over the grid (each cell's median times its trials) divided by ``--cores``.
+- **alone**: ``--alone`` seeds of each cell built and run with ``workers.trial.Trial`` in ``--cores`` plain
+  processes side by side (no Ray, no MLflow, no checkpoint): what each trial has to compute, on a machine
+  as busy as the grid keeps it. The ideal wall is the sum over the grid (each cell's median times its
+  trials) divided by ``--cores``.
 - **grid**: the wall of ``auxrl submit``, and where it goes, read back from the store's runs (each trial
   run's start and end): the start (launch to the first run: imports, Ray, the store, the parent run), each
   trial's run against its work alone (its actor's set-up, reports, the checkpoint at its end), the gaps
@@ -20,6 +21,7 @@ as a user runs it (a fresh process, local Ray, MLflow in a fresh SQLite file) wi
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import sqlite3
 import statistics
@@ -27,6 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,22 +51,30 @@ execution: {{max_concurrent: {cores}, storage_path: {storage}}}
 """
 
 
-def alone(spec, per_cell: int) -> dict[tuple, float]:
-    """Median seconds of ``per_cell`` seeds of each cell, built and run alone in this process."""
+def timed_trial(cfg) -> float:
+    """Seconds to build and run one trial here (no Ray, no MLflow, no checkpoint)."""
+    start = time.perf_counter()
+    trial = Trial(cfg)
+    trial.run(progress=False)
+    trial.close()
+    return time.perf_counter() - start
+
+
+def alone(spec, per_cell: int, cores: int) -> dict[tuple, float]:
+    """Median seconds of ``per_cell`` seeds of each cell, built and run alone: ``cores`` at once in plain
+    processes (what the machine gives two trials side by side, without an orchestrator)."""
     by_cell: dict[tuple, list] = {}
     for cfg in spec.trials():
         by_cell.setdefault(cfg.cell, []).append(cfg)
+    sample = [cfg for cfgs in by_cell.values() for cfg in cfgs[:per_cell]]
+    with ProcessPoolExecutor(cores, mp_context=multiprocessing.get_context("spawn")) as pool:
+        list(pool.map(timed_trial, sample[:cores]))  # each process's first trial imports the agents: not timed
+        times = list(pool.map(timed_trial, sample))
     medians = {}
-    for cell, cfgs in by_cell.items():
-        times = []
-        for cfg in cfgs[:per_cell]:
-            start = time.perf_counter()
-            trial = Trial(cfg)
-            trial.run(progress=False)
-            trial.close()
-            times.append(time.perf_counter() - start)
-        medians[cell] = statistics.median(times)
-        print(f"  alone {cell.algo} {cell.aux}: {', '.join(f'{t:.2f}' for t in times)} s", file=sys.stderr, flush=True)
+    for cell in by_cell:
+        mine = [t for cfg, t in zip(sample, times, strict=True) if cfg.cell == cell]
+        medians[cell] = statistics.median(mine)
+        print(f"  alone {cell.algo} {cell.aux}: {', '.join(f'{t:.2f}' for t in mine)} s", file=sys.stderr, flush=True)
     return medians
 
 
@@ -89,7 +100,7 @@ def main() -> None:
         (work / "grid_ideal.yaml").write_text(text)
         spec = parse_spec(text, "grid_ideal.yaml")
         trials = spec.trials()
-        medians = alone(spec, args.alone)
+        medians = alone(spec, args.alone, args.cores)
         work_s = sum(medians[cfg.cell] for cfg in trials)
         ideal = work_s / args.cores
         launched = time.time()
