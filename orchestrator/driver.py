@@ -33,9 +33,8 @@ from orchestrator.grid_state import GridState, check_resumable, errored_trials, 
 from orchestrator.planning import (
     check_local_resources,
     check_resources_fit,
-    footprints,
     longest_first,
-    memory_request,
+    memory_requests,
 )
 from orchestrator.ray_runtime import init_ray
 from orchestrator.spec import GridSpec
@@ -161,7 +160,7 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
             raise incompatible(experiment_path, "holds no Tune state that can be restored")
         log.info("grid %s finished earlier with %d failed trials: retrying them from their last checkpoints (%s)",
                  spec.name, len(retry), ", ".join(retry))
-    requests = {key: memory_request(spec, f) for key, f in footprints(spec).items()}
+    requests = memory_requests(spec)
     if not (address or os.environ.get("RAY_ADDRESS") or ray.is_initialized()):
         check_local_resources(spec, requests)
     limit_http_retries()

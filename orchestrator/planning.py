@@ -56,9 +56,28 @@ def footprints(spec: GridSpec) -> dict[str, Footprint]:
     return out
 
 
-def memory_request(spec: GridSpec, trial: Footprint) -> int:
-    """Bytes of RAM Ray reserves for a trial: resources.memory (GiB) when the spec sets it, else its peak."""
-    return int(spec.resources.memory * GIB) if spec.resources.memory else trial.peak
+SHARED_REQUEST_SLACK = 0.10
+"""A trial's memory request may be raised by this fraction of it to equal a larger one (``memory_requests``)."""
+
+
+def memory_requests(spec: GridSpec) -> dict[str, int]:
+    """Bytes of RAM Ray reserves for each trial: resources.memory (GiB) when the spec sets it, else its peak,
+    raised to the next larger trial's request where that is within ``SHARED_REQUEST_SLACK`` of it.
+
+    Tune reuses a finished trial's actor (its worker process, torch and MuJoCo imported) only for a trial
+    with the same resource request. Peaks differ by a few MB between a grid's cells (606.2 MiB for Pendulum
+    TD3, 606.4 for SAC + fsp), so every cell started its own worker processes: 12 for 16 trials of 8 cells.
+    Within 10%, the larger request is shared."""
+    if spec.resources.memory:
+        return {cfg.key: int(spec.resources.memory * GIB) for cfg in spec.trials()}
+    peaks = {key: f.peak for key, f in footprints(spec).items()}
+    out: dict[str, int] = {}
+    shared = None
+    for key, peak in sorted(peaks.items(), key=lambda item: -item[1]):
+        if shared is None or peak * (1 + SHARED_REQUEST_SLACK) < shared:
+            shared = peak
+        out[key] = shared
+    return {key: out[key] for key in peaks}
 
 
 def longest_first(trials: Iterable[TrialConfig]) -> list[TrialConfig]:

@@ -61,3 +61,25 @@ def test_the_dry_run_prices_at_the_pace_this_store_measured_on_this_cpu_kind(tmp
     hours = [float(row.split()[-1]) for out in (before.getvalue(), text)
              for row in out.splitlines() if row.startswith("HalfCheetah-v5")]
     assert abs(hours[1] - 2 * hours[0]) <= 0.02 * hours[1]  # twice as long, to the table's rounding
+
+
+def test_trials_whose_memory_differs_by_a_few_mb_share_one_request_so_tune_reuses_their_actors():
+    """Tune hands a finished trial's worker process to a new trial only if their resource requests are equal;
+    a request within 10% of a larger one takes it. Far apart ones (HalfCheetah's 1M buffer, Pendulum's) keep
+    their own, and resources.memory, where a spec sets it, is every trial's."""
+    from orchestrator.planning import footprints, memory_requests
+    from orchestrator.spec import parse_spec
+
+    small = parse_spec("name: g\ngrid: {env: [Pendulum-v1], algo: [td3, sac], aux: [none, rwp, fsp], seed: [0, 1]}\n"
+                       "train: {steps: 10000}\n", check_envs=False)
+    peaks = {key: f.peak for key, f in footprints(small).items()}
+    assert len(set(peaks.values())) > 1  # the cells' own peaks differ (by a few MB)
+    requests = memory_requests(small)
+    assert set(requests) == set(peaks) and set(requests.values()) == {max(peaks.values())}
+    mixed = parse_spec("name: m\ngrid: {env: [Pendulum-v1, HalfCheetah-v5], algo: [td3], aux: [none], seed: [0]}\n"
+                       "train: {steps: 1000000}\n", check_envs=False)
+    requests = memory_requests(mixed)
+    assert requests == {key: f.peak for key, f in footprints(mixed).items()} and len(set(requests.values())) == 2
+    fixed = parse_spec("name: f\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0, 1]}\n"
+                       "train: {steps: 1000}\nresources: {memory: 1.5}\n", check_envs=False)
+    assert set(memory_requests(fixed).values()) == {int(1.5 * 2**30)}
