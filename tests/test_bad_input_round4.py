@@ -260,11 +260,12 @@ def _mlflow_processes() -> list[int]:
 
 def test_a_store_on_a_disk_that_fills_ends_auxrl_run_with_a_failure_naming_it(tmp_path, capsys):
     """The worst kind of loss is one that looks like success: exit 0 and a result line while the run's points
-    were not all recorded. A 1.1 MB tmpfs holds the store's tables and a few hundred points, not the run."""
-    with small_disk(tmp_path / "disk", "1100k") as disk:
+    were not all recorded. A 2.5 MB tmpfs holds the store's tables (1 MB), its write-ahead log (1 MB) and a few
+    hundred points, not the run's 7,000 (3 MB of store)."""
+    with small_disk(tmp_path / "disk", "2500k") as disk:
         code = cli.main(["run", "--env", "Pendulum-v1", "--algo", "td3", "--aux", "fsp", "--seed", "0", "--steps",
                          "1500", "--warmup-steps", "200", "--eval-every", "300", "--eval-episodes", "1", "--log-every",
-                         "20", "--no-progress", "--tracking-uri", f"sqlite:///{disk}/mlflow.db"])
+                         "1", "--no-progress", "--tracking-uri", f"sqlite:///{disk}/mlflow.db"])
     err = capsys.readouterr().err
     assert code == 1, err
     assert "its record is incomplete" in err and "database or disk is full" in err, err

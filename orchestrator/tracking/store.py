@@ -64,6 +64,9 @@ def resolve_tracking_uri(uri: str | None = None) -> str:
 _READY_STORES: set[str] = set()
 
 
+WAL_SIZE_LIMIT = 2**20  # bytes of a store's write-ahead log: folded into the store (a checkpoint) and cut back there
+
+
 @functools.cache
 def _sqlite_in_wal_mode() -> None:
     """Every SQLite connection this process opens (MLflow's, through SQLAlchemy) writes ahead to a log
@@ -71,8 +74,8 @@ def _sqlite_in_wal_mode() -> None:
     0.02 ms instead of an fsync (17 ms on this VM's disk), where a trial's run is ~14 commits made in Tune's
     loop, and readers (``auxrl status``, ``report``, ``mlflow ui``) no longer wait on the writer or it on
     them. Safe against a crash of any process; a power cut may lose the last commits, never the file. The
-    log is ``mlflow.db-wal`` beside the file, folded back when the last connection closes (copy a store
-    while nothing has it open). A database on a network filesystem cannot be in WAL mode: keep SQLite
+    log is ``mlflow.db-wal`` beside the file (about ``WAL_SIZE_LIMIT``, 1 MiB), folded into it at each
+    MiB written and when the last connection closes (copy a store while nothing has it open). A database on a network filesystem cannot be in WAL mode: keep SQLite
     stores on local disk (a cluster's tracking is an MLflow server)."""
     import sqlite3
 
@@ -84,6 +87,8 @@ def _sqlite_in_wal_mode() -> None:
             cursor = dbapi_connection.cursor()
             cursor.execute("PRAGMA journal_mode=WAL")
             cursor.execute("PRAGMA synchronous=NORMAL")
+            cursor.execute(f"PRAGMA wal_autocheckpoint={WAL_SIZE_LIMIT // 4096}")  # pages (4 KiB)
+            cursor.execute(f"PRAGMA journal_size_limit={WAL_SIZE_LIMIT}")
             cursor.close()
 
     event.listen(Engine, "connect", on_connect)
