@@ -4,10 +4,11 @@ The grid is Pendulum-v1 x {td3, sac} x {none, rwp, fsp, fsdp} x ``--seeds`` seed
 trial ``--steps`` env steps with a short warm-up and a few one-episode evaluations, run by ``auxrl submit``
 as a user runs it (a fresh process, local Ray, MLflow in a fresh SQLite file) with ``--cores`` trials at once.
 
-- **alone**: ``--alone`` seeds of each cell built and run with ``workers.trial.Trial`` in ``--cores`` plain
-  processes side by side (no Ray, no MLflow, no checkpoint): what each trial has to compute, on a machine
-  as busy as the grid keeps it. The ideal wall is the sum over the grid (each cell's median times its
-  trials) divided by ``--cores``.
+- **alone**: ``--alone`` seeds of each cell built and run with ``workers.trial.Trial`` (no Ray, no MLflow, no
+  checkpoint), in ``--cores`` plain processes side by side: what each trial has to compute, on a machine as
+  busy as the grid keeps it. The ideal wall is the sum over the grid (each cell's median times its trials)
+  divided by ``--cores``. The same seeds one after another in one process are printed beside it (an ideal
+  that assumes the cores add up perfectly).
 - **grid**: the wall of ``auxrl submit``, and where it goes, read back from the store's runs (each trial
   run's start and end): the start (launch to the first run: imports, Ray, the store, the parent run), each
   trial's run against its work alone (its actor's set-up, reports, the checkpoint at its end), the gaps
@@ -60,22 +61,30 @@ def timed_trial(cfg) -> float:
     return time.perf_counter() - start
 
 
-def alone(spec, per_cell: int, cores: int) -> dict[tuple, float]:
-    """Median seconds of ``per_cell`` seeds of each cell, built and run alone: ``cores`` at once in plain
-    processes (what the machine gives two trials side by side, without an orchestrator)."""
+def alone(spec, per_cell: int, cores: int) -> tuple[dict[tuple, float], dict[tuple, float]]:
+    """Median seconds of ``per_cell`` seeds of each cell, built and run alone: one after another in this
+    process, and ``cores`` at once in plain processes (what the machine gives trials side by side, without
+    an orchestrator: the ideal)."""
     by_cell: dict[tuple, list] = {}
     for cfg in spec.trials():
         by_cell.setdefault(cfg.cell, []).append(cfg)
     sample = [cfg for cfgs in by_cell.values() for cfg in cfgs[:per_cell]]
+    timed_trial(sample[0])  # this process's first trial imports the agents: not timed
+    one_by_one = [timed_trial(cfg) for cfg in sample]
     with ProcessPoolExecutor(cores, mp_context=multiprocessing.get_context("spawn")) as pool:
-        list(pool.map(timed_trial, sample[:cores]))  # each process's first trial imports the agents: not timed
-        times = list(pool.map(timed_trial, sample))
-    medians = {}
+        list(pool.map(timed_trial, sample[:cores]))  # each process's first trial likewise
+        side_by_side = list(pool.map(timed_trial, sample))
+    out = []
+    for times in (one_by_one, side_by_side):
+        medians = {}
+        for cell in by_cell:
+            mine = [t for cfg, t in zip(sample, times, strict=True) if cfg.cell == cell]
+            medians[cell] = statistics.median(mine)
+        out.append(medians)
     for cell in by_cell:
-        mine = [t for cfg, t in zip(sample, times, strict=True) if cfg.cell == cell]
-        medians[cell] = statistics.median(mine)
-        print(f"  alone {cell.algo} {cell.aux}: {', '.join(f'{t:.2f}' for t in mine)} s", file=sys.stderr, flush=True)
-    return medians
+        print(f"  alone {cell.algo} {cell.aux}: {out[0][cell]:.2f} s one by one, {out[1][cell]:.2f} s {cores} at once",
+              file=sys.stderr, flush=True)
+    return out[0], out[1]
 
 
 def run_spans(db: Path) -> list[tuple[float, float]]:
@@ -100,9 +109,10 @@ def main() -> None:
         (work / "grid_ideal.yaml").write_text(text)
         spec = parse_spec(text, "grid_ideal.yaml")
         trials = spec.trials()
-        medians = alone(spec, args.alone, args.cores)
+        sequential, medians = alone(spec, args.alone, args.cores)
         work_s = sum(medians[cfg.cell] for cfg in trials)
         ideal = work_s / args.cores
+        sequential_ideal = sum(sequential[cfg.cell] for cfg in trials) / args.cores
         launched = time.time()
         subprocess.run([str(Path(sys.executable).with_name("auxrl")), "submit", "grid_ideal.yaml", "--no-progress",
                         "--tracking-uri", f"sqlite:///{work}/mlflow.db"], cwd=work, check=True,
@@ -117,7 +127,10 @@ def main() -> None:
     print(f"grid: {len(trials)} trials of Pendulum-v1 ({args.steps} steps; td3, sac x none, rwp, fsp, fsdp), "
           f"{args.cores} at once on {os.cpu_count()} logical CPUs; {len(spans)} runs ended")
     print(f"{'':38}{'s':>9}{'per trial s':>13}{'x ideal':>9}")
-    print(f"{'ideal: work alone / cores':38}{ideal:>9.1f}{mean_alone:>13.3f}{1:>9.3f}")
+    print(f"{'ideal: work alone, 2 at once / cores':38}{ideal:>9.1f}{mean_alone:>13.3f}{1:>9.3f}".replace(
+        "2 at once", f"{args.cores} at once"))
+    print(f"{'  (work alone, one by one / cores)':38}{sequential_ideal:>9.1f}"
+          f"{sequential_ideal * args.cores / len(trials):>13.3f}{sequential_ideal / ideal:>9.3f}")
     print(f"{'auxrl submit wall':38}{wall:>9.1f}{wall * args.cores / len(trials):>13.3f}{wall / ideal:>9.3f}")
     print("where the wall goes beyond the ideal:")
     rows = [("start (launch to the first run)", first - launched, None),
