@@ -179,8 +179,10 @@ class SqlReader:
     def text(self, run: StoredRun, path: str) -> str | None:
         parts = urlsplit(run.info.artifact_uri)
         if parts.scheme in ("", "file"):
-            file = Path(unquote(parts.path)) / path
-            return file.read_text() if file.is_file() else None
+            try:
+                return (Path(unquote(parts.path)) / path).read_text()
+            except OSError:  # none of that name (an older or hand-made run), or unreadable
+                return None
         return _load_text(f"{run.info.artifact_uri}/{path}")  # an artifact store elsewhere (s3://, ...)
 
 

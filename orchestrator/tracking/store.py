@@ -75,8 +75,9 @@ def _sqlite_in_wal_mode() -> None:
     loop, and readers (``auxrl status``, ``report``, ``mlflow ui``) no longer wait on the writer or it on
     them. Safe against a crash of any process; a power cut may lose the last commits, never the file. The
     log is ``mlflow.db-wal`` beside the file (about ``WAL_SIZE_LIMIT``, 1 MiB), folded into it at each
-    MiB written and when the last connection closes (copy a store while nothing has it open). A database on a network filesystem cannot be in WAL mode: keep SQLite
-    stores on local disk (a cluster's tracking is an MLflow server)."""
+    MiB written and when the last connection closes (copy a store while nothing has it open). A database
+    on a network filesystem cannot be in WAL mode: keep SQLite stores on local disk (a cluster's tracking
+    is an MLflow server)."""
     import sqlite3
 
     from sqlalchemy import event
