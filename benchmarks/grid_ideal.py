@@ -127,8 +127,8 @@ def main() -> None:
     print(f"grid: {len(trials)} trials of Pendulum-v1 ({args.steps} steps; td3, sac x none, rwp, fsp, fsdp), "
           f"{args.cores} at once on {os.cpu_count()} logical CPUs; {len(spans)} runs ended")
     print(f"{'':38}{'s':>9}{'per trial s':>13}{'x ideal':>9}")
-    print(f"{'ideal: work alone, 2 at once / cores':38}{ideal:>9.1f}{mean_alone:>13.3f}{1:>9.3f}".replace(
-        "2 at once", f"{args.cores} at once"))
+    label = f"ideal: work alone, {args.cores} at once / cores"
+    print(f"{label:38}{ideal:>9.1f}{mean_alone:>13.3f}{1:>9.3f}")
     print(f"{'  (work alone, one by one / cores)':38}{sequential_ideal:>9.1f}"
           f"{sequential_ideal * args.cores / len(trials):>13.3f}{sequential_ideal / ideal:>9.3f}")
     print(f"{'auxrl submit wall':38}{wall:>9.1f}{wall * args.cores / len(trials):>13.3f}{wall / ideal:>9.3f}")

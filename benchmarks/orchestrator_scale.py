@@ -26,6 +26,7 @@ line gives their ratio (largest / smallest).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -199,13 +200,12 @@ def main() -> None:
     args = parser.parse_args()
     results = []
     for trials in args.trials:
-        if args.keep:
-            work = args.keep / f"scale{trials}"
-            work.mkdir(parents=True, exist_ok=False)
-            results.append(measure(trials, args.concurrent, work))
-        else:
-            with tempfile.TemporaryDirectory(prefix=f"auxrl-scale{trials}-") as work:
-                results.append(measure(trials, args.concurrent, Path(work)))
+        kept = args.keep / f"scale{trials}" if args.keep else None
+        if kept:
+            kept.mkdir(parents=True, exist_ok=False)
+        place = contextlib.nullcontext(kept) if kept else tempfile.TemporaryDirectory(prefix=f"auxrl-scale{trials}-")
+        with place as work:
+            results.append(measure(trials, args.concurrent, Path(work)))
         print(table(results[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
     print(table(results), flush=True)
     if args.json:

@@ -83,7 +83,9 @@ class GridRecorder:
         self.grid_name = grid_name
         self.digest = digest
         self.trials = dict(trials)
-        self._groups: dict[tuple, list[str]] | None = None
+        self._groups: dict[tuple, list[str]] = {}  # scoring's group -> its trials' keys (``_group_keys``)
+        for key, cfg in self.trials.items():
+            self._groups.setdefault(group_of(cfg.env, cfg.algo, cfg.her), []).append(key)
         self.spill_path = None if spill_path is None else str(spill_path)
         self.parent_run_id: str | None = None
         self.task_groups: list[TaskGroup] = []
@@ -384,10 +386,6 @@ class GridRecorder:
 
     def _group_keys(self, key: str) -> list[str]:
         """The trials scored against the same baseline as ``key`` (scoring's group)."""
-        if self._groups is None:
-            self._groups = {}
-            for other, cfg in self.trials.items():
-                self._groups.setdefault(group_of(cfg.env, cfg.algo, cfg.her), []).append(other)
         cfg = self.trials[key]
         return self._groups[group_of(cfg.env, cfg.algo, cfg.her)]
 
