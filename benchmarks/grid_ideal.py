@@ -29,6 +29,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -95,6 +96,71 @@ def run_spans(db: Path) -> list[tuple[float, float]]:
     return sorted((s / 1000, e / 1000) for s, e in rows if e)
 
 
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def kind_of(pid: int, cmdline: str, driver: int) -> str:
+    """Who a process's CPU counts for: the submitting driver, a trial's actor, Ray's own processes, or the rest
+    of the machine."""
+    if pid == driver:
+        return "driver (auxrl submit)"
+    if cmdline.startswith("ray::") and not cmdline.startswith(("ray::IDLE", "ray::DashboardAgent",
+                                                                  "ray::RuntimeEnvAgent")):
+        return "trial actors (ray::...)"
+    if cmdline.startswith("ray::") or "raylet" in cmdline or "gcs_server" in cmdline or "/ray/" in cmdline:
+        return "Ray's own (raylet, GCS, agents, idle workers)"
+    return "the rest of the machine"
+
+
+class CpuSampler(threading.Thread):
+    """Every process's CPU seconds while the grid runs, read from /proc twice a second (a process's last reading
+    before it exits counts), and the machine's idle seconds."""
+
+    def __init__(self) -> None:
+        super().__init__(daemon=True)
+        self.driver = -1
+        self.stop = threading.Event()
+        self.cpu: dict[int, tuple[str, float]] = {}
+        self._read()
+        self.baseline = dict(self.cpu)  # processes running before the grid count as the rest of the machine
+        self.first_idle = self.last_idle
+
+    @staticmethod
+    def _idle() -> float:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
+        return (int(fields[3]) + int(fields[4])) / CLOCK_TICKS  # idle + iowait, all CPUs
+
+    def _read(self) -> None:
+        for entry in Path("/proc").iterdir():
+            if not entry.name.isdigit():
+                continue
+            try:
+                stat = (entry / "stat").read_text()
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+            except OSError:
+                continue
+            fields = stat.rsplit(")", 1)[1].split()
+            self.cpu[int(entry.name)] = (cmdline, (int(fields[11]) + int(fields[12])) / CLOCK_TICKS)
+        self.last_idle = self._idle()
+
+    def run(self) -> None:
+        while not self.stop.wait(0.5):
+            self._read()
+
+    def by_kind(self) -> dict[str, dict[str, float]]:
+        """CPU seconds by kind, then by command line within it."""
+        out: dict[str, dict[str, float]] = {}
+        for pid, (cmdline, seconds) in self.cpu.items():
+            before = self.baseline.get(pid)
+            if before and before[0] == cmdline:
+                spent, kind = seconds - before[1], "the rest of the machine"
+            else:
+                spent, kind = seconds, kind_of(pid, cmdline, self.driver)
+            mine = out.setdefault(kind, {})
+            mine[cmdline[:60]] = mine.get(cmdline[:60], 0.0) + spent
+        return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, default=30, help="seeds per cell (8 cells)")
@@ -109,16 +175,27 @@ def main() -> None:
         (work / "grid_ideal.yaml").write_text(text)
         spec = parse_spec(text, "grid_ideal.yaml")
         trials = spec.trials()
-        sequential, medians = alone(spec, args.alone, args.cores)
+        sequential, before = alone(spec, args.alone, args.cores)
+        sequential_ideal = sum(sequential[cfg.cell] for cfg in trials) / args.cores
+        sampler = CpuSampler()
+        sampler.start()
+        launched = time.time()
+        grid = subprocess.Popen([str(Path(sys.executable).with_name("auxrl")), "submit", "grid_ideal.yaml",
+                                 "--no-progress", "--tracking-uri", f"sqlite:///{work}/mlflow.db"], cwd=work,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        sampler.driver = grid.pid
+        if grid.wait():
+            raise SystemExit(f"auxrl submit exited {grid.returncode}")
+        ended = time.time()
+        sampler.stop.set()
+        sampler.join()
+        spans = run_spans(work / "mlflow.db")
+        # Timed again after the grid: this VM's speed drifts by 10-15% over minutes, and the ideal is the mean.
+        _, after = alone(spec, args.alone, args.cores)
+        medians = {cell: (before[cell] + after[cell]) / 2 for cell in before}
         work_s = sum(medians[cfg.cell] for cfg in trials)
         ideal = work_s / args.cores
-        sequential_ideal = sum(sequential[cfg.cell] for cfg in trials) / args.cores
-        launched = time.time()
-        subprocess.run([str(Path(sys.executable).with_name("auxrl")), "submit", "grid_ideal.yaml", "--no-progress",
-                        "--tracking-uri", f"sqlite:///{work}/mlflow.db"], cwd=work, check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        ended = time.time()
-        spans = run_spans(work / "mlflow.db")
+        drift = sum(after[cfg.cell] for cfg in trials) / sum(before[cfg.cell] for cfg in trials)
     wall = ended - launched
     first, last = spans[0][0], max(e for _, e in spans)
     in_runs = sum(e - s for s, e in spans)
@@ -127,6 +204,8 @@ def main() -> None:
     print(f"grid: {len(trials)} trials of Pendulum-v1 ({args.steps} steps; td3, sac x none, rwp, fsp, fsdp), "
           f"{args.cores} at once on {os.cpu_count()} logical CPUs; {len(spans)} runs ended")
     print(f"{'':38}{'s':>9}{'per trial s':>13}{'x ideal':>9}")
+    print(f"the work alone, {args.cores} at once, after the grid against before it: x {drift:.3f} (the ideal is their "
+          "mean)")
     label = f"ideal: work alone, {args.cores} at once / cores"
     print(f"{label:38}{ideal:>9.1f}{mean_alone:>13.3f}{1:>9.3f}")
     print(f"{'  (work alone, one by one / cores)':38}{sequential_ideal:>9.1f}"
@@ -140,6 +219,14 @@ def main() -> None:
     for name, seconds, per_trial in rows:
         per = f"{per_trial:>13.3f}" if per_trial is not None else f"{'':>13}"
         print(f"  {name:36}{seconds:>9.1f}{per}{seconds / ideal:>9.3f}")
+    print(f"CPU seconds while the grid ran ({wall * os.cpu_count():.1f} CPU s of wall; the trials' work alone "
+          f"{work_s:.1f}):")
+    for kind, commands in sorted(sampler.by_kind().items(), key=lambda item: -sum(item[1].values())):
+        seconds = sum(commands.values())
+        print(f"  {kind:46}{seconds:>9.1f}{seconds / len(trials):>13.3f}")
+        for command, spent in sorted(commands.items(), key=lambda item: -item[1])[:4]:
+            print(f"    {command:60}{spent:>9.1f}")
+    print(f"  {'idle':46}{sampler.last_idle - sampler.first_idle:>9.1f}")
 
 
 if __name__ == "__main__":
