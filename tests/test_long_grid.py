@@ -64,7 +64,7 @@ def test_a_long_grid_survives_a_killed_driver_and_stays_one_run_per_trial_on_one
     pid = int((grid / ".long-grid.pid").read_text())
     assert "RUNNING" in _long_grid(repo, runs, "status", "lg_tiny").stdout
 
-    trial_dir = grid / "ray_results" / "lg_tiny"
+    trial_dir = grid / "state" / "ray_results" / "lg_tiny"
     _wait(lambda: any(trial_dir.glob("*/checkpoint_000001")), 600, "the trial's second checkpoint")
     os.killpg(pid, signal.SIGKILL)  # the driver's whole session: driver, raylet, the trial's worker
     _wait(lambda: "NOT RUNNING" in _long_grid(repo, runs, "status", "lg_tiny").stdout, 60, "the driver to be gone")
@@ -83,7 +83,10 @@ def test_a_long_grid_survives_a_killed_driver_and_stays_one_run_per_trial_on_one
     log = (grid / "grid.log").read_text()
     assert log.count("[long-grid]") == 2 and "--resume on" in log
 
-    db = sqlite3.connect(grid / "mlflow.db")
+    # The state is in state/, which the project's .gitignore leaves as the worktree's untracked work (what a
+    # replaced machine's worktrees carry over, where they are carried), not in ignored paths.
+    assert "?? state/" in _git(grid, "status", "--porcelain").splitlines()
+    db = sqlite3.connect(grid / "state" / "mlflow.db")
     trials = db.execute("select r.run_uuid, r.status from runs r join tags t on t.run_uuid = r.run_uuid "
                         "where t.key = 'auxrl.kind' and t.value = 'trial'").fetchall()
     assert [status for _, status in trials] == ["FINISHED"], trials  # one run for the trial, resumed in place
