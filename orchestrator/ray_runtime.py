@@ -38,6 +38,12 @@ class _TrialFailureTraceback(logging.Filter):
         return not str(record.msg).startswith("Trial task failed for trial")
 
 
+# A local Ray's own processes (raylet, agents, every worker) otherwise collect and export metrics for a
+# dashboard auxrl does not start: 0.5 CPU s a minute idle on the 2-core EPYC, more as trials come and go
+# (docs/performance.md, "A grid of small trials against its ideal").
+LOCAL_SYSTEM_CONFIG = {"enable_metrics_collection": False}
+
+
 def init_ray(address: str | None = None, *, plugins: list[str] | tuple[str, ...] = (), **kwargs) -> None:
     """Join ``address`` (else $RAY_ADDRESS, else start a local Ray) unless Ray is already up, shipping the
     ``plugins``' code with the job (runtime_env py_modules: every worker of a cluster imports them, not only
@@ -61,6 +67,8 @@ def init_ray(address: str | None = None, *, plugins: list[str] | tuple[str, ...]
         shipped = [str(plugin.source) for plugin in load_plugins(plugins)]
         env["py_modules"] = list(dict.fromkeys([*env.get("py_modules", []), *shipped]))
         kwargs["runtime_env"] = env
+    if address is None:  # a Ray this driver starts: nothing reads its metrics (no dashboard), so none are kept
+        kwargs["_system_config"] = {**LOCAL_SYSTEM_CONFIG, **kwargs.get("_system_config", {})}
     try:
         ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
                  **kwargs)

@@ -55,10 +55,10 @@ def test_writes_survive_an_outage_and_a_new_session(server, tmp_path, monkeypatc
     assert recorder.run_id(second) is None
     assert not recorder.flush()  # does not block and does not drop anything
     # first: a metric batch, its curve.csv, its termination and its recount (auxrl.counted: tracking.counting);
-    # second: a creation, its config.yaml, a status, a batch
-    assert recorder.pending == 8
+    # second: a creation (MLflow creates a run RUNNING: no status write follows it), its config.yaml, a batch
+    assert recorder.pending == 7
     # The waiting writes are on disk as they are queued: the driver dies here, mid-outage.
-    assert len(Outbox.load(tmp_path / "outbox.pkl")) == 8
+    assert len(Outbox.load(tmp_path / "outbox.pkl")) == 7
     del recorder
 
     # The next `--resume` session delivers the saved writes first.

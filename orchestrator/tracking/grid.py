@@ -296,11 +296,14 @@ class GridRecorder:
         return out
 
     def start(self, key: str) -> None:
+        self.sync()
+        new_run = key not in self._state  # created by the write _trial queues, and MLflow creates runs RUNNING
         state = self._trial(key)
         if state.status == Status.KILLED:  # interrupted in an earlier session (``interrupt``): its reason is stale
             self._queue("delete_tag", key, name=FAILURE_TAG)
         state.status = Status.RUNNING
-        self._queue("update_run", key, status=Status.RUNNING)
+        if not new_run:
+            self._queue("update_run", key, status=Status.RUNNING)
 
     def log_records(self, key: str, records: Iterable[tuple[int, Mapping[str, float]]]) -> int:
         """Log (step, metrics) records in batches, dropping points at steps already logged."""
