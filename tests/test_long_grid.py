@@ -76,6 +76,17 @@ def test_a_long_grid_survives_a_killed_driver_and_stays_one_run_per_trial_on_one
     _git(grid, "checkout", "README.md")
 
     assert "started (pid" in _long_grid(repo, runs, "resume", str(grid)).stdout
+    _wait(lambda: any(trial_dir.glob("*/checkpoint_00000[2-9]")), 600, "the resumed trial's next checkpoint")
+    # Paused for a benchmark beside it: every process of the driver's session stopped, then going on.
+    pid = int((grid / ".long-grid.pid").read_text())
+    assert "paused" in _long_grid(repo, runs, "pause", "lg_tiny").stdout
+    assert "PAUSED" in _long_grid(repo, runs, "status", "lg_tiny").stdout.splitlines()[0]
+    session = [line.split() for line in subprocess.run(["ps", "-eo", "sid=,stat="], capture_output=True,
+                                                        text=True, check=True).stdout.splitlines()]
+    states = [stat for sid, stat in session if int(sid) == pid]
+    assert len(states) > 3 and all(stat.startswith("T") for stat in states), states  # the trial's worker too
+    time.sleep(5)
+    assert "continued" in _long_grid(repo, runs, "continue", "lg_tiny").stdout
     _wait(lambda: "FINISHED" in _long_grid(repo, runs, "status", "lg_tiny").stdout.splitlines()[0], 600,
           "the grid to finish")
     assert "nothing to do" in _long_grid(repo, runs, "resume", "lg_tiny").stdout
