@@ -15,7 +15,7 @@ from orchestrator.run_flags import SOURCE_LINE, SOURCE_RUN, run_config_yaml
 from orchestrator.scoring import RunData, group_of, score_runs
 from orchestrator.tracking.counting import Marker, TrialCounts, recount_experiment
 from orchestrator.tracking.grid_summary import SUMMARY_FILE, SummaryRow, score_batch, summary_csv, summary_row
-from orchestrator.tracking.outbox import Outbox, Write, metric, send_write
+from orchestrator.tracking.outbox import Outbox, Write, made_before, metric, send_write
 from orchestrator.tracking.schema import (
     ACTIVE,
     COUNTED_TAG,
@@ -145,7 +145,7 @@ class GridRecorder:
 
     def _send(self, write: Write) -> None:
         if write.op == "create":
-            self._create_run(write.key, maybe_made=write.retried)
+            self._create_run(write)
             return
         if write.op == "recount":
             self._recount(write.key)
@@ -156,18 +156,16 @@ class GridRecorder:
                 f"{SOURCE_LINE}{SOURCE_RUN}", f"{SOURCE_LINE}{run_id}", 1)})
         send_write(self.client, run_id, write)
 
-    def _create_run(self, key: str, *, maybe_made: bool) -> None:
-        """Create the trial's run; find-or-create when this creation was sent before (``maybe_made``), so that
-        one whose answer was lost is not repeated. A first attempt does not search: a search by tag reads
-        every run of the experiment, which made each creation slower as a grid grew."""
+    def _create_run(self, write: Write) -> None:
+        """Create the trial's run, or take the one an earlier attempt of this write made (outbox.made_before)."""
+        key = write.key
         state = self._state[key]
         if state.run_id is not None:
             return
-        found = maybe_made and self.client.search_runs(
-            [self.experiment_id], filter_string=tag_filter({PARENT_TAG: self.parent_run_id, TRIAL_KEY_TAG: key}),
-            max_results=1)
-        if found:
-            state.run_id, state.start_time = found[0].info.run_id, int(found[0].info.start_time or 0)
+        found = made_before(self.client, self.experiment_id, write,
+                            {PARENT_TAG: self.parent_run_id, TRIAL_KEY_TAG: key})
+        if found is not None:
+            state.run_id, state.start_time = found.info.run_id, int(found.info.start_time or 0)
             self._recount(key)  # a creation retried after its answer was lost: its tag may be missing
             return
         cfg = self.trials[key]

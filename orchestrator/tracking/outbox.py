@@ -13,7 +13,7 @@ import logging
 import os
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +23,7 @@ from mlflow.tracking import MlflowClient
 
 from orchestrator import http_ok
 from orchestrator.errors import first_line
+from orchestrator.tracking.schema import tag_filter
 from orchestrator.tracking.store import TrackingError
 
 log = logging.getLogger("auxrl")
@@ -60,6 +61,19 @@ class Write:
 def metric(key: str, value: float, step: int, timestamp_ms: int | None = None) -> list:
     """A metric point as a write carries it."""
     return [key, float(value), int(time.time() * 1000) if timestamp_ms is None else timestamp_ms, int(step)]
+
+
+def find_run(client: MlflowClient, experiment_id: str, tags: Mapping[str, str]):
+    """The experiment's run that holds every one of ``tags``, or None."""
+    found = client.search_runs([experiment_id], filter_string=tag_filter(tags), max_results=1)
+    return found[0] if found else None
+
+
+def made_before(client: MlflowClient, experiment_id: str, write: Write, tags: Mapping[str, str]):
+    """The run a ``create`` write made on an earlier attempt whose answer was lost (the one holding ``tags``),
+    or None. Only a retried write searches: a first attempt cannot have made one, and a search by tag reads
+    every run of the experiment, which would make each creation slower as a grid grows."""
+    return find_run(client, experiment_id, tags) if write.retried else None
 
 
 def send_write(client: MlflowClient, run_id: str, write: Write) -> None:

@@ -19,7 +19,7 @@ from mlflow.entities import Metric, Param, RunTag
 from orchestrator.errors import redact
 from orchestrator.run_flags import run_config_yaml
 from orchestrator.tracking.counting import recount_experiment
-from orchestrator.tracking.outbox import Outbox, Write, metric, send_write
+from orchestrator.tracking.outbox import Outbox, Write, find_run, made_before, metric, send_write
 from orchestrator.tracking.schema import (
     FAILURE_TAG,
     KIND_TAG,
@@ -31,7 +31,6 @@ from orchestrator.tracking.schema import (
     Kind,
     Status,
     failure_tag,
-    tag_filter,
 )
 from orchestrator.tracking.store import (
     CONFIG_FILE,
@@ -272,10 +271,9 @@ class StudyRecorder:
         return self._outbox.spill()
 
     def open(self, *, spec_text: str, wait: float = 60.0) -> str:
-        found = self.client.search_runs([self.experiment_id], filter_string=tag_filter(
-            {KIND_TAG: Kind.STUDY, STUDY_TAG: self.study}), max_results=1)
-        if found:
-            self.parent_run_id = found[0].info.run_id
+        found = find_run(self.client, self.experiment_id, {KIND_TAG: Kind.STUDY, STUDY_TAG: self.study})
+        if found is not None:
+            self.parent_run_id = found.info.run_id
             self.client.update_run(self.parent_run_id, status=Status.RUNNING)
         else:
             tags = {**trial_tags(self.cell), KIND_TAG: Kind.STUDY, STUDY_TAG: self.study}
@@ -316,7 +314,7 @@ class StudyRecorder:
 
     def _send(self, write: Write) -> None:
         if write.op == "create":
-            self._create_run(write.key, maybe_made=write.retried, **write.args)
+            self._create_run(write, **write.args)
             return
         if write.key not in self._runs:  # a write saved by an earlier session
             found = self._find(write.key)
@@ -325,21 +323,23 @@ class StudyRecorder:
             self._runs[write.key] = found
         send_write(self.client, self._runs[write.key], write)
 
-    def _find(self, key: str) -> str | None:
-        found = self.client.search_runs([self.experiment_id], filter_string=(
-            f"tags.`{PARENT_TAG}` = '{self.parent_run_id}' and tags.trial = '{key.removeprefix('trial')}'"),
-            max_results=1)
-        return found[0].info.run_id if found else None
+    def _tags_of(self, key: str) -> dict[str, str]:
+        """The tags that find a study trial's run."""
+        return {PARENT_TAG: self.parent_run_id, "trial": key.removeprefix("trial")}
 
-    def _create_run(self, key: str, *, maybe_made: bool, number: int, params: Mapping[str, Any],
-                    seeds: list[int]) -> None:
-        """Create the study trial's run; find-or-create when the creation was sent before (``maybe_made``, as
-        the grid's recorder does), so that one whose answer was lost is not repeated."""
+    def _find(self, key: str) -> str | None:
+        found = find_run(self.client, self.experiment_id, self._tags_of(key))
+        return None if found is None else found.info.run_id
+
+    def _create_run(self, write: Write, *, number: int, params: Mapping[str, Any], seeds: list[int]) -> None:
+        """Create the study trial's run, or take the one an earlier attempt of this write made
+        (outbox.made_before)."""
+        key = write.key
         if key in self._runs:
             return
-        existing = self._find(key) if maybe_made else None
+        existing = made_before(self.client, self.experiment_id, write, self._tags_of(key))
         if existing is not None:
-            self._runs[key] = existing
+            self._runs[key] = existing.info.run_id
             return
         cfg = self.cell
         tags = {**trial_tags(cfg), "seed": ",".join(map(str, seeds)), KIND_TAG: Kind.TUNING_TRIAL,
