@@ -8,7 +8,8 @@ that did not diverge, SE80 where the one scorer can score it, and an ETA. It rea
 wherever the store is reachable: a grid started by ``ray job submit`` on a cluster included.
 
 The ETA counts training steps at training rates only: a run's own ``time/steps_per_sec`` (the trial logs it
-from the end of its warm-up, whose random steps run far faster), and for trials that have none yet the rates
+from the end of its warm-up, whose random steps run far faster; a running run's is the median of its last
+readback.RECENT_RATES, so that one slow or fast interval does not swing it), and for trials that have none yet the rates
 of orchestrator/costs.py scaled by this grid's pace (the median of measured / benchmarked rate over the runs
 that logged one), divided by the trials running now (or the spec's max_concurrent while trials are left to
 fill it). Until some run has logged a training rate there is no ETA, and it says so.
@@ -21,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dashboards.analysis import has_diverged, score_cells, task_rank
+from dashboards.analysis import has_diverged, run_best, score_cells, task_rank
 from orchestrator.costs import steps_per_sec
-from orchestrator.tracking.readback import ExperimentRecord, RunRecord
+from orchestrator.tracking.readback import RECENT_RATES, ExperimentRecord, RunRecord
 from orchestrator.tracking.schema import ACTIVE, UNSUCCESSFUL, Status
 from workers.config import TrialConfig
 
@@ -153,9 +154,7 @@ def grid_status(record: ExperimentRecord) -> GridStatus:
                 break
             seconds += left / rate if left else 0.0
         diverged = {r.run_id for r in runs if r.status not in ACTIVE and has_diverged(r)}
-        # A diverged run's evaluations are not results; the rest are finite (has_diverged), kept so explicitly.
-        best = max((float(v) for r in runs if r.curve is not None and not has_diverged(r)
-                    for v in r.curve.values if np.isfinite(v)), default=None)
+        best = max((b for r in runs if (b := run_best(r)) is not None), default=None)
         cell = scores.get(key)
         scored = sum(v is not None for v in cell.norm) if cell else 0
         cells.append(CellStatus(
@@ -220,8 +219,10 @@ def render(status: GridStatus) -> str:
         # No pace: every trial left has its own rate, or (a run that logged its last step, not yet ended) none left.
         others = (f"trials without one at orchestrator/costs.py's rates x {status.pace:.2f}, this grid's pace"
                   if status.pace is not None else "no trial left without one")
+        logged = f"{status.measured} run{'' if status.measured == 1 else 's'} logged"
         lines.append(f"ETA: about {_duration(eta)} at {at_once}: training steps left at the "
-                     f"training rates {status.measured} runs logged ({others})")
+                     f"training rates {logged} (a running one's: the median of its last "
+                     f"{RECENT_RATES}; {others})")
     lines.append(legend)
     lines += [f"note: {n}" for n in status.notes]
     return "\n".join(lines)

@@ -92,12 +92,14 @@ def paced_store(tmp_path, fsp_rates, spec=PACED):
 
 
 def test_the_eta_counts_training_steps_at_training_rates_scaled_to_this_grids_pace(tmp_path, capsys):
-    """The running trial at its own rate; the pending ones at costs.py's rates times the median measured /
-    benchmarked ratio of the runs that logged a rate; warm-up steps are not counted."""
+    """The running trial at its own rate, the median of its last logged (readback.RECENT_RATES), so that one
+    interval slowed by a test beside the grid does not swing the ETA; the pending ones at costs.py's rates
+    times the median measured / benchmarked ratio of the runs that logged a rate; warm-up steps are not
+    counted."""
     from orchestrator.costs import steps_per_sec
     from orchestrator.spec import parse_spec
 
-    uri = paced_store(tmp_path, {200: 40.0, 500: 50.0})
+    uri = paced_store(tmp_path, {200: 50.0, 300: 50.0, 400: 50.0, 500: 5.0})  # its last interval 10x slower
     plan = {c.aux: c for c in parse_spec(PACED, check_envs=False).trials()}
     bench = {aux: steps_per_sec(cfg)[0] for aux, cfg in plan.items()}
     pace = (100.0 / bench["none"] + 50.0 / bench["fsp"]) / 2  # the median of two ratios

@@ -4,7 +4,9 @@ and the artifacts they attach to it. The only door from dashboards/ into the tra
 from __future__ import annotations
 
 import functools
+import math
 import os
+import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +18,7 @@ from orchestrator.spec import GridSpec, SpecError, parse_spec
 from orchestrator.tracking.counting import one_run_per_trial
 from orchestrator.tracking.reader import Reader, reader_for
 from orchestrator.tracking.schema import (
+    ACTIVE,
     FAILURE_TAG,
     KIND_TAG,
     MACHINE_TAGS,
@@ -43,6 +46,10 @@ from workers.config import CellKey, TrialConfig
 from workers.metrics import Curve
 
 RATE = "time/steps_per_sec"
+RECENT_RATES = 20
+"""A running trial's rate is the median of its last this many logged (every log_every steps: 20,000 steps at
+the default 1,000): one interval slowed by a test run beside the grid, or sped by a pause, does not swing the
+ETA by hours."""
 AUX_LOSS, AUX_TARGET_VAR = "aux/loss", "aux/target_var"  # workers.ofenet.AuxLearner.update
 
 
@@ -64,8 +71,8 @@ class RunRecord:
     steps_done: int = 0
     """Env steps it has reached (its last logged step; all of them once FINISHED)."""
     steps_per_sec: float | None = None
-    """Its last measured training rate (``time/steps_per_sec``: the trial logs it for intervals of training
-    steps only, none during its warm-up)."""
+    """Its measured training rate (``time/steps_per_sec``: the trial logs it for intervals of training steps
+    only, none during its warm-up): while it runs, the median of its last RECENT_RATES; once ended, its last."""
     warmup: int = 0
     """Its random-policy warm-up steps (param ``warmup_steps``)."""
     diverged_at: int | None = None
@@ -229,10 +236,20 @@ def _records(reader: Reader, runs: Sequence[Any], *, aux_curves: bool = True) ->
     """Trial runs as RunRecords, their histories read in one go."""
     scored = {run.info.run_id: score_metric(run.data.metrics, run.data.tags.get(SCORE_TAG)) for run in runs}
     wanted = [(run.info.run_id, name) for run in runs
-              for name in (scored[run.info.run_id], *((AUX_LOSS, AUX_TARGET_VAR) if aux_curves else ()))
+              for name in (scored[run.info.run_id], *((AUX_LOSS, AUX_TARGET_VAR) if aux_curves else ()),
+                           *((RATE,) if run.info.status in ACTIVE else ()))  # few: the runs running now
               if name in run.data.metrics]
     histories = reader.histories(wanted)
     return [_record(reader, run, scored[run.info.run_id], histories) for run in runs]
+
+
+def _rate(history: Curve | None, last: float | None) -> float | None:
+    """The median of the last RECENT_RATES finite rates of ``history`` where it was read (a running run), else
+    ``last``."""
+    if history is None:
+        return last
+    recent = [float(v) for v in history.values[-RECENT_RATES:] if math.isfinite(v) and v > 0]
+    return statistics.median(recent) if recent else last
 
 
 def _record(reader: Reader, run: Any, metric: str, histories: dict[tuple[str, str], Curve]) -> RunRecord:
@@ -251,7 +268,7 @@ def _record(reader: Reader, run: Any, metric: str, histories: dict[tuple[str, st
         parent_run_id=tags.get(PARENT_TAG), start_time=int(run.info.start_time or 0),
         run_id=run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
         her=tags.get("her", "false") == "true", status=run.info.status, total_steps=total, metric=metric,
-        curve=curve, steps_done=done, steps_per_sec=run.data.metrics.get(RATE),
+        curve=curve, steps_done=done, steps_per_sec=_rate(histories.get((run_id, RATE)), run.data.metrics.get(RATE)),
         warmup=int(params["warmup_steps"]) if params.get("warmup_steps", "").isdigit() else 0,
         diverged_at=diverged_step(tags), failure_reason=tags.get(FAILURE_TAG), divergence=Divergence.from_tags(tags),
         plugins=tags.get(PLUGINS_TAG),
