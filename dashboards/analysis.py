@@ -78,7 +78,25 @@ class Cell:
     @property
     def finals(self) -> list[float]:
         """Last evaluation of each run that has a curve and did not diverge."""
-        return [float(r.curve.values[-1]) for r in self.runs if r.curve is not None and not has_diverged(r)]
+        return [float(r.curve.values[-1]) for r in self._drawn()]
+
+    @property
+    def bests(self) -> list[float]:
+        """``run_best`` of each run that has one: what is left to read where the group is not scored, e.g. a
+        degenerate baseline reference on FetchSlide."""
+        return [best for r in self.runs if (best := run_best(r)) is not None]
+
+    def _drawn(self) -> list[RunRecord]:
+        return [r for r in self.runs if r.curve is not None and not has_diverged(r)]
+
+
+def run_best(run: RunRecord) -> float | None:
+    """A run's best evaluation as logged, in the score's own units (return, or success on a goal env), raw
+    whatever the scoring reads; None for a run without a curve or one that diverged (its evaluations are not
+    results). The table's "best eval" per seed, and over a cell's seeds ``auxrl status``'s."""
+    if run.curve is None or has_diverged(run):
+        return None
+    return float(run.curve.values.max())
 
 
 def has_diverged(run: RunRecord) -> bool:

@@ -8,6 +8,7 @@ are drawn a few points apart on screen, each agent to its own side (its registra
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Sequence
 
 import matplotlib
@@ -60,9 +61,13 @@ def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.
     fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.4), squeeze=False)
     notes = []
     for ax, (env, her) in zip(axes[0], panels, strict=True):
-        markers = []
-        for cell in [c for c in cells if (c.group.env, c.group.her) == (env, her)]:
+        markers, unplaced = [], {}
+        panel = [c for c in cells if (c.group.env, c.group.her) == (env, her)]
+        several = len({c.group.algo for c in panel}) > 1  # TD3 and SAC share a panel: name each cell's agent
+        for cell in panel:
             where = f"{cell.group.label} / {cell.aux}"
+            task = LABELS.get(cell.aux, cell.aux)
+            name = f"{cell.group.algo}/{task}" if several else task
             norm = np.array([n for n in cell.norm if n is not None])
             reached = np.array([s for s in cell.se80 if s is not None])
             diverged = len(cell.diverged)
@@ -72,10 +77,12 @@ def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.
                     else f"no finished run that did not diverge ({diverged} diverged)" if diverged
                     else "no finished run")
                 notes.append(f"{where}: not drawn ({why})")
+                unplaced.setdefault(why, []).append(name)
                 continue
             if not reached.size:
                 notes.append(f"{where}: not drawn, no seed reached the threshold (normalised max return "
                              f"{norm.mean():.3f}, in the table)")
+                unplaced.setdefault("no seed reached the threshold", []).append(name)
                 continue
             y = norm.mean()
             if reached.size == norm.size:
@@ -110,6 +117,8 @@ def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.
             # Drawn in data coordinates (so the axes fit them), then moved by the screen offset.
             for artist in artists:
                 artist.set_transform(shift)
+        if not markers:  # an empty panel says why on itself, not only in the notes beside it
+            _say_empty(ax, unplaced)
         ax.axhline(1.0, color="#999999", linewidth=0.8)
         # SE80 lies in [0, 1]; the margins keep the markers shifted left or right of 0 and 1 inside the axes (a
         # marker drawn outside them would leave its legend entry pointing at nothing).
@@ -129,6 +138,18 @@ def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.
                 f"{reading} curves{diverged}")
     fig.tight_layout()
     return fig, notes
+
+
+def _say_empty(ax: plt.Axes, unplaced: dict[str, list[str]]) -> None:
+    """Write on a panel with no marker why each of its cells has none (a degenerate baseline reference, a
+    baseline still running) and where its runs can be read instead."""
+    lines = ["Nothing to place:"]
+    for why, tasks in unplaced.items():
+        lines += textwrap.wrap(f"{', '.join(dict.fromkeys(tasks))}: {why}", 46)
+    lines += ["", *textwrap.wrap("Each run's curve is in the learning curves; its best and final evaluation "
+                                 "in the table.", 46)]
+    ax.text(0.5, 0.5, "\n".join(lines), transform=ax.transAxes, ha="center", va="center", fontsize=7.5,
+            color="#444444", bbox={"facecolor": "white", "edgecolor": "#bbbbbb", "boxstyle": "round"})
 
 
 def _agent_order(algo: str) -> tuple[int, str]:

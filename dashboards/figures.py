@@ -69,7 +69,7 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
     fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.4), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
         env_runs = [r for r in runs if r.env == env and (r.curve is not None or has_diverged(r))]
-        for aux in order_tasks(r.aux for r in env_runs):
+        for drawn, aux in enumerate(order_tasks(r.aux for r in env_runs)):
             curves = [r.curve for r in env_runs if r.aux == aux and not has_diverged(r)]
             diverged = sum(has_diverged(r) for r in env_runs if r.aux == aux)
             label = f"{LABELS.get(aux, aux)} ({len(curves)}" + (f"; {diverged} diverged)" if diverged else ")")
@@ -77,7 +77,9 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
                 ax.plot([], [], color=color(aux), marker="x", linestyle="none", label=label)
                 continue
             steps, mean, low, high = seed_band(curves, smooth_k, band)
-            ax.plot(steps, mean, color=color(aux), label=label)
+            # Each task drawn thinner than the one before, so that a curve another one lies on stays in
+            # sight as a border (FetchSlide's fsp and fsdp, flat at the same success all along).
+            ax.plot(steps, mean, color=color(aux), label=label, linewidth=max(0.8, 2.6 - 0.45 * drawn))
             ax.fill_between(steps, low, high, color=color(aux), alpha=0.2, linewidth=0)
         ax.set_title(env)
         ax.set_xlabel("training steps")

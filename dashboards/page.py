@@ -32,6 +32,10 @@ HOW_TO_READ = (
     ("Normalised max return", "(max of a run's curve - R0) / (Rmax - R0), where R0 is the baseline's (aux none) "
      "mean score at step 0 and Rmax the maximum of the baseline's seed-mean curve, within the same environment x "
      "algorithm. 1.0 is the baseline's best; above 1 beats it. Raw or smoothed curves: see 'Scores read from'."),
+    ("Best eval", "each run's best evaluation in the score's own units (return; success on a goal env), from its "
+     "raw curve whatever the scores are read from, as mean [worst, best] over seeds; the largest is auxrl "
+     "status's best eval. Shown whether or not the group is scored: where the baseline's reference is degenerate "
+     "(FetchSlide without HER, where the baseline learns nothing) it and the final score are what is left to read."),
     ("SE80", "sample efficiency: the first training step at which a run reaches R0 + 0.8 (Rmax - R0), as a "
      "fraction of all training steps (lower is better). A run that never gets there has none; 0 means the "
      "untrained agent already met the threshold. Definitions and the other readings of the paper's sentence: "
@@ -39,7 +43,8 @@ HOW_TO_READ = (
     ("Efficiency map", "Fig. 5: normalised max return (mean over all seeds, bars worst to best) against SE80 (the "
      "mean where every seed reached the threshold, else the best seed with a bar to the end of training). Up and "
      "left is better. Each agent has its marker and bar style (the figure's title says which); markers that would "
-     "hide each other are drawn a few points apart (a note names them), every other marker sits at its values."),
+     "hide each other are drawn a few points apart (a note names them), every other marker sits at its values. A "
+     "cell that cannot be placed is named in the notes, and a panel with none placed says why on itself."),
     ("Runs", "each row's runs as seed:run id (the id's first 8 characters; table.csv holds the whole ids). Where "
      "MLflow's address is known (a tracking server, or this page opened in MLflow's artifact viewer) each links to "
      "its run and 'compare' to the row's runs side by side; in the viewer a link opens inside the viewer's own "

@@ -16,6 +16,8 @@ from orchestrator.tracking.readback import RunRecord
 from orchestrator.tracking.schema import COMMIT_TAG, DIRTY_TAG, FALLBACK_TAG, MachineParams
 
 RUNS_COLUMN = "runs (seed:run id)"
+BEST_COLUMN = "best eval mean [worst, best] (n)"
+"""Each run's best evaluation in the score's units, scored or not (``auxrl status`` calls it best eval)."""
 
 def _fmt(values: Sequence[float | None], scored: Sequence[bool], *, lower_is_better: bool) -> str:
     """mean [lowest, highest] (n) of the scored seeds' values, so SE80 reads [fastest, slowest] and normalised
@@ -96,6 +98,7 @@ def table_rows(cells: Sequence[Cell]) -> list[dict]:
             "se80 mean [fastest, slowest] (n)": c.unscored_reason or _fmt(c.se80, scored, lower_is_better=True),
             "norm max return mean [worst, best] (n)": c.unscored_reason or _fmt(c.norm, scored,
                                                                                  lower_is_better=False),
+            BEST_COLUMN: _fmt(c.bests, [True] * len(c.bests), lower_is_better=False),
             "final mean +- sd (n)": final,
             "runs / expected": f"{len(c.runs)} / {c.expected if c.expected is not None else '?'}",
             "seeds diverged": diverged_text(c),
@@ -110,12 +113,14 @@ def numeric_rows(cells: Sequence[Cell]) -> list[dict]:
     for c in cells:
         se_mean, se_worst, se_best = _stats(c.se80, lower_is_better=True)
         nm_mean, nm_worst, nm_best = _stats(c.norm, lower_is_better=False)
+        best_mean, best_worst, best_best = _stats(c.bests, lower_is_better=False)
         finals = c.finals
         rows.append({
             "env": c.group.env, "algo": c.group.algo, "her": str(c.group.her).lower(), "aux": c.aux,
             "se80_mean": se_mean, "se80_worst": se_worst, "se80_best": se_best,
             "se80_reached": sum(v is not None for v in c.se80), "scored": sum(v is not None for v in c.norm),
             "norm_max_return_mean": nm_mean, "norm_max_return_worst": nm_worst, "norm_max_return_best": nm_best,
+            "best_eval_mean": best_mean, "best_eval_worst": best_worst, "best_eval_best": best_best,
             "final_mean": float(np.mean(finals)) if finals else None, "final_sd": _sd(finals),
             "runs": len(c.runs), "expected": c.expected,
             "diverged": len(c.diverged), "diverged_at": " ".join(str(divergence_step(r)) for r in c.diverged),

@@ -28,6 +28,7 @@ train: {steps: 1000}
 """
 STEPS = list(range(0, 1001, 100))
 SE80, NORM, FINAL = "se80 mean [fastest, slowest] (n)", "norm max return mean [worst, best] (n)", "final mean +- sd (n)"
+BEST = "best eval mean [worst, best] (n)"
 BASE = np.linspace(0, 100, 11)  # R0 = 0, Rmax = 100, threshold 80 reached at step 800
 
 
@@ -229,6 +230,42 @@ def test_the_score_tag_picks_the_scored_metric_and_names_the_axes(tmp_path):
     assert fsp.norm == [pytest.approx(2.0)]  # max 1.0 against the baseline's R0 = 0, Rmax = 0.5 (the return: 0/0)
     assert report.figures["curves_td3"].axes[0].get_ylabel().startswith("success at any step")
     assert report.figures["efficiency_map"].axes[0].get_ylabel() == "normalised max success_any"
+    close(report)
+
+
+def test_a_degenerate_baseline_leaves_each_runs_best_in_the_table_and_says_so_on_the_empty_map(tmp_path):
+    """FetchSlide without HER as the paper finds it: the baseline's success never gets 0.1 above its step-0
+    level, so its reference normalises nothing and no cell is scored. The table still holds each run's best
+    and final success in the score's units, and the map's empty panel says why it is empty."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("flat")
+    parent = client.create_run(exp_id, run_name="flat", tags={"auxrl.kind": "grid"}).info.run_id
+    now = int(time.time() * 1000)
+    flat = np.full(len(STEPS), 0.03)
+    for algo, aux, success in (("td3", "none", np.where(np.arange(len(STEPS)) == 4, 0.05, flat)),
+                               ("td3", "fsp", np.where(np.arange(len(STEPS)) == 7, 0.08, flat)),
+                               ("sac", "none", flat)):
+        run = client.create_run(exp_id, tags={"auxrl.kind": "trial", "env": "FetchSlideDense-v4", "algo": algo,
+                                              "aux": aux, "seed": "0", "her": "false", "score": "success_any",
+                                              "mlflow.parentRunId": parent}).info.run_id
+        client.log_param(run, "steps", "1000")
+        client.log_batch(run, metrics=[Metric("eval/success_any", float(v), now, s)
+                                       for s, v in zip(STEPS, success, strict=True)])
+        client.set_terminated(run, status="FINISHED")
+    report = build(load_experiment("flat", tracking_uri=uri), smooth_k=1, reps=50)
+    rows = {r["aux"]: r for r in report.table_rows if r["algo"] == "td3"}
+    assert "degenerate" in rows["none"][SE80] and "degenerate" in rows["fsp"][NORM]
+    assert (rows["none"][BEST], rows["fsp"][BEST]) == ("0.050 (n=1)", "0.080 (n=1)")
+    assert rows["fsp"][FINAL] == "0.030 (n=1)"
+    numbers = {r["aux"]: r for r in report.numbers if r["algo"] == "td3"}
+    assert numbers["fsp"]["best_eval_best"] == pytest.approx(0.08) and numbers["fsp"]["norm_max_return_mean"] is None
+    (ax,) = report.figures["efficiency_map"].axes
+    assert not ax.containers  # no marker
+    (said,) = [t.get_text() for t in ax.texts]
+    # TD3 and SAC share the panel: each cell is named with its agent, each group's reason on its own
+    assert said.startswith("Nothing to place:") and "td3/baseline, td3/fsp:" in said and "sac/baseline:" in said
+    assert said.count("degenerate") == 2
     close(report)
 
 
