@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import heapq
 import logging
 import os
 import sys
@@ -86,12 +85,24 @@ def longest_first(trials: Iterable[TrialConfig]) -> list[TrialConfig]:
     return sorted(trials, key=lambda cfg: -trial_seconds(cfg))
 
 
-def wall_clock_seconds(trials: Iterable[TrialConfig], slots: int) -> float:
-    """The grid's makespan with ``slots`` trials at once, each started as a slot frees up, longest first."""
-    ends = [0.0] * max(1, slots)
-    for cfg in longest_first(trials):
-        heapq.heapreplace(ends, ends[0] + trial_seconds(cfg))
-    return max(ends)
+def wall_clock_seconds(trials: Iterable[TrialConfig], slots: int, cpus: float | None = None) -> float:
+    """The grid's makespan with ``slots`` trials at once, each started as a slot frees up, longest first.
+
+    A trial runs one torch thread, so it goes at one core at most; with more trials running than ``cpus``
+    (a fractional ``resources.cpu``: 4 trials at 0.5 CPU on 2 cores) they share the cores evenly, and the
+    others speed up as one ends. ``cpus`` defaults to ``slots``: a core per trial."""
+    cores = float(cpus if cpus is not None else slots)
+    waiting = [trial_seconds(cfg) for cfg in longest_first(trials)]  # seconds of work at one core each
+    running: list[float] = []
+    now = 0.0
+    while waiting or running:
+        while waiting and len(running) < max(1, slots):
+            running.append(waiting.pop(0))
+        speed = min(1.0, cores / len(running))  # each running trial's share of a core
+        first = min(running)
+        now += first / speed
+        running = [left - first for left in running if left - first > 1e-9 * max(first, 1.0)]
+    return now
 
 
 def cluster_cpus(address: str | None) -> tuple[int, str]:
@@ -130,20 +141,23 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
     rows = trial_table(spec)
     prints = footprints(spec)
     configs = {cfg.key: cfg for cfg in spec.trials()}
-    first = "seed" if per_trial else "seeds"
-    header = (f"{'env':<20} {'algo':<4} {'aux':<5} {first:>5} {'her':<5} {'steps':>9} {'warm-up':>8} {'ofenet':>6} "
-              f"{'preset':<8} {'eval eps':>8} {'score':<12} {'peak RAM':>9} {'per ckpt':>9} {'CPU-h':>7}")
-    print(header, file=out)
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["key"],) if per_trial else (r["env"], r["algo"], r["her"], r["aux"]), []).append(r)
+    lines = []
     for members in groups.values():
         r, f = members[0], prints[members[0]["key"]]
         hours = scale * sum(trial_seconds(configs[m["key"]]) for m in members) / 3600
-        seeds = r["seed"] if per_trial else len(members)
-        print(f"{r['env']:<20} {r['algo']:<4} {r['aux']:<5} {seeds:>5} {str(r['her']).lower():<5} {r['steps']:>9} "
-              f"{r['warmup']:>8} {r['ofenet']:>6} {r['preset']:<8} {r['eval_episodes']:>8} {r['score']:<12} "
-              f"{gib(f.peak):>9} {gib(f.checkpoint):>9} {hours:>7.{1 if hours >= 10 else 2}f}", file=out)
+        lines.append([r["env"], r["algo"], r["aux"], r["seed"] if per_trial else len(members), str(r["her"]).lower(),
+                      r["steps"], r["warmup"], r["ofenet"], r["preset"], r["eval_episodes"], r["score"], gib(f.peak),
+                      gib(f.checkpoint), f"{hours:.{1 if hours >= 10 else 2}f}"])
+    header = ["env", "algo", "aux", "seed" if per_trial else "seeds", "her", "steps", "warm-up", "ofenet", "preset",
+              "eval eps", "score", "peak RAM", "per ckpt", "CPU-h"]
+    left = {"env", "algo", "aux", "her", "preset", "score"}  # names read left-aligned, numbers right-aligned
+    widths = [max(len(str(v)) for v in column) for column in zip(header, *lines, strict=True)]
+    for line in (header, *lines):
+        print(" ".join(f"{v!s:<{w}}" if name in left else f"{v!s:>{w}}"
+                       for name, v, w in zip(header, line, widths, strict=True)).rstrip(), file=out)
     if not per_trial:
         print(f"({len(groups)} rows, one per cell: env x algo x her x task, its seeds together; --trials for a row "
               "per trial)", file=out)
@@ -164,10 +178,12 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
     if capped:
         slots = spec.execution.max_concurrent
     longest = scale * max(trial_seconds(cfg) for cfg in configs.values())
-    wall = scale * wall_clock_seconds(configs.values(), slots)
+    wall = scale * wall_clock_seconds(configs.values(), slots, cpus)
+    shared = slots > cpus  # more trials at once than cores: they share them, each slower than alone
     print(f"wall clock: about {_duration(wall)} on {cpus_from or f'{cpus} CPUs'} "
-          f"({slots} trials at once{' (execution.max_concurrent)' if capped else f' at {per:g} CPU each'}, longest "
-          f"first as the driver schedules them; the longest trial alone {_duration(longest)}), at the rates above; "
+          f"({slots} trials at once{' (execution.max_concurrent)' if capped else f' at {per:g} CPU each'}"
+          f"{f', sharing the {cpus} cores' if shared else ''}, longest first as the driver schedules them; the "
+          f"longest trial alone on a core {_duration(longest)}), at the rates above; "
           "--cpus N for another count", file=out)
     largest_key = max(prints, key=lambda k: prints[k].peak)
     largest = prints[largest_key]

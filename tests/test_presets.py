@@ -142,6 +142,23 @@ def test_the_paper_grid_dry_run_shows_preset_sac_evaluation_and_fetch_score():
     assert {r[10] for r in rows if r[0] == "Pendulum-v1"} == {"return"}
 
 
+def test_the_dry_run_columns_line_up_whatever_the_lengths_of_the_names():
+    """A combination's name (fsp+rwp) or a long env id widens its column instead of pushing the row's later
+    fields out from under their headings."""
+    import io
+
+    from orchestrator.planning import print_dry_run
+    from orchestrator.spec import load_spec
+
+    out = io.StringIO()
+    print_dry_run(load_spec("experiments/halfcheetah_combo.yaml", check_envs=False), out)
+    header, *rows = [line for line in out.getvalue().splitlines() if line.startswith(("env ", "HalfCheetah"))]
+    assert len(rows) == 5 and any(" fsp+rwp " in row for row in rows)
+    her, score = header.index("her"), header.index("score")
+    for row in rows:
+        assert row[her:her + 5] == "false" and row[score:score + 6] == "return", (header, row)
+
+
 def _cfg(env: str, algo: str, preset: str | None, **kw) -> TrialConfig:
     return TrialConfig(env=env, algo=algo, aux="fsp", seed=0, steps=3_000_000, preset=preset, **kw)
 

@@ -145,3 +145,21 @@ def test_the_dry_run_of_the_paper_grid_answers_in_seconds_and_estimates_for_the_
     out = capsys.readouterr().out
     assert "wall clock: about" in out and "on 64 CPUs (64 trials at once at 1 CPU each" in out
     assert "(48 rows, one per cell" in out
+
+
+def test_the_dry_runs_wall_clock_shares_the_cores_among_fractional_trials():
+    """Four trials at 0.5 CPU on 2 cores run at half a core each, not at a core each: the FetchSlide grid's
+    baseline (b seconds alone) ends at 2b, and the three OFENet trials (t each) then share 2 cores at 2/3 of
+    one, so the grid takes 2b + 1.5 (t - b). Before, the dry run said t (1.2 h for a 2.0 h grid)."""
+    from orchestrator.costs import trial_seconds
+    from orchestrator.planning import wall_clock_seconds
+    from orchestrator.spec import load_spec
+
+    trials = load_spec("experiments/fetchslide_td3_80k.yaml", check_envs=False).trials()
+    by_task = {c.aux: trial_seconds(c) for c in trials}
+    b, t = by_task.pop("none"), by_task["fsp"]
+    assert set(by_task.values()) == {t} and b < t
+    assert wall_clock_seconds(trials, 4, 2) == pytest.approx(2 * b + 1.5 * (t - b))
+    assert wall_clock_seconds(trials, 4, 2) >= sum(trial_seconds(c) for c in trials) / 2
+    assert wall_clock_seconds(trials, 4) == pytest.approx(t)  # a core each: the longest trial
+    assert wall_clock_seconds(trials, 2, 2) == pytest.approx(wall_clock_seconds(trials, 2))
