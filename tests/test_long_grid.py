@@ -1,10 +1,12 @@
 """scripts/long-grid, for real: a grid started in the background from a clean worktree of one commit, killed
 hard after its first checkpoint, resumed, finished; one run per trial, each evaluation once, the commit on
-its run. Slow (the worktree installs its own .venv: minutes), so not in CI's default run."""
+its run; then its state lost in part, as a replaced machine loses it, and the grid run again from step 0.
+Slow (the worktree installs its own .venv: minutes), so not in CI's default run."""
 
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -107,3 +109,28 @@ def test_a_long_grid_survives_a_killed_driver_and_stays_one_run_per_trial_on_one
     assert (count, distinct, last) == (9, 9, 4000)  # steps 0, 500, ..., 4000: none lost, none doubled
     tags = dict(db.execute("select key, value from tags where run_uuid = ?", (run,)).fetchall())
     assert tags["auxrl.commit"] == commit and "auxrl.commit_dirty" not in tags
+    db.close()
+
+    # A replaced machine that carries only the small files of the state (the log, Tune's experiment state),
+    # as happened to the FetchSlide pilot: Tune's state without its store or checkpoints cannot be resumed.
+    # `resume` says so, keeps what came over, and runs the grid again from step 0 on the same commit.
+    (grid / "state" / "mlflow.db").unlink()
+    for trial in [p for p in trial_dir.iterdir() if p.is_dir()]:
+        shutil.rmtree(trial)
+    assert "starts it afresh" in _long_grid(repo, runs, "status", "lg_tiny").stdout.splitlines()[0]
+    again = _long_grid(repo, runs, "resume", "lg_tiny")
+    assert "cannot be resumed" in again.stderr and "from step 0" in again.stderr and "started (pid" in again.stdout
+    lost = list(grid.glob("state.lost-*"))
+    assert len(lost) == 1 and (lost[0] / "ray_results" / "lg_tiny" / "tuner.pkl").is_file()
+    _wait(lambda: "FINISHED" in _long_grid(repo, runs, "status", "lg_tiny").stdout.splitlines()[0], 600,
+          "the grid run again to finish")
+    assert f"kept: {lost[0]}" in _long_grid(repo, runs, "status", "lg_tiny").stdout
+    log = (grid / "grid.log").read_text()
+    assert log.count("[long-grid]") == 3
+    db = sqlite3.connect(grid / "state" / "mlflow.db")
+    runs_now = db.execute("select r.run_uuid from runs r join tags t on t.run_uuid = r.run_uuid "
+                          "where t.key = 'auxrl.kind' and t.value = 'trial' and r.status = 'FINISHED'").fetchall()
+    assert len(runs_now) == 1
+    count, distinct = db.execute("select count(*), count(distinct step) from metrics where run_uuid = ? and "
+                                 "key = 'eval/return'", runs_now[0]).fetchone()
+    assert (count, distinct) == (9, 9)
