@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -41,6 +42,16 @@ class Evaluation:
         return out
 
 
+class Episode(NamedTuple):
+    """One evaluation episode's outcome."""
+    ret: float
+    length: int
+    success_last: float | None
+    """is_success at its last step; None where the env reports no is_success."""
+    success_any: float
+    """1.0 where is_success held at any step."""
+
+
 class Evaluator:
     """Runs one trial's evaluations; keeps its environments (EVAL_BATCH at most, made at the first)."""
 
@@ -51,12 +62,7 @@ class Evaluator:
 
     def evaluate(self, step: int, policy: Policy) -> Evaluation:
         """``eval_episodes`` deterministic episodes of ``policy`` at env step ``step``."""
-        n = self.cfg.eval_episodes
-        while len(self.envs) < min(n, EVAL_BATCH):
-            self.envs.append(make_env(self.cfg.env, self.cfg.make_kwargs)[0])
-        episodes = [result for first in range(0, n, EVAL_BATCH)
-                    for result in self._together(step, policy, range(first, min(first + EVAL_BATCH, n)))]
-        returns, lengths, last, anywhere = zip(*episodes, strict=True)
+        returns, lengths, last, anywhere = zip(*self.episodes(step, policy), strict=True)
         goal = last[0] is not None  # is_success reported: scored at the last step (paper Sect. 4.3)
         return Evaluation(
             step=step, ret=float(np.mean(returns)), length=float(np.mean(lengths)),
@@ -64,8 +70,16 @@ class Evaluator:
             success_any=float(np.mean(anywhere)) if goal else None,
         )
 
-    def _together(self, step: int, policy: Policy, episodes: range) -> list[tuple[float, int, float | None, float]]:
-        """(return, length, success at the last step or None, success at any step) per episode."""
+    def episodes(self, step: int, policy: Policy) -> list[Episode]:
+        """Each of the ``eval_episodes`` episodes of one evaluation, in order (episode ``ep`` from its seed)."""
+        n = self.cfg.eval_episodes
+        while len(self.envs) < min(n, EVAL_BATCH):
+            self.envs.append(make_env(self.cfg.env, self.cfg.make_kwargs)[0])
+        return [result for first in range(0, n, EVAL_BATCH)
+                for result in self._together(step, policy, range(first, min(first + EVAL_BATCH, n)))]
+
+    def _together(self, step: int, policy: Policy, episodes: range) -> list[Episode]:
+        """Up to EVAL_BATCH episodes stepped together, one batched policy call per step."""
         envs = self.envs[:len(episodes)]
         obs = [env.reset(seed=reset_seed(self.cfg.seed, SeedStream.EVAL_RESET, ep))[0]
                for env, ep in zip(envs, episodes, strict=True)]
@@ -87,7 +101,7 @@ class Evaluator:
                 else:
                     running.append(i)
             active = running
-        return [(ret[i], length[i], last[i], float(anywhere[i])) for i in range(len(envs))]
+        return [Episode(ret[i], length[i], last[i], float(anywhere[i])) for i in range(len(envs))]
 
     def close(self) -> None:
         for env in self.envs:
