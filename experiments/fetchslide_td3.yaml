@@ -15,7 +15,10 @@
 # does the baseline ever succeed. Where fsp or fsdp succeeds, the next grid (a new name: --resume cannot
 # lengthen train.steps) runs more seeds longer. Run in the background from a clean worktree of one commit:
 # `scripts/long-grid start experiments/fetchslide_td3.yaml` (docs/reproductions.md, "Long grids").
-# Results: docs/reproductions.md, docs/reproductions/fetchslide_td3/.
+# It needs its state to outlive ~14 h of 2 cores: three runs here lost theirs with the session's VM
+# (docs/reproductions.md). Where a session may get a new machine, experiments/fetchslide_td3_80k.yaml is
+# the same grid sized to end inside one session.
+# Results: docs/reproductions.md.
 name: fetchslide_td3
 preset: authors
 grid:

@@ -6,7 +6,10 @@
 # range against seed range. Cost on a 2-core AMD EPYC (AVX2, fp32, 2026-12-17): ~30 steps/s per OFENet
 # trial and ~100 for the baseline, 12 OFENet trials x 200k steps ~ 22 trial-hours, ~12 h on 2 free cores;
 # run it in the background from a clean worktree of one commit (`scripts/long-grid start
-# experiments/halfcheetah_combo.yaml`, docs/reproductions.md "Long grids").
+# experiments/halfcheetah_combo.yaml`, docs/reproductions.md "Long grids"). A checkpoint every 2,500 steps
+# (about 3 min of a trial here): a session's end or a killed driver loses what each trial did since its last
+# one, about 1,250 steps on average, where 10,000 lost about 5 min of each trial (a checkpoint writes the new
+# buffer segment and the model, a few MB: the FetchSlide pilot's are 10 MB each at 10,000 steps apart).
 name: halfcheetah_combo
 preset: authors
 grid:
@@ -15,4 +18,4 @@ grid:
   aux: [none, rwp, fsp, fsdp, fsp+rwp]
   seed: [0, 1, 2]
 train: {steps: 200000, eval_every: 5000}
-execution: {max_concurrent: 2, checkpoint_every: 10000}
+execution: {max_concurrent: 2, checkpoint_every: 2500}

@@ -25,7 +25,10 @@ def _csv_rows(path: Path) -> list[dict]:
 
 
 def _as_written(rows: list[dict], tmp_path: Path) -> list[dict]:
-    """Rows as the report's CSV writer leaves them on disk (text), so both sides compare alike."""
+    """Rows as the report's CSV writer leaves them on disk (text), so both sides compare alike. None (a group
+    whose baseline is degenerate aggregates nothing: FetchSlide) stay none, as the report's empty CSV reads."""
+    if not rows:
+        return []
     path = tmp_path / "rows.csv"
     with path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
