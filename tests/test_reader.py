@@ -64,13 +64,11 @@ def store(tmp_path):
     return uri
 
 
-def records(uri, reader, **kwargs):
-    readback_reader = readback.reader_for
-    readback.reader_for = lambda u: reader(u)
-    try:
+def records(uri, reader, monkeypatch, **kwargs):
+    """The experiment read back through ``reader`` (SqlReader or ClientReader), whatever reader_for would pick."""
+    with monkeypatch.context() as patch:
+        patch.setattr(readback, "reader_for", reader)
         record = readback.load_experiment("mixed", tracking_uri=uri, **kwargs)
-    finally:
-        readback.reader_for = readback_reader
 
     def plain(run):
         data = dataclasses.asdict(run)
@@ -83,9 +81,9 @@ def records(uri, reader, **kwargs):
 
 
 @pytest.mark.parametrize("all_runs", [False, True])
-def test_the_database_and_the_client_give_the_same_records(store, all_runs):
-    fast, fast_record = records(store, SqlReader, all_runs=all_runs)
-    slow, slow_record = records(store, ClientReader, all_runs=all_runs)
+def test_the_database_and_the_client_give_the_same_records(store, all_runs, monkeypatch):
+    fast, fast_record = records(store, SqlReader, monkeypatch, all_runs=all_runs)
+    slow, slow_record = records(store, ClientReader, monkeypatch, all_runs=all_runs)
     assert fast == slow
     assert len(fast) == (5 if all_runs else 4)  # the deleted run is never read; the older grid's only with all_runs
     assert (fast_record.spec_text, fast_record.left_out, fast_record.parent_run_id, fast_record.expected) == (
@@ -100,7 +98,7 @@ def test_the_database_and_the_client_give_the_same_records(store, all_runs):
     assert by[("fsp", 1)]["plugins"] == "mylab 1.0"
 
 
-def test_a_step_logged_twice_is_refused_by_both_readers_alike(store):
+def test_a_step_logged_twice_is_refused_by_both_readers_alike(store, monkeypatch):
     """The recorder never logs a step twice; a curve that has one is not a curve (workers.metrics.Curve)."""
     client = MlflowClient(tracking_uri=store)
     exp_id = client.get_experiment_by_name("mixed").experiment_id
@@ -109,11 +107,11 @@ def test_a_step_logged_twice_is_refused_by_both_readers_alike(store):
             extra=[("aux/loss", 0.5, 100), ("aux/loss", 0.4, 100)])
     for reader in (SqlReader, ClientReader):
         with pytest.raises(ValueError, match="strictly increasing"):
-            records(store, reader)
+            records(store, reader, monkeypatch)
 
 
-def test_status_reads_without_aux_curves_and_a_tracking_server_uses_the_client(store):
-    fast, _ = records(store, SqlReader, aux_curves=False)
+def test_status_reads_without_aux_curves_and_a_tracking_server_uses_the_client(store, monkeypatch):
+    fast, _ = records(store, SqlReader, monkeypatch, aux_curves=False)
     assert all(r["aux_loss"] is None for r in fast)
     assert isinstance(reader_for(store), SqlReader)
     assert isinstance(reader_for("http://127.0.0.1:1"), ClientReader)
@@ -127,7 +125,7 @@ def test_auxrl_status_imports_neither_mlflow_nor_torch_nor_ray(store):
     assert "LOADED []" in out.stdout, out.stdout + out.stderr
 
 
-def test_a_store_auxrl_opens_writes_ahead_so_a_reader_does_not_wait_on_a_writer(store):
+def test_a_store_auxrl_opens_writes_ahead_so_a_reader_does_not_wait_on_a_writer(store, monkeypatch):
     """tracking.store puts SQLite stores in WAL mode: a commit costs no fsync, and ``auxrl status`` reads the
     store while the driver holds a write transaction open (in the old rollback journal it waited or failed
     with "database is locked")."""
@@ -143,6 +141,6 @@ def test_a_store_auxrl_opens_writes_ahead_so_a_reader_does_not_wait_on_a_writer(
     writer.execute("begin immediate")  # a write transaction open, as the driver's during a commit
     writer.execute("update runs set name = 'renamed' where 1 = 0")
     started = time.perf_counter()
-    fast, _ = records(store, SqlReader)
+    fast, _ = records(store, SqlReader, monkeypatch)
     assert len(fast) == 4 and time.perf_counter() - started < 5  # read at once, not after the 30 s busy timeout
     writer.execute("rollback")
