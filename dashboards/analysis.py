@@ -78,7 +78,7 @@ class Cell:
     @property
     def finals(self) -> list[float]:
         """Last evaluation of each run that has a curve and did not diverge."""
-        return [float(r.curve.values[-1]) for r in self._drawn()]
+        return [float(curve.values[-1]) for r in self.runs if (curve := result_curve(r)) is not None]
 
     @property
     def bests(self) -> list[float]:
@@ -86,17 +86,19 @@ class Cell:
         degenerate baseline reference on FetchSlide."""
         return [best for r in self.runs if (best := run_best(r)) is not None]
 
-    def _drawn(self) -> list[RunRecord]:
-        return [r for r in self.runs if r.curve is not None and not has_diverged(r)]
-
 
 def run_best(run: RunRecord) -> float | None:
     """A run's best evaluation as logged, in the score's own units (return, or success on a goal env), raw
     whatever the scoring reads; None for a run without a curve or one that diverged (its evaluations are not
     results). The table's "best eval" per seed, and over a cell's seeds ``auxrl status``'s."""
-    if run.curve is None or has_diverged(run):
-        return None
-    return float(run.curve.values.max())
+    curve = result_curve(run)
+    return None if curve is None else float(curve.values.max())
+
+
+def result_curve(run: RunRecord) -> Curve | None:
+    """The run's scored curve where its evaluations are results: None for a run without one or one that
+    diverged. What every number and line of the dashboards is read from."""
+    return None if run.curve is None or has_diverged(run) else run.curve
 
 
 def has_diverged(run: RunRecord) -> bool:

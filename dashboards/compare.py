@@ -15,7 +15,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from dashboards.analysis import MIN_INTERVAL_SEEDS, Cell, has_diverged, score_cells, seed_band
+from dashboards.analysis import MIN_INTERVAL_SEEDS, Cell, result_curve, score_cells, seed_band
 from orchestrator.tracking.readback import ExperimentRecord
 from workers.auxiliary import color
 from workers.auxiliary import order as order_tasks
@@ -93,7 +93,7 @@ def _overlay(records: Sequence[ExperimentRecord], keys: Sequence[CellKey]) -> pl
         for aux in order_tasks(k.aux for k in keys if k.env == env):
             key = next(k for k in keys if k.env == env and k.aux == aux)
             for record, style in zip(records, LINESTYLES * len(records), strict=False):
-                curves = [r.curve for r in record.runs if r.cell == key and r.curve is not None and not has_diverged(r)]
+                curves = [c for r in record.runs if r.cell == key and (c := result_curve(r)) is not None]
                 if not curves:
                     continue
                 steps, mean, low, high = seed_band(curves)

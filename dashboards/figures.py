@@ -16,7 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from dashboards.analysis import BANDS, MIN_INTERVAL_SEEDS, has_diverged, seed_band
+from dashboards.analysis import BANDS, MIN_INTERVAL_SEEDS, has_diverged, result_curve, seed_band
 from orchestrator.tracking.readback import RunRecord
 from workers.auxiliary import color
 from workers.auxiliary import order as order_tasks
@@ -43,7 +43,7 @@ def _ylabel(runs: Sequence[RunRecord]) -> str:
 
 def smoothing_for(runs: Sequence[RunRecord], smooth_k: int) -> int:
     """The smoothing actually used: never longer than a third of the shortest curve drawn."""
-    lengths = [len(r.curve.steps) for r in runs if r.curve is not None and not has_diverged(r)]
+    lengths = [len(c.steps) for r in runs if (c := result_curve(r)) is not None]
     return max(1, min(smooth_k, min(lengths) // 3)) if lengths else 1
 
 
@@ -53,7 +53,7 @@ def smoothing_text(runs: Sequence[RunRecord], asked: int) -> str:
     used = smoothing_for(runs, asked)
     what = f"trailing mean over {used} evaluations" if used > 1 else "not smoothed"
     if used < asked:
-        shortest = min(len(r.curve.steps) for r in runs if r.curve is not None and not has_diverged(r))
+        shortest = min(len(c.steps) for r in runs if (c := result_curve(r)) is not None)
         what += f" (--smooth {asked} is capped at a third of the shortest curve, {shortest} evaluations)"
     return what + (" (the table's final is the last evaluation)" if used > 1 else "")
 

@@ -7,6 +7,7 @@ import logging
 import os
 import sys
 from collections.abc import Iterable
+from itertools import islice
 from typing import Any
 
 import ray
@@ -92,17 +93,17 @@ def wall_clock_seconds(trials: Iterable[TrialConfig], slots: int, cpus: float | 
     (a fractional ``resources.cpu``: 4 trials at 0.5 CPU on 2 cores) they share the cores evenly, and the
     others speed up as one ends. ``cpus`` defaults to ``slots``: a core per trial."""
     cores = float(cpus if cpus is not None else slots)
-    waiting = [trial_seconds(cfg) for cfg in longest_first(trials)]  # seconds of work at one core each
+    waiting = iter(sorted(map(trial_seconds, trials), reverse=True))  # longest first; seconds at one core each
     running: list[float] = []
     now = 0.0
-    while waiting or running:
-        while waiting and len(running) < max(1, slots):
-            running.append(waiting.pop(0))
+    while True:
+        running += islice(waiting, max(1, slots) - len(running))
+        if not running:
+            return now
         speed = min(1.0, cores / len(running))  # each running trial's share of a core
         first = min(running)
         now += first / speed
         running = [left - first for left in running if left - first > 1e-9 * max(first, 1.0)]
-    return now
 
 
 def cluster_cpus(address: str | None) -> tuple[int, str]:
