@@ -21,10 +21,9 @@ from typing import Any
 from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
-from orchestrator import http_ok
 from orchestrator.errors import first_line
 from orchestrator.tracking.schema import tag_filter
-from orchestrator.tracking.store import TrackingError
+from orchestrator.tracking.store import TrackingError, health_problem
 
 log = logging.getLogger("auxrl")
 JOURNAL_FORMAT = 1  # of the journal's lines (Write.to_json); bump when Write changes
@@ -253,7 +252,7 @@ class Outbox:
         """A quick probe (no retries) before resending into an outage."""
         if not self.tracking_uri.startswith(("http://", "https://")):
             return True
-        return http_ok(f"{self.tracking_uri.rstrip('/')}/health", timeout=3)
+        return health_problem(self.tracking_uri) is None
 
     def _is_outage(self, err: Exception) -> bool:
         code = getattr(err, "error_code", None)

@@ -144,6 +144,15 @@ def _scheme(uri: str) -> str:
     return uri.split("://", 1)[0].split("+", 1)[0].lower()
 
 
+HEALTH_WAIT_S = 10.0  # a live server on a loaded 2-core machine took over 3 s to answer /health (CI, 2026-12-23);
+# a server that is not there refuses at once, so only a hung one makes anyone wait this long
+
+
+def health_problem(uri: str) -> str | None:
+    """Why the tracking server at ``uri`` does not answer its /health within HEALTH_WAIT_S, or None."""
+    return http_problem(f"{uri.rstrip('/')}/health", timeout=HEALTH_WAIT_S)
+
+
 def unreachable(uri: str) -> TrackingError | None:
     """For a tracking server (or a database store) that does not answer within seconds: the one-line error."""
     if _scheme(uri) in DB_PORTS:
@@ -153,8 +162,7 @@ def unreachable(uri: str) -> TrackingError | None:
                              "--tracking-uri / $MLFLOW_TRACKING_URI")
     if not uri.startswith(("http://", "https://")):
         return None
-    reason = http_problem(f"{uri.rstrip('/')}/health", timeout=3)
-    if reason is None:
+    if (reason := health_problem(uri)) is None:
         return None
     return TrackingError(f"cannot reach the tracking store {uri}: {reason}; start it (auxrl cluster up) or check "
                          "--tracking-uri / $MLFLOW_TRACKING_URI")
