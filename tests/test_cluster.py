@@ -143,7 +143,11 @@ def trial_runs(rest: Rest, experiment_id: str) -> list[dict]:
 
 
 def test_smoke_grid_on_the_cluster_survives_a_tracking_restart_and_a_worker_loss(cluster, tmp_path):
+    # The smoke grid with one seed: 4 trials, two at a time, so a second pair is still to run whenever the
+    # restart and the kill land (the 8-trial grid took 10 of the suite's 51 minutes on a slow 2-core VM).
     spec = (ROOT / "experiments" / "smoke.yaml").read_text().replace("name: smoke", "name: cluster-smoke")
+    assert "seed: [0, 1]" in spec
+    spec = spec.replace("seed: [0, 1]", "seed: [0]")
     spec = spec.replace("execution: {", f"execution: {{storage_path: {tmp_path / 'ray'}, ")
     spec_path = tmp_path / "smoke.yaml"
     spec_path.write_text(spec)
@@ -183,11 +187,11 @@ def test_smoke_grid_on_the_cluster_survives_a_tracking_restart_and_a_worker_loss
     runs = rest.runs(exp)
     parents = [r for r in runs if tags(r).get("auxrl.kind") == "grid"]
     kids = [r for r in runs if tags(r).get("auxrl.kind") == "trial"]
-    assert len(parents) == 1 and len(kids) == 8, [r["info"]["run_name"] for r in runs]
+    assert len(parents) == 1 and len(kids) == 4, [r["info"]["run_name"] for r in runs]
     parent = parents[0]
     assert parent["info"]["status"] == "FINISHED"
     assert {tags(r)["mlflow.parentRunId"] for r in kids} == {parent["info"]["run_id"]}
-    assert len({tags(r)["auxrl.trial_key"] for r in kids}) == 8
+    assert len({tags(r)["auxrl.trial_key"] for r in kids}) == 4
     retried = [r for r in kids if int(tags(r).get("auxrl.retries", "0")) >= 1]
     assert retried, "no trial was retried: the worker kill did not hit a running trial"
     for run in kids:
@@ -199,7 +203,7 @@ def test_smoke_grid_on_the_cluster_survives_a_tracking_restart_and_a_worker_loss
         assert "norm_max_return" in metrics(run) or "degenerate" in rest.artifact(parent, "summary.csv")
     assert "env: [Pendulum-v1]" in rest.artifact(parent, "spec.yaml")
     summary = rest.artifact(parent, "summary.csv").strip().splitlines()
-    assert len(summary) == 1 + 8 and all(",FINISHED," in row for row in summary[1:])
+    assert len(summary) == 1 + 4 and all(",FINISHED," in row for row in summary[1:])
     # The artifacts live in the server's artifact store, not on the client.
     assert list((cluster.root / "mlartifacts").rglob("summary.csv"))
 
