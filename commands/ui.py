@@ -10,10 +10,10 @@ from commands.common import stop_on_signals
 
 def cmd_ui(args: argparse.Namespace) -> int:
     from orchestrator.browse import UI_WORKERS, check_address, experiment_links, start_ui, stop_ui
-    from orchestrator.tracking.store import resolve_tracking_uri
+    from orchestrator.tracking.store import is_server, resolve_tracking_uri
 
     uri = resolve_tracking_uri(args.tracking_uri)
-    served = uri.startswith(("http://", "https://"))
+    served = is_server(uri)
     base = uri.rstrip("/") if served else f"http://{args.host}:{args.port}"
     if not served:
         check_address(args.host, args.port)  # before anything is read or started

@@ -40,7 +40,7 @@ from orchestrator.ray_runtime import init_ray
 from orchestrator.spec import GridSpec
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.schema import Status
-from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri
+from orchestrator.tracking.store import check_store, is_server, limit_http_retries, resolve_tracking_uri
 from orchestrator.tracking.views import runs_url, view_url
 from orchestrator.trainable import run_trial_on_tune
 from orchestrator.trial_messages import GRID_PARAM, TrialAssignment
@@ -241,7 +241,7 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
         replace(state, finished=True, trials_finished=finished, trials_failed=failed).write(experiment_path)
     log.info("grid %s: %d finished, %d failed (%d diverged) in %.0f s", spec.name, finished, failed, diverged,
              time.perf_counter() - start)
-    served = uri.startswith(("http://", "https://"))  # a tracking server serves the UI the links open
+    served = is_server(uri)  # a tracking server serves the UI the links open
     views = tuple((g.label, view_url(runs_url(uri, recorder.experiment_id), g)) for g in recorder.task_groups) \
         if served else ()
     return SubmitResult(finished=finished, failed=failed, diverged=diverged, interrupted=interrupted or undelivered > 0,

@@ -23,7 +23,7 @@ from mlflow.tracking import MlflowClient
 
 from orchestrator.errors import first_line
 from orchestrator.tracking.schema import tag_filter
-from orchestrator.tracking.store import TrackingError, health_problem
+from orchestrator.tracking.store import TrackingError, health_problem, is_server
 
 log = logging.getLogger("auxrl")
 JOURNAL_FORMAT = 1  # of the journal's lines (Write.to_json); bump when Write changes
@@ -250,15 +250,13 @@ class Outbox:
 
     def _reachable(self) -> bool:
         """A quick probe (no retries) before resending into an outage."""
-        if not self.tracking_uri.startswith(("http://", "https://")):
-            return True
         return health_problem(self.tracking_uri) is None
 
     def _is_outage(self, err: Exception) -> bool:
         code = getattr(err, "error_code", None)
         if code in ("TEMPORARILY_UNAVAILABLE", "REQUEST_LIMIT_EXCEEDED"):
             return True
-        if self.tracking_uri.startswith(("http://", "https://")):
+        if is_server(self.tracking_uri):
             return not self._reachable()
         return "database is locked" in str(err)
 

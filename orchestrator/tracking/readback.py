@@ -37,6 +37,7 @@ from orchestrator.tracking.schema import (
 from orchestrator.tracking.store import (
     TrackingError,
     client_for,
+    is_server,
     limit_http_retries,
     resolve_tracking_uri,
     store_error,
@@ -166,7 +167,7 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None, allow_e
     uri = resolve_tracking_uri(tracking_uri)
     if error := unreachable(uri):
         raise error
-    if uri.startswith("http"):
+    if is_server(uri):
         limit_http_retries("reader")  # fail in seconds, not after MLflow's default minutes of retries
     elif uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).exists():
         raise TrackingError(f"no MLflow store at {uri}")

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 from urllib.parse import unquote, urlsplit
 
+from orchestrator.tracking.store import is_server
 from workers.metrics import Curve
 
 log = logging.getLogger("auxrl")
@@ -76,7 +77,7 @@ class Reader(Protocol):
 def reader_for(uri: str) -> Reader:
     """The fastest reader of ``uri`` (resolved, reachable): its database directly where it is MLflow's
     SQL schema, else MLflow's client."""
-    if not uri.startswith(("http://", "https://")):
+    if not is_server(uri):
         try:
             return SqlReader(uri)
         except Exception as err:  # another schema, a driver missing: MLflow's client reads it (slower)

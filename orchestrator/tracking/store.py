@@ -144,12 +144,21 @@ def _scheme(uri: str) -> str:
     return uri.split("://", 1)[0].split("+", 1)[0].lower()
 
 
-HEALTH_WAIT_S = 10.0  # a live server on a loaded 2-core machine took over 3 s to answer /health (CI, 2026-12-23);
-# a server that is not there refuses at once, so only a hung one makes anyone wait this long
+def is_server(uri: str) -> bool:
+    """Whether ``uri`` is a tracking server (it answers /health and serves MLflow's UI), not a file or database."""
+    return uri.startswith(("http://", "https://"))
+
+
+# A live server on a loaded 2-core machine took over 3 s to answer /health (CI, 2026-12-23). A server that
+# is not there refuses at once, so only a hung one makes anyone wait this long.
+HEALTH_WAIT_S = 10.0
 
 
 def health_problem(uri: str) -> str | None:
-    """Why the tracking server at ``uri`` does not answer its /health within HEALTH_WAIT_S, or None."""
+    """Why the tracking server at ``uri`` does not answer its /health within HEALTH_WAIT_S, or None (also for
+    a store that is not a server: there is nothing to probe)."""
+    if not is_server(uri):
+        return None
     return http_problem(f"{uri.rstrip('/')}/health", timeout=HEALTH_WAIT_S)
 
 
@@ -160,8 +169,6 @@ def unreachable(uri: str) -> TrackingError | None:
             return None
         return TrackingError(f"cannot reach the tracking database {redact(uri)}: {reason}; start it or check "
                              "--tracking-uri / $MLFLOW_TRACKING_URI")
-    if not uri.startswith(("http://", "https://")):
-        return None
     if (reason := health_problem(uri)) is None:
         return None
     return TrackingError(f"cannot reach the tracking store {uri}: {reason}; start it (auxrl cluster up) or check "
