@@ -165,7 +165,8 @@ def test_failing_trial_is_recorded_failed_while_the_rest_of_the_grid_goes_on(tmp
 
 
 def test_interrupted_grid_resumes_to_exactly_one_run_per_trial(tmp_path):
-    text = spec_text("resumable", algos="[td3]", seeds="[0, 1]", steps=600, eval_every=150)
+    # Two trials, one at a time: the interrupt comes once the first has finished, before the second has.
+    text = spec_text("resumable", algos="[td3]", seeds="[0]", steps=600, eval_every=150)
     path = tmp_path / "spec.yaml"
     path.write_text(text + f"execution: {{storage_path: {tmp_path / 'ray'}, max_concurrent: 1}}\n")
     uri = f"sqlite:///{tmp_path}/mlflow.db"
@@ -200,12 +201,12 @@ def test_interrupted_grid_resumes_to_exactly_one_run_per_trial(tmp_path):
     # Once finished, --resume (what a second scripts/quickstart does) runs nothing and says so.
     done = subprocess.run([*cmd, "--resume"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert "grid resumable (finished earlier): 4 trials finished, 0 failed" in done.stdout
+    assert "grid resumable (finished earlier): 2 trials finished, 0 failed" in done.stdout
     assert "auxrl report resumable" in done.stdout
     parents, kids = children(client, "resumable")
     assert len(parents) == 1
     assert sorted(r.data.tags["auxrl.trial_key"] for r in kids) == sorted(
-        f"Pendulum-v1/td3/{aux}/seed{seed}/her0" for aux in ("none", "fsp") for seed in (0, 1))
+        f"Pendulum-v1/td3/{aux}/seed0/her0" for aux in ("none", "fsp"))
     for run in kids:
         assert run.info.status == "FINISHED"
         assert steps_of(client, run) == [0, 150, 300, 450, 600]
