@@ -249,7 +249,7 @@ class Outbox:
         self._backoff = min(self._backoff * 2, self.MAX_BACKOFF)
 
     def _reachable(self) -> bool:
-        """A quick probe (no retries) before resending into an outage."""
+        """One probe (no retries, at most HEALTH_WAIT_S) before resending into an outage."""
         return health_problem(self.tracking_uri) is None
 
     def _is_outage(self, err: Exception) -> bool:

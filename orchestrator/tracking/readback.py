@@ -139,9 +139,9 @@ class ExperimentRecord:
     def ui_base(self) -> str | None:
         """Where MLflow's UI of these runs is known to be: a tracking server serves its own (None for a
         database store, whose UI runs wherever `auxrl ui` starts it)."""
-        parts = urlsplit(self.tracking_uri)
-        if parts.scheme not in ("http", "https"):
+        if not is_server(self.tracking_uri):
             return None
+        parts = urlsplit(self.tracking_uri)
         host = parts.hostname or ""
         host = f"[{host}]" if ":" in host else host
         # Never a login in a link: the netloc without its user and password.

@@ -50,8 +50,7 @@ def resolve_tracking_uri(uri: str | None = None) -> str:
         raise TrackingError(f"tracking URI {uri!r}: a directory is MLflow's file store, which MLflow 3 no longer "
                             f"creates; write sqlite:///PATH.db for a SQLite file (a bare PATH.db works too) or "
                             f"http://HOST:PORT for a tracking server")
-    parts = urlsplit(uri)
-    if parts.scheme in ("http", "https") and parts.password is not None:
+    if is_server(uri) and urlsplit(uri).password is not None:
         raise TrackingError(f"tracking URI {redact(uri)}: a password in the URI would be printed, logged and kept in "
                             "Tune's state; give the server's address alone and the login as MLFLOW_TRACKING_USERNAME "
                             "and MLFLOW_TRACKING_PASSWORD (what MLflow's client sends)")
@@ -146,7 +145,7 @@ def _scheme(uri: str) -> str:
 
 def is_server(uri: str) -> bool:
     """Whether ``uri`` is a tracking server (it answers /health and serves MLflow's UI), not a file or database."""
-    return uri.startswith(("http://", "https://"))
+    return urlsplit(uri).scheme in ("http", "https")  # lower-cased, as MLflow reads a URI's scheme
 
 
 # A live server on a loaded 2-core machine took over 3 s to answer /health (CI, 2026-12-23). A server that
