@@ -15,6 +15,7 @@ from commands.report import cmd_report
 from commands.run import cmd_run
 from commands.status import cmd_status
 from commands.submit import cmd_submit
+from commands.transfer import cmd_export, cmd_import
 from commands.tune import cmd_tune
 from commands.ui import cmd_ui
 from orchestrator.cluster.services import SERVICES
@@ -106,6 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--max-concurrent", type=non_negative, default=None,
                     help="trials at once (default: the spec's execution.max_concurrent; 0 = as resources allow)")
     sm.add_argument("--no-progress", action="store_true", help="no live progress bar")
+    sm.add_argument("--shard", metavar="K/N", default=None,
+                    help="run only the K-th of N parts of the grid (the same parts on every machine, balanced by cost; "
+                    "its own Tune state, resumable with --resume); shards of one spec into one store are one grid "
+                    "there (docs/cluster.md). With --dry-run: that part's trials and cost")
+    sm.add_argument("--shards", type=positive, metavar="N", default=None,
+                    help="with --dry-run: the grid in N parts, a line each (trials, CPU-hours, wall clock)")
 
     rp = sub.add_parser(
         "report", formatter_class=HelpFormatter,
@@ -196,6 +203,30 @@ def build_parser() -> argparse.ArgumentParser:
                     help="refresh every SECONDS (30 when given alone) until nothing is left to run; Ctrl-C stops")
     st.add_argument("--all-runs", action="store_true", help=ALL_RUNS_HELP)
     st.set_defaults(handler=cmd_status)
+
+    ex = sub.add_parser(
+        "export", formatter_class=HelpFormatter,
+        help="write a grid (or one shard of it) from its store to a folder of plain files (docs/exports.md)",
+        description="Write GRID's runs (its grid runs and their trial runs: params, tags, status, every metric "
+        "history, the spec, the machines and commits that made them) to FOLDER as a versioned folder of plain "
+        "files, small enough to commit; `auxrl import FOLDER` recreates them in any store.")
+    ex.add_argument("grid", help="the grid's name (its spec's name:, the MLflow experiment)")
+    ex.add_argument("--to", required=True, metavar="FOLDER", help="the folder to write (new, empty, or an earlier "
+                    "export, which is replaced whole)")
+    ex.add_argument("--shard", metavar="K/N", default=None, help="only that shard's runs (auxrl submit --shard K/N)")
+    _add_tracking_uri(ex)
+    ex.set_defaults(handler=cmd_export)
+
+    im = sub.add_parser(
+        "import", formatter_class=HelpFormatter,
+        help="recreate exported grids (auxrl export) in a store; importing twice adds nothing",
+        description="Recreate the runs of each FOLDER (written by auxrl export) in the store, under the grid's "
+        "experiment: idempotent (a run the store holds already, by its id or origin, is not made again), "
+        "counted once with the grid's other shards and runs, and refused where the store holds another grid "
+        "of the same name.")
+    im.add_argument("folders", nargs="+", metavar="FOLDER", help="export folders (auxrl export NAME --to FOLDER)")
+    _add_tracking_uri(im)
+    im.set_defaults(handler=cmd_import)
 
     envs = sub.add_parser("envs", formatter_class=HelpFormatter,
                           help="list the environments: the paper's, their aliases, the other usable gymnasium ids")

@@ -6,12 +6,19 @@ import argparse
 import sys
 from pathlib import Path
 
-from commands.common import parse_tags, stop_on_signals
+from commands.common import UsageError, parse_tags, stop_on_signals
 from orchestrator.errors import redact
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
+    from orchestrator.shards import Shard
     from orchestrator.spec import load_spec
+
+    shard = Shard.parse(args.shard) if args.shard is not None else None
+    if args.shards is not None and not args.dry_run:
+        raise UsageError("--shards N prints the parts of a --dry-run; to run one part: --shard K/N")
+    if args.shards is not None and shard is not None:
+        raise UsageError("--shard and --shards: give one (--shard K/N for a part, --shards N for every part)")
 
     if args.resume:  # a plugin the grid started with, missing now: said by name before the spec is read
         from orchestrator.grid_state import check_resumed_plugins
@@ -24,31 +31,42 @@ def cmd_submit(args: argparse.Namespace) -> int:
     if args.dry_run:
         import os
 
-        from orchestrator.planning import cluster_cpus, print_dry_run
+        from orchestrator.planning import cluster_cpus, print_dry_run, print_shards
 
         cpus, cpus_from = (args.cpus, f"{args.cpus} CPUs") if args.cpus else \
             cluster_cpus(args.address or os.environ.get("RAY_ADDRESS"))
-        print_dry_run(spec, per_trial=args.trials, cpus=cpus, cpus_from=cpus_from)
+        if args.shards is not None:
+            print_shards(spec, args.shards, cpus=cpus, cpus_from=cpus_from)
+        else:
+            print_dry_run(spec, per_trial=args.trials, cpus=cpus, cpus_from=cpus_from, shard=shard)
         return 0
     from orchestrator.driver import submit
 
     stop_on_signals()  # SIGTERM / SIGHUP stop the grid as Ctrl-C does: its runs KILLED, resumable
     result = submit(spec, Path(args.spec).read_text(), address=args.address, tracking_uri=args.tracking_uri,
                     resume=args.resume, max_concurrent=args.max_concurrent, progress=not args.no_progress,
-                    tags=tags)
+                    tags=tags, shard=shard)
+    flag = f" --shard {shard.label}" if shard else ""
+    what = f"shard {shard.label} of grid {spec.name}" if shard else f"grid {spec.name}"
     if result.undelivered:
         print(f"auxrl submit: the tracking server did not take {result.undelivered} writes (saved with the grid); "
-              f"once it answers, deliver them with:\n  auxrl submit {args.spec} --resume", file=sys.stderr)
+              f"once it answers, deliver them with:\n  auxrl submit {args.spec}{flag} --resume", file=sys.stderr)
         return 75  # EX_TEMPFAIL
     if result.interrupted:
         print(f"auxrl submit: interrupted with {result.finished} trials finished; resume with:\n"
-              f"  auxrl submit {args.spec} --resume", file=sys.stderr)
+              f"  auxrl submit {args.spec}{flag} --resume", file=sys.stderr)
         return 130
     already = " (finished earlier)" if result.already_finished else ""
     diverged = f" ({result.diverged} diverged)" if result.diverged else ""
-    print(f"grid {spec.name}{already}: {result.finished} trials finished, {result.failed} failed{diverged} "
-          f"(MLflow parent run {result.parent_run_id} in {redact(result.tracking_uri)})")
-    if result.already_finished:
+    before = f", {result.finished_before} of them earlier in this store (not run again)" \
+        if result.finished_before else ""
+    parent = f"MLflow parent run {result.parent_run_id} in " if result.parent_run_id else ""
+    print(f"{what}{already}: {result.finished} trials finished{before}, {result.failed} failed{diverged} "
+          f"({parent}{redact(result.tracking_uri)})")
+    if result.already_finished and not result.parent_run_id:
+        print(f"nothing to run: every trial of this part has a finished run in the store; the grid's state: "
+              f"auxrl status {spec.name}")
+    elif result.already_finished:
         print(f"nothing to run; to run it afresh, remove {result.experiment_path} (its MLflow runs stay; every "
               "number still counts each seed once: README)")
     print_scores(spec.name, result.tracking_uri)

@@ -37,8 +37,9 @@ from orchestrator.planning import (
     memory_requests,
 )
 from orchestrator.ray_runtime import init_ray
+from orchestrator.shards import Shard, check_shard_resume
 from orchestrator.spec import GridSpec
-from orchestrator.tracking.grid import GridRecorder
+from orchestrator.tracking.grid import GridRecorder, finished_in_store
 from orchestrator.tracking.schema import Status
 from orchestrator.tracking.store import check_store, is_server, limit_http_retries, resolve_tracking_uri
 from orchestrator.tracking.views import runs_url, view_url
@@ -69,7 +70,10 @@ class SubmitResult:
     diverged: int = 0
     """Of the failed: trials that diverged (a non-finite loss, action, parameter or score)."""
     already_finished: bool = False
-    """--resume of a grid that had finished: nothing was run."""
+    """--resume of a grid that had finished (or a shard whose trials had all finished in the store): nothing
+    was run."""
+    finished_before: int = 0
+    """Of a shard's trials: those that had finished in the store before it started (not run again)."""
     tracking_uri: str = ""
     task_views: tuple[tuple[str, str], ...] = ()
     """(group, link) of the grid's task views in MLflow's UI, where a tracking server serves it."""
@@ -117,37 +121,44 @@ def one_driver(storage: str, grid: str) -> Iterator[None]:
 
 def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracking_uri: str | None = None,
            resume: bool = False, max_concurrent: int | None = None, progress: bool = True,
-           ray_init_kwargs: dict | None = None, tags: dict[str, str] | None = None) -> SubmitResult:
+           ray_init_kwargs: dict | None = None, tags: dict[str, str] | None = None,
+           shard: Shard | None = None) -> SubmitResult:
     """Run (or, with ``resume``, finish) the spec's grid. Everything that can be checked before a
     trial starts is checked first (tracking URI and store, storage, the resumed directory, the Ray
     cluster): each failure is a SubmitError with nothing started and nothing recorded. One driver runs a
-    grid at a time (``one_driver``)."""
+    grid at a time (``one_driver``). ``shard`` runs one part of the grid only (orchestrator.shards)."""
     with contextlib.ExitStack() as held:
         return _submit(spec, spec_text, address=address, tracking_uri=tracking_uri, resume=resume,
                        max_concurrent=max_concurrent, progress=progress, ray_init_kwargs=ray_init_kwargs, tags=tags,
-                       held=held)
+                       held=held, shard=shard)
 
 
 def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri: str | None, resume: bool,
             max_concurrent: int | None, progress: bool, ray_init_kwargs: dict | None,
-            tags: dict[str, str] | None, held: contextlib.ExitStack) -> SubmitResult:
-    trials: dict[str, TrialConfig] = {cfg.key: cfg for cfg in spec.trials()}
+            tags: dict[str, str] | None, held: contextlib.ExitStack, shard: Shard | None) -> SubmitResult:
+    everything = spec.trials()
+    trials: dict[str, TrialConfig] = {cfg.key: cfg for cfg in (shard.trials(everything) if shard else everything)}
     digest = spec.digest()
     storage = str(spec.storage_root)
-    experiment_path = os.path.join(storage, spec.name)
+    run_name = spec.name + (shard.suffix() if shard else "")  # a shard's Tune state and lock are its own
+    what = f"shard {shard.label} of grid {spec.name!r}" if shard else f"grid {spec.name!r}"
+    experiment_path = os.path.join(storage, run_name)
     uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
     if problem := writable_dir_problem(storage):
         raise SubmitError(f"execution.storage_path {storage}: {problem}")
-    refuse_if_driven(storage, spec.name)  # a running grid is said as such, not as one that "already exists"
+    refuse_if_driven(storage, run_name)  # a running grid is said as such, not as one that "already exists"
     exists = os.path.exists(os.path.join(experiment_path, "tuner.pkl"))
     if resume and not exists:
-        raise SubmitError(f"--resume: no interrupted grid {spec.name!r} under {storage}")
+        check_shard_resume(storage, spec.name, shard)  # started in another number of parts: said so
+        raise SubmitError(f"--resume: no interrupted {what} under {storage}")
     if not resume and exists:
-        raise SubmitError(f"a grid named {spec.name!r} already exists at {experiment_path}: finish it with "
+        raise SubmitError(f"{what} already exists at {experiment_path}: finish it with "
                           f"--resume, or rename the grid (name:) / remove that directory")
     previous = check_resumable(experiment_path, spec) if resume else None
     if previous is not None:
         digest = previous.digest  # the grid keeps the identity it was started with (its MLflow parent run's tag)
+        if previous.keys is not None:  # the same search Tune saved (a shard skips what had finished before it)
+            trials = {key: trials[key] for key in previous.keys if key in trials}
     if previous is not None and previous.finished:
         # What `auxrl status` advises for failed trials: --resume retries those Tune ended in error (a
         # diverged trial ended normally in Tune, FAILED in MLflow only: it would diverge again).
@@ -165,18 +176,32 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
         check_local_resources(spec, requests)
     limit_http_retries()
     check_store(uri)
+    finished_before = 0
+    if shard and not resume:  # a shard run again (elsewhere, or afresh) adds no second result: tracking.counting
+        done = finished_in_store(uri, spec.name, digest, trials)
+        finished_before = len(done)
+        if done:
+            log.info("%s: %d of its %d trials finished earlier in %s (another run or an import of this spec): not "
+                     "run again", what, len(done), len(trials), redact(uri))
+        if len(done) == len(trials):
+            return SubmitResult(finished=len(done), failed=0, interrupted=False, parent_run_id="",
+                                experiment_path=experiment_path, already_finished=True, tracking_uri=uri,
+                                finished_before=finished_before)
+        trials = {key: cfg for key, cfg in trials.items() if key not in done}
     os.makedirs(storage, exist_ok=True)
-    held.enter_context(one_driver(storage, spec.name))  # checked here, last: nothing is written before it
+    held.enter_context(one_driver(storage, run_name))  # checked here, last: nothing is written before it
     init_ray(address, plugins=spec.plugins, **(ray_init_kwargs or {}))
     check_resources_fit(spec, requests)  # before anything is recorded: a grid that cannot start leaves nothing
     recorder = GridRecorder(tracking_uri=uri, experiment=spec.name, grid_name=spec.name, digest=digest,
                             trials=trials, spill_path=os.path.join(experiment_path, SPILL_FILE),
-                            tags={**spec.tags, **(tags or {})}, description=spec.description)
+                            tags={**spec.tags, **(tags or {})}, description=spec.description,
+                            shard=shard.label if shard else None)
     parent = recorder.open_parent(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
     state = GridState(grid=spec.name, digest=digest, tracking_uri=redact(uri), parent_run_id=parent,  # no password
-                      plugins={plugin.module: plugin.version for plugin in load_plugins(spec.plugins)})
+                      plugins={plugin.module: plugin.version for plugin in load_plugins(spec.plugins)},
+                      shard=shard.label if shard else None, keys=list(trials) if shard else None)
     state.write(experiment_path)
-    log.info("grid %s: %d trials, tracking %s (parent run %s), Tune storage %s", spec.name, len(trials), uri, parent,
+    log.info("%s: %d trials, tracking %s (parent run %s), Tune storage %s", what, len(trials), uri, parent,
              experiment_path)
 
     cpu, gpu = spec.resources.cpu, spec.resources.gpu
@@ -212,7 +237,7 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
             tune_config=tune.TuneConfig(max_concurrent_trials=concurrent or None, reuse_actors=True,
                                         trial_dirname_creator=lambda t: t.trial_id),
             run_config=tune.RunConfig(
-                name=spec.name, storage_path=storage, verbose=0, callbacks=[RecordingCallback(spec.name, digest)],
+                name=run_name, storage_path=storage, verbose=0, callbacks=[RecordingCallback(spec.name, digest)],
                 failure_config=tune.FailureConfig(max_failures=spec.execution.max_failures),
                 checkpoint_config=tune.CheckpointConfig(num_to_keep=KEEP_CHECKPOINTS),
             ),
@@ -246,4 +271,4 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
         if served else ()
     return SubmitResult(finished=finished, failed=failed, diverged=diverged, interrupted=interrupted or undelivered > 0,
                         parent_run_id=parent, experiment_path=experiment_path, undelivered=undelivered,
-                        tracking_uri=uri, task_views=views, lost=tuple(recorder.lost))
+                        tracking_uri=uri, task_views=views, lost=tuple(recorder.lost), finished_before=finished_before)

@@ -39,6 +39,11 @@ class GridState:
     finished: bool = False
     trials_finished: int = 0
     trials_failed: int = 0
+    shard: str | None = None
+    """``K/N`` for one part of the grid (orchestrator.shards); None for the whole grid."""
+    keys: list[str] | None = None
+    """A shard's trials as Tune runs them (those finished in the store before it started are not among them), so
+    that a resume restores the same search; None: every trial of the grid (or of the shard)."""
 
     def write(self, experiment_path: str) -> None:
         path = Path(experiment_path) / GRID_FILE

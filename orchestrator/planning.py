@@ -24,6 +24,7 @@ from orchestrator.costs import (
     trial_seconds,
 )
 from orchestrator.errors import SubmitError
+from orchestrator.shards import Shard, partition
 from orchestrator.spec import GridSpec
 from workers.config import TrialConfig, checkpoint_interval
 from workers.envs import env_info
@@ -31,9 +32,9 @@ from workers.envs import env_info
 log = logging.getLogger("auxrl")
 
 
-def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
+def trial_table(spec: GridSpec, trials: list[TrialConfig] | None = None) -> list[dict[str, Any]]:
     rows = []
-    for cfg in spec.trials():
+    for cfg in spec.trials() if trials is None else trials:
         rows.append({"key": cfg.key, "env": cfg.env, "algo": cfg.algo, "aux": cfg.aux, "seed": cfg.seed,
                      "her": cfg.her, "steps": cfg.steps, "warmup": cfg.warmup,
                      "ofenet": f"{cfg.ofenet_layers}x{cfg.ofenet_units}" if cfg.uses_ofenet else "-",
@@ -41,12 +42,12 @@ def trial_table(spec: GridSpec) -> list[dict[str, Any]]:
     return rows
 
 
-def footprints(spec: GridSpec) -> dict[str, Footprint]:
+def footprints(spec: GridSpec, trials: list[TrialConfig] | None = None) -> dict[str, Footprint]:
     """Each trial's memory and checkpoint size (orchestrator.costs) from its env's dims: computed once per
     distinct config but for the seed (a cell's seeds share it), so a large grid answers in seconds."""
     out: dict[str, Footprint] = {}
     by_config: dict[str, Footprint] = {}
-    for cfg in spec.trials():
+    for cfg in spec.trials() if trials is None else trials:
         unseeded = cfg.model_copy(update={"seed": 0}).model_dump_json()
         if unseeded not in by_config:
             info = env_info(cfg.env, cfg.make_kwargs)
@@ -132,16 +133,20 @@ def _duration(seconds: float) -> str:
 
 
 def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: int | None = None,
-                  cpus_from: str = "") -> None:
-    """The grid before it runs: a row per cell (env x algo x her x task: its seeds share everything else),
-    or per trial with ``per_trial``; the trial count, env steps and CPU-hours; the wall-clock time on ``cpus``
-    CPUs (``cpus_from`` says whose); the largest trial's memory and the checkpoint storage."""
+                  cpus_from: str = "", shard: Shard | None = None) -> None:
+    """The grid (or one ``shard`` of it) before it runs: a row per cell (env x algo x her x task: its seeds share
+    everything else), or per trial with ``per_trial``; the trial count, env steps and CPU-hours; the wall-clock
+    time on ``cpus`` CPUs (``cpus_from`` says whose); the largest trial's memory and the checkpoint storage."""
     out = out or sys.stdout
     pace = store_pace(spec)
     scale = 1.0 / pace.ratio if pace else 1.0  # the store's measured pace on this CPU kind, where it has one
-    rows = trial_table(spec)
-    prints = footprints(spec)
-    configs = {cfg.key: cfg for cfg in spec.trials()}
+    trials = shard.trials(spec.trials()) if shard else spec.trials()
+    if shard:
+        print(f"shard {shard.label} of grid {spec.name}: {len(trials)} of its {len(spec.trials())} trials "
+              f"(the same on every machine: orchestrator/shards.py)\n", file=out)
+    rows = trial_table(spec, trials)
+    prints = footprints(spec, trials)
+    configs = {cfg.key: cfg for cfg in trials}
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["key"],) if per_trial else (r["env"], r["algo"], r["her"], r["aux"]), []).append(r)
@@ -163,7 +168,7 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
         print(f"({len(groups)} rows, one per cell: env x algo x her x task, its seeds together; --trials for a row "
               "per trial)", file=out)
     total = sum(r["steps"] for r in rows)
-    hours, notes = estimate_cpu_hours(spec.trials())
+    hours, notes = estimate_cpu_hours(trials)
     hours *= scale
     at = (f"{rates_note()}, x {pace.ratio:.2f}: the pace {pace.runs} trial runs of this store ({pace.uri}) "
           f"measured on this CPU kind ({cpu_kind()}), the median of their last training rate over those rates"
@@ -196,6 +201,40 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
           f"{gib(largest.checkpoint)}); storage for the grid {gib(sum(f.storage for f in prints.values()))} "
           f"({len(prints)} trials: buffer segments once, model state x {KEEP_CHECKPOINTS} kept checkpoints) under "
           f"{spec.storage_root}", file=out)
+
+
+def print_shards(spec: GridSpec, count: int, out=None, *, cpus: int | None = None, cpus_from: str = "") -> None:
+    """``--dry-run --shards N``: each part's trials, CPU-hours and wall clock on ``cpus`` CPUs, and how even the
+    partition is (its prices are machine-independent: orchestrator.shards; the hours are this machine's)."""
+    out = out or sys.stdout
+    pace = store_pace(spec)
+    scale = 1.0 / pace.ratio if pace else 1.0
+    trials = spec.trials()
+    by_key = {cfg.key: cfg for cfg in trials}
+    cpus = cpus or os.cpu_count() or 1
+    slots = max(1, int(cpus // (spec.resources.cpu or 1)))
+    if spec.execution.max_concurrent:
+        slots = min(slots, spec.execution.max_concurrent)
+    lines = []
+    for index, keys in enumerate(partition(trials, count), start=1):
+        part = [by_key[k] for k in keys]
+        hours = scale * sum(trial_seconds(c) for c in part) / 3600
+        wall = scale * wall_clock_seconds(part, slots, cpus) if part else 0.0
+        cells = len({c.cell for c in part})
+        lines.append((f"{index}/{count}", len(part), cells, f"{hours:.2f}", _duration(wall) if part else "-"))
+    header = ("shard", "trials", "cells", "CPU-h", "wall clock")
+    widths = [max(len(str(v)) for v in column) for column in zip(header, *lines, strict=True)]
+    for line in (header, *lines):
+        print(" ".join(f"{v!s:>{w}}" for v, w in zip(line, widths, strict=True)), file=out)
+    hours = [float(line[3]) for line in lines]
+    empty = sum(line[1] == 0 for line in lines)
+    mean = sum(hours) / count
+    print(f"\n{len(trials)} trials in {count} shards (longest first onto the lightest, priced at one CPU kind's rates "
+          f"so every machine makes the same parts); the largest part {max(hours) / mean:.2f}x the mean"
+          f"{f'; {empty} parts empty: more shards than trials' if empty else ''}", file=out)
+    at = f"x {pace.ratio:.2f}, the pace this store measured on this CPU kind" if pace else "no pace measured here"
+    print(f"hours at {rates_note()} ({at}); wall clock with {slots} trials at once on {cpus_from or f'{cpus} CPUs'}; "
+          f"run one with: auxrl submit SPEC --shard K/{count}", file=out)
 
 
 def store_pace(spec: GridSpec):

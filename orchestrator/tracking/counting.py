@@ -122,6 +122,14 @@ def _trial_runs_and_parents(client, experiment_id: str) -> tuple[list[Marker], l
     return markers, parents
 
 
+def finished_trials(client, experiment_id: str, digest: str) -> set[tuple[CellKey, int]]:
+    """The trials (cell, seed) with a FINISHED run under any grid run of spec digest ``digest``: its shards',
+    its imports', its earlier runs'. A shard started afresh runs none of them again (orchestrator.shards)."""
+    markers, parents = _trial_runs_and_parents(client, experiment_id)
+    same = {p.info.run_id for p in parents if p.data.tags.get(SPEC_DIGEST_TAG) == digest}
+    return {m.trial for m in markers if m.parent_run_id in same and m.status == Status.FINISHED}
+
+
 def recount_experiment(client, experiment_id: str) -> TrialCounts:
     """Apply the rule to every trial run of the experiment and set ``auxrl.counted`` where it differs (one
     search, a tag write per change). Returns the runs that may count from now on, per trial, for ``TrialCounts``."""

@@ -13,7 +13,7 @@ from mlflow.tracking import MlflowClient
 
 from orchestrator.run_flags import SOURCE_LINE, SOURCE_RUN, run_config_yaml
 from orchestrator.scoring import RunData, group_of, score_runs
-from orchestrator.tracking.counting import Marker, TrialCounts, recount_experiment
+from orchestrator.tracking.counting import Marker, TrialCounts, finished_trials, recount_experiment
 from orchestrator.tracking.grid_summary import SUMMARY_FILE, SummaryRow, score_batch, summary_csv, summary_row
 from orchestrator.tracking.outbox import Outbox, Write, made_before, metric, send_write
 from orchestrator.tracking.schema import (
@@ -25,6 +25,7 @@ from orchestrator.tracking.schema import (
     KIND_TAG,
     NOTE_TAG,
     PARENT_TAG,
+    SHARD_TAG,
     SPEC_DIGEST_TAG,
     TRIAL_KEY_TAG,
     TRIALS_TAG,
@@ -58,6 +59,18 @@ COUNTED_AS = {Status.FINISHED: "finished", Status.RUNNING: "running", Status.SCH
               Status.FAILED: "failed", Status.KILLED: "failed"}
 
 
+def finished_in_store(tracking_uri: str, experiment: str, digest: str, trials: Mapping[str, TrialConfig]) -> set[str]:
+    """Keys of ``trials`` that already have a FINISHED run in the store under a grid run of spec digest ``digest``
+    (another shard's, an import's, an earlier run's); nothing is created to find out."""
+    client = client_for(tracking_uri)
+    try:
+        found = client.get_experiment_by_name(experiment)
+        done = set() if found is None else finished_trials(client, found.experiment_id, digest)
+    except Exception as err:
+        raise store_error(tracking_uri, err) from None
+    return {key for key, cfg in trials.items() if (cfg.cell, cfg.seed) in done}
+
+
 class GridRecorder:
     """Records a grid in MLflow from the driver: one parent run, one child run per trial key.
 
@@ -74,9 +87,11 @@ class GridRecorder:
 
     def __init__(self, *, tracking_uri: str, experiment: str, grid_name: str, digest: str,
                  trials: Mapping[str, TrialConfig], spill_path: str | os.PathLike | None = None,
-                 tags: Mapping[str, str] | None = None, description: str | None = None):
+                 tags: Mapping[str, str] | None = None, description: str | None = None, shard: str | None = None):
         self.tags = dict(tags or {})
         """The user's tags (the spec's ``tags:`` and ``--tag``): on the parent and every trial run."""
+        self.shard = shard
+        """``K/N`` when this is one part of the grid (orchestrator.shards): tagged on the parent and its runs."""
         self.description = description
         self.tracking_uri = tracking_uri
         self.experiment = experiment
@@ -170,7 +185,7 @@ class GridRecorder:
             return
         cfg = self.trials[key]
         tags = {**self.tags, **trial_tags(cfg), TRIAL_KEY_TAG: key, PARENT_TAG: self.parent_run_id,
-                GRID_TAG: self.grid_name}
+                GRID_TAG: self.grid_name, **({SHARD_TAG: self.shard} if self.shard else {})}
         run = self.client.create_run(self.experiment_id, run_name=cfg.run_name, tags=tags)
         run_id = run.info.run_id
         log_params(self.client, run_id, flatten(cfg.resolved()).items())
@@ -219,12 +234,14 @@ class GridRecorder:
             raise store_error(self.tracking_uri, err) from None
 
     def _open_parent(self, *, spec_text: str, resume: bool, wait: float) -> str:
+        shard = {SHARD_TAG: self.shard} if self.shard else {}
         if resume:
-            found = self.client.search_runs(
+            found = [run for run in self.client.search_runs(
                 [self.experiment_id],
-                filter_string=tag_filter({KIND_TAG: Kind.GRID, GRID_TAG: self.grid_name, SPEC_DIGEST_TAG: self.digest}),
-                order_by=["attributes.start_time DESC"], max_results=1,
-            )
+                filter_string=tag_filter({KIND_TAG: Kind.GRID, GRID_TAG: self.grid_name, SPEC_DIGEST_TAG: self.digest,
+                                          **shard}),
+                order_by=["attributes.start_time DESC"], max_results=200,
+            ) if run.data.tags.get(SHARD_TAG) == self.shard]  # a whole grid's parent is not one of its shards'
             if not found:
                 # The trials Tune finished earlier would be missing from this store: refuse.
                 raise TrackingError(f"--resume: {self.tracking_uri} holds no parent run of grid {self.grid_name!r} "
@@ -236,9 +253,10 @@ class GridRecorder:
             if FAILURE_TAG in found[0].data.tags:  # "interrupted: resume ..." (``interrupt``) holds no more
                 self.client.delete_tag(self.parent_run_id, FAILURE_TAG)
         else:
-            run = self.client.create_run(self.experiment_id, run_name=self.grid_name, tags={
+            name = f"{self.grid_name} shard {self.shard}" if self.shard else self.grid_name
+            run = self.client.create_run(self.experiment_id, run_name=name, tags={
                 **self.tags, KIND_TAG: Kind.GRID, GRID_TAG: self.grid_name, SPEC_DIGEST_TAG: self.digest,
-                TRIALS_TAG: str(len(self.trials)), **code_commit(),
+                TRIALS_TAG: str(len(self.trials)), **shard, **code_commit(),
             })
             self.parent_run_id = run.info.run_id
             self.client.log_text(self.parent_run_id, spec_text, "spec.yaml")
