@@ -140,9 +140,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="what the curves' band spans: minmax (worst to best seed), se (the seed mean +- its standard "
                     "error) or ci (a bootstrap 95%% interval of the seed mean, from 3 seeds on)")
     rp.add_argument("--all-runs", action="store_true", help=ALL_RUNS_HELP)
-    rp.add_argument("--curves", metavar="DIR", default=None,
-                    help="read the runs from a report directory's curves.csv and spec.yaml (every report writes them) "
-                    "instead of MLflow: the same tables and figures, redrawn from the repository")
+    rp.add_argument("--curves", metavar="DIR", nargs="+", default=None,
+                    help="read the runs from folders instead of MLflow: exports (auxrl export; several: one report of "
+                    "all of them, each seed once, e.g. a grid's shards exported on different machines) or one report "
+                    "directory's curves.csv and spec.yaml (every report writes them); the same tables and figures, "
+                    "redrawn from the repository")
     rp.set_defaults(handler=cmd_report)
 
     tn = _spec_command(

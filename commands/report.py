@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from collections import Counter
 from pathlib import Path
 
@@ -11,7 +12,7 @@ from orchestrator.spec import directory_name
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from orchestrator.tracking.readback import attach_artifacts, load_experiment
+    from orchestrator.tracking.readback import load_experiment
 
     formats = [f.strip().lower() for f in args.format.split(",") if f.strip()]
     bad = [f for f in formats if f not in ("png", "svg", "pdf")]
@@ -19,20 +20,57 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise UsageError(f"--format: choose from png, svg, pdf (got {args.format!r})")
     names = args.experiment
     if len(names) > 1 and args.curves:
-        raise UsageError("--curves reads one report directory: name one experiment")
+        raise UsageError("--curves reads the folders of one grid: name one experiment")
     if len(names) > 1 and not args.pool:
         return compare_grids(args, formats)
-    if args.curves:
-        from dashboards.raw_curves import CurvesError, read_record
+    with contextlib.ExitStack() as held:
+        if args.curves:
+            record = curves_record(args, names[0], held)
+        elif len(names) > 1:
+            record = pooled([load_experiment(n, tracking_uri=args.tracking_uri, all_runs=args.all_runs)
+                             for n in names])
+        else:
+            record = load_experiment(names[0], tracking_uri=args.tracking_uri, all_runs=args.all_runs)
+        return draw(args, record, formats)
 
-        try:
-            record = read_record(Path(args.curves), names[0])
-        except CurvesError as err:
-            raise UsageError(f"--curves: {err}") from None
-    elif len(names) > 1:
-        record = pooled([load_experiment(n, tracking_uri=args.tracking_uri, all_runs=args.all_runs) for n in names])
-    else:
-        record = load_experiment(names[0], tracking_uri=args.tracking_uri, all_runs=args.all_runs)
+
+def curves_record(args: argparse.Namespace, name: str, held: contextlib.ExitStack):
+    """The record ``--curves`` reads: export folders imported into a store of their own (a temporary SQLite
+    file, gone with the command: every rule of counting and reading applies as to the grid's own store), or one
+    report directory's curves.csv."""
+    from orchestrator.tracking.portable import imported_store, is_export
+
+    folders = [Path(f) for f in args.curves]
+    exports = [f for f in folders if is_export(f)]
+    if exports and len(exports) < len(folders):
+        plain = next(f for f in folders if not is_export(f))
+        raise UsageError(f"--curves: {plain} is not an export (auxrl export) and the others are: give exports only, "
+                         "or one report directory")
+    if exports:
+        import tempfile
+
+        from orchestrator.tracking.portable import read_export
+        from orchestrator.tracking.readback import load_experiment
+
+        grids = {read_export(f).grid for f in exports}
+        if grids != {name}:
+            raise UsageError(f"--curves: the exports hold grid {', '.join(sorted(grids))}, not {name!r}")
+        uri = imported_store(exports, held.enter_context(tempfile.TemporaryDirectory(prefix="auxrl-curves-")))
+        args.no_attach = True  # the store is this command's own
+        return load_experiment(name, tracking_uri=uri, all_runs=args.all_runs)
+    if len(folders) > 1:
+        raise UsageError("--curves: several folders must be exports (auxrl export); a report directory is read alone")
+    from dashboards.raw_curves import CurvesError, read_record
+
+    try:
+        return read_record(folders[0], name)
+    except CurvesError as err:
+        raise UsageError(f"--curves: {err}") from None
+
+
+def draw(args: argparse.Namespace, record, formats: list[str]) -> int:
+    from orchestrator.tracking.readback import attach_artifacts
+
     args.experiment = record.experiment
     if not any(r.curve is not None and r.diverged_at is None for r in record.runs):
         states = ", ".join(f"{n} {s.lower()}" for s, n in Counter(r.status for r in record.runs).most_common())

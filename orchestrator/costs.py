@@ -161,7 +161,7 @@ def steps_per_sec(cfg: TrialConfig, kind: str | None = None) -> tuple[float, boo
     rate = table.get((cfg.resolved_env, cfg.algo, cfg.uses_ofenet, cfg.her))
     if rate is not None:
         return rate, True
-    algo = priced_as(cfg.algo)
+    algo = priced_as(cfg.algo, kind)
     for env, her in ((cfg.resolved_env, cfg.her), (FALLBACK_ENV, False)):
         rates = [r for (e, _, ofenet, h), r in table.items() if (e, ofenet, h) == (env, cfg.uses_ofenet, her)]
         if rates:
@@ -174,10 +174,11 @@ def measured_agent(algo: str, kind: str | None = None) -> bool:
     return any(a == algo for (_, a, _, _) in measured_rates(kind)[0].rates)
 
 
-def priced_as(algo: str) -> str:
-    """The agent whose rates price ``algo``'s trials: itself, or the one its registration names."""
-    kind = AGENTS.get(algo)
-    return kind.priced_as if kind is not None and kind.priced_as and not measured_agent(algo) else algo
+def priced_as(algo: str, kind: str | None = None) -> str:
+    """The agent whose rates price ``algo``'s trials (on CPU ``kind``, this machine's by default): itself, or the
+    one its registration names."""
+    agent = AGENTS.get(algo)
+    return agent.priced_as if agent is not None and agent.priced_as and not measured_agent(algo, kind) else algo
 
 
 def trial_seconds(cfg: TrialConfig) -> float:
