@@ -7,6 +7,10 @@ parent of the same spec, ``auxrl run`` twice); exactly one of them is its result
   with it, and runs outside any grid (no parent) count only where the experiment holds no grid;
 - of the runs left for one trial, the newest finished one counts, else the newest (``preferred``).
 
+The parts of a grid run in shards (orchestrator.shards) and the runs imported from an export
+(tracking.portable) are grid runs of the same spec digest, so the rule pools them as one grid: each (cell, seed)
+counts once however many machines made its runs.
+
 Readers apply the rule to what they read (``one_run_per_trial``). MLflow's UI cannot: its saved views
 filter runs by tags. So every trial run carries the tag ``auxrl.counted`` ("true" on the run that counts,
 "false" on the others), kept by whoever writes runs: the grid's driver whenever one of its runs is created
