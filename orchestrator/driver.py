@@ -195,7 +195,7 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     recorder = GridRecorder(tracking_uri=uri, experiment=spec.name, grid_name=spec.name, digest=digest,
                             trials=trials, spill_path=os.path.join(experiment_path, SPILL_FILE),
                             tags={**spec.tags, **(tags or {})}, description=spec.description,
-                            shard=shard.label if shard else None)
+                            shard=shard.label if shard else None, grid_trials=everything if shard else ())
     parent = recorder.open_parent(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
     state = GridState(grid=spec.name, digest=digest, tracking_uri=redact(uri), parent_run_id=parent,  # no password
                       plugins={plugin.module: plugin.version for plugin in load_plugins(spec.plugins)},

@@ -23,7 +23,7 @@ from tests.servers import MlflowServer
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = """name: shardgrid
 grid: {env: [Pendulum-v1], algo: [td3], aux: [none, fsp], seed: [0, 1, 2]}
-train: {steps: 1000, eval_every: 250, eval_episodes: 2, warmup_steps: 250, log_every: 250}
+train: {steps: 600, eval_every: 200, eval_episodes: 2, warmup_steps: 200, log_every: 200}
 ofenet: {layers: 2, units: 4}
 execution: {max_concurrent: 2, storage_path: STORAGE}
 """
@@ -136,6 +136,9 @@ def test_three_shards_into_one_server_are_one_grid_and_a_shard_run_again_adds_no
     keys = sorted(r.data.tags["auxrl.trial_key"] for r in trials)
     assert len(keys) == 6 and len(set(keys)) == 6  # each trial once, across the parts
     assert all(r.info.status == "FINISHED" and r.data.tags[COUNTED_TAG] == "true" for r in trials)
+    # No part holds all three baseline seeds: none scores its runs against the seed or two it has (status and the
+    # report score the pooled grid).
+    assert not any("norm_max_return" in r.data.metrics or "auxrl.scored" in r.data.tags for r in trials)
     status = auxrl("status", "shardgrid", cwd=root, env=env)
     assert status.returncode == 0, status.stderr
     assert "6 finished, 0 running, 0 failed, 0 diverged, 0 pending" in status.stdout, status.stdout

@@ -87,11 +87,19 @@ class GridRecorder:
 
     def __init__(self, *, tracking_uri: str, experiment: str, grid_name: str, digest: str,
                  trials: Mapping[str, TrialConfig], spill_path: str | os.PathLike | None = None,
-                 tags: Mapping[str, str] | None = None, description: str | None = None, shard: str | None = None):
+                 tags: Mapping[str, str] | None = None, description: str | None = None, shard: str | None = None,
+                 grid_trials: Iterable[TrialConfig] = ()):
         self.tags = dict(tags or {})
         """The user's tags (the spec's ``tags:`` and ``--tag``): on the parent and every trial run."""
         self.shard = shard
         """``K/N`` when this is one part of the grid (orchestrator.shards): tagged on the parent and its runs."""
+        self._elsewhere: dict[tuple, list[TrialConfig]] = {}
+        """A shard's view of the rest of the grid: per scoring group, the trials other parts run. The scorer sees
+        them as pending, so a group whose baseline seeds are partly elsewhere is not scored against the part
+        here (auxrl status and the report score the pooled grid)."""
+        for cfg in grid_trials:
+            if cfg.key not in self.trials:
+                self._elsewhere.setdefault(group_of(cfg.env, cfg.algo, cfg.her), []).append(cfg)
         self.description = description
         self.tracking_uri = tracking_uri
         self.experiment = experiment
@@ -394,8 +402,14 @@ class GridRecorder:
         # One trial's group only, at each trial's end: the whole grid's run data each time grew as trials x
         # trials (a 1,000-trial grid built a million of them).
         runs = self.run_data(None if only_group_of is None else self._group_keys(only_group_of))
+        groups = dict.fromkeys(group_of(r.env, r.algo, r.her) for r in runs)
+        elsewhere = [RunData(key=cfg.key, env=cfg.env, algo=cfg.algo, her=cfg.her, aux=cfg.aux, seed=cfg.seed,
+                             status=Status.PENDING, total_steps=cfg.steps, curve=None, metric=cfg.score_metric)
+                     for group in groups for cfg in self._elsewhere.get(group, ())]
         rows = []
-        for score in score_runs(runs):
+        for score in score_runs(runs + elsewhere):
+            if score.run.key not in self.trials:
+                continue  # another part's trial: only its absence counts here
             state = self._state.get(score.run.key)
             if score.scored and not state.scored:
                 self._queue("log_batch", score.run.key, **score_batch(score))
