@@ -93,13 +93,6 @@ class GridRecorder:
         """The user's tags (the spec's ``tags:`` and ``--tag``): on the parent and every trial run."""
         self.shard = shard
         """``K/N`` when this is one part of the grid (orchestrator.shards): tagged on the parent and its runs."""
-        self._elsewhere: dict[tuple, list[TrialConfig]] = {}
-        """A shard's view of the rest of the grid: per scoring group, the trials other parts run. The scorer sees
-        them as pending, so a group whose baseline seeds are partly elsewhere is not scored against the part
-        here (auxrl status and the report score the pooled grid)."""
-        for cfg in grid_trials:
-            if cfg.key not in self.trials:
-                self._elsewhere.setdefault(group_of(cfg.env, cfg.algo, cfg.her), []).append(cfg)
         self.description = description
         self.tracking_uri = tracking_uri
         self.experiment = experiment
@@ -109,6 +102,13 @@ class GridRecorder:
         self._groups: dict[tuple, list[str]] = {}  # scoring's group -> its trials' keys (``_group_keys``)
         for key, cfg in self.trials.items():
             self._groups.setdefault(group_of(cfg.env, cfg.algo, cfg.her), []).append(key)
+        self._elsewhere: dict[tuple, list[TrialConfig]] = {}
+        """A shard's view of the rest of the grid: per scoring group, the trials other parts run. The scorer sees
+        them as pending, so a group whose baseline seeds are partly elsewhere is not scored against the part
+        here (auxrl status and the report score the pooled grid)."""
+        for cfg in grid_trials:
+            if cfg.key not in self.trials:
+                self._elsewhere.setdefault(group_of(cfg.env, cfg.algo, cfg.her), []).append(cfg)
         self.spill_path = None if spill_path is None else str(spill_path)
         self.parent_run_id: str | None = None
         self.task_groups: list[TaskGroup] = []
