@@ -36,9 +36,10 @@ def cmd_submit(args: argparse.Namespace) -> int:
         cpus, cpus_from = (args.cpus, f"{args.cpus} CPUs") if args.cpus else \
             cluster_cpus(args.address or os.environ.get("RAY_ADDRESS"))
         if args.shards is not None:
-            print_shards(spec, args.shards, cpus=cpus, cpus_from=cpus_from)
+            print_shards(spec, args.shards, cpus=cpus, cpus_from=cpus_from, tracking_uri=args.tracking_uri)
         else:
-            print_dry_run(spec, per_trial=args.trials, cpus=cpus, cpus_from=cpus_from, shard=shard)
+            print_dry_run(spec, per_trial=args.trials, cpus=cpus, cpus_from=cpus_from, shard=shard,
+                          tracking_uri=args.tracking_uri)
         return 0
     from orchestrator.driver import submit
 

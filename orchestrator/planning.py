@@ -133,12 +133,12 @@ def _duration(seconds: float) -> str:
 
 
 def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: int | None = None,
-                  cpus_from: str = "", shard: Shard | None = None) -> None:
+                  cpus_from: str = "", shard: Shard | None = None, tracking_uri: str | None = None) -> None:
     """The grid (or one ``shard`` of it) before it runs: a row per cell (env x algo x her x task: its seeds share
     everything else), or per trial with ``per_trial``; the trial count, env steps and CPU-hours; the wall-clock
     time on ``cpus`` CPUs (``cpus_from`` says whose); the largest trial's memory and the checkpoint storage."""
     out = out or sys.stdout
-    pace = store_pace(spec)
+    pace = store_pace(spec, tracking_uri)
     scale = 1.0 / pace.ratio if pace else 1.0  # the store's measured pace on this CPU kind, where it has one
     trials = shard.trials(spec.trials()) if shard else spec.trials()
     if shard:
@@ -203,11 +203,12 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
           f"{spec.storage_root}", file=out)
 
 
-def print_shards(spec: GridSpec, count: int, out=None, *, cpus: int | None = None, cpus_from: str = "") -> None:
+def print_shards(spec: GridSpec, count: int, out=None, *, cpus: int | None = None, cpus_from: str = "",
+                 tracking_uri: str | None = None) -> None:
     """``--dry-run --shards N``: each part's trials, CPU-hours and wall clock on ``cpus`` CPUs, and how even the
     partition is (its prices are machine-independent: orchestrator.shards; the hours are this machine's)."""
     out = out or sys.stdout
-    pace = store_pace(spec)
+    pace = store_pace(spec, tracking_uri)
     scale = 1.0 / pace.ratio if pace else 1.0
     trials = spec.trials()
     by_key = {cfg.key: cfg for cfg in trials}
@@ -237,13 +238,14 @@ def print_shards(spec: GridSpec, count: int, out=None, *, cpus: int | None = Non
           f"run one with: auxrl submit SPEC --shard K/{count}", file=out)
 
 
-def store_pace(spec: GridSpec):
-    """The pace the spec's tracking store measured on this CPU kind (readback.measured_pace), or None."""
+def store_pace(spec: GridSpec, tracking_uri: str | None = None):
+    """The pace the grid's tracking store (``tracking_uri``, else the spec's, else the default) measured on this
+    CPU kind (readback.measured_pace), or None."""
     from orchestrator.tracking.readback import measured_pace
     from orchestrator.tracking.store import resolve_tracking_uri
 
     try:
-        return measured_pace(resolve_tracking_uri(spec.tracking.uri), cpu_kind())
+        return measured_pace(resolve_tracking_uri(tracking_uri or spec.tracking.uri), cpu_kind())
     except Exception as err:  # an unreadable store prices nothing: the dry run still answers
         log.debug("dry run: no measured pace (%s)", err)
         return None

@@ -106,8 +106,11 @@ def test_cli_reports_spec_errors_in_one_block_without_traceback(tmp_path, capsys
     assert "grid.aux (line 5)" in err and "Traceback" not in err
 
 
-def test_dry_run_prints_trials_count_and_cost_without_ray(tmp_path, capsys):
+def test_dry_run_prints_trials_count_and_cost_without_ray(tmp_path, capsys, monkeypatch):
     import sys
+
+    # The pace comes from the store: this test's own, never the user's mlflow.db (a quick start writes one).
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'empty.db'}")
 
     assert cli.main(["submit", str(write(tmp_path, GOOD)), "--dry-run"]) == 0
     out = capsys.readouterr().out
