@@ -271,3 +271,12 @@ def test_an_import_into_a_store_whose_login_may_only_read_is_one_line_and_record
         assert "may only read" in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
         experiment = MlflowClient(target.uri).get_experiment_by_name("shardgrid")
         assert MlflowClient(target.uri).search_runs([experiment.experiment_id]) == []
+
+
+def test_long_grid_refuses_a_shard_that_names_no_part_before_making_a_worktree(tmp_path):
+    env = {**os.environ, "AUXRL_RUNS": str(tmp_path / "runs")}
+    for value in ("0/2", "3/2", "x"):
+        done = subprocess.run([str(ROOT / "scripts" / "long-grid"), "start", "experiments/smoke.yaml",
+                               "--shard", value], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2 and "give K/N" in done.stderr, done.stderr
+    assert not (tmp_path / "runs").exists()
