@@ -14,11 +14,12 @@
 #
 # What it can say. Whether success rises above its step-0 level (0.03 in the pilot) in the first 80k
 # steps, whether rwp's auxiliary loss learns anything on a reward that is constant within an episode until
-# the puck moves, and whether the baseline succeeds. What it cannot say: the paper trains 1M steps and
-# does not say when success appears, so success at the step-0 level at 80k (or at the pilot's 120k)
-# refutes nothing. Only fsp and fsdp never above that level (a still arm's success: benchmarks/goal_floor.py)
-# in every seed of a 1M-step grid would speak against the claim, about 12.6 h per OFENet trial on one of
-# these cores: that needs a machine whose state outlives a session.
+# the puck moves, and whether the baseline succeeds. What it cannot say: the paper's text gives no training
+# length (1M steps is the authors' code's default) and does not say when success appears, so success at the
+# step-0 level at 80k (or at the pilot's 120k) refutes nothing. Only fsp and fsdp never above that level
+# (a still arm's success, which depends on the seed: benchmarks/goal_floor.py) in every seed of a 1M-step
+# grid would speak against the claim, about 12.6 h per OFENet trial on one of these cores: that needs a
+# machine whose state outlives a session.
 # Results: docs/reproductions.md, docs/reproductions/fetchslide_td3_80k/.
 name: fetchslide_td3_80k
 preset: authors

@@ -2,7 +2,8 @@
 # baseline and the three auxiliary tasks x 3 seeds, the authors' preset, 200k steps (10k of them
 # the random warm-up), evaluated every 5k. Hours on a 2-core machine (two trials at a time):
 # `auxrl submit experiments/halfcheetah_cpu.yaml --dry-run` prints the cost; an interrupted run is
-# finished with `--resume`. The paper trains 1M steps; this run shows the first fifth of its curves.
+# finished with `--resume`. The paper's text gives no training length; the authors' code defaults to 1M
+# steps, of which this run shows the first fifth.
 # Results: README "Reproductions" (docs/reproductions/halfcheetah_cpu_200k/; the earlier 60k-step
 # point, evaluated every 2.5k, is docs/reproductions/halfcheetah_cpu/).
 name: halfcheetah_cpu

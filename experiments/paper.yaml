@@ -2,7 +2,8 @@
 # {baseline, rwp, fsp, fsdp} x 5 seeds = 200 trials, plus FetchSlideDense with HER x {TD3, SAC}
 # x the same tasks x 5 seeds = 40 more (240 in all). OFENet widths default to each env's
 # Table 1 defaults; warm-ups follow Sect. 5 (1,000 steps for Pendulum, 10,000 otherwise).
-# Training lengths follow the original OFENet paper (1M steps; 3M for Humanoid); Pendulum is
+# Training lengths follow the original OFENet paper (1M steps; 3M for Humanoid): the paper's text gives
+# none, and 1M steps is also the authors' code's default (TD3 main.py, SAC train.yaml); Pendulum is
 # solved long before, so it runs 50k. Preset `authors` (workers/presets.py, docs/fidelity.md): the
 # authors' code's settings (SAC with a fixed temperature 0.05 and 100 evaluation episodes, TD3 with
 # 10; OFENet's Adam at 1e-3; SAC's replay keeps every step) on the protocol the paper's text states

@@ -19,9 +19,11 @@ paper's HER runs used a modified Stable-Baselines3 that is not published), HER r
 SAC+HER on FetchSlide is 6 x 40 too.
 
 ``ota2020``: the original OFENet (Ota et al., 2020, TensorFlow): Adam 3e-4 and Keras' BatchNorm
-(momentum 0.99, i.e. torch 0.01, eps 1e-3); SAC with an auto-tuned temperature from 0.1 and
-log-std in [-5, 2] (pytorch_sac), torch's default initialisation, 10 evaluation episodes. These are
-also the models' own defaults, so a trial without a preset computes what ``ota2020`` computes.
+(momentum 0.99, i.e. torch 0.01, eps 1e-3); SAC with pytorch_sac's auto-tuned temperature from 0.1 and
+log-std in [-5, 2], but torch's default initialisation, 10 evaluation episodes. SAC's nets, batch and
+learning rates stay the authors' 256 / 256 / 3e-4 here too: pytorch_sac's own defaults (1024-wide nets,
+batch 1024, lr 1e-4, orthogonal init) are in no preset (docs/fidelity.md, row 16). These are also the
+models' own defaults, so a trial without a preset computes what ``ota2020`` computes.
 
 A preset fills only fields a trial does not set itself: a spec's or a flag's value always wins.
 """
