@@ -7,6 +7,7 @@ import logging
 import os
 import re
 import signal
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,6 +70,10 @@ def init_ray(address: str | None = None, *, plugins: list[str] | tuple[str, ...]
         kwargs["runtime_env"] = env
     if address is None:  # a Ray this driver starts: nothing reads its metrics (no dashboard), so none are kept
         kwargs["_system_config"] = {**LOCAL_SYSTEM_CONFIG, **kwargs.get("_system_config", {})}
+    # ray.init puts its own SIGTERM handler in (sys.exit(15)) over the caller's: a grid stopped by SIGTERM (a
+    # batch scheduler's time limit, `kill`) then died with its runs left RUNNING. The caller's go back after it.
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGHUP)} \
+        if threading.current_thread() is threading.main_thread() else {}
     try:
         ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
                  **kwargs)
@@ -80,6 +85,10 @@ def init_ray(address: str | None = None, *, plugins: list[str] | tuple[str, ...]
                         f"{first_line(err, 120)}") from None
     except ConnectionError as err:
         raise UserError(f"cannot join the Ray cluster at {address}: {first_line(err)}") from None
+    finally:
+        for sig, handler in handlers.items():
+            if handler is not None:
+                signal.signal(sig, handler)
 
 
 @dataclass(frozen=True)

@@ -280,3 +280,36 @@ def test_long_grid_refuses_a_shard_that_names_no_part_before_making_a_worktree(t
                                "--shard", value], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
         assert done.returncode == 2 and "give K/N" in done.stderr, done.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_sigterm_to_a_running_shard_stops_it_as_ctrl_c_does_and_it_resumes(tmp_path):
+    """A batch scheduler's time limit sends SIGTERM: once Ray is up (ray.init puts its own handler in) the grid
+    still stops cleanly, its running runs KILLED with how to resume, exit 130, and --resume finishes them."""
+    import signal
+    import time
+
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(SPEC.replace("STORAGE", str(tmp_path / "ray")).replace("steps: 600", "steps: 4000"))
+    uri = f"sqlite:///{tmp_path / 'store.db'}"
+    proc = start("submit", str(spec), "--shard", "1/3", "--tracking-uri", uri, "--no-progress", cwd=tmp_path)
+    client, deadline = MlflowClient(uri), time.monotonic() + 300
+    while time.monotonic() < deadline:
+        try:
+            running = [r for r in trial_runs(client)[0] if r.info.status == "RUNNING" and r.data.metrics]
+        except Exception:  # the store or the experiment not made yet
+            running = []
+        if running or proc.poll() is not None:
+            break
+        time.sleep(1)
+    assert running, "no trial ran"
+    proc.send_signal(signal.SIGTERM)
+    _out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 130, err[-3000:]
+    assert "--shard 1/3 --resume" in err and "Traceback" not in err, err[-3000:]
+    trials, (parent,) = trial_runs(client)
+    assert parent.info.status == "KILLED" and {r.info.status for r in trials} <= {"KILLED", "FINISHED"}
+    done = auxrl("submit", str(spec), "--shard", "1/3", "--resume", "--tracking-uri", uri, "--no-progress",
+                 cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    trials, _ = trial_runs(client)
+    assert len(trials) == 2 and all(r.info.status == "FINISHED" for r in trials)

@@ -151,5 +151,18 @@ def write_task_views(client: MlflowClient, experiment_id: str, groups: Iterable[
             int(time.time() * 1000)
         envelope = {"name": group.view_name, "createdAt": created, "updatedAt": int(time.time() * 1000),
                     "state": state}
-        client.set_experiment_tag(experiment_id, key, json.dumps(envelope, separators=(",", ":")))
+        _set_view(client, experiment_id, key, json.dumps(envelope, separators=(",", ":")))
     return ordered
+
+
+def _set_view(client: MlflowClient, experiment_id: str, key: str, value: str) -> None:
+    """One view's tag. Two drivers that start at once (two shards of a grid) may write the same new tag at the
+    same moment; a SQL store then refuses the second insert (a UNIQUE constraint): the other's view stands, as
+    both write the same one. Any other refusal, or one where no view was written, is raised."""
+    import mlflow
+
+    try:
+        client.set_experiment_tag(experiment_id, key, value)
+    except mlflow.exceptions.MlflowException:
+        if key not in client.get_experiment(experiment_id).tags:
+            raise
