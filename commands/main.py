@@ -49,8 +49,13 @@ PLUGIN_HELP = ("a module to import first (repeatable): it registers auxiliary ta
                "looked up on the Python path and in the current directory, recorded on every run")
 
 
-def _add_plugin(parser) -> None:
-    parser.add_argument("--plugin", action="append", metavar="MODULE", default=None, help=PLUGIN_HELP)
+TRUST_HELP = ("a plugin the runs were made with, to import (repeatable): auxrl never imports a module that a store, "
+              "a tag or an export names; a plugin you name is trusted, and its tasks and agents read as registered")
+
+
+def _add_plugin(parser, *, trust: bool = False) -> None:
+    parser.add_argument("--plugin", action="append", metavar="MODULE", default=None,
+                        help=TRUST_HELP if trust else PLUGIN_HELP)
 
 
 def load_plugins_first(argv: Sequence[str]) -> None:
@@ -145,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "all of them, each seed once, e.g. a grid's shards exported on different machines) or one report "
                     "directory's curves.csv and spec.yaml (every report writes them); the same tables and figures, "
                     "redrawn from the repository")
+    _add_plugin(rp, trust=True)
     rp.set_defaults(handler=cmd_report)
 
     tn = _spec_command(
@@ -204,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--watch", type=positive, nargs="?", const=30, default=None, metavar="SECONDS",
                     help="refresh every SECONDS (30 when given alone) until nothing is left to run; Ctrl-C stops")
     st.add_argument("--all-runs", action="store_true", help=ALL_RUNS_HELP)
+    _add_plugin(st, trust=True)
     st.set_defaults(handler=cmd_status)
 
     ex = sub.add_parser(

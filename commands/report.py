@@ -132,13 +132,14 @@ def compare_grids(args: argparse.Namespace, formats: list[str]) -> int:
 
 
 def load_recorded_plugins(runs) -> None:
-    """The plugins the runs were made with, imported where they can be (their tasks' colours and agents' styles
-    then draw as registered); one that cannot is said in a line, its runs drawn with default styles."""
-    from workers.plugins import PluginError, label_modules, load_plugins
+    """The plugins the runs were made with, as their tags record them. Nothing a store names is imported (no code
+    runs from data: workers.plugins): a plugin the user did not name with --plugin is said in a line, its tasks
+    and agents drawn with default colours and styles."""
+    from workers.plugins import LOADED, label_modules
 
     modules = dict.fromkeys(module for run in runs if run.plugins for module in label_modules(run.plugins))
     for module in modules:
-        try:
-            load_plugins([module])
-        except PluginError as err:
-            print(f"note: {err}; its tasks and agents are drawn with default colours and styles")
+        if module not in LOADED:
+            print(f"note: runs were made with plugin {module[:100]!r}, which auxrl does not import from a store: its "
+                  f"tasks and agents are drawn with default colours and styles (--plugin {module[:100]} draws them "
+                  "as registered)")

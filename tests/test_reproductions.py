@@ -37,9 +37,32 @@ def _as_written(rows: list[dict], tmp_path: Path) -> list[dict]:
     return _csv_rows(path)
 
 
+def exports_of(directory: Path) -> list[Path]:
+    """The exports a reproduction carries (``exports/<part>``, auxrl export): every run and metric it ran."""
+    from orchestrator.tracking.portable import is_export
+
+    folder = directory / "exports"
+    return sorted(p for p in folder.iterdir() if is_export(p)) if folder.is_dir() else []
+
+
+def record_of(directory: Path, tmp_path: Path):
+    """What the page's numbers are computed from: its exports, imported into a store of this test's own, where it
+    carries them (every run and metric, each seed once, as auxrl report reads a store); else its curves.csv."""
+    exports = exports_of(directory)
+    if not exports:
+        return read_record(directory)
+    from orchestrator.tracking.portable import imported_store, read_export
+
+    store = tmp_path / "store"
+    store.mkdir(exist_ok=True)
+    uri = imported_store(exports, store)
+    return load_experiment(read_export(exports[0]).grid, tracking_uri=uri)
+
+
 def recomputed(directory: Path, tmp_path: Path) -> list[str]:
-    """Where a report directory's committed tables differ from what its curves give (empty: they agree)."""
-    report = build(read_record(directory))  # the defaults auxrl report used: raw reading, 2,000 resamples
+    """Where a report directory's committed tables differ from what its exports (else its curves) give (empty:
+    they agree)."""
+    report = build(record_of(directory, tmp_path))  # the defaults auxrl report used: raw reading, 2,000 resamples
     try:
         table = _as_written(report.numbers, tmp_path)
         agg = _as_written(aggregate_rows(report.aggregates), tmp_path)
@@ -55,7 +78,7 @@ def committed() -> list[Path]:
 
 @pytest.mark.parametrize("directory", committed(), ids=lambda p: p.name)
 def test_each_committed_reproduction_is_recomputed_from_its_curves_or_says_they_were_not_kept(directory, tmp_path):
-    if (directory / CURVES_FILE).is_file():
+    if exports_of(directory) or (directory / CURVES_FILE).is_file():
         assert recomputed(directory, tmp_path) == []
         assert NOT_KEPT not in (directory / "index.html").read_text()
     else:  # its store was lost before reports kept their curves: the page must say its numbers cannot be checked

@@ -14,6 +14,7 @@ import importlib
 import io
 import json
 import logging
+import sys
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -114,6 +115,12 @@ def resolve_env_id(env_id: str) -> str:
     """
     if ":" in env_id:
         module, _, name = env_id.partition(":")
+        from workers.plugins import refuses_imports
+
+        if module not in sys.modules and refuses_imports():
+            raise UnknownEnvError(f"environment {env_id[:200]!r}: its module {module[:100]!r} is named by the data "
+                                  "being read, so not imported (auxrl runs no code from data); pass --plugin "
+                                  f"{module[:100]} to trust it")
         try:
             importlib.import_module(module)
         except ImportError as err:

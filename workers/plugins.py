@@ -5,16 +5,23 @@ it is (its ``__version__``, else a hash of its source), so a result names the co
 A module is looked up on ``sys.path`` and in the current directory (``--plugin examples.kstep_forward`` from
 the repository's root). A plugin that is missing, fails to import or registers a taken name is a
 ``PluginError`` naming the module and the reason in one line.
+
+No code runs from data: while auxrl reads what someone else may have written (a store's runs and specs, a
+tag, an export, a report folder: ``reading_data()``), a module that data names is never imported. Only the
+plugins the user names (``--plugin``, or a spec or config file they run) are imported; the data's others
+are refused with a line that says how to trust them.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import hashlib
 import importlib
 import importlib.util
 import os
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,11 +53,35 @@ class Plugin:
 
 
 LOADED: dict[str, Plugin] = {}
+_READING_DATA = contextvars.ContextVar("auxrl_reading_data", default=False)
+
+
+@contextlib.contextmanager
+def reading_data() -> Iterator[None]:
+    """While data from outside is read: plugins (and env modules) it names are not imported (the module's rule)."""
+    token = _READING_DATA.set(True)
+    try:
+        yield
+    finally:
+        _READING_DATA.reset(token)
+
+
+def refuses_imports() -> bool:
+    """Whether data is being read now (``reading_data``): nothing it names may be imported."""
+    return _READING_DATA.get()
 
 
 def load_plugins(modules: Iterable[str]) -> list[Plugin]:
-    """Import each module (those imported already are not imported again) and return them as Plugins."""
-    return [LOADED.get(module) or _load(module) for module in modules]
+    """Import each module (those imported already are not imported again) and return them as Plugins. While data
+    is read (``reading_data``) only modules imported already are returned; another is a PluginError."""
+    out = []
+    for module in modules:
+        if module not in LOADED and refuses_imports():
+            raise PluginError(f"plugin {str(module)[:100]!r}: named by the data being read (a store, a tag or an "
+                              f"export), so not imported: auxrl runs no code from data; pass --plugin "
+                              f"{str(module)[:100]} to trust it")
+        out.append(LOADED.get(module) or _load(module))
+    return out
 
 
 def _load(module: str) -> Plugin:
@@ -59,6 +90,9 @@ def _load(module: str) -> Plugin:
 
     if not isinstance(module, str) or not all(part.isidentifier() for part in module.split(".")):
         raise PluginError(f"plugin {module!r}: not a module name (dotted Python identifiers, e.g. mylab.tasks)")
+    if module.endswith(".py"):  # import_module("evil.py") would run evil.py, then fail to find its submodule py
+        raise PluginError(f"plugin {module!r}: a file name; give the module's name ({module[:-3]}), which is looked up "
+                          "on the Python path and in the current directory")
     here = os.getcwd()
     if here not in sys.path:
         sys.path.append(here)

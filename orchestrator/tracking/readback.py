@@ -45,6 +45,7 @@ from orchestrator.tracking.store import (
 )
 from workers.config import CellKey, TrialConfig
 from workers.metrics import Curve
+from workers.plugins import reading_data
 
 RATE = "time/steps_per_sec"
 RECENT_RATES = 20
@@ -205,7 +206,8 @@ def grid_spec(spec_text: str | None) -> GridSpec | None:
     if not spec_text:
         return None
     try:
-        return parse_spec(spec_text, "spec.yaml of the parent run", check_envs=False)
+        with reading_data():  # a store's spec: the plugins it names are not imported (workers.plugins)
+            return parse_spec(spec_text, "spec.yaml of the parent run", check_envs=False)
     except SpecError:
         return None
 
@@ -338,8 +340,9 @@ def measured_pace(tracking_uri: str, kind: str, *, limit: int = 500) -> Measured
         if not rate or cpu_kind(machine.cpu_model or "", machine.cpu_isa or "") != kind:
             continue
         try:
-            cfg = TrialConfig(env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=0, steps=1,
-                              her=tags.get("her") == "true")
+            with reading_data():  # a tag naming an env module imports nothing
+                cfg = TrialConfig(env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=0, steps=1,
+                                  her=tags.get("her") == "true")
         except (KeyError, ValueError):
             continue
         ratios.append(rate / steps_per_sec(cfg, kind)[0])
