@@ -9,7 +9,6 @@ import os
 import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -40,6 +39,7 @@ from orchestrator.tracking.store import (
     is_server,
     limit_http_retries,
     resolve_tracking_uri,
+    sqlite_file,
     store_error,
     unreachable,
 )
@@ -170,7 +170,7 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None, allow_e
         raise error
     if is_server(uri):
         limit_http_retries("reader")  # fail in seconds, not after MLflow's default minutes of retries
-    elif uri.startswith("sqlite:///") and not Path(uri.removeprefix("sqlite:///")).exists():
+    elif (path := sqlite_file(uri)) is not None and not path.exists():
         raise TrackingError(f"no MLflow store at {uri}")
     try:
         reader = reader_for(uri)
@@ -325,7 +325,7 @@ def measured_pace(tracking_uri: str, kind: str, *, limit: int = 500) -> Measured
     file that does not exist (the dry run starts nothing and waits on nothing)."""
     from orchestrator.costs import cpu_kind, steps_per_sec
 
-    if not tracking_uri.startswith("sqlite:///") or not Path(tracking_uri.removeprefix("sqlite:///")).is_file():
+    if (path := sqlite_file(tracking_uri)) is None or not path.is_file():
         return None
     client = client_for(tracking_uri)
     ratios = []

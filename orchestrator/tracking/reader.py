@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 from urllib.parse import unquote, urlsplit
 
-from orchestrator.tracking.store import is_server
+from orchestrator.tracking.store import is_server, sqlite_file
 from workers.metrics import Curve
 
 log = logging.getLogger("auxrl")
@@ -96,8 +96,8 @@ class SqlReader:
 
     def __init__(self, uri: str):
         self.uri = uri
-        if uri.startswith("sqlite:///"):
-            path = Path(uri.removeprefix("sqlite:///"))
+        path = sqlite_file(uri)
+        if path is not None:
             # read and write, never create: a store in WAL mode (tracking.store) is read through its shared
             # memory file, which a read-only connection may not make; only selects are sent
             self._con = sqlite3.connect(f"{path.as_uri()}?mode=rw", uri=True, timeout=30)

@@ -12,7 +12,7 @@ import subprocess
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
-from urllib.parse import urlsplit
+from urllib.parse import quote, unquote, urlsplit
 
 from orchestrator import http_problem
 from orchestrator.errors import UserError, first_line, redact
@@ -25,6 +25,8 @@ if TYPE_CHECKING:
     from mlflow.tracking import MlflowClient
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+SQLITE = "sqlite:///"
+SAFE = "/:@+,=~"  # what a SQLite URI's path keeps unescaped (a space or a % is escaped)
 DEFAULT_EXPERIMENT = "auxrl"
 MAX_BATCH = 1000  # MLflow's limit of metrics per log_batch request
 MAX_PARAMS_PER_BATCH = 100  # MLflow's limit of params per log_batch request
@@ -46,7 +48,7 @@ def resolve_tracking_uri(uri: str | None = None) -> str:
     uri = uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
     if "://" not in uri or uri.startswith("file:"):
         if "://" not in uri and uri.endswith(".db"):
-            return "sqlite:///" + str(Path(uri).expanduser().resolve())
+            return SQLITE + quote(str(Path(uri).expanduser().resolve()), safe=SAFE)
         raise TrackingError(f"tracking URI {uri!r}: a directory is MLflow's file store, which MLflow 3 no longer "
                             f"creates; write sqlite:///PATH.db for a SQLite file (a bare PATH.db works too) or "
                             f"http://HOST:PORT for a tracking server")
@@ -54,10 +56,27 @@ def resolve_tracking_uri(uri: str | None = None) -> str:
         raise TrackingError(f"tracking URI {redact(uri)}: a password in the URI would be printed, logged and kept in "
                             "Tune's state; give the server's address alone and the login as MLFLOW_TRACKING_USERNAME "
                             "and MLFLOW_TRACKING_PASSWORD (what MLflow's client sends)")
-    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
-        # Make the relative sqlite path absolute so that workers in other directories agree.
-        uri = "sqlite:///" + str(Path(uri.removeprefix("sqlite:///")).resolve())
+    if uri.lower().startswith("sqlite:"):
+        path = sqlite_file(uri)
+        if path is None or str(path) in ("", ":memory:") or str(path).startswith("file:") or "mode=memory" in uri:
+            raise TrackingError(f"tracking URI {uri[:200]!r}: an in-memory (or URI-form) SQLite store keeps nothing "
+                                "once the process ends, and every trial's process would see its own: give a file, "
+                                "sqlite:///PATH.db")
+        # One spelling of one file: absolute (workers in other directories agree), %-escapes decoded as SQLAlchemy
+        # decodes them, so every reader, writer and message names the file MLflow opens.
+        uri = SQLITE + quote(str(path.expanduser().resolve()), safe=SAFE)
     return uri
+
+
+
+
+def sqlite_file(uri: str) -> Path | None:
+    """The file a SQLite store's URI names, as SQLAlchemy (and so MLflow) opens it: after ``sqlite:///``, up to a
+    ``?``, %-escapes decoded. None for any other store (a server, PostgreSQL) and for ``sqlite://`` (in memory).
+    The one rule for "is this a SQLite store, and where is its file"."""
+    if not uri.lower().startswith("sqlite:///"):
+        return None
+    return Path(unquote(uri[len(SQLITE):].split("?", 1)[0]))
 
 
 _READY_STORES: set[str] = set()
@@ -104,12 +123,13 @@ def client_for(uri: str) -> MlflowClient:
     """
     from mlflow.tracking import MlflowClient  # here: a reader of a database store never imports mlflow (3.5 s)
 
-    if not uri.startswith("sqlite:///"):
+    path = sqlite_file(uri)
+    if path is None:
         return MlflowClient(tracking_uri=uri)
     _sqlite_in_wal_mode()
     if uri in _READY_STORES:
         return MlflowClient(tracking_uri=uri)
-    directory = Path(uri.removeprefix("sqlite:///")).parent
+    directory = path.parent
     directory.mkdir(parents=True, exist_ok=True)
     fd = os.open(directory, os.O_RDONLY)
     try:
@@ -182,7 +202,7 @@ def sqlite_problem(uri: str) -> TrackingError | None:
     """Why a SQLite store cannot take a writer, in one line, before MLflow tries (its SQLAlchemy errors are
     pages long, and root ignores file modes): a folder that is missing or read-only, a file that is not a
     SQLite database or fails its integrity check, or a write lock another process holds for LOCK_WAIT_S."""
-    path = Path(uri.removeprefix("sqlite:///"))
+    path = sqlite_file(uri)
     where = f"the tracking store {uri}"
     if path.is_dir():
         return TrackingError(f"{where}: {path} is a directory; a SQLite store is a file (e.g. sqlite:///mlflow.db)")
@@ -233,7 +253,7 @@ def check_store(uri: str) -> None:
     writer, ``sqlite_problem``)."""
     if error := unreachable(uri):
         raise error
-    if uri.startswith("sqlite:///") and (problem := sqlite_problem(uri)):
+    if sqlite_file(uri) is not None and (problem := sqlite_problem(uri)):
         raise problem
     try:
         client_for(uri).search_experiments(max_results=1)
@@ -350,13 +370,14 @@ def artifact_location(tracking_uri: str, name: str) -> str | None:
     (``<its folder>/mlruns/<name>-<8 hex>``), so a store reads the same from any working directory and its
     artifacts move with it (MLflow's default, ``./mlruns`` of the process's working directory, is neither,
     and fails where that directory is not writable: a container's). None elsewhere: a server decides."""
-    if not tracking_uri.startswith("sqlite:///"):
+    path = sqlite_file(tracking_uri)
+    if path is None:
         return None
     from uuid import uuid4
 
     from orchestrator.spec import directory_name
 
-    folder = Path(tracking_uri.removeprefix("sqlite:///")).resolve().parent / "mlruns"
+    folder = path.resolve().parent / "mlruns"
     return (folder / f"{directory_name(name)}-{uuid4().hex[:8]}").as_uri()
 
 
