@@ -11,6 +11,33 @@ from orchestrator.errors import UserError
 log = logging.getLogger("auxrl")
 
 
+class InertStream:
+    """A terminal stream whose text is made inert (orchestrator.errors.inert) on its way out: names, tags and
+    messages read from a store or a plugin cannot retitle, clear or move the user's terminal. ``control`` writes
+    auxrl's own sequences (``status --watch`` clearing the screen) unchanged."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, text: str) -> int:
+        from orchestrator.errors import inert
+
+        return self.stream.write(inert(text))
+
+    def control(self, code: str) -> None:
+        self.stream.write(code)
+
+    def __getattr__(self, name):  # flush, isatty, fileno, encoding ... as the stream's
+        return getattr(self.stream, name)
+
+
+def write_control(code: str) -> None:
+    """One of auxrl's own terminal sequences, to stdout as it is."""
+    import sys
+
+    (sys.stdout.control if isinstance(sys.stdout, InertStream) else sys.stdout.write)(code)
+
+
 class UsageError(UserError):
     """Bad input: reported as one line, exit status 2, nothing started."""
 

@@ -9,7 +9,7 @@ import sys
 from collections.abc import Sequence
 
 from commands.cluster import cmd_cluster
-from commands.common import TAG_HELP, HelpFormatter, Parser
+from commands.common import TAG_HELP, HelpFormatter, InertStream, Parser
 from commands.envs import cmd_envs
 from commands.report import cmd_report
 from commands.run import cmd_run
@@ -19,7 +19,7 @@ from commands.transfer import cmd_export, cmd_import
 from commands.tune import cmd_tune
 from commands.ui import cmd_ui
 from orchestrator.cluster.services import SERVICES
-from orchestrator.errors import UserError, bounded, redact
+from orchestrator.errors import UserError, bounded, inert, redact
 from orchestrator.run_flags import add_trial_flags, non_negative, positive
 from workers.metrics import SE80_READINGS
 
@@ -244,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _redacting(record: logging.LogRecord) -> bool:
-    record.msg, record.args = redact(record.getMessage()), None
+    record.msg, record.args = inert(redact(record.getMessage())), None
     return True
 
 
@@ -261,9 +261,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
     # urllib3 warns at each retry of a request to a down tracking server; the recorder reports outages.
     logging.getLogger("urllib3").setLevel(logging.ERROR)
-    from workers.plugins import PluginError
 
     argv = sys.argv[1:] if argv is None else list(argv)
+    streams = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = InertStream(sys.stdout), InertStream(sys.stderr)  # text from outside stays inert
+    try:
+        return _main(argv)
+    finally:
+        sys.stdout, sys.stderr = streams
+
+
+def _main(argv: list[str]) -> int:
+    from workers.plugins import PluginError
+
     try:
         load_plugins_first(argv)
     except (PluginError, UserError) as err:

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import argparse
 
+from commands.common import write_control
+
+CLEAR = "\033[H\033[J"  # cursor home, clear the screen: auxrl's own, written as it is (commands.common.InertStream)
+
 
 def cmd_status(args: argparse.Namespace) -> int:
     import time
@@ -20,7 +24,8 @@ def cmd_status(args: argparse.Namespace) -> int:
             # --watch on a grid still starting: its experiment (or the store itself) is created by its driver
             if args.watch is None or not ("unknown experiment" in str(err) or "no MLflow store" in str(err)):
                 raise
-            print(f"\033[H\033[Jwaiting for grid {args.grid!r}: {err}\n(checking every {args.watch} s; Ctrl-C "
+            write_control(CLEAR)
+            print(f"waiting for grid {args.grid!r}: {err}\n(checking every {args.watch} s; Ctrl-C "
                   "stops)", flush=True)
             try:
                 time.sleep(args.watch)
@@ -33,7 +38,8 @@ def cmd_status(args: argparse.Namespace) -> int:
             print(text)
             return 0
         stamp = time.strftime("%H:%M:%S")
-        print(f"\033[H\033[J{text}\n(refreshed {stamp}, every {args.watch} s; Ctrl-C stops)", flush=True)
+        write_control(CLEAR)
+        print(f"{text}\n(refreshed {stamp}, every {args.watch} s; Ctrl-C stops)", flush=True)
         if status.done:
             return 0
         try:

@@ -24,10 +24,20 @@ def redact(text: str) -> str:
     return _CREDENTIALS.sub(r"\1:***@", text)
 
 
+_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f]")
+
+
+def inert(text: str) -> str:
+    """Text from outside (a tag, a run's name, a plugin's error) made safe for a terminal: every control character
+    but newline, tab and carriage return (ESC, BEL, the C1 set: title changes, screen clears, cursor moves) shown
+    as its escape (``\\x1b``), everything else unchanged."""
+    return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}", text)
+
+
 def bounded(message: str) -> str:
     """What the command line prints of an error: credentials redacted, each line cut to a few hundred
     characters and at most MAX_LINES lines (a value is never echoed whole)."""
-    lines = [cut(line, 400) for line in redact(message).splitlines()] or [""]
+    lines = [cut(line, 400) for line in inert(redact(message)).splitlines()] or [""]
     more = f"\n... and {len(lines) - MAX_LINES} more lines" if len(lines) > MAX_LINES else ""
     return "\n".join(lines[:MAX_LINES]) + more
 

@@ -35,3 +35,34 @@ def test_a_sqlite_uri_with_an_escaped_space_names_one_file_for_every_reader_and_
         assert run.info.status == "FINISHED"
         status = auxrl("status", "spaces", "--tracking-uri", uri, cwd=tmp_path)
         assert status.returncode == 0 and "1 finished" in status.stdout, status.stdout + status.stderr
+
+
+def test_inert_escapes_every_control_character_but_newline_tab_and_return_over_random_text():
+    import random
+
+    from orchestrator.errors import inert
+
+    rng = random.Random(47)
+    allowed = {"\n", "\t", "\r"}
+    for _ in range(2000):
+        raw = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 60)))
+        text = raw.decode("latin-1") + "".join(chr(rng.randrange(0x20, 0x3000)) for _ in range(5))
+        out = inert(text)
+        assert not any((ord(c) < 0x20 and c not in allowed) or 0x7F <= ord(c) <= 0x9F for c in out), repr(out)
+        printable = "".join(c for c in text if c in allowed or (0x20 <= ord(c) < 0x7F) or ord(c) > 0x9F)
+        assert inert(printable) == printable  # nothing else is touched
+    assert inert("\x1b]0;owned\x07\x1b[2J") == "\\x1b]0;owned\\x07\\x1b[2J"
+
+
+def test_a_tag_holding_terminal_sequences_prints_inert_in_status_and_errors(tmp_path):
+    from tests.test_report import BASE, SPEC, log_run, new_grid
+
+    uri, client, exp_id, parent = new_grid(tmp_path, "synth", SPEC)
+    evil = "fsp\x1b]0;pwned\x07\x1b[2J"
+    log_run(client, exp_id, parent, "Pendulum-v1", "none", 0, BASE)
+    log_run(client, exp_id, parent, "Pendulum-v1", evil, 0, BASE)
+    done = auxrl("status", "synth", "--tracking-uri", uri, cwd=tmp_path)
+    assert "\x1b" not in done.stdout + done.stderr and "\x07" not in done.stdout + done.stderr
+    assert "\\x1b]0;pwned\\x07" in done.stdout + done.stderr, done.stdout + done.stderr
+    missing = auxrl("status", "no\x1b[2Jsuch", "--tracking-uri", uri, cwd=tmp_path)
+    assert missing.returncode == 2 and "\x1b" not in missing.stderr and "\\x1b[2J" in missing.stderr, missing.stderr
