@@ -66,3 +66,24 @@ def test_a_tag_holding_terminal_sequences_prints_inert_in_status_and_errors(tmp_
     assert "\\x1b]0;pwned\\x07" in done.stdout + done.stderr, done.stdout + done.stderr
     missing = auxrl("status", "no\x1b[2Jsuch", "--tracking-uri", uri, cwd=tmp_path)
     assert missing.returncode == 2 and "\x1b" not in missing.stderr and "\\x1b[2J" in missing.stderr, missing.stderr
+
+
+def test_a_plugins_version_covers_its_whole_package_so_a_changed_helper_is_a_changed_plugin(tmp_path, monkeypatch):
+    import importlib
+    import sys
+
+    from workers import plugins
+
+    package = tmp_path / "labpkg_r5"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "helpers.py").write_text("SCALE = 1.0\n")
+    (package / "tasks.py").write_text("from labpkg_r5.helpers import SCALE\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    module = importlib.import_module("labpkg_r5.tasks")
+    source = plugins._source("labpkg_r5.tasks")
+    before = plugins._version(module, source)
+    (package / "helpers.py").write_text("SCALE = 2.0\n")
+    assert plugins._version(module, source) != before
+    sys.modules.pop("labpkg_r5.tasks", None)
+    sys.modules.pop("labpkg_r5", None)

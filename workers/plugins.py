@@ -107,7 +107,8 @@ def _load(module: str) -> Plugin:
         raise PluginError(f"plugin {module}: failed to import: {_first_line(err)}") from None
     except Exception as err:  # a plugin's own error, e.g. a name registered twice: one line, naming it
         raise PluginError(f"plugin {module}: failed to import: {_first_line(err)}") from None
-    plugin = Plugin(module, _version(imported), _source(module), tuple(n for n in TASKS if n not in tasks),
+    source = _source(module)
+    plugin = Plugin(module, _version(imported, source), source, tuple(n for n in TASKS if n not in tasks),
                     tuple(n for n in AGENTS if n not in agents))
     LOADED[module] = plugin
     return plugin
@@ -118,14 +119,18 @@ def _first_line(err: BaseException) -> str:
     return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
 
-def _version(module) -> str:
+def _version(module, source: Path | None = None) -> str:
+    """Its ``__version__``, else a hash of the code a Ray job ships for it (``source``): every .py file of its
+    top-level package (a helper module beside it included, so a changed helper is a changed plugin), or its one
+    file."""
     version = getattr(module, "__version__", None)
     if isinstance(version, str) and version:
         return version
-    path = Path(getattr(module, "__file__", "") or "")
-    files = sorted(path.parent.rglob("*.py")) if path.name == "__init__.py" else [path] if path.is_file() else []
+    path = source if source is not None else Path(getattr(module, "__file__", "") or "")
+    files = sorted(path.rglob("*.py")) if path.is_dir() else [path] if path.is_file() else []
     digest = hashlib.sha256()
     for file in files:
+        digest.update(str(file.relative_to(path) if path.is_dir() else file.name).encode())
         digest.update(file.read_bytes())
     return f"sha256:{digest.hexdigest()[:12]}"
 
