@@ -19,6 +19,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     if bad or not formats:
         raise UsageError(f"--format: choose from png, svg, pdf (got {args.format!r})")
     names = args.experiment
+    if twice := sorted({n for n in names if names.count(n) > 1}):
+        what = "pooled with itself, it would count every seed twice" if args.pool else "compared with itself"
+        raise UsageError(f"grid {twice[0]!r} is named twice: {what}; name each grid once")
     if len(names) > 1 and args.curves:
         raise UsageError("--curves reads the folders of one grid: name one experiment")
     if len(names) > 1 and not args.pool:

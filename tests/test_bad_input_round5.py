@@ -87,3 +87,17 @@ def test_a_plugins_version_covers_its_whole_package_so_a_changed_helper_is_a_cha
     assert plugins._version(module, source) != before
     sys.modules.pop("labpkg_r5.tasks", None)
     sys.modules.pop("labpkg_r5", None)
+
+
+def test_a_grid_named_twice_for_report_and_a_missing_long_grid_spec_are_one_line(tmp_path):
+    import os
+    import subprocess
+    from pathlib import Path
+
+    for extra in ([], ["--pool"]):
+        done = auxrl("report", "g", "g", *extra, "--tracking-uri", f"sqlite:///{tmp_path / 's.db'}", cwd=tmp_path)
+        assert done.returncode == 2 and "is named twice" in done.stderr, done.stderr
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([str(root / "scripts" / "long-grid"), "start", "experiments/no-such.yaml"], cwd=root,
+                          env={**os.environ, "AUXRL_RUNS": str(tmp_path / "runs")}, capture_output=True, text=True)
+    assert done.returncode == 2 and "no spec file experiments/no-such.yaml" in done.stderr, done.stderr
