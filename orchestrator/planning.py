@@ -8,6 +8,7 @@ import os
 import sys
 from collections.abc import Iterable
 from itertools import islice
+from pathlib import Path
 from typing import Any
 
 import ray
@@ -175,7 +176,7 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
           if pace else f"{rates_note()}; no run of this store measured a rate on this CPU kind")
     unit = "trial-hours at the pace measured here" if pace else "CPU-hours at 1 core per trial"
     print(f"\n{len(rows)} trials, {total:,} env steps in all, about {hours:,.1f} {unit} ({at})", file=out)
-    for note in notes:
+    for note in [*notes, *unpriced(spec, trials)]:
         print(f"  note: {note}", file=out)
     cpus = cpus or os.cpu_count() or 1
     per = spec.resources.cpu or 1
@@ -201,6 +202,38 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
           f"{gib(largest.checkpoint)}); storage for the grid {gib(sum(f.storage for f in prints.values()))} "
           f"({len(prints)} trials: buffer segments once, model state x {KEEP_CHECKPOINTS} kept checkpoints) under "
           f"{spec.storage_root}", file=out)
+
+
+def evaluation_steps(trials: Iterable[TrialConfig]) -> int:
+    """Env steps the trials' evaluations roll out: each evaluation (every eval_every steps, and at step 0) runs
+    eval_episodes episodes of at most the env's time limit (1,000 where it sets none)."""
+    import gymnasium as gym
+
+    horizon: dict[str, int] = {}
+    total = 0
+    for cfg in trials:
+        if cfg.resolved_env not in horizon:
+            try:
+                horizon[cfg.resolved_env] = gym.spec(cfg.resolved_env).max_episode_steps or 1000
+            except Exception:  # a plugin's env not registered in this process
+                horizon[cfg.resolved_env] = 1000
+        total += (cfg.steps // cfg.eval_every + 1) * cfg.eval_episodes * horizon[cfg.resolved_env]
+    return total
+
+
+def unpriced(spec: GridSpec, trials: list[TrialConfig]) -> list[str]:
+    """What the hours above leave out, said where it matters: evaluation, and a GPU this machine lacks."""
+    notes = []
+    rollout, trained = evaluation_steps(trials), sum(cfg.steps for cfg in trials)
+    if rollout:
+        notes.append(f"evaluation is not in these hours: {rollout:,} env steps of policy rollouts "
+                     f"({rollout / max(trained, 1):.1f}x the training steps; eval_episodes x episodes of up to the "
+                     "env's time limit, every eval_every steps), unmeasured; it adds most where evaluations are "
+                     "frequent and long (SAC's 100 episodes)")
+    if spec.resources.gpu and not any(Path("/dev").glob("nvidia[0-9]*")):
+        notes.append(f"resources.gpu {spec.resources.gpu:g}: this machine has no NVIDIA GPU; the hours are CPU "
+                     "rates, and a local Ray here cannot start these trials (--address a cluster with GPUs)")
+    return notes
 
 
 def print_shards(spec: GridSpec, count: int, out=None, *, cpus: int | None = None, cpus_from: str = "",

@@ -101,3 +101,20 @@ def test_a_grid_named_twice_for_report_and_a_missing_long_grid_spec_are_one_line
     done = subprocess.run([str(root / "scripts" / "long-grid"), "start", "experiments/no-such.yaml"], cwd=root,
                           env={**os.environ, "AUXRL_RUNS": str(tmp_path / "runs")}, capture_output=True, text=True)
     assert done.returncode == 2 and "no spec file experiments/no-such.yaml" in done.stderr, done.stderr
+
+
+def test_the_dry_run_says_what_its_hours_leave_out_evaluation_and_a_missing_gpu(tmp_path, capsys, monkeypatch):
+    from commands import main as cli
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'empty.db'}")
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("name: g\ngrid: {env: [Pendulum-v1], algo: [sac], aux: [none], seed: [0]}\n"
+                    "train: {steps: 1000, eval_every: 500, eval_episodes: 10}\nresources: {cpu: 1, gpu: 1}\n")
+    assert cli.main(["submit", str(spec), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    # 3 evaluations (steps 0, 500, 1000) x 10 episodes x Pendulum's 200-step limit = 6,000 rollout steps
+    assert "evaluation is not in these hours: 6,000 env steps of policy rollouts (6.0x the training steps" in out
+    import pathlib
+
+    if not any(pathlib.Path("/dev").glob("nvidia[0-9]*")):
+        assert "resources.gpu 1: this machine has no NVIDIA GPU" in out
