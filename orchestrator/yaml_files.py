@@ -86,6 +86,24 @@ def _expands_beyond(data: Any, limit: int = MAX_VALUES) -> bool:
     return False
 
 
+def _longest_list(data: Any, limit: int = MAX_VALUES) -> tuple[str, int] | None:
+    """The longest list in ``data`` by its dotted place (``grid.seed``) and length; the walk stops after ``limit``
+    containers, so aliases cannot make it long."""
+    best: tuple[str, int] | None = None
+    stack, seen = [("", data)], 0
+    while stack and seen < limit:
+        where, item = stack.pop()
+        seen += 1
+        if isinstance(item, dict):
+            stack.extend((f"{where}.{k}" if where else str(k), v) for k, v in item.items()
+                         if isinstance(v, dict | list))
+        elif isinstance(item, list):
+            if best is None or len(item) > best[1]:
+                best = (where or "the top level", len(item))
+            stack.extend((where, v) for v in item if isinstance(v, dict))
+    return best
+
+
 def read_yaml_text(path: str | Path, kind: str = "spec", example: str = "experiments/smoke.yaml") -> str:
     """The text of a YAML file of ``kind`` (a spec, a trial config), refused in one line when it is a
     directory, missing, oversized or not text."""
@@ -149,6 +167,9 @@ def parse_yaml_mapping(text: str, path: str | Path, kind: str = "spec",
     if repeated := _repeated_key(root):
         raise SpecError(f"{path}: {repeated}")
     if _expands_beyond(data):
+        if (longest := _longest_list(data)) is not None and longest[1] > MAX_VALUES // 2:
+            raise SpecError(f"{path}: {longest[0]} lists {longest[1]:,} values, more than a {kind} may hold (a grid "
+                            "runs at most 10,000 trials): split it into several specs")
         raise SpecError(f"{path}: expands to more than {MAX_VALUES:,} values (YAML aliases?): a {kind} this large "
                         "is not a grid description")
     return root, data

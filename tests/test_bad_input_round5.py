@@ -118,3 +118,12 @@ def test_the_dry_run_says_what_its_hours_leave_out_evaluation_and_a_missing_gpu(
 
     if not any(pathlib.Path("/dev").glob("nvidia[0-9]*")):
         assert "resources.gpu 1: this machine has no NVIDIA GPU" in out
+
+
+def test_a_hundred_thousand_seeds_are_refused_naming_grid_seed(tmp_path):
+    spec = tmp_path / "big.yaml"
+    spec.write_text("name: big\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: ["
+                    + ", ".join(map(str, range(100_000))) + "]}\ntrain: {steps: 1000}\n")
+    done = auxrl("submit", str(spec), "--dry-run", cwd=tmp_path)
+    assert done.returncode == 2 and "grid.seed lists 100,000 values" in done.stderr, done.stderr
+    assert "at most 10,000 trials" in done.stderr
