@@ -127,3 +127,10 @@ def test_a_hundred_thousand_seeds_are_refused_naming_grid_seed(tmp_path):
     done = auxrl("submit", str(spec), "--dry-run", cwd=tmp_path)
     assert done.returncode == 2 and "grid.seed lists 100,000 values" in done.stderr, done.stderr
     assert "at most 10,000 trials" in done.stderr
+
+
+def test_a_batch_larger_than_the_buffer_is_refused_naming_both(tmp_path):
+    done = auxrl("run", *SMALL, "--batch-size", "512", "--buffer-size", "100", "--tracking-uri",
+                 f"sqlite:///{tmp_path / 's.db'}", cwd=tmp_path)
+    assert done.returncode == 2 and "batch_size 512 is larger than buffer_size 100" in done.stderr, done.stderr
+    assert not (tmp_path / "s.db").exists()

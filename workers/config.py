@@ -134,6 +134,10 @@ class TrialConfig(AgentBlocks):
     def _consistent(self) -> TrialConfig:
         if self.checkpoint_every and not self.checkpoint_dir:
             raise ValueError("checkpoint_every needs a checkpoint_dir")
+        if self.batch > self.buffer_size:
+            raise ValueError(f"batch_size {self.batch:,} is larger than buffer_size {self.buffer_size:,}: the replay "
+                             "buffer never holds one batch of distinct transitions; lower batch_size or raise "
+                             "buffer_size")
         for problem, explicit in self._step_problems():
             if explicit:
                 raise ValueError(problem)
