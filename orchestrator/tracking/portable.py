@@ -59,6 +59,7 @@ from orchestrator.tracking.store import (
     code_commit,
     get_or_create_experiment,
     log_params,
+    sqlite_file,
     store_error,
 )
 
@@ -161,6 +162,8 @@ def export_grid(name: str, folder: str | os.PathLike, *, tracking_uri: str, shar
     folder = Path(folder)
     if folder.exists() and (not folder.is_dir() or (any(folder.iterdir()) and not (folder / MANIFEST).exists())):
         raise ExportError(f"--to {folder}: exists and is not an auxrl export; give an empty or new folder")
+    if (path := sqlite_file(tracking_uri)) is not None and not path.is_file():  # a reader makes no store
+        raise ExportError(f"no MLflow store at {redact(tracking_uri)}")
     client = client_for(tracking_uri)
     try:
         experiment = client.get_experiment_by_name(name)
