@@ -23,7 +23,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
     if args.resume:  # a plugin the grid started with, missing now: said by name before the spec is read
         from orchestrator.grid_state import check_resumed_plugins
 
-        check_resumed_plugins(args.spec, args.plugin or [])
+        check_resumed_plugins(args.spec, args.plugin or [], shard)
     spec = load_spec(args.spec, plugins=args.plugin or ())  # a SpecError is a UserError: one line, exit 2
     tags = parse_tags(args.tag)
     for warning in spec.warnings():

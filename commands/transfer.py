@@ -31,7 +31,8 @@ def cmd_import(args: argparse.Namespace) -> int:
     uri = resolve_tracking_uri(args.tracking_uri)
     grids = []
     for done in import_exports(args.folders, tracking_uri=uri):
-        again = f", {done.replaced} half-made by a cut-short import made again" if done.replaced else ""
+        again = (f", {done.replaced} made again (half-made by a cut-short import, or runs that went on since the "
+                 "copy here was exported)") if done.replaced else ""
         print(f"{done.folder}: grid {done.grid}: {done.added} runs added, {done.already} already in the store{again}")
         grids.append(done.grid)
     flag = f" --tracking-uri {redact(uri)}" if args.tracking_uri else ""

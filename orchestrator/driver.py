@@ -37,9 +37,9 @@ from orchestrator.planning import (
     memory_requests,
 )
 from orchestrator.ray_runtime import init_ray
-from orchestrator.shards import Shard, check_shard_resume
+from orchestrator.shards import Shard, check_shard_resume, fingerprint, tune_name
 from orchestrator.spec import GridSpec
-from orchestrator.tracking.grid import GridRecorder, finished_in_store
+from orchestrator.tracking.grid import GridRecorder, finished_in_store, partitions_in_store
 from orchestrator.tracking.schema import Status
 from orchestrator.tracking.store import check_store, is_server, limit_http_retries, resolve_tracking_uri
 from orchestrator.tracking.views import runs_url, view_url
@@ -140,7 +140,7 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     trials: dict[str, TrialConfig] = {cfg.key: cfg for cfg in (shard.trials(everything) if shard else everything)}
     digest = spec.digest()
     storage = str(spec.storage_root)
-    run_name = spec.name + (shard.suffix() if shard else "")  # a shard's Tune state and lock are its own
+    run_name = tune_name(spec.name, shard)  # a shard's Tune state and lock are its own
     what = f"shard {shard.label} of grid {spec.name!r}" if shard else f"grid {spec.name!r}"
     experiment_path = os.path.join(storage, run_name)
     uri = resolve_tracking_uri(tracking_uri or spec.tracking.uri)
@@ -158,7 +158,11 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     if previous is not None:
         digest = previous.digest  # the grid keeps the identity it was started with (its MLflow parent run's tag)
         if previous.keys is not None:  # the same search Tune saved (a shard skips what had finished before it)
-            trials = {key: trials[key] for key in previous.keys if key in trials}
+            by_key = {cfg.key: cfg for cfg in everything}
+            if unknown := [key for key in previous.keys if key not in by_key]:
+                raise SubmitError(f"--resume: {experiment_path} runs trial {unknown[0]}, which this spec does not "
+                                  "make; resume it with the spec it was started with")
+            trials = {key: by_key[key] for key in previous.keys}
     if previous is not None and previous.finished:
         # What `auxrl status` advises for failed trials: --resume retries those Tune ended in error (a
         # diverged trial ended normally in Tune, FAILED in MLflow only: it would diverge again).
@@ -178,6 +182,11 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     check_store(uri)
     finished_before = 0
     if shard and not resume:  # a shard run again (elsewhere, or afresh) adds no second result: tracking.counting
+        split = fingerprint(everything, shard.count)
+        if other := [p for p in partitions_in_store(uri, spec.name, digest, shard.count) if p != split]:
+            raise SubmitError(f"{what}: the store holds parts of this grid in {shard.count} split otherwise "
+                              f"(partition {other[0]}, this auxrl's {split}: its cost rates differ); run every part "
+                              "with one auxrl version, or another N")
         done = finished_in_store(uri, spec.name, digest, trials)
         finished_before = len(done)
         if done:
@@ -195,8 +204,10 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     recorder = GridRecorder(tracking_uri=uri, experiment=spec.name, grid_name=spec.name, digest=digest,
                             trials=trials, spill_path=os.path.join(experiment_path, SPILL_FILE),
                             tags={**spec.tags, **(tags or {})}, description=spec.description,
-                            shard=shard.label if shard else None, grid_trials=everything if shard else ())
-    parent = recorder.open_parent(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait)
+                            shard=shard.label if shard else None, grid_trials=everything if shard else (),
+                            partition=fingerprint(everything, shard.count) if shard else None)
+    parent = recorder.open_parent(spec_text=spec_text, resume=resume, wait=spec.tracking.outage_wait,
+                                  parent_run_id=previous.parent_run_id if previous is not None else None)
     state = GridState(grid=spec.name, digest=digest, tracking_uri=redact(uri), parent_run_id=parent,  # no password
                       plugins={plugin.module: plugin.version for plugin in load_plugins(spec.plugins)},
                       shard=shard.label if shard else None, keys=list(trials) if shard else None)
@@ -269,6 +280,7 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     served = is_server(uri)  # a tracking server serves the UI the links open
     views = tuple((g.label, view_url(runs_url(uri, recorder.experiment_id), g)) for g in recorder.task_groups) \
         if served else ()
-    return SubmitResult(finished=finished, failed=failed, diverged=diverged, interrupted=interrupted or undelivered > 0,
+    return SubmitResult(finished=finished + finished_before, failed=failed, diverged=diverged,
+                        interrupted=interrupted or undelivered > 0,
                         parent_run_id=parent, experiment_path=experiment_path, undelivered=undelivered,
                         tracking_uri=uri, task_views=views, lost=tuple(recorder.lost), finished_before=finished_before)

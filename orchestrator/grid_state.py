@@ -89,7 +89,7 @@ def check_resumable(experiment_path: str, spec: GridSpec) -> GridState:
     return state
 
 
-def check_resumed_plugins(spec_path: str, given: list[str] | tuple[str, ...]) -> None:
+def check_resumed_plugins(spec_path: str, given: list[str] | tuple[str, ...], shard=None) -> None:
     """Before a spec is validated for ``--resume`` (its tasks and agents may come from plugins): the plugins
     its grid was started with that neither the spec nor ``--plugin`` names now, refused in one line."""
     try:
@@ -100,7 +100,10 @@ def check_resumed_plugins(spec_path: str, given: list[str] | tuple[str, ...]) ->
     if not isinstance(name, str):
         return
     storage = execution.get("storage_path")
-    state = GridState.read(str(storage_root(storage) / name)) if storage is None or isinstance(storage, str) else None
+    from orchestrator.shards import tune_name
+
+    where = storage_root(storage) / tune_name(name, shard) if storage is None or isinstance(storage, str) else None
+    state = GridState.read(str(where)) if where is not None else None
     listed = data.get("plugins") if isinstance(data.get("plugins"), list) else []
     for module, version in (state.plugins if state else {}).items():
         if module not in (*listed, *given):

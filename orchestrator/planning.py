@@ -249,22 +249,22 @@ def print_shards(spec: GridSpec, count: int, out=None, *, cpus: int | None = Non
     slots = max(1, int(cpus // (spec.resources.cpu or 1)))
     if spec.execution.max_concurrent:
         slots = min(slots, spec.execution.max_concurrent)
-    lines = []
+    lines, exact = [], []
     for index, keys in enumerate(partition(trials, count), start=1):
         part = [by_key[k] for k in keys]
         hours = scale * sum(trial_seconds(c) for c in part) / 3600
         wall = scale * wall_clock_seconds(part, slots, cpus) if part else 0.0
         cells = len({c.cell for c in part})
+        exact.append(hours)
         lines.append((f"{index}/{count}", len(part), cells, f"{hours:.2f}", _duration(wall) if part else "-"))
     header = ("shard", "trials", "cells", "CPU-h", "wall clock")
     widths = [max(len(str(v)) for v in column) for column in zip(header, *lines, strict=True)]
     for line in (header, *lines):
         print(" ".join(f"{v!s:>{w}}" for v, w in zip(line, widths, strict=True)), file=out)
-    hours = [float(line[3]) for line in lines]
     empty = sum(line[1] == 0 for line in lines)
-    mean = sum(hours) / count
+    mean = sum(exact) / count
     print(f"\n{len(trials)} trials in {count} shards (longest first onto the lightest, priced at one CPU kind's rates "
-          f"so every machine makes the same parts); the largest part {max(hours) / mean:.2f}x the mean"
+          f"so every machine makes the same parts); the largest part {max(exact) / mean if mean else 1:.2f}x the mean"
           f"{f'; {empty} parts empty: more shards than trials' if empty else ''}", file=out)
     at = f"x {pace.ratio:.2f}, the pace this store measured on this CPU kind" if pace else "no pace measured here"
     print(f"hours at {rates_note()} ({at}); wall clock with {slots} trials at once on {cpus_from or f'{cpus} CPUs'}; "

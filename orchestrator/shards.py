@@ -68,6 +68,22 @@ class Shard:
         return [cfg for cfg in trials if cfg.key in mine]
 
 
+def tune_name(grid: str, shard: Shard | None) -> str:
+    """The name of the grid's Tune directory (and driver lock) under its storage: ``<grid>``, or a part's
+    ``<grid>.shard-K-of-N``. The one rule: the driver, the resume checks and long-grid's reading of it."""
+    return grid + (shard.suffix() if shard else "")
+
+
+def fingerprint(trials: Sequence[TrialConfig], count: int) -> str:
+    """The partition in N parts as a short digest of its parts' keys: shards of one spec made by auxrl versions
+    whose rates differ (the prices come from orchestrator/costs.py) would split the grid otherwise, and are told
+    apart by it (tag ``auxrl.partition`` on a shard's grid run)."""
+    import hashlib
+
+    parts = [sorted(part) for part in partition(trials, count)]
+    return hashlib.sha256(repr(parts).encode()).hexdigest()[:12]
+
+
 SHARD_DIR = re.compile(r"^(?P<grid>.+)\.shard-(?P<k>\d+)-of-(?P<n>\d+)$")
 
 

@@ -313,3 +313,63 @@ def test_sigterm_to_a_running_shard_stops_it_as_ctrl_c_does_and_it_resumes(tmp_p
     assert done.returncode == 0, done.stderr[-3000:]
     trials, _ = trial_runs(client)
     assert len(trials) == 2 and all(r.info.status == "FINISHED" for r in trials)
+
+
+def synthetic_grid(tmp_path: Path, name: str = "synthgrid"):
+    """A store holding one grid run (spec digest set) and two finished trial runs, written as auxrl writes them."""
+    from tests.test_report import BASE, log_run, new_grid
+
+    spec_text = SPEC.replace("shardgrid", name).replace("STORAGE", str(tmp_path / "ray"))
+    uri, client, exp_id, parent = new_grid(tmp_path, name, spec_text)
+    client.set_tag(parent, SPEC_DIGEST_TAG, "d1g3st")
+    for seed in (0, 1):
+        log_run(client, exp_id, parent, "Pendulum-v1", "none", seed, BASE)
+    return uri, client, exp_id, parent
+
+
+def test_an_import_again_takes_the_newer_record_of_a_run_that_went_on_and_refuses_a_crafted_export(tmp_path):
+    from orchestrator.tracking.portable import ExportError, export_grid, import_exports, read_export
+
+    uri, client, exp_id, _parent = synthetic_grid(tmp_path)
+    run = client.search_runs([exp_id], "tags.seed = '1'")[0]
+    client.set_terminated(run.info.run_id, status="KILLED")  # exported while interrupted ...
+    first = export_grid("synthgrid", tmp_path / "first", tracking_uri=uri)
+    target = f"sqlite:///{tmp_path / 'target.db'}"
+    (done,) = import_exports([first.folder], tracking_uri=target)
+    assert (done.added, done.already, done.replaced) == (3, 0, 0)
+    client.update_run(run.info.run_id, status="FINISHED")  # ... then resumed and finished
+    client.set_terminated(run.info.run_id, status="FINISHED")
+    again = export_grid("synthgrid", tmp_path / "again", tracking_uri=uri)
+    (done,) = import_exports([again.folder], tracking_uri=target)
+    assert (done.added, done.already, done.replaced) == (1, 2, 1), done
+    copies = MlflowClient(target).search_runs([MlflowClient(target).get_experiment_by_name("synthgrid").experiment_id])
+    assert sorted(r.info.status for r in copies if r.data.tags.get(KIND_TAG) == "trial") == ["FINISHED", "FINISHED"]
+    # An export whose run file names another run (a crafted one, its checksums made to match): refused.
+    import hashlib
+
+    crafted = tmp_path / "crafted"
+    import shutil
+
+    shutil.copytree(again.folder, crafted)
+    manifest = json.loads((crafted / "auxrl-export.json").read_text())
+    victim = next(n for n in manifest["files"] if n.startswith("runs/") and n.endswith(".json"))
+    data = json.loads((crafted / victim).read_text())
+    (crafted / victim).write_text(json.dumps({**data, "run_id": "../../etc"}))
+    blob = (crafted / victim).read_bytes()
+    manifest["files"][victim] = {"bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()}
+    (crafted / "auxrl-export.json").write_text(json.dumps(manifest))
+    with pytest.raises(ExportError, match="not an export auxrl wrote"):
+        read_export(crafted)
+
+
+def test_a_shard_split_otherwise_by_another_auxrl_is_refused_before_anything_runs(tmp_path):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(SPEC.replace("STORAGE", str(tmp_path / "ray")))
+    uri = f"sqlite:///{tmp_path / 'store.db'}"
+    client = MlflowClient(uri)
+    exp_id = client.create_experiment("shardgrid")
+    client.create_run(exp_id, tags={KIND_TAG: "grid", SPEC_DIGEST_TAG: load_spec(spec).digest(), SHARD_TAG: "2/3",
+                                    "auxrl.grid": "shardgrid", "auxrl.partition": "0123456789ab"})
+    done = auxrl("submit", str(spec), "--shard", "1/3", "--tracking-uri", uri, "--no-progress", cwd=tmp_path)
+    assert done.returncode == 2 and "split otherwise (partition 0123456789ab" in done.stderr, done.stderr
+    assert not (tmp_path / "ray").exists() and len(client.search_runs([exp_id])) == 1

@@ -25,6 +25,7 @@ from orchestrator.tracking.schema import (
     KIND_TAG,
     NOTE_TAG,
     PARENT_TAG,
+    PARTITION_TAG,
     SHARD_TAG,
     SPEC_DIGEST_TAG,
     TRIAL_KEY_TAG,
@@ -71,6 +72,21 @@ def finished_in_store(tracking_uri: str, experiment: str, digest: str, trials: M
     return {key for key, cfg in trials.items() if (cfg.cell, cfg.seed) in done}
 
 
+def partitions_in_store(tracking_uri: str, experiment: str, digest: str, count: int) -> set[str]:
+    """The splits (``auxrl.partition``) that the store's shards of this grid in ``count`` parts were made with."""
+    client = client_for(tracking_uri)
+    try:
+        found = client.get_experiment_by_name(experiment)
+        if found is None:
+            return set()
+        runs = client.search_runs([found.experiment_id], filter_string=tag_filter(
+            {KIND_TAG: Kind.GRID, SPEC_DIGEST_TAG: digest}), max_results=50_000)
+    except Exception as err:
+        raise store_error(tracking_uri, err) from None
+    return {tags[PARTITION_TAG] for r in runs if PARTITION_TAG in (tags := r.data.tags)
+            and tags.get(SHARD_TAG, "").endswith(f"/{count}")}
+
+
 class GridRecorder:
     """Records a grid in MLflow from the driver: one parent run, one child run per trial key.
 
@@ -88,11 +104,13 @@ class GridRecorder:
     def __init__(self, *, tracking_uri: str, experiment: str, grid_name: str, digest: str,
                  trials: Mapping[str, TrialConfig], spill_path: str | os.PathLike | None = None,
                  tags: Mapping[str, str] | None = None, description: str | None = None, shard: str | None = None,
-                 grid_trials: Iterable[TrialConfig] = ()):
+                 grid_trials: Iterable[TrialConfig] = (), partition: str | None = None):
         self.tags = dict(tags or {})
         """The user's tags (the spec's ``tags:`` and ``--tag``): on the parent and every trial run."""
         self.shard = shard
         """``K/N`` when this is one part of the grid (orchestrator.shards): tagged on the parent and its runs."""
+        self.partition = partition
+        """A shard's split of the grid (orchestrator.shards.fingerprint), tagged on its parent."""
         self.description = description
         self.tracking_uri = tracking_uri
         self.experiment = experiment
@@ -229,21 +247,34 @@ class GridRecorder:
         self._state.clear()
 
     # -- the grid
-    def open_parent(self, *, spec_text: str, resume: bool, wait: float = 60.0) -> str:
+    def open_parent(self, *, spec_text: str, resume: bool, wait: float = 60.0, parent_run_id: str | None = None) -> str:
         """Create the grid's parent run (or, on resume, find the latest one of this grid).
 
         Synchronous: a grid does not start against a store that does not answer (TrackingError).
         """
         try:
-            return self._open_parent(spec_text=spec_text, resume=resume, wait=wait)
+            return self._open_parent(spec_text=spec_text, resume=resume, wait=wait, parent_run_id=parent_run_id)
         except TrackingError:
             raise
         except Exception as err:
             raise store_error(self.tracking_uri, err) from None
 
-    def _open_parent(self, *, spec_text: str, resume: bool, wait: float) -> str:
+    def _parent_if_of_grid(self, run_id: str):
+        """The run ``run_id`` if it is a grid run of this grid (name, digest, shard) in this store; else None."""
+        try:
+            run = self.client.get_run(run_id)
+        except Exception:  # not in this store (it was started against another)
+            return None
+        tags = run.data.tags
+        same = (tags.get(KIND_TAG), tags.get(GRID_TAG), tags.get(SPEC_DIGEST_TAG), tags.get(SHARD_TAG)) == \
+            (Kind.GRID, self.grid_name, self.digest, self.shard)
+        return run if same and run.info.experiment_id == self.experiment_id else None
+
+    def _open_parent(self, *, spec_text: str, resume: bool, wait: float, parent_run_id: str | None) -> str:
         shard = {SHARD_TAG: self.shard} if self.shard else {}
-        if resume:
+        if resume and parent_run_id and (mine := self._parent_if_of_grid(parent_run_id)) is not None:
+            found = [mine]  # the grid run this Tune directory wrote, never a newer one another machine made
+        elif resume:
             found = [run for run in self.client.search_runs(
                 [self.experiment_id],
                 filter_string=tag_filter({KIND_TAG: Kind.GRID, GRID_TAG: self.grid_name, SPEC_DIGEST_TAG: self.digest,
@@ -265,6 +296,7 @@ class GridRecorder:
             run = self.client.create_run(self.experiment_id, run_name=name, tags={
                 **self.tags, KIND_TAG: Kind.GRID, GRID_TAG: self.grid_name, SPEC_DIGEST_TAG: self.digest,
                 TRIALS_TAG: str(len(self.trials)), **shard, **code_commit(),
+                **({PARTITION_TAG: self.partition} if self.partition else {}),
             })
             self.parent_run_id = run.info.run_id
             self.client.log_text(self.parent_run_id, spec_text, "spec.yaml")

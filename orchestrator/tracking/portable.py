@@ -27,12 +27,13 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 import time
 from collections import Counter
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,7 @@ from orchestrator.tracking.schema import (
     PARENT_TAG,
     SHARD_TAG,
     SPEC_DIGEST_TAG,
+    TRIAL_KEY_TAG,
     Kind,
     Status,
     kind_filter,
@@ -71,8 +73,12 @@ TEXT_ARTIFACTS = (SPEC_FILE, SUMMARY_FILE, CONFIG_FILE, CURVE_FILE)
 """The artifacts an export carries (figures and reports are drawn again from the runs)."""
 IMPORTING_TAG = "auxrl.importing"
 """On a run while ``auxrl import`` fills it: a run holding it without ``auxrl.imported_from`` was cut short, and
-the next import deletes it and makes it again."""
+the next import deletes it and makes it again (once ``STALE_IMPORT_S`` have passed: before, another import may
+be filling it, and the next one is refused)."""
+IMPORTING_SINCE_TAG = "auxrl.importing_since"  # when that import made the run (ms since the epoch)
+STALE_IMPORT_S = 600
 METRIC_COLUMNS = ("key", "step", "timestamp", "value")
+_RUN_ID = re.compile(r"[0-9a-f]{8,64}")
 
 
 class ExportError(UserError):
@@ -178,16 +184,14 @@ def export_grid(name: str, folder: str | os.PathLike, *, tracking_uri: str, shar
                           "one; single runs of auxrl run are not a grid)")
     digest = parents[-1].data.tags.get(SPEC_DIGEST_TAG)
     of_grid = [p for p in parents if p.data.tags.get(SPEC_DIGEST_TAG) == digest]
-    chosen = [p for p in of_grid if shard is None or p.data.tags.get(SHARD_TAG) == shard]
+    spec_text = _artifact_text(client, of_grid[-1].info.run_id, SPEC_FILE)
+    if spec_text is None:
+        raise ExportError(f"grid {name!r}'s parent run {of_grid[-1].info.run_id} holds no {SPEC_FILE}")
+    chosen, trials = _of_shard(runs, of_grid, shard, spec_text)
     if not chosen:
         held = sorted({p.data.tags.get(SHARD_TAG) or "the whole grid" for p in of_grid})
         raise ExportError(f"--shard {shard}: grid {name!r} in {redact(tracking_uri)} holds no run of that shard "
                           f"(it holds: {', '.join(held)})")
-    ids = {p.info.run_id for p in chosen}
-    trials = [r for r in runs if r.data.tags.get(KIND_TAG) == Kind.TRIAL and r.data.tags.get(PARENT_TAG) in ids]
-    spec_text = _artifact_text(client, chosen[-1].info.run_id, SPEC_FILE)
-    if spec_text is None:
-        raise ExportError(f"grid {name!r}'s parent run {chosen[-1].info.run_id} holds no {SPEC_FILE}")
     folder.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
     staging.chmod(0o755)  # mkdtemp's 0700 would follow the folder into a repository
@@ -223,6 +227,28 @@ def export_grid(name: str, folder: str | os.PathLike, *, tracking_uri: str, shar
     size = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
     return ExportSummary(folder=folder, grid=name, parents=len(chosen), trials=len(trials), points=points,
                          bytes=size, shards=tuple(manifest["shards"]))
+
+
+def _of_shard(runs: list, of_grid: list, shard: str | None, spec_text: str) -> tuple[list, list]:
+    """The grid runs and trial runs an export holds: all of the grid's; with ``shard``, the trials of that part of
+    the spec (orchestrator.shards), under whichever grid run made them (a part started afresh skips trials that
+    another part or an import finished), and those grid runs."""
+    ids = {p.info.run_id for p in of_grid}
+    trials = [r for r in runs if r.data.tags.get(KIND_TAG) == Kind.TRIAL and r.data.tags.get(PARENT_TAG) in ids]
+    if shard is None:
+        return of_grid, trials
+    from orchestrator.shards import Shard
+    from orchestrator.tracking.readback import grid_spec
+
+    spec = grid_spec(spec_text)
+    if spec is None:  # a spec this process cannot read (a plugin not named): the part's own grid runs' trials
+        chosen = [p for p in of_grid if p.data.tags.get(SHARD_TAG) == shard]
+        mine = {p.info.run_id for p in chosen}
+        return chosen, [r for r in trials if r.data.tags.get(PARENT_TAG) in mine]
+    keys = {cfg.key for cfg in Shard.parse(shard).trials(spec.trials())}
+    trials = [r for r in trials if r.data.tags.get(TRIAL_KEY_TAG) in keys]
+    made = {r.data.tags.get(PARENT_TAG) for r in trials}
+    return [p for p in of_grid if p.data.tags.get(SHARD_TAG) == shard or p.info.run_id in made], trials
 
 
 def _artifact_text(client, run_id: str, path: str) -> str | None:
@@ -298,8 +324,19 @@ def read_export(folder: str | os.PathLike) -> Export:
     export = Export(folder=folder, manifest=manifest)
     for name in sorted(manifest["files"]):
         if name.startswith("runs/") and name.endswith(".json"):
-            data = json.loads((folder / name).read_text())
-            export.runs.append(RunFile(**{k: data[k] for k in RunFile.__dataclass_fields__}))
+            run_id = name.removeprefix("runs/").removesuffix(".json")
+            try:
+                data = json.loads((folder / name).read_text())
+                run = RunFile(**{k: data[k] for k in RunFile.__dataclass_fields__})
+            except (ValueError, KeyError, TypeError) as err:
+                raise ExportError(f"{folder}: {name} is not a run as auxrl export writes one ({type(err).__name__}: "
+                                  f"{str(err)[:80]}); export it again") from None
+            if run.run_id != run_id or not _RUN_ID.fullmatch(run_id) or f"runs/{run_id}.metrics.csv" not in \
+                    manifest["files"]:
+                raise ExportError(f"{folder}: {name} names run {str(run.run_id)[:40]!r} or lacks its listed metrics "
+                                  "file; not an export auxrl wrote")
+            export.runs.append(replace(run, artifacts={k: v for k, v in run.artifacts.items()
+                                                       if k in TEXT_ARTIFACTS and isinstance(v, str)}))
     return export
 
 
@@ -313,7 +350,7 @@ class ImportSummary:
     added: int
     already: int
     replaced: int
-    """Runs a cut-short earlier import had left half-made: deleted and made again."""
+    """Runs made again: left half-made by a cut-short import, or imported copies of runs that went on since."""
 
 
 def import_exports(folders: Sequence[str | os.PathLike], *, tracking_uri: str) -> list[ImportSummary]:
@@ -347,22 +384,34 @@ def _refuse_other_grid(client, export: Export, uri: str) -> None:
 def _import(client, export: Export) -> ImportSummary:
     experiment_id = get_or_create_experiment(client, export.grid)
     present = client.search_runs([experiment_id], max_results=50_000)
-    replaced = 0
-    for run in present:  # an earlier import cut short: its half-made runs go, and are made again below
-        if IMPORTING_TAG in run.data.tags and IMPORTED_FROM_TAG not in run.data.tags:
-            client.delete_run(run.info.run_id)
-            replaced += 1
-    kept = [r for r in present if not (IMPORTING_TAG in r.data.tags and IMPORTED_FROM_TAG not in r.data.tags)]
-    known = {}
+    now, replaced = time.time() * 1000, 0
+    half_made = [r for r in present if IMPORTING_TAG in r.data.tags and IMPORTED_FROM_TAG not in r.data.tags]
+    if fresh := [r for r in half_made if now - _since(r) < STALE_IMPORT_S * 1000]:
+        raise ExportError(f"{export.folder}: another auxrl import is filling runs of {export.grid!r} in this store "
+                          f"({len(fresh)} half-made, the newest {(now - max(map(_since, fresh))) / 1000:.0f} s ago): "
+                          "wait for it to end, then import again")
+    for run in half_made:  # an earlier import cut short: its half-made runs go, and are made again below
+        client.delete_run(run.info.run_id)
+        replaced += 1
+    kept = [r for r in present if r not in half_made]
+    known, copies = {}, {}
     for run in kept:
         known[run.info.run_id] = run.info.run_id
         if origin := run.data.tags.get(IMPORTED_FROM_TAG):
             known.setdefault(origin, run.info.run_id)
+            copies[run.info.run_id] = run
     new_id: dict[str, str] = {}  # the export's run ids -> this store's
     added = already = 0
     order = sorted(export.runs, key=lambda r: (r.kind != Kind.GRID, r.start_time, r.run_id))  # parents first
     for run in order:
         here = known.get(run.origin) or known.get(run.run_id)
+        copy = copies.get(here)
+        if copy is not None and (copy.info.status, copy.info.end_time) != (run.status, run.end_time):
+            # An imported copy of a run that went on since (a shard exported while interrupted, then resumed and
+            # exported again): the newer record replaces it. A native run is never replaced from an export.
+            client.delete_run(here)
+            replaced += 1
+            here = None
         if here is not None:
             new_id[run.run_id] = here
             already += 1
@@ -374,15 +423,21 @@ def _import(client, export: Export) -> ImportSummary:
     return ImportSummary(folder=export.folder, grid=export.grid, added=added, already=already, replaced=replaced)
 
 
+def _since(run) -> float:
+    value = run.data.tags.get(IMPORTING_SINCE_TAG, "")
+    return float(value) if value.isdigit() else 0.0
+
+
 def _create(client, experiment_id: str, export: Export, run: RunFile, new_id: dict[str, str]) -> str:
     from mlflow.entities import Metric, RunTag
 
-    tags = dict(run.tags)
+    tags = {k: v for k, v in run.tags.items() if k not in (IMPORTED_FROM_TAG, IMPORTING_TAG, IMPORTING_SINCE_TAG)}
     if PARENT_TAG in tags:
         tags[PARENT_TAG] = new_id.get(tags[PARENT_TAG], tags[PARENT_TAG])
     tags.pop("mlflow.runName", None)
     created = client.create_run(experiment_id, start_time=run.start_time, run_name=run.name,
-                                tags={**tags, IMPORTING_TAG: run.origin})
+                                tags={**tags, IMPORTING_TAG: run.origin,
+                                      IMPORTING_SINCE_TAG: str(int(time.time() * 1000))})
     run_id = created.info.run_id
     log_params(client, run_id, run.params.items())
     points = [Metric(k, v, t, s) for k, s, t, v in export.metrics(run)]

@@ -46,6 +46,7 @@ GRID_TAG = "auxrl.grid"  # the grid's name, on its parent and its trial runs
 SPEC_DIGEST_TAG = "auxrl.spec_digest"  # the grid spec's digest, on its parent: which runs are one grid
 TRIALS_TAG = "auxrl.trials"  # on a grid's parent: how many trials its spec makes (a shard's parent: that shard's)
 SHARD_TAG = "auxrl.shard"  # "K/N" on a shard's parent and its trial runs (orchestrator.shards): one part of the grid
+PARTITION_TAG = "auxrl.partition"  # on a shard's grid run: orchestrator.shards.fingerprint of the N-part split
 IMPORTED_FROM_TAG = "auxrl.imported_from"  # an imported run: the run id it was exported as (orchestrator.portable)
 FAILED_TRIALS_TAG = "auxrl.failed_trials"  # on a finished grid's parent: how many of its trials failed
 RETRIES_TAG = "auxrl.retries"  # a trial Tune retried from its checkpoint: how many times
