@@ -272,10 +272,11 @@ class GridRecorder:
 
     def _open_parent(self, *, spec_text: str, resume: bool, wait: float, parent_run_id: str | None) -> str:
         shard = {SHARD_TAG: self.shard} if self.shard else {}
-        if resume and parent_run_id and (mine := self._parent_if_of_grid(parent_run_id)) is not None:
-            found = [mine]  # the grid run this Tune directory wrote, never a newer one another machine made
-        elif resume:
-            found = [run for run in self.client.search_runs(
+        if resume:
+            # The grid run this Tune directory wrote (GridState), never a newer one another machine made; a state
+            # of before it recorded one: the newest of this grid (and shard).
+            mine = self._parent_if_of_grid(parent_run_id) if parent_run_id else None
+            found = [mine] if mine is not None else [run for run in self.client.search_runs(
                 [self.experiment_id],
                 filter_string=tag_filter({KIND_TAG: Kind.GRID, GRID_TAG: self.grid_name, SPEC_DIGEST_TAG: self.digest,
                                           **shard}),
