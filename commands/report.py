@@ -41,7 +41,7 @@ def curves_record(args: argparse.Namespace, name: str, held: contextlib.ExitStac
     """The record ``--curves`` reads: export folders imported into a store of their own (a temporary SQLite
     file, gone with the command: every rule of counting and reading applies as to the grid's own store), or one
     report directory's curves.csv."""
-    from orchestrator.tracking.portable import imported_store, is_export
+    from orchestrator.tracking.portable import as_exported, imported_store, is_export
 
     folders = [Path(f) for f in args.curves]
     exports = [f for f in folders if is_export(f)]
@@ -60,7 +60,7 @@ def curves_record(args: argparse.Namespace, name: str, held: contextlib.ExitStac
             raise UsageError(f"--curves: the exports hold grid {', '.join(sorted(grids))}, not {name!r}")
         uri = imported_store(exports, held.enter_context(tempfile.TemporaryDirectory(prefix="auxrl-curves-")))
         args.no_attach = True  # the store is this command's own
-        return load_experiment(name, tracking_uri=uri, all_runs=args.all_runs)
+        return as_exported(load_experiment(name, tracking_uri=uri, all_runs=args.all_runs), uri)
     if len(folders) > 1:
         raise UsageError("--curves: several folders must be exports (auxrl export); a report directory is read alone")
     from dashboards.raw_curves import CurvesError, read_record

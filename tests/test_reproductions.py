@@ -51,12 +51,12 @@ def record_of(directory: Path, tmp_path: Path):
     exports = exports_of(directory)
     if not exports:
         return read_record(directory)
-    from orchestrator.tracking.portable import imported_store, read_export
+    from orchestrator.tracking.portable import as_exported, imported_store, read_export
 
     store = tmp_path / "store"
     store.mkdir(exist_ok=True)
     uri = imported_store(exports, store)
-    return load_experiment(read_export(exports[0]).grid, tracking_uri=uri)
+    return as_exported(load_experiment(read_export(exports[0]).grid, tracking_uri=uri), uri)
 
 
 def recomputed(directory: Path, tmp_path: Path) -> list[str]:

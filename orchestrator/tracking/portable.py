@@ -470,3 +470,15 @@ def imported_store(folders: Iterable[str | os.PathLike], directory: str | os.Pat
     import_exports(list(folders), tracking_uri=uri)
     return uri
 
+
+def as_exported(record, uri: str):
+    """An experiment record read from an ``imported_store`` with each run under the id it was recorded with (its
+    ``auxrl.imported_from``), not the temporary store's: a report drawn from exports names the runs as the store
+    that made them does."""
+    client = client_for(uri)
+    origin = {r.info.run_id: r.data.tags.get(IMPORTED_FROM_TAG, r.info.run_id) for r in client.search_runs(
+        [client.get_experiment_by_name(record.experiment).experiment_id], max_results=50_000)}
+    runs = [replace(r, run_id=origin.get(r.run_id, r.run_id),
+                    parent_run_id=origin.get(r.parent_run_id, r.parent_run_id)) for r in record.runs]
+    return replace(record, runs=runs, parent_run_id=None)
+
