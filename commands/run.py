@@ -78,6 +78,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from None
     except Exception as err:  # the env cannot be built: said the same way as below
         raise UsageError(f"cannot build the trial: {err}") from None
+    try:  # a device this machine lacks: said before the store is made
+        from workers.device import resolve_device
+
+        resolve_device(cfg.device)
+    except RuntimeError as err:
+        raise UsageError(f"cannot build the trial: {err}") from None
     check_store(uri)  # before the trial's networks are built; after every check that needs no store
     try:
         trial = Trial(cfg)

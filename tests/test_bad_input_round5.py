@@ -134,3 +134,13 @@ def test_a_batch_larger_than_the_buffer_is_refused_naming_both(tmp_path):
                  f"sqlite:///{tmp_path / 's.db'}", cwd=tmp_path)
     assert done.returncode == 2 and "batch_size 512 is larger than buffer_size 100" in done.stderr, done.stderr
     assert not (tmp_path / "s.db").exists()
+
+
+def test_a_cuda_device_on_a_machine_without_one_is_refused_before_the_store_is_made(tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    done = auxrl("run", *SMALL, "--device", "cuda", "--tracking-uri", f"sqlite:///{tmp_path / 's.db'}", cwd=tmp_path)
+    assert done.returncode == 2 and "CUDA is not available" in done.stderr, done.stderr
+    assert not (tmp_path / "s.db").exists()
