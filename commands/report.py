@@ -41,7 +41,8 @@ def curves_record(args: argparse.Namespace, name: str, held: contextlib.ExitStac
     """The record ``--curves`` reads: export folders imported into a store of their own (a temporary SQLite
     file, gone with the command: every rule of counting and reading applies as to the grid's own store), or one
     report directory's curves.csv."""
-    from orchestrator.tracking.portable import as_exported, imported_store, is_export
+    from orchestrator.tracking.imports import as_exported, imported_store
+    from orchestrator.tracking.portable import is_export
 
     folders = [Path(f) for f in args.curves]
     exports = [f for f in folders if is_export(f)]

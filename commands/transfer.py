@@ -25,7 +25,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from orchestrator.tracking.portable import import_exports
+    from orchestrator.tracking.imports import import_exports
     from orchestrator.tracking.store import resolve_tracking_uri
 
     uri = resolve_tracking_uri(args.tracking_uri)

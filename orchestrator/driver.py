@@ -39,7 +39,8 @@ from orchestrator.planning import (
 from orchestrator.ray_runtime import init_ray
 from orchestrator.shards import Shard, check_shard_resume, fingerprint, tune_name
 from orchestrator.spec import GridSpec
-from orchestrator.tracking.grid import GridRecorder, finished_in_store, partitions_in_store
+from orchestrator.tracking.counting import finished_in_store, partitions_in_store
+from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.schema import Status
 from orchestrator.tracking.store import check_store, is_server, limit_http_retries, resolve_tracking_uri
 from orchestrator.tracking.views import runs_url, view_url

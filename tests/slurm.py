@@ -32,6 +32,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import pytest
+
 BINARIES = ("munged", "slurmctld", "slurmd", "sbatch", "squeue", "sinfo", "scontrol", "scancel")
 INSTALL = "apt-get install -y slurm-wlm munge"
 
@@ -186,3 +188,13 @@ def slurm_cluster(root: Path) -> Iterator[Cluster]:
         for log in logs:
             log.close()
         shutil.rmtree(sockdir, ignore_errors=True)
+
+
+@pytest.fixture(name="cluster")
+def slurm_fixture(tmp_path):
+    """A started single-node Slurm for one test, skipped (with the reason) where it cannot start."""
+    try:
+        with slurm_cluster(tmp_path / "slurm") as started:
+            yield started
+    except NoSlurm as err:
+        pytest.skip(f"no Slurm here: {err}")

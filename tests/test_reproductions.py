@@ -51,7 +51,8 @@ def record_of(directory: Path, tmp_path: Path):
     exports = exports_of(directory)
     if not exports:
         return read_record(directory)
-    from orchestrator.tracking.portable import as_exported, imported_store, read_export
+    from orchestrator.tracking.imports import as_exported, imported_store
+    from orchestrator.tracking.portable import read_export
 
     store = tmp_path / "store"
     store.mkdir(exist_ok=True)

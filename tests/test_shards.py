@@ -328,7 +328,8 @@ def synthetic_grid(tmp_path: Path, name: str = "synthgrid"):
 
 
 def test_an_import_again_takes_the_newer_record_of_a_run_that_went_on_and_refuses_a_crafted_export(tmp_path):
-    from orchestrator.tracking.portable import ExportError, export_grid, import_exports, read_export
+    from orchestrator.tracking.imports import import_exports
+    from orchestrator.tracking.portable import ExportError, export_grid, read_export
 
     uri, client, exp_id, _parent = synthetic_grid(tmp_path)
     run = client.search_runs([exp_id], "tags.seed = '1'")[0]

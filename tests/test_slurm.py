@@ -23,7 +23,7 @@ from mlflow.tracking import MlflowClient
 from orchestrator.spec import load_spec
 from orchestrator.tracking.schema import KIND_TAG, SHARD_TAG, SPEC_DIGEST_TAG, TRIAL_KEY_TAG, Kind
 from tests.servers import MlflowServer
-from tests.slurm import Cluster, NoSlurm, slurm_cluster
+from tests.slurm import Cluster, slurm_fixture  # noqa: F401 (the fixture "cluster")
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "examples" / "slurm" / "auxrl-shards.sbatch"
@@ -36,15 +36,6 @@ resources: {{cpu: 1, gpu: 0}}
 execution: {{max_concurrent: 1, max_failures: 1}}
 """
 SHARDS = 3
-
-
-@pytest.fixture
-def cluster(tmp_path):
-    try:
-        with slurm_cluster(tmp_path / "slurm") as started:
-            yield started
-    except NoSlurm as err:
-        pytest.skip(f"no Slurm here: {err}")
 
 
 def trial_runs(client: MlflowClient, experiment_id: str) -> list:

@@ -4,18 +4,7 @@ reason, where Slurm cannot start (slurm-wlm or munge not installed, not root).""
 
 from __future__ import annotations
 
-import pytest
-
-from tests.slurm import NoSlurm, slurm_cluster
-
-
-@pytest.fixture
-def cluster(tmp_path):
-    try:
-        with slurm_cluster(tmp_path / "slurm") as started:
-            yield started
-    except NoSlurm as err:
-        pytest.skip(f"no Slurm here: {err}")
+from tests.slurm import slurm_fixture  # noqa: F401 (the fixture "cluster")
 
 
 def test_a_job_array_runs_each_task_once_with_its_own_index(cluster, tmp_path):

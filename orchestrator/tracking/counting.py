@@ -20,12 +20,24 @@ or ends (``TrialCounts``), ``auxrl run`` and ``auxrl ui`` with a pass over the e
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from orchestrator.tracking.schema import COUNTED_TAG, PARENT_TAG, SPEC_DIGEST_TAG, Kind, Status, is_kind
-from workers.config import CellKey
+from orchestrator.tracking.schema import (
+    COUNTED_TAG,
+    KIND_TAG,
+    PARENT_TAG,
+    PARTITION_TAG,
+    SHARD_TAG,
+    SPEC_DIGEST_TAG,
+    Kind,
+    Status,
+    is_kind,
+    tag_filter,
+)
+from orchestrator.tracking.store import client_for, store_error
+from workers.config import CellKey, TrialConfig
 
 ALL_RUNS_FLAG = "--all-runs"
 
@@ -177,3 +189,33 @@ class TrialCounts:
             writes += [(run_id, value) for run_id, value in ((before, "false"), (after, "true"))
                        if run_id is not None and run_id != marker.run_id]
         return writes
+
+
+# --- what the store holds of a grid, asked before a shard starts (orchestrator.driver) -------------------
+
+
+def finished_in_store(tracking_uri: str, experiment: str, digest: str, trials: Mapping[str, TrialConfig]) -> set[str]:
+    """Keys of ``trials`` that already have a FINISHED run in the store under a grid run of spec digest ``digest``
+    (another shard's, an import's, an earlier run's); nothing is created to find out."""
+    client = client_for(tracking_uri)
+    try:
+        found = client.get_experiment_by_name(experiment)
+        done = set() if found is None else finished_trials(client, found.experiment_id, digest)
+    except Exception as err:
+        raise store_error(tracking_uri, err) from None
+    return {key for key, cfg in trials.items() if (cfg.cell, cfg.seed) in done}
+
+
+def partitions_in_store(tracking_uri: str, experiment: str, digest: str, count: int) -> set[str]:
+    """The splits (``auxrl.partition``) that the store's shards of this grid in ``count`` parts were made with."""
+    client = client_for(tracking_uri)
+    try:
+        found = client.get_experiment_by_name(experiment)
+        if found is None:
+            return set()
+        runs = client.search_runs([found.experiment_id], filter_string=tag_filter(
+            {KIND_TAG: Kind.GRID, SPEC_DIGEST_TAG: digest}), max_results=50_000)
+    except Exception as err:
+        raise store_error(tracking_uri, err) from None
+    return {tags[PARTITION_TAG] for r in runs if PARTITION_TAG in (tags := r.data.tags)
+            and tags.get(SHARD_TAG, "").endswith(f"/{count}")}

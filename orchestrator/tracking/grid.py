@@ -13,7 +13,7 @@ from mlflow.tracking import MlflowClient
 
 from orchestrator.run_flags import SOURCE_LINE, SOURCE_RUN, run_config_yaml
 from orchestrator.scoring import RunData, group_of, score_runs
-from orchestrator.tracking.counting import Marker, TrialCounts, finished_trials, recount_experiment
+from orchestrator.tracking.counting import Marker, TrialCounts, recount_experiment
 from orchestrator.tracking.grid_summary import SUMMARY_FILE, SummaryRow, score_batch, summary_csv, summary_row
 from orchestrator.tracking.outbox import Outbox, Write, made_before, metric, send_write
 from orchestrator.tracking.schema import (
@@ -58,33 +58,6 @@ from workers.config import TrialConfig
 # How ``auxrl status`` counts a trial by its run's status (a diverged one is "diverged", one with no run "pending").
 COUNTED_AS = {Status.FINISHED: "finished", Status.RUNNING: "running", Status.SCHEDULED: "running",
               Status.FAILED: "failed", Status.KILLED: "failed"}
-
-
-def finished_in_store(tracking_uri: str, experiment: str, digest: str, trials: Mapping[str, TrialConfig]) -> set[str]:
-    """Keys of ``trials`` that already have a FINISHED run in the store under a grid run of spec digest ``digest``
-    (another shard's, an import's, an earlier run's); nothing is created to find out."""
-    client = client_for(tracking_uri)
-    try:
-        found = client.get_experiment_by_name(experiment)
-        done = set() if found is None else finished_trials(client, found.experiment_id, digest)
-    except Exception as err:
-        raise store_error(tracking_uri, err) from None
-    return {key for key, cfg in trials.items() if (cfg.cell, cfg.seed) in done}
-
-
-def partitions_in_store(tracking_uri: str, experiment: str, digest: str, count: int) -> set[str]:
-    """The splits (``auxrl.partition``) that the store's shards of this grid in ``count`` parts were made with."""
-    client = client_for(tracking_uri)
-    try:
-        found = client.get_experiment_by_name(experiment)
-        if found is None:
-            return set()
-        runs = client.search_runs([found.experiment_id], filter_string=tag_filter(
-            {KIND_TAG: Kind.GRID, SPEC_DIGEST_TAG: digest}), max_results=50_000)
-    except Exception as err:
-        raise store_error(tracking_uri, err) from None
-    return {tags[PARTITION_TAG] for r in runs if PARTITION_TAG in (tags := r.data.tags)
-            and tags.get(SHARD_TAG, "").endswith(f"/{count}")}
 
 
 class GridRecorder:
