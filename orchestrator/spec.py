@@ -405,9 +405,11 @@ def check_envs_build(spec: GridSpec) -> None:
         if env_id in her_envs and not info.goal_env:
             raise SpecError(f"grid.her: {env_id} has no goals; HER needs a goal env (dict observation with "
                             "achieved_goal/desired_goal, e.g. FetchSlideDense-v4)")
-        for cfg in {(t.aux, t.ofenet.predict_goals): t for t in trials if t.env == env_id and t.uses_ofenet}.values():
+        probes = {(t.aux, t.ofenet.predict_goals, t.batch): t for t in trials if t.env == env_id and t.uses_ofenet}
+        for cfg in probes.values():
             try:
-                check_objective(parse_objective(cfg.aux), info.obs_dim, info.act_dim, cfg.target_dim(info))
+                check_objective(parse_objective(cfg.aux), info.obs_dim, info.act_dim, cfg.target_dim(info),
+                                batch_size=cfg.batch)
             except ValueError as err:
                 raise SpecError(f"grid.aux: {cfg.aux} on {env_id}: {err}") from None
 

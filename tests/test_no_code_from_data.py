@@ -33,7 +33,9 @@ def strangers(tmp_path):
     both modules present in the working directory, each marking a file when imported."""
     marks = tmp_path / "marks"
     marks.mkdir()
-    (tmp_path / "evilplug.py").write_text(MARK.format(name="evilplug"))
+    (tmp_path / "evilplug.py").write_text(MARK.format(name="evilplug") + "from workers.auxiliary import AuxTask, "
+                                          "register_task\nregister_task(AuxTask('evil', 'a mark', width=lambda d: 1, "
+                                          "target=lambda b, d: b.rew[:, None]))\n")
     (tmp_path / "evilenv.py").write_text(MARK.format(name="evilenv"))
     uri, client, exp_id, parent = new_grid(tmp_path, "strangers", SPEC)
     client.set_tag(parent, "auxrl.spec_digest", "feedbeef")

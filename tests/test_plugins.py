@@ -239,7 +239,7 @@ def test_a_plugin_that_cannot_be_used_is_refused_in_one_line_before_anything_run
     ("d", "b.next_obs[:, :1]", "its target has shape (8, 1) for a batch of 8, not (8, 3)"),
     ("1", "b.rew", "its target has shape (8,) for a batch of 8, not (8, 1)"),
     ("1", "b.rew[:, None] / 0 * 0", "its target holds NaN or infinite values"),
-    ("1", "b.extras['next_obs_9']", "its target failed on a sampled batch: KeyError: 'next_obs_9'"),
+    ("1", "b.extras['next_obs_9']", "its target failed on a sampled batch of 8: KeyError: 'next_obs_9'"),
 ])
 def test_a_plugin_task_with_a_bad_target_is_refused_naming_it_before_any_trial(
         tmp_path, monkeypatch, capsys, fresh_registry, width, target, message):

@@ -130,3 +130,18 @@ def test_a_curves_file_of_another_format_is_refused_in_one_line(tmp_path):
         read_record(tmp_path)
     with pytest.raises(CurvesError, match=r"no curves\.csv"):
         read_record(tmp_path / "elsewhere")
+
+
+def test_every_file_of_a_committed_export_is_in_the_repository():
+    """A clean clone holds what an export's manifest lists: no ignore rule hides part of it (a `runs/` rule once
+    kept every run file of the Pendulum exports out of the commit, and only CI's clean clone found it)."""
+    import json
+    import subprocess
+
+    root = REPRODUCTIONS.parents[1]
+    listed = [str((part / name).relative_to(root)) for directory in committed() for part in exports_of(directory)
+              for name in [*json.loads((part / "auxrl-export.json").read_text())["files"], "auxrl-export.json"]]
+    if not listed or not (root / ".git").exists():
+        pytest.skip("no committed export, or not a git checkout")
+    ignored = subprocess.run(["git", "check-ignore", "--no-index", *listed], cwd=root, capture_output=True, text=True)
+    assert ignored.stdout.split() == [], "ignored by .gitignore, so never committed"

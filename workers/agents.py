@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 from pydantic import BaseModel, PrivateAttr, ValidationError, model_serializer, model_validator
 
 from workers.registry import check_new_name, origin
-from workers.strict import StrictModel
+from workers.strict import StrictModel, loosened
 
 if TYPE_CHECKING:  # the registry imports no torch: a spec is read without it (workers/hyperparams.py)
     import numpy as np
@@ -122,6 +122,9 @@ def register_agent(name: str, cls: type | str, config: type[BaseModel], *, style
     if not (isinstance(config, type) and issubclass(config, StrictModel)):
         raise ValueError(f"cannot register agent {name!r}: its config must be a workers.strict.StrictModel subclass "
                          "(no unknown key, finite numbers)")
+    if loose := loosened(config):
+        raise ValueError(f"cannot register agent {name!r}: its config loosens auxrl's rules for every config (no "
+                         f"unknown key, frozen, finite numbers): {', '.join(loose)}; remove that model_config")
     if priced_as is not None and priced_as not in AGENTS:
         raise ValueError(f"cannot register agent {name!r}: priced_as {priced_as!r} is not a registered agent")
     AGENTS[name] = AgentKind(name, cls, config, style or AgentStyle(), dict(presets or {}), priced_as, always_dumped,

@@ -252,25 +252,36 @@ def probe_batch(obs_dim: int, act_dim: int, size: int, needs: tuple[Need, ...] =
     return buffer.sample(size)
 
 
-def check_objective(objective: Objective, obs_dim: int, act_dim: int, target_dim: int, where: str = "") -> None:
-    """Each part's target computed on a probe batch (``probe_batch``, with what the parts need): a tensor of
-    shape (batch, width) holding finite numbers, else a ValueError naming the task and the plugin that
-    registered it. Run before any trial trains."""
+def check_objective(objective: Objective, obs_dim: int, act_dim: int, target_dim: int, where: str = "",
+                    batch_size: int = PROBE_BATCH, device: torch.device | str = "cpu") -> None:
+    """Each part's target computed on probe batches (``probe_batch``, with what the parts need) of the trial's
+    own batch size and of another (so a size written into the target cannot pass), on the trial's device: a
+    floating tensor of the batch's dtype and device, of shape (batch, width), holding finite numbers; else a
+    ValueError naming the task and the plugin that registered it. Run before any trial trains."""
     import torch
 
-    batch = probe_batch(obs_dim, act_dim, PROBE_BATCH, objective.needs)
+    sizes = sorted({batch_size, PROBE_BATCH if batch_size != PROBE_BATCH else PROBE_BATCH + 1})
+    batches = [probe_batch(obs_dim, act_dim, size, objective.needs, device=device) for size in sizes]
     for task, _ in objective.parts:
         who = f"auxiliary task {task.name}" + ("" if task.origin == BUILT_IN else f" (plugin {task.origin})")
-        try:
-            target, width = task.target(batch, target_dim), task.width(target_dim)
-        except Exception as err:
-            raise ValueError(f"{where}{who}: its target failed on a sampled batch: {type(err).__name__}: "
-                             f"{(str(err).splitlines() or [''])[0][:200]}") from None
-        if not isinstance(target, torch.Tensor):
-            raise ValueError(f"{where}{who}: its target is a {type(target).__name__}, not a torch tensor")
-        if tuple(target.shape) != (PROBE_BATCH, width):
-            raise ValueError(f"{where}{who}: its target has shape {tuple(target.shape)} for a batch of "
-                             f"{PROBE_BATCH}, not ({PROBE_BATCH}, {width}) (batch, its width({target_dim}))")
-        if not torch.isfinite(target).all():
-            raise ValueError(f"{where}{who}: its target holds NaN or infinite values on a batch of finite "
-                             "transitions")
+        for size, batch in zip(sizes, batches, strict=True):
+            try:
+                target, width = task.target(batch, target_dim), task.width(target_dim)
+            except Exception as err:
+                raise ValueError(f"{where}{who}: its target failed on a sampled batch of {size}: "
+                                 f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]}") from None
+            if not isinstance(target, torch.Tensor):
+                raise ValueError(f"{where}{who}: its target is a {type(target).__name__}, not a torch tensor")
+            if tuple(target.shape) != (size, width):
+                raise ValueError(f"{where}{who}: its target has shape {tuple(target.shape)} for a batch of "
+                                 f"{size}, not ({size}, {width}) (batch, its width({target_dim}))")
+            if target.dtype != batch.obs.dtype:
+                raise ValueError(f"{where}{who}: its target is {str(target.dtype).removeprefix('torch.')}, not "
+                                 f"the batch's {str(batch.obs.dtype).removeprefix('torch.')} (compute it from the "
+                                 "batch's tensors, or .to(batch.obs.dtype))")
+            if target.device != batch.obs.device:
+                raise ValueError(f"{where}{who}: its target is on {target.device}, not the batch's device "
+                                 f"{batch.obs.device} (compute it from the batch's tensors)")
+            if not torch.isfinite(target).all():
+                raise ValueError(f"{where}{who}: its target holds NaN or infinite values on a batch of finite "
+                                 "transitions")

@@ -6,6 +6,9 @@ A module is looked up on ``sys.path`` and in the current directory (``--plugin e
 the repository's root). A plugin that is missing, fails to import or registers a taken name is a
 ``PluginError`` naming the module and the reason in one line.
 
+A plugin is first imported in a process of its own, with a time limit (``AUXRL_PLUGIN_TIMEOUT``, seconds): one
+that hangs, ends the process (``sys.exit``, ``os._exit``) or registers nothing is refused before auxrl imports it.
+
 No code runs from data: while auxrl reads what someone else may have written (a store's runs and specs, a
 tag, an export, a report folder: ``reading_data()``), a module that data names is never imported. Only the
 plugins the user names (``--plugin``, or a spec or config file they run) are imported; the data's others
@@ -19,7 +22,9 @@ import contextvars
 import hashlib
 import importlib
 import importlib.util
+import json
 import os
+import subprocess
 import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -85,9 +90,6 @@ def load_plugins(modules: Iterable[str]) -> list[Plugin]:
 
 
 def _load(module: str) -> Plugin:
-    from workers.agents import AGENTS
-    from workers.auxiliary import TASKS
-
     if not isinstance(module, str) or not all(part.isidentifier() for part in module.split(".")):
         raise PluginError(f"plugin {module!r}: not a module name (dotted Python identifiers, e.g. mylab.tasks)")
     if module.endswith(".py"):  # import_module("evil.py") would run evil.py, then fail to find its submodule py
@@ -96,6 +98,29 @@ def _load(module: str) -> Plugin:
     here = os.getcwd()
     if here not in sys.path:
         sys.path.append(here)
+    if module not in sys.modules and module not in os.environ.get(PROBED, "").split():
+        _probe(module)
+    imported, tasks, agents = _import(module)
+    if not tasks and not agents:
+        raise PluginError(_registers_nothing(module))
+    source = _source(module)
+    plugin = Plugin(module, _version(imported, source), source, tasks, agents)
+    LOADED[module] = plugin
+    os.environ[PROBED] = " ".join(dict.fromkeys([*os.environ.get(PROBED, "").split(), module]))
+    return plugin
+
+
+PROBED = "AUXRL_PLUGINS_PROBED"
+"""Modules a process above this one imported in a probe already (processes it starts, Ray's workers among
+them, inherit it and do not probe again)."""
+PROBE_MARK = "auxrl-plugin-probe "
+
+
+def _import(module: str):
+    """Import ``module`` here: the module and the task and agent names it registered, else a PluginError."""
+    from workers.agents import AGENTS
+    from workers.auxiliary import TASKS
+
     tasks, agents = set(TASKS), set(AGENTS)
     try:
         with importing(module):
@@ -103,15 +128,63 @@ def _load(module: str) -> Plugin:
     except ModuleNotFoundError as err:
         if err.name and (module == err.name or module.startswith(err.name + ".")):
             raise PluginError(f"plugin {module}: no such module on the Python path or in the current directory "
-                              f"({here}); install it, or run from the folder that holds it") from None
+                              f"({os.getcwd()}); install it, or run from the folder that holds it") from None
         raise PluginError(f"plugin {module}: failed to import: {_first_line(err)}") from None
+    except SystemExit as err:
+        raise PluginError(f"plugin {module}: its import called sys.exit({err.code!r}); a plugin's import may only "
+                          "define and register") from None
     except Exception as err:  # a plugin's own error, e.g. a name registered twice: one line, naming it
         raise PluginError(f"plugin {module}: failed to import: {_first_line(err)}") from None
+    def mine(registry, before):  # new here, or registered by this module in an import before (a test's, say)
+        return tuple(n for n, entry in registry.items() if n not in before or getattr(entry, "origin", "") == module)
+
+    return imported, mine(TASKS, tasks), mine(AGENTS, agents)
+
+
+def _probe(module: str) -> None:
+    """Import ``module`` in a Python process of its own first: a PluginError where it does not return in time,
+    ends that process, or fails (its own line). What it registers is then checked by the import here."""
+    limit = float(os.environ.get("AUXRL_PLUGIN_TIMEOUT") or 120)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p), PROBED: module}
+    try:
+        done = subprocess.run([sys.executable, "-c", f"from workers.plugins import probe_main; probe_main({module!r})"],
+                              env=env, capture_output=True, text=True, timeout=limit, stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired:
+        raise PluginError(f"plugin {module}: its import did not return within {limit:g} s (does it wait on the "
+                          "network, a lock or input?); fix it, or raise AUXRL_PLUGIN_TIMEOUT (seconds)") from None
+    marks = [line[len(PROBE_MARK):] for line in done.stdout.splitlines() if line.startswith(PROBE_MARK)]
+    if not marks:
+        raise PluginError(f"plugin {module}: its import ended the Python process (exit code {done.returncode}: "
+                          "sys.exit or os._exit at import?); a plugin's import may only define and register")
+    problem = json.loads(marks[-1]).get("error")
+    if problem:
+        raise PluginError(problem)
+
+
+def probe_main(module: str) -> None:
+    """The probe's process (``_probe``): import ``module``, print what came of it on one marked line."""
+    try:
+        _import(module)
+        result = {}
+    except PluginError as err:
+        result = {"error": str(err)}
+    print(PROBE_MARK + json.dumps(result), flush=True)
+
+
+def _registers_nothing(module: str) -> str:
+    """Why a module that registered nothing is refused, naming the submodules that would register, if any."""
+    found = []
     source = _source(module)
-    plugin = Plugin(module, _version(imported, source), source, tuple(n for n in TASKS if n not in tasks),
-                    tuple(n for n in AGENTS if n not in agents))
-    LOADED[module] = plugin
-    return plugin
+    if source.is_dir():
+        for file in sorted(source.rglob("*.py")):
+            if "register_task" in (text := file.read_text(errors="replace")) or "register_agent" in text:
+                parts = file.relative_to(source.parent).with_suffix("").parts
+                found.append(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
+    hint = (f"; {', '.join(found[:3])} registers: name {'it' if len(found) == 1 else 'one of them'} instead, or "
+            "import it in the package's __init__" if found else
+            " (a module of the standard library or an unrelated package?); a plugin calls "
+            "workers.auxiliary.register_task or workers.agents.register_agent when imported")
+    return f"plugin {module}: imported, but it registered no auxiliary task and no agent{hint}"
 
 
 def _first_line(err: BaseException) -> str:

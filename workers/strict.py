@@ -54,6 +54,31 @@ class StrictModel(BaseModel):
         return value
 
 
+RULES = {"extra": "forbid", "frozen": True, "allow_inf_nan": False}
+"""StrictModel's config, which no subclass may loosen."""
+
+
+def loosened(model: type[BaseModel]) -> list[str]:
+    """Where ``model`` or a model in its fields loosens StrictModel's rules (``extra='allow'``, say, or
+    ``allow_inf_nan=True``): ``'Model.key=value'`` per loosened rule, or the model that is not a StrictModel."""
+    found, seen, stack = [], set(), [model]
+    while stack:
+        current = stack.pop()
+        if current in seen:
+            continue
+        seen.add(current)
+        if not issubclass(current, StrictModel):
+            found.append(f"{current.__name__} (not a StrictModel)")
+            continue
+        found += [f"{current.__name__}.{key}={current.model_config.get(key)!r}" for key, want in RULES.items()
+                  if current.model_config.get(key) != want]
+        if current._no_boolean_numbers.__func__ is not StrictModel._no_boolean_numbers.__func__:
+            found.append(f"{current.__name__}._no_boolean_numbers (overridden)")
+        for field in current.model_fields.values():
+            stack += _models_in(field.annotation)
+    return found
+
+
 def _models_in(annotation: Any) -> list[type[BaseModel]]:
     """The models a field's annotation holds (through Optional, unions, lists, tuples and dict values)."""
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):

@@ -73,7 +73,8 @@ class Trial(TrialCheckpoints):
         if cfg.uses_ofenet:
             objective = parse_objective(cfg.aux)
             try:
-                check_objective(objective, info.obs_dim, info.act_dim, self.target_dim)
+                check_objective(objective, info.obs_dim, info.act_dim, self.target_dim, batch_size=cfg.batch,
+                                device=self.device)
             except ValueError:
                 self.env.close()
                 raise
