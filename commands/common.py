@@ -61,12 +61,40 @@ def stop_on_signals() -> None:
         signal.signal(sig, stop)
 
 
+class _Invalid:
+    """A flag's value that did not parse (its reason is kept by the parser, which says every one at the end)."""
+
+
 class Parser(argparse.ArgumentParser):
     """argparse's parser, but a wrong flag or value is one line and a pointer to --help (argparse prints the
-    whole usage first: 30 lines for ``auxrl run``). Its subcommands' parsers are of this class too."""
+    whole usage first: 30 lines for ``auxrl run``), and every wrong value is named in it, not only the first
+    (argparse stops at the first). Its subcommands' parsers are of this class too."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        self._invalid: list[str] = []
+        parsed = super().parse_known_args(args, namespace)
+        if self._invalid:
+            self.error("")
+        return parsed
+
+    def _get_value(self, action, arg_string):
+        try:
+            return super()._get_value(action, arg_string)
+        except argparse.ArgumentError as err:
+            getattr(self, "_invalid", []).append(str(err))
+            return _Invalid()
+
+    def _check_value(self, action, value):
+        if isinstance(value, _Invalid):
+            return
+        try:
+            super()._check_value(action, value)
+        except argparse.ArgumentError as err:
+            getattr(self, "_invalid", []).append(str(err))
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+        said = list(dict.fromkeys([*getattr(self, "_invalid", []), *([message] if message else [])]))
+        self.exit(2, f"{self.prog}: error: {'; '.join(said)} (see `{self.prog} --help`)\n")
 
 
 class HelpFormatter(argparse.HelpFormatter):

@@ -19,7 +19,7 @@ from dashboards.analysis import MIN_INTERVAL_SEEDS, Cell, result_curve, score_ce
 from orchestrator.tracking.readback import ExperimentRecord
 from workers.auxiliary import color
 from workers.auxiliary import order as order_tasks
-from workers.config import CellKey
+from workers.records import CellKey, her_text
 
 LINESTYLES = ("-", "--", ":", "-.")  # one per grid, in the order given
 
@@ -65,7 +65,7 @@ def compare(records: Sequence[ExperimentRecord], *, reps: int = 2000) -> Compari
     only = {name: [k for k in by_key if k not in shared] for name, by_key in zip(names, cells, strict=True)}
     rows = []
     for key in shared:
-        row: dict = {"env": key.env, "algo": key.algo, "her": str(key.her).lower(), "aux": key.aux}
+        row: dict = {"env": key.env, "algo": key.algo, "her": her_text(key.her), "aux": key.aux}
         norms = []
         for name, by_key in zip(names, cells, strict=True):
             cell: Cell = by_key[key]

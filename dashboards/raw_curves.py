@@ -21,6 +21,7 @@ from pathlib import Path
 from orchestrator.tracking.readback import ExperimentRecord, RunRecord, expected_counts
 from orchestrator.tracking.schema import MACHINE_PARAMS, MACHINE_TAGS, Status
 from workers.metrics import Curve
+from workers.records import her_of, seed_of
 
 CURVES_FILE, SPEC_FILE = "curves.csv", "spec.yaml"
 CURVES_FORMAT = 1
@@ -78,7 +79,7 @@ def read_runs(path: Path) -> list[RunRecord]:
         total = int(head["total_steps"])
         done = total if head["status"] == Status.FINISHED else (steps[-1] if steps else 0)
         runs.append(RunRecord(run_id=run_id, env=head["env"], algo=head["algo"], aux=head["aux"],
-                              seed=int(head["seed"]), her=head["her"] == "true", status=head["status"],
+                              seed=seed_of(head["seed"]), her=her_of(head["her"]), status=head["status"],
                               total_steps=total, metric=head["metric"], curve=curve, steps_done=done,
                               diverged_at=int(head["diverged_at"]) if head["diverged_at"] else None,
                               machine=tuple((name, head[name]) for name in MACHINE if head[name])))

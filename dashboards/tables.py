@@ -14,6 +14,7 @@ import numpy as np
 from dashboards.analysis import MIN_INTERVAL_SEEDS, Aggregate, Cell, divergence_step
 from orchestrator.tracking.readback import RunRecord
 from orchestrator.tracking.schema import COMMIT_TAG, DIRTY_TAG, FALLBACK_TAG, MachineParams
+from workers.records import her_text
 
 RUNS_COLUMN = "runs (seed:run id)"
 BEST_COLUMN = "best eval mean [worst, best] (n)"
@@ -94,7 +95,7 @@ def table_rows(cells: Sequence[Cell]) -> list[dict]:
             f" (n={len(finals)})"
         scored = [v is not None for v in c.norm]
         rows.append({
-            "env": c.group.env, "algo": c.group.algo, "her": str(c.group.her).lower(), "aux": c.aux,
+            "env": c.group.env, "algo": c.group.algo, "her": her_text(c.group.her), "aux": c.aux,
             "se80 mean [fastest, slowest] (n)": c.unscored_reason or _fmt(c.se80, scored, lower_is_better=True),
             "norm max return mean [worst, best] (n)": c.unscored_reason or _fmt(c.norm, scored,
                                                                                  lower_is_better=False),
@@ -116,7 +117,7 @@ def numeric_rows(cells: Sequence[Cell]) -> list[dict]:
         best_mean, best_worst, best_best = _stats(c.bests, lower_is_better=False)
         finals = c.finals
         rows.append({
-            "env": c.group.env, "algo": c.group.algo, "her": str(c.group.her).lower(), "aux": c.aux,
+            "env": c.group.env, "algo": c.group.algo, "her": her_text(c.group.her), "aux": c.aux,
             "se80_mean": se_mean, "se80_worst": se_worst, "se80_best": se_best,
             "se80_reached": sum(v is not None for v in c.se80), "scored": sum(v is not None for v in c.norm),
             "norm_max_return_mean": nm_mean, "norm_max_return_worst": nm_worst, "norm_max_return_best": nm_best,

@@ -20,6 +20,7 @@ from orchestrator.tracking.schema import Kind, kind_filter
 from orchestrator.tracking.store import NOT_PERMITTED, client_for, refusal, store_error, unreachable
 from orchestrator.tracking.views import VIEW_TAG_PREFIX, TaskGroup, runs_url, view_url, write_task_views
 from workers.config import SCORES
+from workers.records import CellKey, cell_problem
 
 UI_WORKERS = 1
 READY_TIMEOUT_S = 60.0
@@ -37,9 +38,9 @@ class ExperimentLink:
 def task_groups(client, experiment_id: str) -> list[TaskGroup]:
     """The env x algo x her groups of the experiment's trial runs, each with the metric it is scored by."""
     runs = client.search_runs([experiment_id], kind_filter(Kind.TRIAL), max_results=50_000)
-    return list({TaskGroup(t["env"], t["algo"], t.get("her", "false") == "true",
-                           SCORES.get(t.get("score", "return"), SCORES["return"])): None
-                 for t in (r.data.tags for r in runs) if "env" in t and "algo" in t})
+    cells = [(CellKey.from_tags(t)[0], t) for t in (r.data.tags for r in runs) if cell_problem(t) is None]
+    return list({TaskGroup(cell.env, cell.algo, cell.her, SCORES.get(t.get("score", "return"), SCORES["return"])): None
+                 for cell, t in cells})
 
 
 def experiment_links(uri: str, base: str) -> list[ExperimentLink]:

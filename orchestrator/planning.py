@@ -29,6 +29,7 @@ from orchestrator.shards import Shard, partition
 from orchestrator.spec import GridSpec
 from workers.config import TrialConfig, checkpoint_interval
 from workers.envs import env_info
+from workers.records import her_text
 
 log = logging.getLogger("auxrl")
 
@@ -155,7 +156,7 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
     for members in groups.values():
         r, f = members[0], prints[members[0]["key"]]
         hours = scale * sum(trial_seconds(configs[m["key"]]) for m in members) / 3600
-        lines.append([r["env"], r["algo"], r["aux"], r["seed"] if per_trial else len(members), str(r["her"]).lower(),
+        lines.append([r["env"], r["algo"], r["aux"], r["seed"] if per_trial else len(members), her_text(r["her"]),
                       r["steps"], r["warmup"], r["ofenet"], r["preset"], r["eval_episodes"], r["score"], gib(f.peak),
                       gib(f.checkpoint), f"{hours:.{1 if hours >= 10 else 2}f}"])
     header = ["env", "algo", "aux", "seed" if per_trial else "seeds", "her", "steps", "warm-up", "ofenet", "preset",
@@ -184,6 +185,7 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
     capped = bool(spec.execution.max_concurrent) and spec.execution.max_concurrent < slots
     if capped:
         slots = spec.execution.max_concurrent
+    slots = min(slots, len(configs))  # no more at once than the grid has trials (0.25 CPU each: 8 slots on 2 cores)
     longest = scale * max(trial_seconds(cfg) for cfg in configs.values())
     wall = scale * wall_clock_seconds(configs.values(), slots, cpus)
     shared = slots > cpus  # more trials at once than cores: they share them, each slower than alone

@@ -144,3 +144,51 @@ def test_a_cuda_device_on_a_machine_without_one_is_refused_before_the_store_is_m
     done = auxrl("run", *SMALL, "--device", "cuda", "--tracking-uri", f"sqlite:///{tmp_path / 's.db'}", cwd=tmp_path)
     assert done.returncode == 2 and "CUDA is not available" in done.stderr, done.stderr
     assert not (tmp_path / "s.db").exists()
+
+
+def test_a_tag_edited_to_nonsense_is_named_and_the_rest_of_the_grid_reads_on(tmp_path):
+    """A seed or her tag edited in MLflow's UI (family 4): status and the report name the run and the tag, leave that
+    run out, and read the rest; the cell's tags are written and parsed by one protocol (workers.records)."""
+    from tests.test_report import BASE, log_run, new_grid
+    from workers.records import CellKey, TagError
+
+    cell = CellKey("Pendulum-v1", "td3", True, "fsp")
+    assert CellKey.from_tags(cell.tags(3)) == (cell, 3)
+    for bad in ({**cell.tags(3), "seed": "-1"}, {**cell.tags(3), "her": "yes"}, {"env": "Pendulum-v1"}):
+        with pytest.raises(TagError):
+            CellKey.from_tags(bad)
+    uri, client, exp_id, parent = new_grid(tmp_path, "edited", "name: edited\ngrid: {env: [Pendulum-v1], algo: [td3], "
+                                           "aux: [none, fsp], seed: [0, 1]}\ntrain: {steps: 1000}\n")
+    for aux, seed in (("none", 0), ("fsp", 0), ("none", 1)):
+        log_run(client, exp_id, parent, "Pendulum-v1", aux, seed, BASE)
+    log_run(client, exp_id, parent, "Pendulum-v1", "fsp", "1\x1b[2J", BASE)
+    for args in (["status", "edited"], ["report", "edited", "--out", str(tmp_path / "r"), "--no-attach"]):
+        done = auxrl(*args, "--tracking-uri", uri, cwd=tmp_path)
+        assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+        said = done.stdout + done.stderr
+        assert "is not a whole number: left out" in said and "tag seed '1\\x1b[2J'" in said and "\x1b" not in said
+    assert "3 finished" in auxrl("status", "edited", "--tracking-uri", uri, cwd=tmp_path).stdout
+
+
+def test_every_wrong_flag_value_is_named_in_the_one_line_not_only_the_first(capsys):
+    from commands import main as cli
+
+    with pytest.raises(SystemExit) as stopped:
+        cli.main(["run", "--env", "Pendulum-v1", "--algo", "td4", "--seed", "-3", "--steps", "0"])
+    err = capsys.readouterr().err.strip()
+    assert stopped.value.code == 2 and "\n" not in err and "Traceback" not in err, err
+    for part in ("argument --algo: invalid choice: 'td4'", "argument --seed: expected a non-negative integer, got -3",
+                 "argument --steps: expected a positive integer, got 0"):
+        assert part in err, err
+
+
+def test_fractional_cpus_give_no_more_slots_than_the_grid_has_trials(tmp_path, capsys, monkeypatch):
+    from commands import main as cli
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'empty.db'}")
+    spec = tmp_path / "frac.yaml"
+    spec.write_text("name: frac\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [fsp, none], seed: [0]}\n"
+                    "train: {steps: 3000}\nresources: {cpu: 0.25}\n")
+    assert cli.main(["submit", str(spec), "--dry-run", "--cpus", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "(2 trials at once at 0.25 CPU each" in out, out

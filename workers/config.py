@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typing
 from collections.abc import Mapping
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
 
@@ -14,6 +14,7 @@ from workers.envs import EnvDefaults, EnvInfo, defaults_for, protocol_fields, re
 from workers.hyperparams import HERConfig, OFENetConfig
 from workers.plugins import PLUGINS_HELP, load_plugins
 from workers.presets import PRESET_HELP, PresetName, apply_preset
+from workers.records import CellKey
 from workers.strict import unknown_key
 
 # What a run can be scored by (SE80, normalised max return, the report, the tuner) -> its metric.
@@ -25,16 +26,6 @@ SCORE_HELP = ("what SE80, normalised max return, the report and the tuner use: r
 
 
 MAX_SEED = 2**32 - 1  # what every seeded library takes (numpy's legacy seeding, gymnasium spaces, Ray's int64)
-
-
-class CellKey(NamedTuple):
-    """A grid's cell: the trials that differ only in their seed (SE80's unit is (env, algo, her);
-    a cell adds the task). The one key readback, analysis, status and tuning group by."""
-
-    env: str
-    algo: str
-    her: bool
-    aux: str
 
 
 def checkpoint_interval(cfg: TrialConfig, every: int | None = None) -> int:

@@ -37,7 +37,8 @@ from orchestrator.tracking.schema import (
     tag_filter,
 )
 from orchestrator.tracking.store import client_for, store_error
-from workers.config import CellKey, TrialConfig
+from workers.config import TrialConfig
+from workers.records import CellKey, cell_problem
 
 ALL_RUNS_FLAG = "--all-runs"
 
@@ -124,16 +125,15 @@ class Marker:
     @classmethod
     def of(cls, run) -> Marker:
         tags = run.data.tags
-        return cls(run_id=run.info.run_id, cell=CellKey(tags["env"], tags["algo"], tags.get("her", "false") == "true",
-                                                        tags["aux"]),
-                   seed=int(tags["seed"]), status=run.info.status, start_time=int(run.info.start_time or 0),
-                   parent_run_id=tags.get(PARENT_TAG), counted=tags.get(COUNTED_TAG))
+        cell, seed = CellKey.from_tags(tags)
+        return cls(run_id=run.info.run_id, cell=cell, seed=seed, status=run.info.status,
+                   start_time=int(run.info.start_time or 0), parent_run_id=tags.get(PARENT_TAG),
+                   counted=tags.get(COUNTED_TAG))
 
 
 def _trial_runs_and_parents(client, experiment_id: str) -> tuple[list[Marker], list]:
     runs = client.search_runs([experiment_id], max_results=50_000)
-    markers = [Marker.of(r) for r in runs if is_kind(r, Kind.TRIAL)
-               and all(k in r.data.tags for k in ("env", "algo", "aux", "seed"))]
+    markers = [Marker.of(r) for r in runs if is_kind(r, Kind.TRIAL) and cell_problem(r.data.tags) is None]
     parents = sorted((r for r in runs if is_kind(r, Kind.GRID)), key=lambda r: r.info.start_time)
     return markers, parents
 

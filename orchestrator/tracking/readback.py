@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit
 
+from orchestrator.errors import inert
 from orchestrator.scoring import RunData, score_metric
 from orchestrator.spec import GridSpec, SpecError, parse_spec
 from orchestrator.tracking.counting import one_run_per_trial
@@ -43,9 +44,10 @@ from orchestrator.tracking.store import (
     store_error,
     unreachable,
 )
-from workers.config import CellKey, TrialConfig
+from workers.config import TrialConfig
 from workers.metrics import Curve
 from workers.plugins import reading_data
+from workers.records import CellKey, cell_problem
 
 RATE = "time/steps_per_sec"
 RECENT_RATES = 20
@@ -184,16 +186,22 @@ def load_experiment(experiment: str, *, tracking_uri: str | None = None, allow_e
         raise
     except Exception as err:  # connection refused, DNS, HTTP errors, a refused login
         raise store_error(uri, err) from None
-    trials = [r for r in runs if is_kind(r, Kind.TRIAL)]
+    trials, unreadable = [], []
+    for run in (r for r in runs if is_kind(r, Kind.TRIAL)):
+        problem = cell_problem(run.data.tags)
+        (unreadable.append(f"run {run.info.run_id[:8]}: {inert(problem)}: left out (edited in MLflow's UI? set it "
+                           "back)") if problem else trials.append(run))
     if not trials and not allow_empty:
         raise TrackingError(f"experiment {experiment!r} holds no auxrl runs (runs tagged {KIND_TAG}={Kind.TRIAL})")
     parents = sorted((r for r in runs if is_kind(r, Kind.GRID)), key=lambda r: r.info.start_time)
     parent = parents[-1] if parents else None
     spec_text = reader.text(parent, "spec.yaml") if parent is not None else None  # None: an older parent
     records = _records(reader, trials, aux_curves=aux_curves)
-    left_out: tuple[str, ...] = ()
+    left_out: tuple[str, ...] = tuple(unreadable[:3]) + ((f"... and {len(unreadable) - 3} more runs whose tags "
+                                                         "do not parse",) if len(unreadable) > 3 else ())
     if not all_runs:
-        records, left_out = one_run_per_trial(records, parents)
+        records, twice = one_run_per_trial(records, parents)
+        left_out += twice
     return ExperimentRecord(experiment=experiment, runs=records, parent_run_id=parent.info.run_id if parent else None,
                             spec_text=spec_text, expected=expected_counts(spec_text),
                             experiment_id=experiment_id, tracking_uri=uri, left_out=left_out,
@@ -258,6 +266,7 @@ def _rate(history: Curve | None, last: float | None) -> float | None:
 def _record(reader: Reader, run: Any, metric: str, histories: dict[tuple[str, str], Curve]) -> RunRecord:
     """One auxrl trial run as a RunRecord, with its scored curve."""
     tags, params, run_id = run.data.tags, run.data.params, run.info.run_id
+    cell, seed = CellKey.from_tags(tags)
     curve = histories.get((run_id, metric))
     total = int(params.get("steps", curve.steps[-1] if curve else 0))
     done = int(curve.steps[-1]) if curve else 0
@@ -269,8 +278,8 @@ def _record(reader: Reader, run: Any, metric: str, histories: dict[tuple[str, st
     return RunRecord(
         aux_loss=aux[AUX_LOSS], aux_target_var=aux[AUX_TARGET_VAR],
         parent_run_id=tags.get(PARENT_TAG), start_time=int(run.info.start_time or 0),
-        run_id=run_id, env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=int(tags["seed"]),
-        her=tags.get("her", "false") == "true", status=run.info.status, total_steps=total, metric=metric,
+        run_id=run_id, env=cell.env, algo=cell.algo, aux=cell.aux, seed=seed, her=cell.her, status=run.info.status,
+        total_steps=total, metric=metric,
         curve=curve, steps_done=done, steps_per_sec=_rate(histories.get((run_id, RATE)), run.data.metrics.get(RATE)),
         warmup=int(params["warmup_steps"]) if params.get("warmup_steps", "").isdigit() else 0,
         diverged_at=diverged_step(tags), failure_reason=tags.get(FAILURE_TAG), divergence=Divergence.from_tags(tags),
@@ -289,7 +298,7 @@ def baseline_runs(experiment: str, cfg: TrialConfig, *, tracking_uri: str | None
     if experiment_id is None:
         return []
     runs = reader.runs(experiment_id)
-    wanted = {"env": cfg.env, "algo": cfg.algo, "aux": "none", "her": str(cfg.her).lower()}
+    wanted = {**CellKey.group_filter(cfg.env, cfg.algo, cfg.her), "aux": "none"}
     baselines = [r for r in runs if is_kind(r, Kind.TRIAL) and all(r.data.tags.get(k) == v for k, v in wanted.items())]
     parents = sorted((r for r in runs if is_kind(r, Kind.GRID)), key=lambda r: r.info.start_time)
     chosen, _ = one_run_per_trial(_records(reader, baselines, aux_curves=False), parents)

@@ -342,7 +342,7 @@ class StudyRecorder:
             self._runs[key] = existing.info.run_id
             return
         cfg = self.cell
-        tags = {**trial_tags(cfg), "seed": ",".join(map(str, seeds)), KIND_TAG: Kind.TUNING_TRIAL,
+        tags = {**trial_tags(cfg), **cfg.cell.tags(",".join(map(str, seeds))), KIND_TAG: Kind.TUNING_TRIAL,
                 "study": self.study, "trial": str(number), PARENT_TAG: self.parent_run_id}
         run_id = self.client.create_run(self.experiment_id, run_name=f"{self.study}/trial{number}",
                                         tags=tags).info.run_id

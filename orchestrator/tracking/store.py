@@ -316,7 +316,7 @@ def trial_tags(cfg: TrialConfig) -> dict[str, str]:
     """A trial run's tags: its grid axes, what it is scored by, and (``mlflow.runColor``, MLflow's own tag
     for a run's colour in its UI) its task's colour in the report's figures."""
     return {
-        "env": cfg.env, "algo": cfg.algo, "aux": cfg.aux, "seed": str(cfg.seed), "her": str(cfg.her).lower(),
+        **cfg.cell.tags(cfg.seed),
         "env_resolved": cfg.resolved_env, KIND_TAG: Kind.TRIAL, "preset": cfg.preset or "none",
         SCORE_TAG: cfg.score_name, RUN_COLOR_TAG: task_color(cfg.aux), **code_commit(),
         **({PLUGINS_TAG: plugins_label(cfg.plugins)} if cfg.plugins else {}),
