@@ -55,7 +55,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.planning import check_trial_fits_here
     from orchestrator.tracking.recorders import RunRecorder, run_exists
     from orchestrator.tracking.schema import Divergence, Status
-    from orchestrator.tracking.store import check_store, resolve_tracking_uri
+    from orchestrator.tracking.store import StoreWitness, check_store, resolve_tracking_uri
     from workers.guards import Diverged
     from workers.replay import UnreadableFile
     from workers.trial import CHECKPOINT_FILE, Trial
@@ -107,6 +107,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                              f"with the store it was recorded in, or remove {cfg.checkpoint_dir} to start afresh")
         run = RunRecorder(cfg, tracking_uri=uri, experiment=args.experiment, handle_dir=cfg.checkpoint_dir,
                           resume_run=resume_run, supersedes=supersedes)
+        witness = StoreWitness.of(uri)
         if resume_run:
             log.info("continuing MLflow run %s", resume_run)
         run.describe(trial.run_params, {**tags, **trial.run_tags})
@@ -138,6 +139,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     best = max(e.ret for e in curve)
     print(f"{cfg.run_name}: step-0 return {curve[0].ret:.1f}, best {best:.1f}, final {curve[-1].ret:.1f} "
           f"(MLflow run {run.run_id})")
+    if gone := witness.gone():
+        print(f"auxrl run: error: {gone}; run it again into a store that stays", file=sys.stderr)
+        return 1
     if lost := run.lost:  # the trial ran, its record did not all land: never an exit 0 that looks whole
         print(f"auxrl run: error: the store refused {len(lost)} of the run's writes, so its record in {uri} is "
               f"incomplete (first: {lost[0]})", file=sys.stderr)

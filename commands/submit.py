@@ -76,6 +76,10 @@ def cmd_submit(args: argparse.Namespace) -> int:
           f"browse the runs:     auxrl ui{uri}" + ("" if result.task_views else "   (it prints the task views' links)"))
     for label, url in result.task_views:
         print(f"tasks vs baseline, {label}: {url}")
+    if result.store_gone:  # the grid ran; its record did not survive it
+        print(f"auxrl submit: error: {result.store_gone}; run the grid again into a store that stays "
+              f"(auxrl submit SPEC, without --resume: its Tune state says finished)", file=sys.stderr)
+        return 1
     if result.lost:  # never an exit 0 that looks whole
         print(f"auxrl submit: error: the store refused {len(result.lost)} of the grid's writes, so its record is "
               f"incomplete (first: {result.lost[0]})", file=sys.stderr)

@@ -42,7 +42,13 @@ from orchestrator.spec import GridSpec
 from orchestrator.tracking.counting import finished_in_store, partitions_in_store
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.schema import Status
-from orchestrator.tracking.store import check_store, is_server, limit_http_retries, resolve_tracking_uri
+from orchestrator.tracking.store import (
+    StoreWitness,
+    check_store,
+    is_server,
+    limit_http_retries,
+    resolve_tracking_uri,
+)
 from orchestrator.tracking.views import runs_url, view_url
 from orchestrator.trainable import run_trial_on_tune
 from orchestrator.trial_messages import GRID_PARAM, TrialAssignment
@@ -68,6 +74,8 @@ class SubmitResult:
     """Tracking writes the server never took (saved for the next --resume)."""
     lost: tuple[str, ...] = ()
     """Tracking writes the store refused for good ('op: reason'): the grid's record is incomplete."""
+    store_gone: str | None = None
+    """Why the store no longer holds the grid's record (its file removed while the grid ran), or None."""
     diverged: int = 0
     """Of the failed: trials that diverged (a non-finite loss, action, parameter or score)."""
     already_finished: bool = False
@@ -256,6 +264,7 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
         )
     start = time.perf_counter()
     interrupted = False
+    witness = StoreWitness.of(uri)
     try:
         tuner.fit()
     except KeyboardInterrupt:
@@ -274,7 +283,8 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
         undelivered = recorder.spill()
         log.error("tracking server %s did not take %d writes; they are saved in %s and delivered by "
                   "`auxrl submit SPEC --resume` once it answers", uri, undelivered, recorder.spill_path)
-    if not interrupted and not undelivered:
+    gone = witness.gone()
+    if not interrupted and not undelivered and not gone:
         replace(state, finished=True, trials_finished=finished, trials_failed=failed).write(experiment_path)
     log.info("grid %s: %d finished, %d failed (%d diverged) in %.0f s", spec.name, finished, failed, diverged,
              time.perf_counter() - start)
@@ -284,4 +294,5 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     return SubmitResult(finished=finished + finished_before, failed=failed, diverged=diverged,
                         interrupted=interrupted or undelivered > 0,
                         parent_run_id=parent, experiment_path=experiment_path, undelivered=undelivered,
-                        tracking_uri=uri, task_views=views, lost=tuple(recorder.lost), finished_before=finished_before)
+                        tracking_uri=uri, task_views=views, lost=tuple(recorder.lost), finished_before=finished_before,
+                        store_gone=gone)

@@ -192,3 +192,28 @@ def test_fractional_cpus_give_no_more_slots_than_the_grid_has_trials(tmp_path, c
     assert cli.main(["submit", str(spec), "--dry-run", "--cpus", "2"]) == 0
     out = capsys.readouterr().out
     assert "(2 trials at once at 0.25 CPU each" in out, out
+
+
+def test_a_store_removed_while_a_run_writes_to_it_is_an_error_not_a_success(tmp_path):
+    """SQLite goes on writing to a file that was unlinked, so every write "succeeds" into nothing (family 3): the
+    run ends with exit 1 and says its record is gone, instead of exit 0 over an empty store."""
+    import subprocess
+    import sys
+    import time
+
+    store = tmp_path / "doomed.db"
+    args = [arg for arg in SMALL if arg != "--no-progress"]
+    args[args.index("--steps") + 1], args[args.index("--eval-every") + 1] = "3000", "500"
+    proc = subprocess.Popen([sys.executable, "-m", "commands", "run", *args, "--no-progress", "--tracking-uri",
+                             f"sqlite:///{store}"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.monotonic() + 300
+    while not store.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(2)  # the run is open in it
+    for path in tmp_path.glob("doomed.db*"):
+        path.unlink()
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 1, out + err
+    assert "was removed while it was written: every record written there is gone" in err, err
+    assert "Traceback" not in err

@@ -10,6 +10,7 @@ import re
 import socket
 import subprocess
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote, unquote, urlsplit
@@ -77,6 +78,34 @@ def sqlite_file(uri: str) -> Path | None:
     if not uri.lower().startswith("sqlite:///"):
         return None
     return Path(unquote(uri[len(SQLITE):].split("?", 1)[0]))
+
+
+@dataclass(frozen=True)
+class StoreWitness:
+    """A SQLite store's file as it was when a record was opened in it, to tell at the end whether the record is
+    still there: a file removed (or replaced) while SQLite wrote to it takes every write with it in silence."""
+
+    uri: str
+    identity: tuple[int, int] | None
+
+    @classmethod
+    def of(cls, uri: str) -> StoreWitness:
+        path = sqlite_file(uri)
+        stat = path.stat() if path is not None and path.exists() else None
+        return cls(uri, (stat.st_dev, stat.st_ino) if stat else None)
+
+    def gone(self) -> str | None:
+        """Why the store no longer holds what was written to it (one line), or None."""
+        path = sqlite_file(self.uri)
+        if path is None or self.identity is None:
+            return None
+        if not path.exists():
+            return f"the store's file {path} was removed while it was written: every record written there is gone"
+        stat = path.stat()
+        if (stat.st_dev, stat.st_ino) != self.identity:
+            return (f"the store's file {path} was replaced while it was written: the records written to the old one "
+                    "are gone")
+        return None
 
 
 _READY_STORES: set[str] = set()
