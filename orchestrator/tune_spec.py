@@ -5,8 +5,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
+from workers.hyperparams import OFENetConfig
 from workers.strict import StrictModel
 
 
@@ -29,6 +30,18 @@ class Range(_Strict):
 
 
 TUNABLE = {"layers": int, "units": int, "lr": float}
+"""OFENet's fields a study searches; their bounds are OFENetConfig's own (``_within_the_model``)."""
+MAX_TRIALS = 10_000
+"""Optuna trials per study at most: beyond, no search on one machine or a lab's cluster ends."""
+
+
+def _within_the_model(name: str, value: float) -> None:
+    """A ValueError where OFENetConfig itself would refuse ``value`` for ``name`` (its own bounds, one rule)."""
+    try:
+        OFENetConfig.model_validate({name: int(value) if TUNABLE[name] is int else float(value)})
+    except ValidationError as err:
+        reason = err.errors()[0]["msg"]
+        raise ValueError(f"{name}: {value:g} is outside what ofenet.{name} takes ({reason})") from None
 
 
 class AshaSpec(_Strict):
@@ -40,7 +53,8 @@ class AshaSpec(_Strict):
 class TuneSpec(_Strict):
     """``auxrl tune``: Optuna search over OFENet widths per env x algo x task cell."""
 
-    n_trials: int = Field(gt=0, description="Optuna trials per study (per cell); --resume adds as many again")
+    n_trials: int = Field(gt=0, le=MAX_TRIALS, description="Optuna trials per study (per cell); --resume adds as "
+                          "many again")
     seeds: list[int] = Field([0], min_length=1, description="seeds run inside each trial and averaged")
     space: dict[str, list | Range] = Field(min_length=1, description="layers, units, lr: a list = choices, "
                                            "a mapping {low, high, log} = a range")
@@ -70,4 +84,6 @@ class TuneSpec(_Strict):
                     raise ValueError(f"{name}: choices must be whole numbers")
             elif kind is int and (dist.low < 1 or dist.low != int(dist.low) or dist.high != int(dist.high)):
                 raise ValueError(f"{name}: an integer range needs whole bounds >= 1")
+            for value in dist if isinstance(dist, list) else (dist.low, dist.high):
+                _within_the_model(name, value)
         return space

@@ -21,6 +21,7 @@ Objective (maximised), documented in the spec's ``tune.objective``:
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass
 from typing import Any
@@ -31,7 +32,7 @@ from ray import tune
 from ray.tune.schedulers import ASHAScheduler
 from ray.tune.search.optuna import OptunaSearch
 
-from orchestrator.errors import UserError, writable_dir_problem
+from orchestrator.errors import UserError, first_line, writable_dir_problem
 from orchestrator.ray_runtime import init_ray
 from orchestrator.scoring import group_reference
 from orchestrator.spec import GridSpec, parse_spec
@@ -209,12 +210,15 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         journal = storage_root / "optuna" / f"{spec.name}.journal"
         journal.parent.mkdir(parents=True, exist_ok=True)
         optuna_storage_url = str(journal)
+    storage = _optuna_storage(optuna_storage_url)
+    for cell in cells(spec):  # what resume means, asked of every study before anything runs
+        check_resume(storage, study_name(spec, cell), tspec, resume=resume, where=optuna_storage_url)
+    log.info("tune: %s", search_estimate(spec))
     init_ray(address, plugins=spec.plugins)
     run_missing_baselines(spec, spec_text, address=address, uri=uri)
     results = []
     for cell in cells(spec):
         name = study_name(spec, cell)
-        storage = _optuna_storage(optuna_storage_url)
         ref, why = group_reference(baseline_runs(spec.name, cell, tracking_uri=uri))
         objective, note = tspec.objective, ""
         if objective == "auc":
@@ -227,7 +231,7 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         recorder = StudyRecorder(tracking_uri=uri, experiment=spec.name, study=name, cell=cell,
                                  spill_path=storage_root / "optuna" / f"{name}.outbox.jsonl")
         recorder.open(spec_text=spec_text, wait=spec.tracking.outage_wait)
-        done_before = _completed_trials(storage, name)
+        done_before = _completed_trials(storage, name, optuna_storage_url)
         searcher = OptunaSearch(metric=OBJECTIVE, mode="max", study_name=name, storage=storage,
                                 seed=len(done_before))
         grace = tspec.asha.grace_period or max(cell.eval_every, cell.steps // 4)
@@ -247,6 +251,7 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         )
         tuner.fit()
         study = _load_study(storage, name)
+        study.set_user_attr(SPACE_ATTR, space_text(tspec))  # what a --resume must search again
         best = study.best_trial
         recorder.close(study, normalised=objective == "auc", wait=spec.tracking.outage_wait,
                        tags={"objective_used": objective, "objective_note": note})
@@ -257,14 +262,52 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
     return results
 
 
+SPACE_ATTR = "auxrl.space"
+"""The study's user attribute that holds the space it searches (``space_text``)."""
+
+
+def space_text(tspec) -> str:
+    return json.dumps(tspec.model_dump(mode="json")["space"], sort_keys=True)
+
+
+def check_resume(storage, name: str, tspec, *, resume: bool, where: str) -> None:
+    """Resume has one meaning: ``--resume`` adds n_trials to a study that exists, over the space it was started
+    with; without it, a study that holds trials is not added to in silence. A UserError in one line otherwise."""
+    trials = _completed_trials(storage, name, where)
+    if trials and not resume:
+        raise UserError(f"study {name} already holds {len(trials)} finished trials in {where}: `auxrl tune SPEC "
+                        f"--resume` adds tune.n_trials ({tspec.n_trials}) more to it; to start afresh, remove that "
+                        "storage or give the spec another name")
+    if resume and trials:
+        before = _load_study(storage, name).user_attrs.get(SPACE_ATTR)
+        if before is not None and before != space_text(tspec):
+            raise UserError(f"--resume: study {name} searched tune.space {before}, this spec {space_text(tspec)}: "
+                            "resume it with the space it was started with, or start a new study (another name:)")
+
+
+def search_estimate(spec: GridSpec) -> str:
+    """What the search costs at most, said before it starts: every study's trials x seeds at full length (ASHA
+    stops the weak ones early), at the measured rates."""
+    from orchestrator.costs import rates_note, steps_per_sec
+
+    tspec, studies = spec.tune, cells(spec)
+    seconds = sum(tspec.n_trials * len(tspec.seeds) * c.steps / steps_per_sec(c)[0] for c in studies)
+    return (f"{len(studies)} studies x {tspec.n_trials} trials x {len(tspec.seeds)} seeds: at most about "
+            f"{seconds / 3600:,.1f} CPU-hours ({rates_note()}; ASHA stops weak trials early, evaluation not priced)")
+
+
 def _optuna_storage(url: str):
     import optuna
 
-    if "://" in url:
-        return optuna.storages.RDBStorage(url)
-    from optuna.storages.journal import JournalFileBackend
+    try:
+        if "://" in url:
+            return optuna.storages.RDBStorage(url)
+        from optuna.storages.journal import JournalFileBackend
 
-    return optuna.storages.JournalStorage(JournalFileBackend(url))
+        return optuna.storages.JournalStorage(JournalFileBackend(url))
+    except Exception as err:
+        raise UserError(f"tune.storage {url}: not an Optuna storage auxrl can open ({first_line(err)}): give an "
+                        "RDB URL (postgresql://..., sqlite:///...) or a journal file, or leave it out") from None
 
 
 def _load_study(storage, name: str):
@@ -273,13 +316,16 @@ def _load_study(storage, name: str):
     return optuna.load_study(study_name=name, storage=storage)
 
 
-def _completed_trials(storage, name: str) -> list:
+def _completed_trials(storage, name: str, where: str = "") -> list:
     import optuna
 
     try:
         study = optuna.load_study(study_name=name, storage=storage)
     except KeyError:
         return []
+    except Exception as err:  # a file that is not a journal, a database of another schema
+        raise UserError(f"tune.storage {where or 'of the study'}: cannot read study {name} there "
+                        f"({first_line(err)}): is it an Optuna journal or database?") from None
     return [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
 
 
