@@ -77,6 +77,17 @@ def test_a_long_grid_survives_a_killed_driver_and_stays_one_run_per_trial_on_one
     assert dirty.returncode == 2 and "changes to tracked files" in dirty.stderr
     _git(grid, "checkout", "README.md")
 
+    # A corrupt state: the resumed driver stops at once, and the resume and status say so with its error,
+    # instead of "started" and "resume finishes it" (issue 47). The state put back, it resumes as before.
+    tuner = grid / "state" / "ray_results" / "lg_tiny" / "tuner.pkl"
+    good = tuner.read_bytes()
+    tuner.write_bytes(b"not a pickle of Tune's")
+    corrupt = _long_grid(repo, runs, "resume", "lg_tiny", check=False)
+    assert corrupt.returncode == 1 and "stopped at once: " in corrupt.stderr, corrupt.stdout + corrupt.stderr
+    stopped = _long_grid(repo, runs, "status", "lg_tiny").stdout
+    assert "STOPPED BY AN ERROR" in stopped and "resume finishes it" not in stopped, stopped
+    tuner.write_bytes(good)
+
     assert "started (pid" in _long_grid(repo, runs, "resume", str(grid)).stdout
     _wait(lambda: any(trial_dir.glob("*/checkpoint_00000[2-9]")), 600, "the resumed trial's next checkpoint")
     # Paused for a benchmark beside it: every process of the driver's session stopped, then going on.
