@@ -24,14 +24,16 @@ def redact(text: str) -> str:
     return _CREDENTIALS.sub(r"\1:***@", text)
 
 
-_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f]")
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\u202a-\u202e\u2066-\u2069]")
 
 
 def inert(text: str) -> str:
     """Text from outside (a tag, a run's name, a plugin's error) made safe for a terminal: every control character
-    but newline, tab and carriage return (ESC, BEL, the C1 set: title changes, screen clears, cursor moves) shown
-    as its escape (``\\x1b``), everything else unchanged."""
-    return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}", text)
+    but newline and tab (ESC, BEL, carriage return, the C1 set: title changes, screen clears, a line written over)
+    and the bidirectional overrides (text shown in another order than it reads) shown as its escape (``\\x1b``,
+    ``\\u202e``), everything else unchanged."""
+    return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}" if ord(m.group()) < 256 else f"\\u{ord(m.group()):04x}",
+                        text)
 
 
 def bounded(message: str) -> str:
