@@ -8,6 +8,7 @@ an outage) lives here and nowhere else.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -92,6 +93,13 @@ def send_write(client: MlflowClient, run_id: str, write: Write) -> None:
         client.log_text(run_id, args["text"], args["artifact_file"])
     else:
         raise ValueError(f"unknown tracking write {write.op!r}")
+
+
+def disk_full(err: BaseException) -> bool:
+    """Whether a store refused a write because its disk is full (SQLite's "database or disk is full", an
+    artifact's ENOSPC): nothing is wrong with the write, so it waits for space instead of being dropped."""
+    return getattr(err, "errno", None) == errno.ENOSPC or "database or disk is full" in str(err) \
+        or "No space left on device" in str(err)
 
 
 class Outbox:
@@ -240,8 +248,12 @@ class Outbox:
     def _note_outage(self, err: Exception | None = None) -> None:
         if self._outage_since is None:
             self._outage_since = time.monotonic()
-            log.warning("tracking server %s does not answer (%s); buffering writes and retrying, the work goes on",
-                        self.tracking_uri, first_line(err) if err else "unreachable")
+            if err is not None and disk_full(err):
+                log.warning("tracking store %s: its disk is full (%s); keeping the writes and retrying: free space "
+                            "there and the record is finished, the work goes on", self.tracking_uri, first_line(err))
+            else:
+                log.warning("tracking server %s does not answer (%s); buffering writes and retrying, the work goes "
+                            "on", self.tracking_uri, first_line(err) if err else "unreachable")
             if self.journal is not None:
                 self._close_journal(remove=False)
                 self._write_all(self.journal)
@@ -254,8 +266,8 @@ class Outbox:
 
     def _is_outage(self, err: Exception) -> bool:
         code = getattr(err, "error_code", None)
-        if code in ("TEMPORARILY_UNAVAILABLE", "REQUEST_LIMIT_EXCEEDED"):
-            return True
+        if code in ("TEMPORARILY_UNAVAILABLE", "REQUEST_LIMIT_EXCEEDED") or disk_full(err):
+            return True  # a full disk is an outage too: the write is kept until space is back, not dropped
         if is_server(self.tracking_uri):
             return not self._reachable()
         return "database is locked" in str(err)
