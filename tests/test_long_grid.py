@@ -105,7 +105,7 @@ def test_a_long_grid_survives_a_killed_driver_and_stays_one_run_per_trial_on_one
     assert "nothing to do" in _long_grid(repo, runs, "resume", "lg_tiny").stdout
     assert "finished" in _long_grid(repo, runs, "list").stdout
     log = (grid / "grid.log").read_text()
-    assert log.count("[long-grid]") == 2 and "--resume on" in log
+    assert log.count("[long-grid]") == 3 and "--resume on" in log  # started, the corrupt resume, the resume
 
     # The state is in state/, which the project's .gitignore leaves as the worktree's untracked work (what a
     # replaced machine's worktrees carry over, where they are carried), not in ignored paths.
