@@ -137,7 +137,7 @@ def test_a_long_grid_survives_a_killed_driver_and_stays_one_run_per_trial_on_one
           "the grid run again to finish")
     assert f"kept: {lost[0]}" in _long_grid(repo, runs, "status", "lg_tiny").stdout
     log = (grid / "grid.log").read_text()
-    assert log.count("[long-grid]") == 3
+    assert log.count("[long-grid]") == 4
     db = sqlite3.connect(grid / "state" / "mlflow.db")
     runs_now = db.execute("select r.run_uuid from runs r join tags t on t.run_uuid = r.run_uuid "
                           "where t.key = 'auxrl.kind' and t.value = 'trial' and r.status = 'FINISHED'").fetchall()
