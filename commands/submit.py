@@ -49,6 +49,10 @@ def cmd_submit(args: argparse.Namespace) -> int:
                     tags=tags, shard=shard)
     flag = f" --shard {shard.label}" if shard else ""
     what = f"shard {shard.label} of grid {spec.name}" if shard else f"grid {spec.name}"
+    if result.store_gone:  # the grid ran; its record or its state did not survive it: no resume advice
+        print(f"auxrl submit: error: {result.store_gone}; run the grid again, without --resume (auxrl submit "
+              f"{args.spec}{flag}), where its store and storage stay", file=sys.stderr)
+        return 1
     if result.undelivered:
         print(f"auxrl submit: the tracking server did not take {result.undelivered} writes (saved with the grid); "
               f"once it answers, deliver them with:\n  auxrl submit {args.spec}{flag} --resume", file=sys.stderr)
@@ -76,10 +80,6 @@ def cmd_submit(args: argparse.Namespace) -> int:
           f"browse the runs:     auxrl ui{uri}" + ("" if result.task_views else "   (it prints the task views' links)"))
     for label, url in result.task_views:
         print(f"tasks vs baseline, {label}: {url}")
-    if result.store_gone:  # the grid ran; its record did not survive it
-        print(f"auxrl submit: error: {result.store_gone}; run the grid again into a store that stays "
-              f"(auxrl submit SPEC, without --resume: its Tune state says finished)", file=sys.stderr)
-        return 1
     if result.lost:  # never an exit 0 that looks whole
         print(f"auxrl submit: error: the store refused {len(result.lost)} of the grid's writes, so its record is "
               f"incomplete (first: {result.lost[0]})", file=sys.stderr)

@@ -75,7 +75,8 @@ class SubmitResult:
     lost: tuple[str, ...] = ()
     """Tracking writes the store refused for good ('op: reason'): the grid's record is incomplete."""
     store_gone: str | None = None
-    """Why the store no longer holds the grid's record (its file removed while the grid ran), or None."""
+    """Why the grid's record or its Tune state did not survive it (a file or folder removed while it ran), or
+    None."""
     diverged: int = 0
     """Of the failed: trials that diverged (a non-finite loss, action, parameter or score)."""
     already_finished: bool = False
@@ -284,6 +285,9 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
         log.error("tracking server %s did not take %d writes; they are saved in %s and delivered by "
                   "`auxrl submit SPEC --resume` once it answers", uri, undelivered, recorder.spill_path)
     gone = witness.gone()
+    if not os.path.isfile(os.path.join(experiment_path, "tuner.pkl")):  # the Tune state removed under the grid
+        gone = (f"Ray's storage {experiment_path} was removed while the grid ran: its trials could not save their "
+                "checkpoints, and --resume has nothing to resume from")
     if not interrupted and not undelivered and not gone:
         replace(state, finished=True, trials_finished=finished, trials_failed=failed).write(experiment_path)
     log.info("grid %s: %d finished, %d failed (%d diverged) in %.0f s", spec.name, finished, failed, diverged,

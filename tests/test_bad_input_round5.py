@@ -217,3 +217,27 @@ def test_a_store_removed_while_a_run_writes_to_it_is_an_error_not_a_success(tmp_
     assert proc.returncode == 1, out + err
     assert "was removed while it was written: every record written there is gone" in err, err
     assert "Traceback" not in err
+
+
+def test_rays_storage_removed_mid_grid_is_said_without_resume_advice_that_would_fail(tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    import time
+
+    storage = tmp_path / "ray"
+    spec = tmp_path / "rs.yaml"
+    spec.write_text("name: rs\ngrid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0]}\n"
+                    "train: {steps: 6000, eval_every: 500, warmup_steps: 500}\n"
+                    f"execution: {{checkpoint_every: 500, storage_path: {storage}}}\n")
+    proc = subprocess.Popen([sys.executable, "-m", "commands", "submit", str(spec), "--no-progress", "--tracking-uri",
+                             f"sqlite:///{tmp_path / 'm.db'}"], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not any(storage.rglob("checkpoint_*")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.5)
+    shutil.rmtree(storage)
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 1, out + err
+    assert f"Ray's storage {storage / 'rs'} was removed while the grid ran" in err, err
+    assert "resume with:" not in err and "run the grid again, without --resume" in err
