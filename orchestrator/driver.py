@@ -42,14 +42,9 @@ from orchestrator.spec import GridSpec
 from orchestrator.tracking.counting import finished_in_store, partitions_in_store
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.schema import Status
-from orchestrator.tracking.store import (
-    StoreWitness,
-    check_store,
-    is_server,
-    limit_http_retries,
-    resolve_tracking_uri,
-)
+from orchestrator.tracking.store import check_store, is_server, limit_http_retries, resolve_tracking_uri
 from orchestrator.tracking.views import runs_url, view_url
+from orchestrator.tracking.witness import StoreWitness
 from orchestrator.trainable import run_trial_on_tune
 from orchestrator.trial_messages import GRID_PARAM, TrialAssignment
 from workers.config import TrialConfig

@@ -3,6 +3,10 @@ one file of a SQLite store has one spelling, whichever way its URI was written."
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 from mlflow.tracking import MlflowClient
 
@@ -35,23 +39,6 @@ def test_a_sqlite_uri_with_an_escaped_space_names_one_file_for_every_reader_and_
         assert run.info.status == "FINISHED"
         status = auxrl("status", "spaces", "--tracking-uri", uri, cwd=tmp_path)
         assert status.returncode == 0 and "1 finished" in status.stdout, status.stdout + status.stderr
-
-
-def test_inert_escapes_every_control_character_but_newline_tab_and_return_over_random_text():
-    import random
-
-    from orchestrator.errors import inert
-
-    rng = random.Random(47)
-    allowed = {"\n", "\t", "\r"}
-    for _ in range(2000):
-        raw = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 60)))
-        text = raw.decode("latin-1") + "".join(chr(rng.randrange(0x20, 0x3000)) for _ in range(5))
-        out = inert(text)
-        assert not any((ord(c) < 0x20 and c not in allowed) or 0x7F <= ord(c) <= 0x9F for c in out), repr(out)
-        printable = "".join(c for c in text if c in allowed or (0x20 <= ord(c) < 0x7F) or ord(c) > 0x9F)
-        assert inert(printable) == printable  # nothing else is touched
-    assert inert("\x1b]0;owned\x07\x1b[2J") == "\\x1b]0;owned\\x07\\x1b[2J"
 
 
 def test_a_tag_holding_terminal_sequences_prints_inert_in_status_and_errors(tmp_path):
@@ -241,3 +228,36 @@ def test_rays_storage_removed_mid_grid_is_said_without_resume_advice_that_would_
     assert proc.returncode == 1, out + err
     assert f"Ray's storage {storage / 'rs'} was removed while the grid ran" in err, err
     assert "resume with:" not in err and "run the grid again, without --resume" in err
+
+
+def test_a_server_that_answers_500_to_everything_is_said_at_once_by_every_command(tmp_path):
+    """A real HTTP server whose /health says OK and whose every API call answers 500 (family 3): each command
+    says so in one line at its first request, not after MLflow's minutes of retries."""
+    import http.server
+    import threading
+
+    class Broken(http.server.BaseHTTPRequestHandler):
+        def _answer(self):
+            ok = self.path.startswith("/health")
+            self.send_response(200 if ok else 500)
+            self.end_headers()
+            self.wfile.write(b"OK" if ok else b"Internal Server Error")
+
+        do_GET = do_POST = _answer
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Broken)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    uri = f"http://127.0.0.1:{server.server_address[1]}"
+    export = Path(__file__).resolve().parents[1] / "docs/reproductions/pendulum_cpu/exports/shard-1-of-2"
+    try:
+        for args in (["import", str(export)], ["status", "g"], ["export", "g", "--to", str(tmp_path / "x")],
+                     ["run", *SMALL]):
+            done = subprocess.run([sys.executable, "-m", "commands", *args, "--tracking-uri", uri], cwd=tmp_path,
+                                  capture_output=True, text=True, timeout=90)  # MLflow's own retries: minutes
+            assert done.returncode == 2 and "answered with an error" in done.stderr, (args, done.stderr)
+            assert "Traceback" not in done.stderr
+    finally:
+        server.shutdown()

@@ -30,6 +30,7 @@ def test_inert_leaves_no_control_character_and_changes_nothing_else():
         assert "\n" not in inert(text.replace("\n", "")) and made.count("\n") == text.count("\n")
         if not UNSAFE.search(text):
             assert made == text
+    assert inert("\x1b]0;owned\x07\x1b[2J\r") == "\\x1b]0;owned\\x07\\x1b[2J\\x0d"
 
 
 class _Shape(HTMLParser):

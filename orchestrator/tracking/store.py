@@ -3,6 +3,7 @@ trial's run (tags, dotted params) and the store's errors said in one line."""
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import functools
 import os
@@ -10,7 +11,6 @@ import re
 import socket
 import subprocess
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote, unquote, urlsplit
@@ -78,34 +78,6 @@ def sqlite_file(uri: str) -> Path | None:
     if not uri.lower().startswith("sqlite:///"):
         return None
     return Path(unquote(uri[len(SQLITE):].split("?", 1)[0]))
-
-
-@dataclass(frozen=True)
-class StoreWitness:
-    """A SQLite store's file as it was when a record was opened in it, to tell at the end whether the record is
-    still there: a file removed (or replaced) while SQLite wrote to it takes every write with it in silence."""
-
-    uri: str
-    identity: tuple[int, int] | None
-
-    @classmethod
-    def of(cls, uri: str) -> StoreWitness:
-        path = sqlite_file(uri)
-        stat = path.stat() if path is not None and path.exists() else None
-        return cls(uri, (stat.st_dev, stat.st_ino) if stat else None)
-
-    def gone(self) -> str | None:
-        """Why the store no longer holds what was written to it (one line), or None."""
-        path = sqlite_file(self.uri)
-        if path is None or self.identity is None:
-            return None
-        if not path.exists():
-            return f"the store's file {path} was removed while it was written: every record written there is gone"
-        stat = path.stat()
-        if (stat.st_dev, stat.st_ino) != self.identity:
-            return (f"the store's file {path} was replaced while it was written: the records written to the old one "
-                    "are gone")
-        return None
 
 
 _READY_STORES: set[str] = set()
@@ -285,9 +257,26 @@ def check_store(uri: str) -> None:
     if sqlite_file(uri) is not None and (problem := sqlite_problem(uri)):
         raise problem
     try:
-        client_for(uri).search_experiments(max_results=1)
+        with probing_http():
+            client_for(uri).search_experiments(max_results=1)
     except Exception as err:
         raise store_error(uri, err) from None
+
+
+@contextlib.contextmanager
+def probing_http():
+    """One probe of a server, not retried: MLflow's retries (minutes of backoff on a server that answers 500 to
+    everything) come before a word; a server that answers at all answers a probe. The settings after it stay."""
+    key = "MLFLOW_HTTP_REQUEST_MAX_RETRIES"
+    before = os.environ.get(key)
+    os.environ[key] = "0"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = before
 
 
 LOGIN_REFUSED, NOT_PERMITTED = "UNAUTHENTICATED", "PERMISSION_DENIED"
