@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+from workers.records import RATE
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -33,7 +35,7 @@ def one(algo: str, aux: str, steps: int) -> dict:
     trial = Trial(speed_config(ENV, algo, aux, steps=steps, device="cuda", log_every=LOG_EVERY))
     rates: list[float] = []
     try:
-        trial.run(lambda step, m: rates.append(m["time/steps_per_sec"]) if "time/steps_per_sec" in m else None,
+        trial.run(lambda step, m: rates.append(m[RATE]) if RATE in m else None,
                   progress=False)
     finally:
         trial.close()

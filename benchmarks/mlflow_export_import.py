@@ -28,6 +28,8 @@ import mlflow
 from mlflow import MlflowClient
 from mlflow.entities import Metric, Param
 
+from workers.records import AUX_LOSS, RETURN_METRIC
+
 WORK = "/tmp/eximp/work"
 SRC, DST = f"sqlite:///{WORK}/src.db", f"sqlite:///{WORK}/dst.db"
 EXPORT = f"{WORK}/export"
@@ -37,8 +39,8 @@ PORT = 5077
 URL = f"http://127.0.0.1:{PORT}"
 T0 = 1_700_000_000_000  # fixed past start time (ms) so "kept start_time" is detectable
 CHILDREN = [("FAILED", 0), ("KILLED", 1), ("FINISHED", 2)]
-HISTS = {"eval/return": [i * 200_000 // 39 for i in range(40)],
-         "aux/loss": [i * 500 for i in range(400)],
+HISTS = {RETURN_METRIC: [i * 200_000 // 39 for i in range(40)],
+         AUX_LOSS: [i * 500 for i in range(400)],
          "train/critic_loss": [i * 500 for i in range(400)]}
 SPEC = "env: Pendulum-v1\nalgos: [sac]\naux: [none, spr]\nseeds: [0, 1, 2]\n"
 
@@ -60,7 +62,7 @@ def build_source():
         rid = r.info.run_id
         c.log_batch(rid, params=[Param("lr", "0.0003"), Param("batch_size", "256"),
                                  Param("seed", str(seed))])
-        ms = [Metric(k, rng.uniform(-1500, 0) if k == "eval/return" else rng.random(),
+        ms = [Metric(k, rng.uniform(-1500, 0) if k == RETURN_METRIC else rng.random(),
                      start + 17 * s + j, s)  # explicit, irregular timestamps
               for k, steps in HISTS.items() for j, s in enumerate(steps)]
         for i in range(0, len(ms), 1000):

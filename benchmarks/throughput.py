@@ -46,6 +46,7 @@ from pathlib import Path
 from speed_config import ENV, WARMUP, speed_config
 
 from workers.device import machine
+from workers.records import RATE
 
 LOG_EVERY = 500  # divides WARMUP: every interval after it is made of training steps only
 AUTHORS_AUX = ("none", "fsp")  # the authors' rows of each algo: their plain agent and their OFENet (fsp)
@@ -61,7 +62,7 @@ def training_rate(env: str, algo: str, aux: str, steps: int, *, threads: int = 1
                        **({"precision": precision} if precision else {}))
     rates: list[tuple[int, float]] = []
     trial = Trial(cfg)
-    trial.run(lambda step, m: rates.append((step, m["time/steps_per_sec"])) if "time/steps_per_sec" in m else None,
+    trial.run(lambda step, m: rates.append((step, m[RATE])) if RATE in m else None,
               progress=False)
     trial.close()
     trained = [r for _, r in rates]  # the trial logs a rate for intervals made only of training steps

@@ -54,10 +54,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.errors import SubmitError, writable_dir_problem
     from orchestrator.planning import check_trial_fits_here
     from orchestrator.tracking.recorders import RunRecorder, run_exists
-    from orchestrator.tracking.schema import Divergence, Status
     from orchestrator.tracking.store import check_store, resolve_tracking_uri
     from orchestrator.tracking.witness import StoreWitness
     from workers.guards import Diverged
+    from workers.records import Divergence, Status
     from workers.replay import UnreadableFile
     from workers.trial import CHECKPOINT_FILE, Trial
 

@@ -17,11 +17,11 @@ import numpy as np
 
 from orchestrator.scoring import RunData, score_runs
 from orchestrator.tracking.readback import RunRecord
-from orchestrator.tracking.schema import Status
 from workers.auxiliary import order as order_tasks
 from workers.auxiliary import task_names
 from workers.config import CellKey
 from workers.metrics import Curve, Reference, smooth
+from workers.records import Status
 
 
 def task_rank(aux: str) -> int:

@@ -22,6 +22,7 @@ from dashboards.analysis import Cell, task_rank
 from dashboards.figures import LABELS, suptitle
 from workers.agents import AGENTS, agent_style, styles_said
 from workers.auxiliary import color
+from workers.records import RETURN_METRIC
 
 SE80_MARGIN = 0.12  # data units beyond SE80's [0, 1]: room for the markers' side-by-side offsets
 
@@ -45,7 +46,7 @@ def coinciding(points: Sequence[tuple[float, float, float, float]]) -> list[bool
 
 
 def _score_name(cells: Sequence[Cell]) -> str:
-    metrics = sorted({r.metric for c in cells for r in c.runs}) or ["eval/return"]
+    metrics = sorted({r.metric for c in cells for r in c.runs}) or [RETURN_METRIC]
     return " / ".join(m.removeprefix("eval/") for m in metrics)
 
 

@@ -21,6 +21,7 @@ from orchestrator.tracking.readback import RunRecord
 from workers.auxiliary import color
 from workers.auxiliary import order as order_tasks
 from workers.metrics import Curve
+from workers.records import RETURN_METRIC, SUCCESS_ANY_METRIC, SUCCESS_RATE_METRIC
 
 LABELS = {"none": "baseline"}
 
@@ -32,12 +33,12 @@ def suptitle(fig: plt.Figure, text: str) -> None:
 
 
 # What each score metric is called on an axis (the runs' ``score`` tag picks the metric).
-SCORE_LABELS = {"eval/return": "return", "eval/success_any": "success at any step (fraction of episodes)",
-                "eval/success_rate": "success at the last step (fraction of episodes)"}
+SCORE_LABELS = {RETURN_METRIC: "return", SUCCESS_ANY_METRIC: "success at any step (fraction of episodes)",
+                SUCCESS_RATE_METRIC: "success at the last step (fraction of episodes)"}
 
 
 def _ylabel(runs: Sequence[RunRecord]) -> str:
-    metrics = sorted({r.metric for r in runs}) or ["eval/return"]
+    metrics = sorted({r.metric for r in runs}) or [RETURN_METRIC]
     return " / ".join(SCORE_LABELS.get(m, m) for m in metrics)
 
 

@@ -19,9 +19,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from orchestrator.tracking.readback import ExperimentRecord, RunRecord, expected_counts
-from orchestrator.tracking.schema import MACHINE_PARAMS, MACHINE_TAGS, Status
 from workers.metrics import Curve
-from workers.records import her_of, seed_of
+from workers.records import MACHINE_PARAMS, MACHINE_TAGS, Status, her_of, her_text, seed_of
 
 CURVES_FILE, SPEC_FILE = "curves.csv", "spec.yaml"
 CURVES_FORMAT = 1
@@ -43,7 +42,7 @@ def write_curves(record: ExperimentRecord, out: Path) -> list[Path]:
         writer = csv.writer(f)
         writer.writerow(CURVE_COLUMNS)
         for run in sorted(record.runs, key=lambda r: (r.env, r.algo, r.her, r.aux, r.seed, r.run_id)):
-            axes = [run.run_id, run.env, run.algo, str(run.her).lower(), run.aux, run.seed, run.status,
+            axes = [run.run_id, run.env, run.algo, her_text(run.her), run.aux, run.seed, run.status,
                     run.total_steps, run.metric, "" if run.diverged_at is None else run.diverged_at]
             machine = [dict(run.machine).get(name, "") for name in MACHINE]
             points = [] if run.curve is None else zip(run.curve.steps.tolist(), run.curve.values.tolist(), strict=True)

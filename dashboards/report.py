@@ -35,8 +35,8 @@ from dashboards.figures import aux_loss_figure, curves_figure, smoothing_for
 from dashboards.page import write
 from dashboards.tables import aggregate_rows, diverged_note, machine_rows, numeric_rows, table_rows
 from orchestrator.tracking.readback import ExperimentRecord
-from orchestrator.tracking.schema import Status
 from workers.metrics import SE80_READINGS
+from workers.records import Status
 
 
 def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80_reference: str = "raw",

@@ -25,8 +25,8 @@ import numpy as np
 from dashboards.analysis import has_diverged, run_best, score_cells, task_rank
 from orchestrator.costs import steps_per_sec
 from orchestrator.tracking.readback import RECENT_RATES, ExperimentRecord, RunRecord
-from orchestrator.tracking.schema import ACTIVE, UNSUCCESSFUL, Status
 from workers.config import TrialConfig
+from workers.records import ACTIVE, UNSUCCESSFUL, Status
 
 
 @dataclass(frozen=True)

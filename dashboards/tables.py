@@ -13,8 +13,7 @@ import numpy as np
 
 from dashboards.analysis import MIN_INTERVAL_SEEDS, Aggregate, Cell, divergence_step
 from orchestrator.tracking.readback import RunRecord
-from orchestrator.tracking.schema import COMMIT_TAG, DIRTY_TAG, FALLBACK_TAG, MachineParams
-from workers.records import her_text
+from workers.records import COMMIT_TAG, DIRTY_TAG, FALLBACK_TAG, MachineParams, her_text
 
 RUNS_COLUMN = "runs (seed:run id)"
 BEST_COLUMN = "best eval mean [worst, best] (n)"

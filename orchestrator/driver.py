@@ -41,7 +41,6 @@ from orchestrator.shards import Shard, check_shard_resume, fingerprint, tune_nam
 from orchestrator.spec import GridSpec
 from orchestrator.tracking.counting import finished_in_store, partitions_in_store
 from orchestrator.tracking.grid import GridRecorder
-from orchestrator.tracking.schema import Status
 from orchestrator.tracking.store import check_store, is_server, limit_http_retries, resolve_tracking_uri
 from orchestrator.tracking.views import runs_url, view_url
 from orchestrator.tracking.witness import StoreWitness
@@ -49,6 +48,7 @@ from orchestrator.trainable import run_trial_on_tune
 from orchestrator.trial_messages import GRID_PARAM, TrialAssignment
 from workers.config import TrialConfig
 from workers.plugins import load_plugins
+from workers.records import Status
 
 log = logging.getLogger("auxrl")
 

@@ -23,7 +23,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from orchestrator.tracking.schema import ENDED, Status
 from workers.config import SCORES
 from workers.metrics import (
     DEGENERATE_FRACTION,
@@ -34,6 +33,7 @@ from workers.metrics import (
     normalized_max_return,
     se80,
 )
+from workers.records import ENDED, SUCCESS_RATE_METRIC, Status
 
 # What a run can be scored by (its ``score`` tag names one; workers.config.SCORES).
 SCORE_METRICS = tuple(SCORES.values())
@@ -45,7 +45,7 @@ def score_metric(available: Iterable[str], score: str | None = None) -> str:
     if score is not None:
         return SCORES[score]
     names = set(available)
-    return "eval/success_rate" if "eval/success_rate" in names else SCORES["return"]
+    return SUCCESS_RATE_METRIC if SUCCESS_RATE_METRIC in names else SCORES["return"]
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ class RunData:
     her: bool
     aux: str
     seed: int
-    status: str  # tracking.schema.Status: PENDING, RUNNING, FINISHED, FAILED, KILLED
+    status: str  # workers.records.Status: PENDING, RUNNING, FINISHED, FAILED, KILLED
     total_steps: int
     curve: Curve | None
     metric: str = SCORES["return"]

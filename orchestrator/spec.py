@@ -18,7 +18,6 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, Field, PrivateAttr, ValidationError, ValidationInfo, field_validator
 
-from orchestrator.tracking.schema import FAILURE_TAG, FALLBACK_TAG, SCORE_TAG
 from orchestrator.tune_spec import TuneSpec
 from orchestrator.yaml_files import SpecError, locate, parse_yaml_mapping, read_yaml_text
 from workers.agents import AGENTS, AgentBlocks, AgentKind, check_algo
@@ -36,6 +35,7 @@ from workers.envs import env_info, family_of, resolve_env_id
 from workers.hyperparams import HERConfig, OFENetConfig
 from workers.plugins import PLUGINS_HELP, PluginError, load_plugins
 from workers.presets import PRESET_HELP, PresetName
+from workers.records import FAILURE_TAG, FALLBACK_TAG, SCORE_TAG
 from workers.strict import StrictModel, unknown_key
 
 MAX_TRIALS = 10_000  # per grid: the paper's full grid is 200; a larger one is several specs (and several grids)

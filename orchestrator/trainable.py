@@ -28,10 +28,10 @@ from ray import tune
 
 from orchestrator.checkpoints import name_of, older_checkpoints
 from orchestrator.errors import first_line
-from orchestrator.tracking.schema import Divergence
 from orchestrator.trial_messages import Records, TrialAssignment, TrialReport, TrialStart
 from workers.config import TrialConfig, checkpoint_due, checkpoint_interval
 from workers.guards import Diverged
+from workers.records import Divergence
 from workers.trial import CHECKPOINT_FILE, Evaluation, Trial
 
 

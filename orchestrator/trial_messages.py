@@ -5,7 +5,7 @@
   state, so its shape is what a resumed grid reads: both shapes it has had are read.
 - ``TrialReport``: each ``tune.report`` of the trainable (trainable -> callback): the metric records made since
   the previous report, in the first report of each start what the trial found out about itself (``TrialStart``),
-  and in a diverged trial's last report why (tracking.schema.Divergence).
+  and in a diverged trial's last report why (workers.records.Divergence).
 - ``StudyReport``: each report of an Optuna trial of ``auxrl tune`` (its trainable -> its callback -> the
   study's recorder): the objective Optuna and ASHA read, and the seed-mean curve so far.
 
@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from orchestrator.tracking.schema import Divergence
+from workers.records import RETURN_METRIC, Divergence
 
 GRID_PARAM = "grid"  # the param space's one key: each trial's config holds its trial key under it
 OBJECTIVE = "objective"  # the result key Optuna's searcher and ASHA maximise (StudyReport)
@@ -80,7 +80,7 @@ class TrialStart:
     """What a trial found out about itself once built or restored: in the first report of each start."""
 
     run_params: dict[str, str] = field(default_factory=dict)
-    """What chose how it computes (tracking.schema.MachineParams' params): its run's params."""
+    """What chose how it computes (workers.records.MachineParams' params): its run's params."""
     run_tags: dict[str, str] = field(default_factory=dict)
     """Tags for its run (why ``precision: auto`` fell back to fp32)."""
     notes: list[str] = field(default_factory=list)
@@ -134,7 +134,7 @@ class StudyReport:
     env_step: int
     curve: list[tuple[int, float]] = field(default_factory=list)
     """(env step, seed mean of the score metric) at each evaluation so far."""
-    curve_metric: str = "eval/return"
+    curve_metric: str = RETURN_METRIC
     """The score metric the curve is of (the cell's: eval/return, or a goal env's success)."""
 
     def to_result(self) -> dict[str, Any]:
@@ -145,4 +145,4 @@ class StudyReport:
     def from_result(cls, result: Mapping[str, Any]) -> StudyReport:
         return cls(objective=float(result[OBJECTIVE]), env_step=int(result[TIME_ATTR]),
                    curve=[(int(step), float(value)) for step, value in result.get("curve", [])],
-                   curve_metric=result.get("curve_metric", "eval/return"))
+                   curve_metric=result.get("curve_metric", RETURN_METRIC))

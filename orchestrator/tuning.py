@@ -38,12 +38,12 @@ from orchestrator.scoring import group_reference
 from orchestrator.spec import GridSpec, parse_spec
 from orchestrator.tracking.readback import baseline_runs
 from orchestrator.tracking.recorders import StudyRecorder
-from orchestrator.tracking.schema import Status
 from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri
 from orchestrator.trial_messages import OBJECTIVE, TIME_ATTR, StudyReport
 from orchestrator.tune_spec import Range, TuneSpec
 from workers.config import TrialConfig
 from workers.metrics import Reference
+from workers.records import Status
 from workers.trial import Trial
 
 log = logging.getLogger("auxrl")

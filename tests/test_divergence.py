@@ -181,7 +181,7 @@ def test_a_diverged_trial_of_a_grid_is_failed_with_its_reason_not_retried_and_no
     reason = bad.data.tags["failure_reason"]
     assert REASON.match(reason), reason
     assert bad.data.tags["auxrl.diverged_at"] == reason.split()[3].rstrip(":")
-    # The same said as data (tracking.schema.Divergence): what went non-finite, and its value.
+    # The same said as data (workers.records.Divergence): what went non-finite, and its value.
     quantity, value = bad.data.tags["auxrl.diverged_quantity"], bad.data.tags["auxrl.diverged_value"]
     assert value in ("nan", "inf", "-inf") and reason.endswith(f": {quantity} is {value}"), bad.data.tags
     assert "auxrl.retries" not in bad.data.tags  # max_failures 1, yet not retried: it would diverge again

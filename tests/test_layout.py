@@ -74,3 +74,29 @@ def test_no_import_circle():
     for name in sorted(graph):
         visit(name, [])
     assert circles == []
+
+
+# The record protocol's literals, each spelled in its one module (issue 48): a metric name, the cell's her tag
+# written or read, a SQLite URI taken apart. Elsewhere the code names the constant or calls the function.
+SPELLED_ONCE = {
+    "workers/records.py": ('"eval/return"', '"eval/success_rate"', '"eval/success_any"', '"aux/loss"',
+                           '"aux/target_var"', '"time/steps_per_sec"', '.her).lower()', 'get("her"', '== "true"'),
+    "orchestrator/tracking/store.py": ('startswith("sqlite:///")', "uri[len(SQLITE):]"),
+}
+LITERAL_EXCEPTIONS = {('get("her"', "workers/presets.py"),  # a spec's own her: key, not a run's tag
+                      ('get("her"', "benchmarks/throughput.py"),  # a benchmark job's
+                      ('== "true"', "orchestrator/tracking/trial_state.py"),  # auxrl.scored
+                      ('== "true"', "dashboards/tables.py")}  # auxrl.commit_dirty
+
+
+def test_the_record_protocols_literals_are_spelled_in_their_one_module():
+    found = []
+    for owner, literals in SPELLED_ONCE.items():
+        for path in (p for floor in FLOORS for p in (ROOT / floor).rglob("*.py")):
+            rel = str(path.relative_to(ROOT))
+            if rel == owner:
+                continue
+            text = path.read_text()
+            found += [f"{rel}: {literal}" for literal in literals
+                      if literal in text and (literal, rel) not in LITERAL_EXCEPTIONS]
+    assert found == []

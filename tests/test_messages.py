@@ -6,19 +6,18 @@ from __future__ import annotations
 import pytest
 import torch
 
-from orchestrator.tracking.schema import (
-    DIVERGED_QUANTITY_TAG,
-    DIVERGED_TAG,
-    DIVERGED_VALUE_TAG,
-    FAILURE_TAG,
-    MACHINE_PARAMS,
-    Divergence,
-    MachineParams,
-)
 from orchestrator.trial_messages import OBJECTIVE, TIME_ATTR, StudyReport, TrialAssignment, TrialReport, TrialStart
 from workers.config import checkpoint_due
 from workers.device import hardware
 from workers.guards import Diverged, check_metrics
+from workers.records import (
+    DIVERGED_QUANTITY_TAG,
+    DIVERGED_TAG,
+    DIVERGED_VALUE_TAG,
+    FAILURE_TAG,
+    Divergence,
+    MachineParams,
+)
 
 
 def test_a_report_reads_back_as_it_was_sent_and_ignores_tunes_own_keys():
@@ -63,9 +62,8 @@ def test_a_divergence_is_recorded_as_data_beside_its_message(value, said):
     assert Divergence.from_tags({FAILURE_TAG: "out of memory"}) is None
 
 
-def test_the_trials_machine_params_are_the_ones_the_report_reads():
-    produced = {"precision_used": "fp32", **hardware(torch.device("cpu"))}  # workers.trial.Trial.run_params
-    assert set(produced) <= set(MACHINE_PARAMS)
+def test_the_trials_machine_params_read_back_as_written():
+    produced = MachineParams(precision_used="fp32", **hardware(torch.device("cpu"))).to_params()  # Trial.run_params
     machine = MachineParams.from_params({**produced, "steps": "1000"})
     assert machine.precision_used == "fp32" and machine.cpu_model == produced["cpu_model"]
     assert machine.gpu_model is None and machine.to_params() == produced

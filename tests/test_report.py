@@ -18,8 +18,8 @@ from commands import main as cli
 from dashboards.analysis import iqm, probability_of_improvement, seed_band, smooth
 from dashboards.report import aggregate_rows, build, close
 from orchestrator.tracking.readback import load_experiment
-from orchestrator.tracking.schema import DIVERGED_QUANTITY_TAG, DIVERGED_TAG, DIVERGED_VALUE_TAG
 from workers.metrics import Curve
+from workers.records import DIVERGED_QUANTITY_TAG, DIVERGED_TAG, DIVERGED_VALUE_TAG
 
 SPEC = """\
 name: synth

@@ -17,8 +17,8 @@ from mlflow.tracking import MlflowClient
 from orchestrator import costs
 from orchestrator.shards import Shard, ShardError, part_prices, partition, price
 from orchestrator.spec import load_spec
-from orchestrator.tracking.schema import COUNTED_TAG, IMPORTED_FROM_TAG, KIND_TAG, SHARD_TAG, SPEC_DIGEST_TAG
 from tests.servers import MlflowServer
+from workers.records import COUNTED_TAG, IMPORTED_FROM_TAG, KIND_TAG, SHARD_TAG, SPEC_DIGEST_TAG
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = """name: shardgrid

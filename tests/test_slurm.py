@@ -21,9 +21,9 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from orchestrator.spec import load_spec
-from orchestrator.tracking.schema import KIND_TAG, SHARD_TAG, SPEC_DIGEST_TAG, TRIAL_KEY_TAG, Kind
 from tests.servers import MlflowServer
 from tests.slurm import Cluster, slurm_fixture  # noqa: F401 (the fixture "cluster")
+from workers.records import KIND_TAG, SHARD_TAG, SPEC_DIGEST_TAG, TRIAL_KEY_TAG, Kind
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "examples" / "slurm" / "auxrl-shards.sbatch"

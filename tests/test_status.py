@@ -10,7 +10,7 @@ from mlflow.tracking import MlflowClient
 from commands import main as cli
 from dashboards.status import grid_status
 from orchestrator.tracking.readback import load_experiment
-from orchestrator.tracking.schema import DIVERGED_TAG, Divergence
+from workers.records import DIVERGED_TAG, Divergence
 
 SPEC = """\
 name: live

@@ -14,12 +14,12 @@ from workers.envs import EnvDefaults, EnvInfo, defaults_for, protocol_fields, re
 from workers.hyperparams import HERConfig, OFENetConfig
 from workers.plugins import PLUGINS_HELP, load_plugins
 from workers.presets import PRESET_HELP, PresetName, apply_preset
-from workers.records import CellKey
+from workers.records import EVAL_PREFIX, CellKey
 from workers.strict import unknown_key
 
 # What a run can be scored by (SE80, normalised max return, the report, the tuner) -> its metric.
 ScoreName = Literal["return", "success_any", "success_rate"]
-SCORES = {name: f"eval/{name}" for name in typing.get_args(ScoreName)}
+SCORES = {name: f"{EVAL_PREFIX}{name}" for name in typing.get_args(ScoreName)}
 SCORE_HELP = ("what SE80, normalised max return, the report and the tuner use: return, success_any (success at any "
               "step of an evaluation episode) or success_rate (at its last step); default: success_any on "
               "FetchSlide, else return")

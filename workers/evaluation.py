@@ -16,6 +16,7 @@ import numpy as np
 from workers.config import TrialConfig
 from workers.envs import make_env
 from workers.guards import check_array
+from workers.records import EPISODE_LENGTH_METRIC, RETURN_METRIC, SUCCESS_ANY_METRIC, SUCCESS_RATE_METRIC
 from workers.seeding import SeedStream, reset_seed
 
 EVAL_BATCH = 20  # evaluation episodes stepped together (environments kept for it)
@@ -35,10 +36,10 @@ class Evaluation:
     """Fraction of episodes with is_success at any step."""
 
     def metrics(self) -> dict[str, float]:
-        out = {"eval/return": self.ret, "eval/episode_length": self.length}
+        out = {RETURN_METRIC: self.ret, EPISODE_LENGTH_METRIC: self.length}
         if self.success_rate is not None:
-            out["eval/success_rate"] = self.success_rate
-            out["eval/success_any"] = self.success_any
+            out[SUCCESS_RATE_METRIC] = self.success_rate
+            out[SUCCESS_ANY_METRIC] = self.success_any
         return out
 
 

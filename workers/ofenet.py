@@ -19,6 +19,7 @@ from torch.nn import functional as F
 
 from workers.hyperparams import OFENetConfig
 from workers.nets import adam, backward
+from workers.records import AUX_LOSS, AUX_TARGET_VAR
 from workers.replay import Batch
 
 if TYPE_CHECKING:
@@ -265,8 +266,8 @@ class AuxLearner:
                 spread, spreads = target.var(dim=0, unbiased=False).mean(), {}
             else:
                 spread, spreads = self.objective.mean_loss(target, self.target_dim)
-        return {"aux/loss": loss.detach(), **{f"aux/loss/{name}": part.detach() for name, part in parts.items()},
-                "aux/target_var": spread, **{f"aux/target_var/{name}": v for name, v in spreads.items()}}
+        return {AUX_LOSS: loss.detach(), **{f"{AUX_LOSS}/{name}": part.detach() for name, part in parts.items()},
+                AUX_TARGET_VAR: spread, **{f"{AUX_TARGET_VAR}/{name}": v for name, v in spreads.items()}}
 
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}

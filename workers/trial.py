@@ -34,6 +34,7 @@ from workers.guards import check_array, check_metrics, check_parameters
 from workers.her import HerReplayBuffer
 from workers.learners import build_learners
 from workers.ofenet import AuxLearner, Features, OFENet
+from workers.records import AUX_LOSS, RATE, MachineParams
 from workers.replay import Need, ReplayBuffer
 from workers.seeding import SeedStream, reset_seed
 from workers.tallies import Tally
@@ -104,7 +105,8 @@ class Trial(TrialCheckpoints):
             cfg.precision, self.device, self.learners,
             lambda: probe_batch(info.obs_dim, info.act_dim, cfg.batch, needs, self.device))
         self._update_context = update_context(self.precision, self.device)
-        self.run_params: dict[str, str] = {"precision_used": self.precision, **hardware(self.device)}
+        self.run_params: dict[str, str] = MachineParams(precision_used=self.precision,
+                                                        **hardware(self.device)).to_params()
         """What chose how this trial computes (params of its run): precision used, CPU model and ISA."""
         self.run_tags: dict[str, str] = {"precision_fallback": fallback} if fallback else {}
 
@@ -143,7 +145,7 @@ class Trial(TrialCheckpoints):
         """OFENet pre-training on the warm-up data (reference code: one update per warm-up step)."""
         losses = Tally(eager=False)  # read once, at the end
         for _ in range(self.cfg.pretrain):
-            loss = self.aux_learner.learn(self.buffer.sample(self.cfg.batch))["aux/loss"]
+            loss = self.aux_learner.learn(self.buffer.sample(self.cfg.batch))[AUX_LOSS]
             losses.add(self.step, {"aux/pretrain_loss": loss})
         return losses.drain(self.step)
 
@@ -222,7 +224,7 @@ class Trial(TrialCheckpoints):
                 now = time.perf_counter()
                 metrics = self.tally.drain(self.step)
                 if tick_step >= cfg.warmup:  # a training rate only: the interval holds no warm-up step
-                    metrics["time/steps_per_sec"] = (self.step - tick_step) / max(now - tick, 1e-9)
+                    metrics[RATE] = (self.step - tick_step) / max(now - tick, 1e-9)
                 tick, tick_step = now, self.step
                 emit(self.step, metrics)
             if self.step % cfg.eval_every == 0 or self.step == cfg.steps:

@@ -24,21 +24,22 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from orchestrator.tracking.schema import (
+from orchestrator.tracking.store import client_for, store_error
+from workers.config import TrialConfig
+from workers.records import (
     COUNTED_TAG,
     KIND_TAG,
     PARENT_TAG,
     PARTITION_TAG,
     SHARD_TAG,
     SPEC_DIGEST_TAG,
+    CellKey,
     Kind,
     Status,
+    cell_problem,
     is_kind,
     tag_filter,
 )
-from orchestrator.tracking.store import client_for, store_error
-from workers.config import TrialConfig
-from workers.records import CellKey, cell_problem
 
 ALL_RUNS_FLAG = "--all-runs"
 

@@ -16,9 +16,27 @@ from orchestrator.scoring import RunData, group_of, score_runs
 from orchestrator.tracking.counting import Marker, TrialCounts, recount_experiment
 from orchestrator.tracking.grid_summary import SUMMARY_FILE, SummaryRow, score_batch, summary_csv, summary_row
 from orchestrator.tracking.outbox import Outbox, Write, made_before, metric, send_write
-from orchestrator.tracking.schema import (
+from orchestrator.tracking.store import (
+    CONFIG_FILE,
+    CURVE_FILE,
+    MAX_BATCH,
+    TrackingError,
+    client_for,
+    code_commit,
+    curve_csv,
+    flatten,
+    get_or_create_experiment,
+    log_params,
+    store_error,
+    trial_tags,
+)
+from orchestrator.tracking.trial_state import TrialState
+from orchestrator.tracking.views import TaskGroup, write_task_views
+from workers.config import TrialConfig
+from workers.records import (
     ACTIVE,
     COUNTED_TAG,
+    EVAL_PREFIX,
     FAILED_TRIALS_TAG,
     FAILURE_TAG,
     GRID_TAG,
@@ -36,24 +54,6 @@ from orchestrator.tracking.schema import (
     failure_tag,
     tag_filter,
 )
-from orchestrator.tracking.store import (
-    CONFIG_FILE,
-    CURVE_FILE,
-    EVAL_PREFIX,
-    MAX_BATCH,
-    TrackingError,
-    client_for,
-    code_commit,
-    curve_csv,
-    flatten,
-    get_or_create_experiment,
-    log_params,
-    store_error,
-    trial_tags,
-)
-from orchestrator.tracking.trial_state import TrialState
-from orchestrator.tracking.views import TaskGroup, write_task_views
-from workers.config import TrialConfig
 
 # How ``auxrl status`` counts a trial by its run's status (a diverged one is "diverged", one with no run "pending").
 COUNTED_AS = {Status.FINISHED: "finished", Status.RUNNING: "running", Status.SCHEDULED: "running",

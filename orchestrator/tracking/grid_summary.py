@@ -10,7 +10,7 @@ from typing import TypedDict
 
 from orchestrator.scoring import RunScore
 from orchestrator.tracking.outbox import metric
-from orchestrator.tracking.schema import SCORE_METRIC_TAG, SCORED_TAG
+from workers.records import SCORE_METRIC_TAG, SCORED_TAG, her_text
 
 SUMMARY_FILE = "summary.csv"  # artifact of the grid's parent run
 
@@ -24,7 +24,7 @@ class SummaryRow(TypedDict):
     her: str  # true / false
     aux: str
     seed: int
-    status: str  # tracking.schema.Status
+    status: str  # workers.records.Status
     run_id: str  # "" while the run's creation waits in the outbox, or for a trial not started
     final: float | str  # the last evaluation of the run's score metric
     max: float | str
@@ -41,7 +41,7 @@ SUMMARY_COLUMNS = tuple(SummaryRow.__annotations__)
 def summary_row(score: RunScore, run_id: str | None) -> SummaryRow:
     """The row of one scored (or unscored) trial whose run is ``run_id``."""
     run = score.run
-    row = SummaryRow(key=run.key, env=run.env, algo=run.algo, her=str(run.her).lower(), aux=run.aux, seed=run.seed,
+    row = SummaryRow(key=run.key, env=run.env, algo=run.algo, her=her_text(run.her), aux=run.aux, seed=run.seed,
                      status=run.status, run_id=run_id or "", final="", max="", se80="", se80_reached="",
                      norm_max_return="", diverged_at="", note=score.note)
     if run.diverged:

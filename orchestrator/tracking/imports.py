@@ -19,14 +19,6 @@ from pathlib import Path
 from orchestrator.errors import UserError, redact
 from orchestrator.tracking.counting import recount_experiment
 from orchestrator.tracking.portable import Export, ExportError, RunFile, read_export
-from orchestrator.tracking.schema import (
-    IMPORTED_FROM_TAG,
-    PARENT_TAG,
-    SPEC_DIGEST_TAG,
-    Kind,
-    Status,
-    kind_filter,
-)
 from orchestrator.tracking.store import (
     MAX_BATCH,
     check_store,
@@ -34,6 +26,14 @@ from orchestrator.tracking.store import (
     get_or_create_experiment,
     log_params,
     store_error,
+)
+from workers.records import (
+    IMPORTED_FROM_TAG,
+    PARENT_TAG,
+    SPEC_DIGEST_TAG,
+    Kind,
+    Status,
+    kind_filter,
 )
 
 IMPORTING_TAG = "auxrl.importing"

@@ -23,8 +23,8 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
 from orchestrator.errors import first_line
-from orchestrator.tracking.schema import tag_filter
 from orchestrator.tracking.store import TrackingError, health_problem, is_server
+from workers.records import tag_filter
 
 log = logging.getLogger("auxrl")
 JOURNAL_FORMAT = 1  # of the journal's lines (Write.to_json); bump when Write changes

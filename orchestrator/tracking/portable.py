@@ -38,7 +38,15 @@ from typing import Any
 
 from orchestrator.errors import UserError, redact
 from orchestrator.tracking.grid_summary import SUMMARY_FILE
-from orchestrator.tracking.schema import (
+from orchestrator.tracking.store import (
+    CONFIG_FILE,
+    CURVE_FILE,
+    client_for,
+    code_commit,
+    sqlite_file,
+    store_error,
+)
+from workers.records import (
     COUNTED_TAG,
     IMPORTED_FROM_TAG,
     KIND_TAG,
@@ -47,14 +55,6 @@ from orchestrator.tracking.schema import (
     SPEC_DIGEST_TAG,
     TRIAL_KEY_TAG,
     Kind,
-)
-from orchestrator.tracking.store import (
-    CONFIG_FILE,
-    CURVE_FILE,
-    client_for,
-    code_commit,
-    sqlite_file,
-    store_error,
 )
 
 FORMAT = 1

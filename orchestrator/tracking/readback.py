@@ -17,23 +17,6 @@ from orchestrator.scoring import RunData, score_metric
 from orchestrator.spec import GridSpec, SpecError, parse_spec
 from orchestrator.tracking.counting import one_run_per_trial
 from orchestrator.tracking.reader import Reader, reader_for
-from orchestrator.tracking.schema import (
-    ACTIVE,
-    FAILURE_TAG,
-    KIND_TAG,
-    MACHINE_TAGS,
-    PARENT_TAG,
-    PLUGINS_TAG,
-    SCORE_TAG,
-    SPEC_DIGEST_TAG,
-    Divergence,
-    Kind,
-    MachineParams,
-    Status,
-    diverged_step,
-    is_kind,
-    kind_filter,
-)
 from orchestrator.tracking.store import (
     TrackingError,
     client_for,
@@ -47,14 +30,33 @@ from orchestrator.tracking.store import (
 from workers.config import TrialConfig
 from workers.metrics import Curve
 from workers.plugins import reading_data
-from workers.records import CellKey, cell_problem
+from workers.records import (
+    ACTIVE,
+    AUX_LOSS,
+    AUX_TARGET_VAR,
+    FAILURE_TAG,
+    KIND_TAG,
+    MACHINE_TAGS,
+    PARENT_TAG,
+    PLUGINS_TAG,
+    RATE,
+    SCORE_TAG,
+    SPEC_DIGEST_TAG,
+    CellKey,
+    Divergence,
+    Kind,
+    MachineParams,
+    Status,
+    cell_problem,
+    diverged_step,
+    is_kind,
+    kind_filter,
+)
 
-RATE = "time/steps_per_sec"
 RECENT_RATES = 20
 """A running trial's rate is the median of its last this many logged (every log_every steps: 20,000 steps at
 the default 1,000): one interval slowed by a test run beside the grid, or sped by a pause, does not swing the
 ETA by hours."""
-AUX_LOSS, AUX_TARGET_VAR = "aux/loss", "aux/target_var"  # workers.ofenet.AuxLearner.update
 
 
 @dataclass(frozen=True)
@@ -84,7 +86,7 @@ class RunRecord:
     failure_reason: str | None = None
     """Why it failed (tag ``failure_reason``): "diverged at step N: <metric> is nan" for a diverged run."""
     divergence: Divergence | None = None
-    """Why it diverged, as its tags say (tracking.schema.Divergence); None where it is not recorded so."""
+    """Why it diverged, as its tags say (workers.records.Divergence); None where it is not recorded so."""
     aux_loss: Curve | None = None
     """OFENet's auxiliary loss as logged (``aux/loss``, every log_every steps); None for a baseline."""
     aux_target_var: Curve | None = None
@@ -97,7 +99,7 @@ class RunRecord:
     plugins: str | None = None
     """The plugins its trial ran with, ``module version`` each (tag ``auxrl.plugins``); None without any."""
     machine: tuple[tuple[str, str], ...] = ()
-    """Where and how it computed: the params of tracking.schema.MachineParams (``cpu_model``, ``cpu_isa``,
+    """Where and how it computed: the params of workers.records.MachineParams (``cpu_model``, ``cpu_isa``,
     ``precision_used``, ``gpu_model``) its trial logged, and the tags ``auxrl.commit`` / ``auxrl.commit_dirty``
     of the code that submitted it and ``precision_fallback`` (MACHINE_TAGS); a name it lacks (a run recorded
     before it existed) is absent."""
@@ -350,8 +352,8 @@ def measured_pace(tracking_uri: str, kind: str, *, limit: int = 500) -> Measured
             continue
         try:
             with reading_data():  # a tag naming an env module imports nothing
-                cfg = TrialConfig(env=tags["env"], algo=tags["algo"], aux=tags["aux"], seed=0, steps=1,
-                                  her=tags.get("her") == "true")
+                cell, _ = CellKey.from_tags(tags)
+                cfg = TrialConfig(env=cell.env, algo=cell.algo, aux=cell.aux, seed=0, steps=1, her=cell.her)
         except (KeyError, ValueError):
             continue
         ratios.append(rate / steps_per_sec(cfg, kind)[0])

@@ -20,23 +20,10 @@ from orchestrator.errors import redact
 from orchestrator.run_flags import run_config_yaml
 from orchestrator.tracking.counting import recount_experiment
 from orchestrator.tracking.outbox import Outbox, Write, find_run, made_before, metric, send_write
-from orchestrator.tracking.schema import (
-    FAILURE_TAG,
-    KIND_TAG,
-    MAX_TAG_VALUE,
-    PARENT_TAG,
-    RESUMED_WITH_TAG,
-    STUDY_TAG,
-    Divergence,
-    Kind,
-    Status,
-    failure_tag,
-)
 from orchestrator.tracking.store import (
     CONFIG_FILE,
     CURVE_FILE,
     DEFAULT_EXPERIMENT,
-    EVAL_PREFIX,
     MAX_BATCH,
     client_for,
     curve_csv,
@@ -48,6 +35,19 @@ from orchestrator.tracking.store import (
 )
 from orchestrator.trial_messages import StudyReport
 from workers.config import TrialConfig
+from workers.records import (
+    EVAL_PREFIX,
+    FAILURE_TAG,
+    KIND_TAG,
+    MAX_TAG_VALUE,
+    PARENT_TAG,
+    RESUMED_WITH_TAG,
+    STUDY_TAG,
+    Divergence,
+    Kind,
+    Status,
+    failure_tag,
+)
 
 log = logging.getLogger("auxrl")
 RUN_FILE = "auxrl-run.json"  # beside an ``auxrl run`` checkpoint: the MLflow run it belongs to (RunHandle)

@@ -17,10 +17,19 @@ from urllib.parse import quote, unquote, urlsplit
 
 from orchestrator import http_problem
 from orchestrator.errors import UserError, first_line, redact
-from orchestrator.tracking.schema import COMMIT_TAG, DIRTY_TAG, KIND_TAG, PLUGINS_TAG, RUN_COLOR_TAG, SCORE_TAG, Kind
 from workers.auxiliary import color as task_color
 from workers.config import TrialConfig
 from workers.plugins import plugins_label
+from workers.records import (
+    COMMIT_TAG,
+    DIRTY_TAG,
+    KIND_TAG,
+    PLUGINS_TAG,
+    RETURN_METRIC,
+    RUN_COLOR_TAG,
+    SCORE_TAG,
+    Kind,
+)
 
 if TYPE_CHECKING:
     from mlflow.tracking import MlflowClient
@@ -31,7 +40,6 @@ SAFE = "/:@+,=~"  # what a SQLite URI's path keeps unescaped (a space or a % is 
 DEFAULT_EXPERIMENT = "auxrl"
 MAX_BATCH = 1000  # MLflow's limit of metrics per log_batch request
 MAX_PARAMS_PER_BATCH = 100  # MLflow's limit of params per log_batch request
-EVAL_PREFIX = "eval/"  # the evaluation metrics: a trial's curve
 CURVE_FILE = "curve.csv"  # artifact of each trial run: its evaluation curve
 CONFIG_FILE = "config.yaml"  # artifact of each trial run: the config `auxrl run --config` reproduces it from
 
@@ -372,7 +380,7 @@ def code_commit(root: Path = AUXRL_ROOT) -> dict[str, str]:
 def curve_csv(curves: Mapping[str, Iterable[tuple[int, float]]]) -> str:
     """A trial's evaluation curve as CSV (artifact ``curve.csv``): a row per evaluated env step, a column per
     evaluation metric (``eval/return`` first), empty where a metric has no point at that step."""
-    names = sorted(curves, key=lambda n: (n != "eval/return", n))
+    names = sorted(curves, key=lambda n: (n != RETURN_METRIC, n))
     by_step: dict[int, dict[str, float]] = {}
     for name in names:
         for step, value in curves[name]:

@@ -8,9 +8,8 @@ from dataclasses import dataclass, field
 from mlflow.entities import Run
 from mlflow.tracking import MlflowClient
 
-from orchestrator.tracking.schema import SCORED_TAG, MachineParams, Status, diverged_step
-from orchestrator.tracking.store import EVAL_PREFIX
 from workers.metrics import Curve
+from workers.records import EVAL_PREFIX, SCORED_TAG, MachineParams, Status, diverged_step
 
 
 @dataclass

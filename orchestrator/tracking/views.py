@@ -33,8 +33,8 @@ from urllib.parse import quote
 
 from mlflow.tracking import MlflowClient
 
-from orchestrator.tracking.schema import COUNTED_TAG, KIND_TAG, Kind
 from workers.config import SCORES
+from workers.records import COUNTED_TAG, KIND_TAG, Kind, her_text
 
 VIEW_TAG_PREFIX = "mlflow.sharedViewState."
 VIEW_PARAM = "viewStateShareKey"
@@ -63,7 +63,7 @@ class TaskGroup:
 
     @property
     def search_filter(self) -> str:
-        return (f"tags.env = '{self.env}' and tags.algo = '{self.algo}' and tags.her = '{str(self.her).lower()}' "
+        return (f"tags.env = '{self.env}' and tags.algo = '{self.algo}' and tags.her = '{her_text(self.her)}' "
                 f"and tags.`{KIND_TAG}` = '{Kind.TRIAL}' and tags.`{COUNTED_TAG}` = 'true'")
 
 

@@ -26,9 +26,9 @@ from pathlib import Path
 import torch
 from mlflow.tracking import MlflowClient
 
-from orchestrator.tracking.schema import COMMIT_TAG, DIRTY_TAG
 from orchestrator.tracking.store import code_commit
 from workers.device import hardware
+from workers.records import COMMIT_TAG, DIRTY_TAG
 
 EXPERIMENT = "halfcheetah_cpu"
 
