@@ -10,6 +10,8 @@ not in the table is assumed to train at HalfCheetah's rate, and the estimate say
 
 from __future__ import annotations
 
+import math
+import statistics
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -128,6 +130,20 @@ def cpu_kind(model: str | None = None, isa: str | None = None) -> str:
     words = model.replace("(R)", "").replace("(TM)", "").split()
     family = " ".join(words[:2]) if words[:1] in (["AMD"], ["Intel"]) else model
     return f"{family} / {isa}"
+
+
+def on_kind(cpu_model: str | None, cpu_isa: str | None, kind: str | None = None) -> bool:
+    """Whether a run computed on a CPU of ``kind`` (this machine's by default), as its params say; a run that
+    recorded no CPU (made before the params) counts as this kind's. Which runs a pace is measured over."""
+    return not cpu_model or cpu_kind(cpu_model, cpu_isa or "") == (cpu_kind() if kind is None else kind)
+
+
+def pace(ratios: Iterable[float]) -> float | None:
+    """A grid's pace: the median of its runs' measured / benchmarked training rates (finite and positive ones),
+    of runs that did not diverge, on one CPU kind (the callers' part); None without any. The one rule of the
+    status's ETA and the dry run's hours."""
+    usable = sorted(r for r in ratios if math.isfinite(r) and r > 0)
+    return float(statistics.median(usable)) if usable else None
 
 
 def measured_rates(kind: str | None = None) -> tuple[MeasuredRates, bool]:

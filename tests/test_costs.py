@@ -50,7 +50,7 @@ def test_the_dry_run_prices_at_the_pace_this_store_measured_on_this_cpu_kind(tmp
     for model, isa in ((hardware(torch.device("cpu"))["cpu_model"], hardware(torch.device("cpu"))["cpu_isa"]),
                        ("Some Other CPU", "none")):
         run = client.create_run(exp, tags={"auxrl.kind": "trial", "env": "HalfCheetah-v5", "algo": "td3",
-                                           "aux": "fsp", "her": "false"}).info.run_id
+                                           "aux": "fsp", "seed": "0", "her": "false"}).info.run_id
         client.log_param(run, "cpu_model", model)
         client.log_param(run, "cpu_isa", isa)
         client.log_metric(run, "time/steps_per_sec", rate / 2 if model != "Some Other CPU" else rate * 10)

@@ -334,7 +334,7 @@ def measured_pace(tracking_uri: str, kind: str, *, limit: int = 500) -> Measured
     """The pace of the store's newest trial runs (``limit`` at most) that logged a training rate on a CPU of
     ``kind`` (their cpu_model / cpu_isa params); None where the store holds none, or is a tracking server or a
     file that does not exist (the dry run starts nothing and waits on nothing)."""
-    from orchestrator.costs import cpu_kind, steps_per_sec
+    from orchestrator.costs import on_kind, pace, steps_per_sec
 
     if (path := sqlite_file(tracking_uri)) is None or not path.is_file():
         return None
@@ -348,7 +348,7 @@ def measured_pace(tracking_uri: str, kind: str, *, limit: int = 500) -> Measured
     for run in runs:
         params, tags, rate = run.data.params, run.data.tags, run.data.metrics.get(RATE)
         machine = MachineParams.from_params(params)
-        if not rate or cpu_kind(machine.cpu_model or "", machine.cpu_isa or "") != kind:
+        if not rate or not on_kind(machine.cpu_model, machine.cpu_isa, kind) or diverged_step(tags):
             continue
         try:
             with reading_data():  # a tag naming an env module imports nothing
@@ -357,6 +357,5 @@ def measured_pace(tracking_uri: str, kind: str, *, limit: int = 500) -> Measured
         except (KeyError, ValueError):
             continue
         ratios.append(rate / steps_per_sec(cfg, kind)[0])
-    if not ratios:
-        return None
-    return MeasuredPace(float(sorted(ratios)[len(ratios) // 2]), len(ratios), tracking_uri)
+    ratio = pace(ratios)
+    return None if ratio is None else MeasuredPace(ratio, len(ratios), tracking_uri)
