@@ -15,16 +15,13 @@ def _run_handle(args: argparse.Namespace, cfg, uri: str):
     """What ``--checkpoint-dir`` holds decides how the run starts: (the run to continue, the run a killed
     attempt left without a checkpoint). A checkpoint without --resume, or a resume into another store or
     experiment than the run's, is refused (UsageError) before anything starts."""
-    from orchestrator.tracking.recorders import RUN_FILE, RunHandle, UnreadableHandle
+    from orchestrator.tracking.recorders import RUN_FILE, RunHandle
     from workers.trial import CHECKPOINT_FILE, Trial
 
     directory = cfg.checkpoint_dir
     if not directory:
         return None, None
-    try:
-        handle = RunHandle.read(directory)
-    except UnreadableHandle as err:
-        raise UsageError(f"--checkpoint-dir {directory}: {err}: remove {directory} to start afresh") from None
+    handle = RunHandle.read(directory)  # a StateFileError names the file and what to do
     checkpoint = Path(directory) / CHECKPOINT_FILE
     if not args.resume:
         if checkpoint.exists():

@@ -3,7 +3,6 @@ whether a directory can be resumed by a spec (its format, its digest, its failed
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -12,6 +11,7 @@ from ray import tune
 
 from orchestrator.errors import SubmitError
 from orchestrator.spec import RESUMABLE_CHANGES, GridSpec, storage_root
+from orchestrator.state_files import StateFileError, read_state, write_state
 from orchestrator.trial_messages import TrialAssignment
 from orchestrator.yaml_files import SpecError, parse_yaml_mapping, read_yaml_text
 from workers.plugins import load_plugins
@@ -46,20 +46,23 @@ class GridState:
     that a resume restores the same search; None: every trial of the grid (or of the shard)."""
 
     def write(self, experiment_path: str) -> None:
-        path = Path(experiment_path) / GRID_FILE
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(asdict(self), indent=2) + "\n")
+        data = asdict(self)
+        write_state(Path(experiment_path) / GRID_FILE, data, data.pop("format"))
 
     @classmethod
     def read(cls, experiment_path: str) -> GridState | None:
+        """The grid's record; None where it has none; a StateFileError (one line) where it cannot be used."""
         path = Path(experiment_path) / GRID_FILE
-        if not path.exists():
+        remedy = (f"resume it with the auxrl version that started it, or remove {experiment_path} to run the grid "
+                  "afresh (its MLflow runs stay)")
+        data = read_state(path, GRID_FORMAT, what="the grid's record beside Tune's state", remedy=remedy)
+        if data is None:
             return None
         try:
-            data = json.loads(path.read_text())
-            return cls(**data) if data.get("format") == GRID_FORMAT else None
-        except (ValueError, TypeError):
-            return None
+            return cls(**data)
+        except TypeError:
+            raise StateFileError(f"{path} (the grid's record beside Tune's state) does not hold one: "
+                                 f"{remedy}") from None
 
 
 def incompatible(experiment_path: str, why: str) -> SubmitError:

@@ -3,7 +3,6 @@ logs, data, secrets files), started in dependency order, stopped in reverse, one
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
@@ -39,6 +38,7 @@ from orchestrator.cluster.services import (
     ray_head_command,
     ray_worker_command,
 )
+from orchestrator.state_files import read_state, write_state
 
 STOP_SIGNALS = {"postgres": signal.SIGINT}  # PostgreSQL's fast shutdown (SIGTERM waits for clients)
 
@@ -52,6 +52,9 @@ class Service:
     unset: tuple[str, ...] = ()  # variables of the caller's environment the service must not see
 
 
+CLUSTER_FORMAT = 1  # of cluster.json (a file written before it had a format is read as this one)
+
+
 class LocalCluster:
     """The compose topology on 127.0.0.1: start, stop, restart or kill one service or all."""
 
@@ -59,7 +62,9 @@ class LocalCluster:
                  worker_cpus: int = 1, local_env: str | os.PathLike | None = None):
         self.root = Path(root).resolve()
         self.state_file = self.root / "cluster.json"
-        saved = json.loads(self.state_file.read_text()) if self.state_file.exists() else {}
+        saved = read_state(self.state_file, CLUSTER_FORMAT, what="the local cluster's ports and secrets file",
+                           remedy=f"remove it (auxrl cluster up writes it again), or give another --root than "
+                                  f"{self.root}", legacy=True) or {}
         self.ports = ports or (Ports(**saved["ports"]) if "ports" in saved else Ports())
         # The secrets file the cluster was brought up with, so that `env --root` prints its secrets.
         self.local_env = Path(local_env or saved.get("local_env") or LOCAL_ENV_FILE).resolve()
@@ -166,9 +171,9 @@ class LocalCluster:
     def up(self) -> None:
         """Start every service that is not running, in dependency order."""
         self.root.mkdir(parents=True, exist_ok=True)
-        self.state_file.write_text(json.dumps({"ports": asdict(self.ports), "tracking_uri": self.tracking_uri,
-                                               "address": self.address, "dashboard": self.dashboard_url,
-                                               "local_env": str(self.local_env)}, indent=2))
+        write_state(self.state_file, {"ports": asdict(self.ports), "tracking_uri": self.tracking_uri,
+                                      "address": self.address, "dashboard": self.dashboard_url,
+                                      "local_env": str(self.local_env)}, CLUSTER_FORMAT)
         for name in SERVICES:
             self.start(name)
 

@@ -5,7 +5,6 @@ like ``GridRecorder``, so an outage of the tracking server is met the same way e
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import time
@@ -18,6 +17,7 @@ from mlflow.entities import Metric, Param, RunTag
 
 from orchestrator.errors import redact
 from orchestrator.run_flags import run_config_yaml
+from orchestrator.state_files import StateFileError, read_state, write_state
 from orchestrator.tracking.counting import recount_experiment
 from orchestrator.tracking.outbox import Outbox, Write, find_run, made_before, metric, send_write
 from orchestrator.tracking.store import (
@@ -54,10 +54,6 @@ RUN_FILE = "auxrl-run.json"  # beside an ``auxrl run`` checkpoint: the MLflow ru
 RUN_FORMAT = 1  # of RUN_FILE; bump when RunHandle changes
 
 
-class UnreadableHandle(ValueError):
-    """A RUN_FILE that cannot be read, or of another format (its message says which)."""
-
-
 @dataclass(frozen=True)
 class RunHandle:
     """``auxrl-run.json``: which MLflow run (in which store and experiment) a checkpoint directory's
@@ -70,29 +66,21 @@ class RunHandle:
     format: int = RUN_FORMAT
 
     def write(self, directory: str | os.PathLike) -> None:
-        path = Path(directory) / RUN_FILE
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(asdict(self), indent=2) + "\n")
-        os.replace(tmp, path)
+        data = asdict(self)
+        write_state(Path(directory) / RUN_FILE, data, data.pop("format"))
 
     @classmethod
     def read(cls, directory: str | os.PathLike) -> RunHandle | None:
-        """The directory's handle; None when it has none; UnreadableHandle when it cannot be read."""
+        """The directory's handle; None when it has none; a StateFileError (one line) when it cannot be used."""
         path = Path(directory) / RUN_FILE
-        if not path.exists():
+        remedy = f"remove {directory} to start afresh"
+        data = read_state(path, RUN_FORMAT, what="the MLflow run its checkpoint records into", remedy=remedy)
+        if data is None:
             return None
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, ValueError) as err:
-            raise UnreadableHandle(f"{path} cannot be read ({type(err).__name__})") from None
-        found = data.get("format") if isinstance(data, dict) else None
-        if found != RUN_FORMAT:
-            raise UnreadableHandle(f"{path} is of format {found} (this auxrl reads {RUN_FORMAT})")
         try:
             return cls(**data)
         except TypeError:
-            raise UnreadableHandle(f"{path} does not hold a run handle") from None
+            raise StateFileError(f"{path} does not hold a run handle: {remedy}") from None
 
 
 def run_exists(tracking_uri: str, run_id: str) -> bool:
