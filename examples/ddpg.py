@@ -16,40 +16,38 @@ from pydantic import Field
 from torch import nn
 from torch.nn import functional as F
 
-from workers.agents import AgentStyle, register_agent
-from workers.nets import adam, autocast_once, backward, mlp, soft_update
-from workers.ofenet import Features
-from workers.replay import Batch
-from workers.strict import StrictModel, Widths
+from workers import plugin_api as api
 
-__version__ = "1.0"
+__version__ = "1.1"
 
 
-class DDPGConfig(StrictModel):
+class DDPGConfig(api.StrictModel):
     """DDPG's hyperparameters (OurDDPG's values)."""
 
-    hidden: Widths = Field((256, 256), min_length=1, description="actor and critic hidden widths")
+    hidden: api.Widths = Field((256, 256), min_length=1, description="actor and critic hidden widths")
     lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of actor and critic")
     gamma: float = Field(0.99, gt=0, le=1, description="discount factor")
     tau: float = Field(0.005, gt=0, le=1, description="Polyak rate of the target networks")
     exploration_noise: float = Field(0.1, ge=0, description="Gaussian action noise std (actions in [-1, 1])")
 
 
-class DDPG:
-    def __init__(self, features: Features, act_dim: int, cfg: DDPGConfig, device: torch.device):
+class DDPG(api.TorchAgent):
+    """Its checkpoint (networks, optimisers) and action scale come from TorchAgent and ``modules()``."""
+
+    def __init__(self, features: api.Features, act_dim: int, cfg: DDPGConfig, device: torch.device):
         self.cfg, self.features, self.device = cfg, features, device
-        self.actor = mlp(features.obs_dim, cfg.hidden, act_dim).to(device)
-        self.critic = mlp(features.obs_act_dim, cfg.hidden, 1).to(device)
+        self.actor = api.mlp(features.obs_dim, cfg.hidden, act_dim).to(device)
+        self.critic = api.mlp(features.obs_act_dim, cfg.hidden, 1).to(device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_optimizer = adam(self.actor.parameters(), lr=cfg.lr)
-        self.critic_optimizer = adam(self.critic.parameters(), lr=cfg.lr)
+        self.actor_optimizer = api.adam(self.actor.parameters(), lr=cfg.lr)
+        self.critic_optimizer = api.adam(self.critic.parameters(), lr=cfg.lr)
 
     def _pi(self, net: nn.Module, z_o: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(net(autocast_once(z_o)))
+        return torch.tanh(net(api.autocast_once(z_o)))
 
     def _q(self, net: nn.Module, z_oa: torch.Tensor) -> torch.Tensor:
-        return net(autocast_once(z_oa)).squeeze(-1).float()
+        return net(api.autocast_once(z_oa)).squeeze(-1).float()
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, *, deterministic: bool) -> np.ndarray:
@@ -65,7 +63,7 @@ class DDPG:
             z_o = self.features.z_o(torch.as_tensor(obs, device=self.device))
             return self._pi(self.actor, z_o).float().cpu().numpy()
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def update(self, batch: api.Batch) -> dict[str, float]:
         cfg = self.cfg
         with self.features.agent_view():
             with torch.no_grad():
@@ -75,14 +73,14 @@ class DDPG:
                 target_q = batch.rew + batch.not_done * cfg.gamma * self._q(self.critic_target, z_oa_next)
             critic_loss = F.mse_loss(self._q(self.critic, z_oa), target_q)
             self.critic_optimizer.zero_grad(set_to_none=True)
-            backward(critic_loss, inputs=list(self.critic.parameters()))
+            api.backward(critic_loss, inputs=list(self.critic.parameters()))
             self.critic_optimizer.step()
             actor_loss = -self._q(self.critic, self.features.z_oa(z_o, self._pi(self.actor, z_o).float())).mean()
             self.actor_optimizer.zero_grad(set_to_none=True)
-            backward(actor_loss, inputs=list(self.actor.parameters()))  # the actor's gradients only
+            api.backward(actor_loss, inputs=list(self.actor.parameters()))  # the actor's gradients only
             self.actor_optimizer.step()
-            soft_update(self.critic_target, self.critic, cfg.tau)
-            soft_update(self.actor_target, self.actor, cfg.tau)
+            api.soft_update(self.critic_target, self.critic, cfg.tau)
+            api.soft_update(self.actor_target, self.actor, cfg.tau)
         return {"train/critic_loss": critic_loss.item(), "train/actor_loss": actor_loss.item()}
 
     def modules(self) -> dict[str, nn.Module]:
@@ -92,17 +90,8 @@ class DDPG:
     def trained(self) -> tuple[str, ...]:
         return ("actor", "critic")
 
-    def state_dict(self) -> dict:
-        return {**{name: module.state_dict() for name, module in self.modules().items()},
-                "actor_optimizer": self.actor_optimizer.state_dict(),
-                "critic_optimizer": self.critic_optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        for name in (*self.modules(), "actor_optimizer", "critic_optimizer"):
-            getattr(self, name).load_state_dict(state[name])
-
 
 # Priced as TD3 until this machine has DDPG's own rates (one critic instead of two: a little faster);
 # under preset authors it gets TD3's evaluation count.
-register_agent("ddpg", DDPG, DDPGConfig, style=AgentStyle("-.", "D", 0), priced_as="td3",
+api.register_agent("ddpg", DDPG, DDPGConfig, style=api.AgentStyle("-.", "D", 0), priced_as="td3",
                presets={"authors": {"eval_episodes": 10}})

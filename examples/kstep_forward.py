@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from workers.auxiliary import AuxTask, register_task
-from workers.replay import Batch, NextObs
+from workers.plugin_api import AuxTask, Batch, NextObs, register_task
 
 K = 3
 AHEAD = NextObs(K)

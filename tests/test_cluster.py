@@ -263,7 +263,7 @@ def test_plugins_are_shipped_to_every_node_with_the_job(cluster, tmp_path):
     assert {(tags(r)["algo"], tags(r)["aux"]) for r in kids} == \
         {("td3", "none"), ("td3", "fsp3"), ("ddpg", "none"), ("ddpg", "fsp3")}
     assert all(tags(r)["auxrl.plugins"].startswith("labplug.kstep_forward sha256:") for r in kids)
-    assert {tags(r)["auxrl.plugins"].split(", ")[1] for r in kids} == {"labplug.ddpg 1.0"}
+    assert {tags(r)["auxrl.plugins"].split(", ")[1] for r in kids} == {"labplug.ddpg 1.1"}
     driver = str(init)
     workers = [line.split(" ", 1)[1] for line in imports.read_text().splitlines() if not line.endswith(driver)]
     assert workers, "no trial process imported the plugin"

@@ -116,7 +116,7 @@ def test_the_example_plugins_run_through_auxrl_run_and_record_their_code(tmp_pat
     assert run.data.tags["algo"] == "ddpg" and run.data.tags["aux"] == "fsp3"
     labels = run.data.tags["auxrl.plugins"].split(", ")
     assert labels[0] == "examples.kstep_forward sha256:" + plugins.LOADED["examples.kstep_forward"].version[7:]
-    assert labels[1] == "examples.ddpg 1.0"
+    assert labels[1] == "examples.ddpg 1.1"
     assert run.data.params["ddpg.lr"] == "0.0003" and "td3.lr" not in run.data.params
     history = client.get_metric_history(run.info.run_id, "eval/return")
     assert [m.step for m in sorted(history, key=lambda m: m.step)] == [0, 150, 300]
@@ -149,7 +149,7 @@ def test_a_grid_with_plugins_records_them_and_resumes_only_with_them(tmp_path, l
     # Resumed without the plugin --plugin gave: refused in one line naming it, before the spec is read.
     assert cli.main(["submit", str(path), "--tracking-uri", uri, "--resume", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err == ("auxrl submit: error: grid 'plugged' was started with plugin examples.ddpg (1.0): resume it with "
+    assert err == ("auxrl submit: error: grid 'plugged' was started with plugin examples.ddpg (1.1): resume it with "
                    "--plugin examples.ddpg (or list it under plugins: in the spec)")
     # The dry run prices the plugin's agent as its registration says.
     assert cli.main(["submit", str(path), "--dry-run", "--plugin", "examples.ddpg"]) == 0
@@ -187,7 +187,7 @@ def test_auxrl_tune_searches_a_plugin_task_under_a_plugin_agent(tmp_path, monkey
     assert baseline.info.status == "FINISHED" and baseline.data.tags["algo"] == "ddpg"
     for run in [*kinds["study"], *kinds["tuning-trial"], baseline]:
         assert run.data.tags["auxrl.plugins"].startswith("examples.kstep_forward sha256:"), run.data.tags
-        assert run.data.tags["auxrl.plugins"].endswith(", examples.ddpg 1.0")
+        assert run.data.tags["auxrl.plugins"].endswith(", examples.ddpg 1.1")
     assert {r.data.tags["study"] for r in kinds["tuning-trial"]} == {"tp.Pendulum-v1.ddpg.fsp3"}
     assert all(math.isfinite(r.data.metrics["objective"]) for r in kinds["tuning-trial"])
     assert "units:" in (tmp_path / "tp.best.yaml").read_text()

@@ -43,5 +43,5 @@ def test_the_clusters_file_is_read_the_same_way_and_an_older_one_without_a_forma
     assert LocalCluster(tmp_path).ports.mlflow == 5999
     for text in BROKEN.values():
         (tmp_path / "cluster.json").write_text(text)
-        with pytest.raises(StateFileError, match="cluster.json"):
+        with pytest.raises(StateFileError, match=r"cluster\.json"):
             LocalCluster(tmp_path)

@@ -29,7 +29,11 @@ if TYPE_CHECKING:  # the registry imports no torch: a spec is read without it (w
 
 
 class Agent(Protocol):
-    """What a trial needs of an agent. Actions are in the normalised range [-1, 1]."""
+    """What a trial needs of an agent. Actions are in the normalised range [-1, 1]. ``workers.torch_agent.TorchAgent``
+    derives ``state_dict``, ``load_state_dict`` and ``action_scale`` from ``modules()`` and its optimisers."""
+
+    action_scale: float | None
+    """None: the trial rescales its actions to the env's bounds; m: scales them by m and clips them."""
 
     def act(self, obs: np.ndarray, *, deterministic: bool) -> np.ndarray: ...
 
@@ -107,7 +111,11 @@ class AgentKind:
         if isinstance(cls, str):
             module, _, name = cls.partition(":")
             cls = getattr(importlib.import_module(module), name)
-        return cls(features, act_dim, config, device)
+        agent = cls(features, act_dim, config, device)
+        if not hasattr(agent, "action_scale"):
+            raise TypeError(f"agent {self.name}: {type(agent).__name__} has no action_scale (derive "
+                            "workers.plugin_api.TorchAgent, or set action_scale = None: rescale to the env's bounds)")
+        return agent
 
 
 AGENTS: dict[str, AgentKind] = {}

@@ -23,6 +23,7 @@ from workers.hyperparams import SACConfig
 from workers.nets import TwinQ, adam, autocast_once, backward, critic_step, mlp, orthogonal_init, soft_update
 from workers.ofenet import Features
 from workers.replay import Batch
+from workers.torch_agent import TorchAgent
 
 
 class Actor(nn.Module):
@@ -48,10 +49,13 @@ class Actor(nn.Module):
         return torch.tanh(u), log_prob
 
 
-class SAC:
+class SAC(TorchAgent):
+    COUNTERS = ("updates",)
+
     def __init__(self, features: Features, act_dim: int, cfg: SACConfig, device: torch.device):
         self.cfg, self.features, self.device = cfg, features, device
         self.act_dim = act_dim
+        self.action_scale = cfg.max_action
         self.actor = Actor(features.obs_dim, act_dim, cfg).to(device)
         self.critic = TwinQ(features.obs_act_dim, cfg.hidden).to(device)
         if cfg.init == "orthogonal":
@@ -124,19 +128,3 @@ class SAC:
 
     def trained(self) -> tuple[str, ...]:
         return ("actor", "critic", "log_alpha")
-
-    def state_dict(self) -> dict:
-        return {
-            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-            "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "alpha_optimizer": self.alpha_optimizer.state_dict(), "updates": self.updates,
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        for name in ("actor", "critic", "critic_target", "actor_optimizer", "critic_optimizer", "alpha_optimizer"):
-            getattr(self, name).load_state_dict(state[name])
-        with torch.no_grad():
-            self.log_alpha.copy_(state["log_alpha"])
-        self.updates = int(state["updates"])

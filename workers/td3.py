@@ -18,6 +18,7 @@ from workers.nets import TwinQ, adam, autocast_once, backward, critic_step, mlp,
 from workers.ofenet import Features
 from workers.replay import Batch
 from workers.strict import Widths
+from workers.torch_agent import TorchAgent
 
 
 class Actor(nn.Module):
@@ -29,7 +30,9 @@ class Actor(nn.Module):
         return torch.tanh(self.net(autocast_once(z_o)))
 
 
-class TD3:
+class TD3(TorchAgent):
+    COUNTERS = ("updates",)
+
     def __init__(self, features: Features, act_dim: int, cfg: TD3Config, device: torch.device):
         self.cfg, self.features, self.device = cfg, features, device
         self.act_dim = act_dim
@@ -88,16 +91,3 @@ class TD3:
 
     def trained(self) -> tuple[str, ...]:
         return ("actor", "critic")
-
-    def state_dict(self) -> dict:
-        return {
-            "actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
-            "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(), "updates": self.updates,
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        for name in ("actor", "actor_target", "critic", "critic_target", "actor_optimizer", "critic_optimizer"):
-            getattr(self, name).load_state_dict(state[name])
-        self.updates = int(state["updates"])

@@ -63,9 +63,6 @@ class Trial(TrialCheckpoints):
         space = self.env.action_space
         self.act_low, self.act_high = space.low.astype(np.float32), space.high.astype(np.float32)
         self.act_scale = ((space.high - space.low) / 2).astype(np.float32)
-        self.max_action: float | None = getattr(cfg.agent_config(), "max_action", None)
-        """None: agent actions in [-1, 1] are rescaled to the env's bounds; m: scaled by m and clipped (SAC's
-        ``max_action``, the authors' code)."""
 
         info = self.info
         self.target_dim = cfg.target_dim(info)
@@ -87,6 +84,9 @@ class Trial(TrialCheckpoints):
         """Decided once, not per training step: the baseline always, OFENet agents under ``ofenet.batch: separate``."""
         self.features: Features = self.learners.features
         self.agent: Agent = self.learners.agent
+        self.max_action: float | None = self.agent.action_scale
+        """None: agent actions in [-1, 1] are rescaled to the env's bounds; m: scaled by m and clipped (the
+        agent's ``action_scale``: SAC's ``max_action``, the authors' code)."""
         capacity = min(cfg.buffer_size, cfg.steps)  # nothing beyond what the trial can fill
         replay_seed = reset_seed(cfg.seed, SeedStream.REPLAY)
         if cfg.her:
