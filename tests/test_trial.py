@@ -231,3 +231,23 @@ def test_the_logged_rate_is_a_training_rate_never_the_warm_ups():
     run_trial(tiny(warmup_steps=150, log_every=100), lambda step, m: seen.append((step, m)), progress=False)
     assert [step for step, m in seen if "time/steps_per_sec" in m] == [300]  # (100, 200] holds warm-up steps
     assert [step for step, m in seen if "train/critic_loss" in m] == [200, 300]
+
+
+@pytest.mark.parametrize(("algo", "keys"), [
+    ("td3", {"actor", "actor_target", "critic", "critic_target", "actor_optimizer", "critic_optimizer", "updates"}),
+    ("sac", {"actor", "critic", "critic_target", "log_alpha", "actor_optimizer", "critic_optimizer",
+             "alpha_optimizer", "updates"}),
+])
+def test_an_agents_derived_checkpoint_has_the_keys_it_wrote_by_hand_and_round_trips(algo, keys):
+    """TorchAgent derives the state the built-in agents once wrote by hand: the same keys (checkpoints written
+    before load), and a state loaded into a fresh agent gives the same actions."""
+    trial = Trial(tiny(algo=algo, aux="none", steps=300))
+    trial.run(lambda step, metrics: None, progress=False)
+    state = trial.agent.state_dict()
+    assert set(state) == keys
+    fresh = Trial(tiny(algo=algo, aux="none", steps=300, seed=1))
+    fresh.agent.load_state_dict(state)
+    obs = np.zeros((3, trial.info.obs_dim), np.float32)
+    assert np.array_equal(fresh.agent.policy(obs), trial.agent.policy(obs))
+    trial.close()
+    fresh.close()
