@@ -279,3 +279,29 @@ def test_a_plugins_names_are_valid_everywhere_a_built_in_one_is(tmp_path, monkey
     assert cli.main(["submit", str(bad), "--dry-run", "--plugin", "myplug_n"]) == 2
     err = capsys.readouterr().err
     assert "unknown auxiliary task 'mytsk'" in err and "mytask" in err.split("choose one of")[1], err
+
+
+def test_a_task_with_a_loss_of_its_own_trains_on_it_and_a_loss_that_is_not_a_scalar_is_refused(
+        tmp_path, monkeypatch, capsys, fresh_registry):
+    """examples/reward_bins.py: a classification target trained by cross-entropy (not the mean squared error).
+    Its aux/loss is that loss, and aux/target_var the same loss of a constant prediction (the batch's mean)."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    args = ["run", "--env", "Pendulum-v1", "--algo", "td3", "--aux", "rwbin", "--seed", "0", "--steps", "2000",
+            "--eval-every", "1000", "--eval-episodes", "1", "--warmup-steps", "500", "--log-every", "500",
+            "--tracking-uri", uri, "--no-progress", "--plugin", "examples.reward_bins"]
+    assert cli.main(args) == 0, capsys.readouterr().err
+    client = MlflowClient(uri)
+    run, = client.search_runs([client.get_experiment_by_name("auxrl").experiment_id])
+    loss = [m.value for m in sorted(client.get_metric_history(run.info.run_id, "aux/loss"), key=lambda m: m.step)]
+    spread = [m.value for m in client.get_metric_history(run.info.run_id, "aux/target_var")]
+    assert loss and all(math.isfinite(v) for v in loss + spread)
+    assert loss[-1] < min(spread)  # cross-entropy of the four logits below that of a constant guess
+    monkeypatch.chdir(tmp_path)
+    _plugin(tmp_path, "myplug_loss", "import torch\nfrom workers.plugin_api import AuxTask, register_task\n"
+            "register_task(AuxTask('vecloss', 'a loss per sample', width=lambda d: 1, target=lambda b, d: "
+            "b.rew[:, None], loss=lambda p, t: (p - t).abs()))\n")
+    path = write_spec(tmp_path, spec_text("vec", algos="[td3]", aux="[vecloss]", seeds="[0]"))
+    assert cli.main(["submit", str(path), "--tracking-uri", uri, "--plugin", "myplug_loss"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "auxiliary task vecloss (plugin myplug_loss): its loss must be a 0-d tensor (a mean over the batch), " \
+           "not (8, 1)" in err, err

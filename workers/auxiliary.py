@@ -49,6 +49,9 @@ class AuxTask:
     (workers.replay.NextObs: the next k observations)."""
     origin: str = BUILT_IN
     """The module that registered it (set by register_task): auxrl, or a plugin's."""
+    loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
+    """Its loss of OFENet's prediction against its target, both (batch, width), as a 0-d tensor (None: the mean
+    squared error, the paper's). A classification or contrastive task brings its own (examples/reward_bins.py)."""
 
 
 TASKS: dict[str, AuxTask] = {}
@@ -125,14 +128,12 @@ class Objective:
     def loss(self, prediction: torch.Tensor, target: torch.Tensor, target_dim: int
              ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The weighted sum of each part's mean-squared error, and each part's (for a combination)."""
-        from torch.nn import functional as F
-
         if not self.combined:
-            return F.mse_loss(prediction, target), {}
+            return part_loss(self.parts[0][0], prediction, target), {}
         parts, total, start = {}, 0.0, 0
         for task, weight in self.parts:
             width = task.width(target_dim)
-            parts[task.name] = F.mse_loss(prediction[:, start:start + width], target[:, start:start + width])
+            parts[task.name] = part_loss(task, prediction[:, start:start + width], target[:, start:start + width])
             total = total + weight * parts[task.name]
             start += width
         return total, parts
@@ -144,14 +145,31 @@ class Objective:
         auxiliary loss (loss / mean_loss near 1: OFENet predicts nothing beyond the mean, as rwp would on a
         constant reward; near 0: it predicts the target)."""
         if not self.combined:
-            return target.var(dim=0, unbiased=False).mean(), {}
+            return constant_loss(self.parts[0][0], target), {}
         parts, total, start = {}, 0.0, 0
         for task, weight in self.parts:
             width = task.width(target_dim)
-            parts[task.name] = target[:, start:start + width].var(dim=0, unbiased=False).mean()
+            parts[task.name] = constant_loss(task, target[:, start:start + width])
             total = total + weight * parts[task.name]
             start += width
         return total, parts
+
+
+def part_loss(task: AuxTask, prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """One task's loss: its own, else the mean squared error."""
+    if task.loss is not None:
+        return task.loss(prediction, target)
+    from torch.nn import functional as F
+
+    return F.mse_loss(prediction, target)
+
+
+def constant_loss(task: AuxTask, target: torch.Tensor) -> torch.Tensor:
+    """One task's loss for a prediction of the batch's mean target: for the mean squared error, the target's
+    variance per dimension, averaged; for a task's own loss, that loss of the constant prediction."""
+    if task.loss is None:
+        return target.var(dim=0, unbiased=False).mean()
+    return task.loss(target.mean(dim=0, keepdim=True).expand_as(target), target)
 
 
 def parse_objective(spelling: str) -> Objective:
@@ -285,3 +303,15 @@ def check_objective(objective: Objective, obs_dim: int, act_dim: int, target_dim
             if not torch.isfinite(target).all():
                 raise ValueError(f"{where}{who}: its target holds NaN or infinite values on a batch of finite "
                                  "transitions")
+            if task.loss is not None:
+                try:
+                    loss = part_loss(task, torch.zeros_like(target), target)
+                except Exception as err:
+                    raise ValueError(f"{where}{who}: its loss failed on a sampled batch of {size}: "
+                                     f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]}") from None
+                if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
+                    shape = tuple(loss.shape) if isinstance(loss, torch.Tensor) else type(loss).__name__
+                    raise ValueError(f"{where}{who}: its loss must be a 0-d tensor (a mean over the batch), not "
+                                     f"{shape}")
+                if not torch.isfinite(loss):
+                    raise ValueError(f"{where}{who}: its loss is {loss.item()} on a batch of finite transitions")
