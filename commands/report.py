@@ -12,6 +12,7 @@ from orchestrator.spec import directory_name
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from orchestrator.tracking.counting import pool_grids
     from orchestrator.tracking.readback import load_experiment
 
     formats = [f.strip().lower() for f in args.format.split(",") if f.strip()]
@@ -30,7 +31,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         if args.curves:
             record = curves_record(args, names[0], held)
         elif len(names) > 1:
-            record = pooled([load_experiment(n, tracking_uri=args.tracking_uri, all_runs=args.all_runs)
+            record = pool_grids([load_experiment(n, tracking_uri=args.tracking_uri, all_runs=args.all_runs)
                              for n in names])
         else:
             record = load_experiment(names[0], tracking_uri=args.tracking_uri, all_runs=args.all_runs)
@@ -95,26 +96,6 @@ def draw(args: argparse.Namespace, record, formats: list[str]) -> int:
         attach_artifacts(record.parent_run_id, out, tracking_uri=args.tracking_uri)
         print(f"attached to the grid's parent run {record.parent_run_id} under report/")
     return 0
-
-
-def pooled(records: list) -> object:
-    """One record of several grids' runs (``--pool``): only grids of one spec digest, else one line."""
-    from dataclasses import replace
-
-    digests = {r.spec_digest for r in records}
-    if len(digests) != 1 or None in digests:
-        listed = ", ".join(f"{r.experiment} {r.spec_digest or '(no spec digest)'}" for r in records)
-        raise UsageError(f"--pool: the grids are of different specs ({listed}); seeds are pooled only across grids of "
-                         "one spec digest (compare them without --pool)")
-    expected: dict = {}
-    for r in records:
-        for key, n in (r.expected or {}).items():
-            expected[key] = expected.get(key, 0) + n
-    first = records[0]
-    return replace(first, experiment="+".join(r.experiment for r in records), runs=[x for r in records for x in r.runs],
-                   expected=expected or None, parent_run_id=None,
-                   left_out=(*(line for r in records for line in r.left_out),
-                             f"seeds pooled from {len(records)} grids of spec digest {first.spec_digest} (--pool)"))
 
 
 def compare_grids(args: argparse.Namespace, formats: list[str]) -> int:

@@ -24,7 +24,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from orchestrator.tracking.store import client_for, store_error
+from orchestrator.tracking.store import TrackingError, client_for, store_error
 from workers.config import TrialConfig
 from workers.records import (
     COUNTED_TAG,
@@ -220,3 +220,24 @@ def partitions_in_store(tracking_uri: str, experiment: str, digest: str, count: 
         raise store_error(tracking_uri, err) from None
     return {tags[PARTITION_TAG] for r in runs if PARTITION_TAG in (tags := r.data.tags)
             and tags.get(SHARD_TAG, "").endswith(f"/{count}")}
+
+
+def pool_grids(records: list):
+    """One record of several grids' ExperimentRecords (``auxrl report --pool``): only grids of one spec digest,
+    which the counting rule pools as one grid anyway; else a TrackingError in one line."""
+    from dataclasses import replace
+
+    digests = {r.spec_digest for r in records}
+    if len(digests) != 1 or None in digests:
+        listed = ", ".join(f"{r.experiment} {r.spec_digest or '(no spec digest)'}" for r in records)
+        raise TrackingError(f"--pool: the grids are of different specs ({listed}); seeds are pooled only across "
+                            "grids of one spec digest (compare them without --pool)")
+    expected: dict = {}
+    for r in records:
+        for key, n in (r.expected or {}).items():
+            expected[key] = expected.get(key, 0) + n
+    first = records[0]
+    return replace(first, experiment="+".join(r.experiment for r in records), runs=[x for r in records for x in r.runs],
+                   expected=expected or None, parent_run_id=None,
+                   left_out=(*(line for r in records for line in r.left_out),
+                             f"seeds pooled from {len(records)} grids of spec digest {first.spec_digest} (--pool)"))
