@@ -12,7 +12,7 @@ from orchestrator.run_flags import config_source, trial_config_from_args
 
 def cmd_run(args: argparse.Namespace) -> int:
     from orchestrator.single_run import run_single
-    from orchestrator.tracking.store import resolve_tracking_uri
+    from orchestrator.tracking.uri import resolve_tracking_uri
 
     if args.resume and not args.checkpoint_dir:
         raise UsageError("--resume needs --checkpoint-dir (where the checkpoint is)")

@@ -14,7 +14,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
     from dashboards.status import grid_status, render
     from orchestrator.tracking.readback import load_experiment
-    from orchestrator.tracking.store import TrackingError
+    from orchestrator.tracking.uri import TrackingError
 
     while True:
         try:

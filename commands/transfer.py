@@ -11,7 +11,7 @@ from orchestrator.errors import redact
 def cmd_export(args: argparse.Namespace) -> int:
     from orchestrator.shards import Shard
     from orchestrator.tracking.portable import export_grid
-    from orchestrator.tracking.store import limit_http_retries, resolve_tracking_uri
+    from orchestrator.tracking.uri import limit_http_retries, resolve_tracking_uri
 
     shard = Shard.parse(args.shard).label if args.shard is not None else None
     uri = resolve_tracking_uri(args.tracking_uri)
@@ -26,7 +26,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def cmd_import(args: argparse.Namespace) -> int:
     from orchestrator.tracking.imports import import_exports
-    from orchestrator.tracking.store import resolve_tracking_uri
+    from orchestrator.tracking.uri import resolve_tracking_uri
 
     uri = resolve_tracking_uri(args.tracking_uri)
     grids = []

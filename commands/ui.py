@@ -10,7 +10,7 @@ from commands.common import stop_on_signals
 
 def cmd_ui(args: argparse.Namespace) -> int:
     from orchestrator.browse import UI_WORKERS, check_address, experiment_links, start_ui, stop_ui
-    from orchestrator.tracking.store import is_server, resolve_tracking_uri
+    from orchestrator.tracking.uri import is_server, resolve_tracking_uri
 
     uri = resolve_tracking_uri(args.tracking_uri)
     served = is_server(uri)

@@ -16,7 +16,8 @@ from pathlib import Path
 from orchestrator import http_ok
 from orchestrator.errors import UserError
 from orchestrator.tracking.counting import recount_experiment
-from orchestrator.tracking.store import NOT_PERMITTED, client_for, refusal, store_error, unreachable
+from orchestrator.tracking.store import NOT_PERMITTED, client_for, refusal, store_error
+from orchestrator.tracking.uri import unreachable
 from orchestrator.tracking.views import VIEW_TAG_PREFIX, TaskGroup, runs_url, view_url, write_task_views
 from workers.config import SCORES
 from workers.records import CellKey, Kind, cell_problem, kind_filter

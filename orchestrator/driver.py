@@ -41,7 +41,8 @@ from orchestrator.shards import Shard, check_shard_resume, fingerprint, tune_nam
 from orchestrator.spec import GridSpec
 from orchestrator.tracking.counting import finished_in_store, partitions_in_store
 from orchestrator.tracking.grid import GridRecorder
-from orchestrator.tracking.store import check_store, is_server, limit_http_retries, resolve_tracking_uri
+from orchestrator.tracking.store import check_store
+from orchestrator.tracking.uri import is_server, limit_http_retries, resolve_tracking_uri
 from orchestrator.tracking.views import runs_url, view_url
 from orchestrator.tracking.witness import StoreWitness
 from orchestrator.trainable import run_trial_on_tune

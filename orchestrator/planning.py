@@ -277,7 +277,7 @@ def store_pace(spec: GridSpec, tracking_uri: str | None = None):
     """The pace the grid's tracking store (``tracking_uri``, else the spec's, else the default) measured on this
     CPU kind (readback.measured_pace), or None."""
     from orchestrator.tracking.readback import measured_pace
-    from orchestrator.tracking.store import resolve_tracking_uri
+    from orchestrator.tracking.uri import resolve_tracking_uri
 
     try:
         return measured_pace(resolve_tracking_uri(tracking_uri or spec.tracking.uri), cpu_kind())

@@ -38,7 +38,8 @@ from orchestrator.scoring import group_reference
 from orchestrator.spec import GridSpec, parse_spec
 from orchestrator.tracking.readback import baseline_runs
 from orchestrator.tracking.recorders import StudyRecorder
-from orchestrator.tracking.store import check_store, limit_http_retries, resolve_tracking_uri
+from orchestrator.tracking.store import check_store
+from orchestrator.tracking.uri import limit_http_retries, resolve_tracking_uri
 from orchestrator.trial_messages import OBJECTIVE, TIME_ATTR, StudyReport
 from orchestrator.tune_spec import Range, TuneSpec
 from workers.config import TrialConfig

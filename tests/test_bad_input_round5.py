@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from orchestrator.tracking.store import TrackingError, resolve_tracking_uri, sqlite_file
+from orchestrator.tracking.uri import TrackingError, resolve_tracking_uri, sqlite_file
 from tests.test_cli import SMALL, auxrl
 
 

@@ -9,7 +9,8 @@ import yaml
 from mlflow.tracking import MlflowClient
 
 from commands import main as cli
-from orchestrator.tracking.store import flatten, resolve_tracking_uri
+from orchestrator.tracking.store import flatten
+from orchestrator.tracking.uri import resolve_tracking_uri
 
 SMALL = ["--env", "Pendulum-v1", "--algo", "sac", "--aux", "fsdp", "--seed", "3", "--steps", "300",
          "--eval-every", "150", "--eval-episodes", "1", "--warmup-steps", "100", "--pretrain-steps", "10",

@@ -81,7 +81,7 @@ def test_no_import_circle():
 SPELLED_ONCE = {
     "workers/records.py": ('"eval/return"', '"eval/success_rate"', '"eval/success_any"', '"aux/loss"',
                            '"aux/target_var"', '"time/steps_per_sec"', '.her).lower()', 'get("her"', '== "true"'),
-    "orchestrator/tracking/store.py": ('startswith("sqlite:///")', "uri[len(SQLITE):]"),
+    "orchestrator/tracking/uri.py": ('startswith("sqlite:///")', "uri[len(SQLITE):]"),
 }
 LITERAL_EXCEPTIONS = {('get("her"', "workers/presets.py"),  # a spec's own her: key, not a run's tag
                       ('get("her"', "benchmarks/throughput.py"),  # a benchmark job's

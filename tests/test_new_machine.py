@@ -17,7 +17,7 @@ from mlflow.tracking import MlflowClient
 
 from orchestrator.grid_callback import RecordingCallback
 from orchestrator.grid_state import GRID_FILE, GRID_FORMAT, IncompatibleGrid
-from orchestrator.tracking.store import TrackingError, resolve_tracking_uri
+from orchestrator.tracking.uri import TrackingError, resolve_tracking_uri
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_RUN = ["--env", "Pendulum-v1", "--algo", "td3", "--aux", "none", "--steps", "200", "--eval-every", "100",

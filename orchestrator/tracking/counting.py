@@ -24,7 +24,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from orchestrator.tracking.store import TrackingError, client_for, store_error
+from orchestrator.tracking.store import client_for, store_error
+from orchestrator.tracking.uri import TrackingError
 from workers.config import TrialConfig
 from workers.records import (
     COUNTED_TAG,

@@ -20,7 +20,6 @@ from orchestrator.tracking.store import (
     CONFIG_FILE,
     CURVE_FILE,
     MAX_BATCH,
-    TrackingError,
     client_for,
     code_commit,
     curve_csv,
@@ -31,6 +30,7 @@ from orchestrator.tracking.store import (
     trial_tags,
 )
 from orchestrator.tracking.trial_state import TrialState
+from orchestrator.tracking.uri import TrackingError
 from orchestrator.tracking.views import TaskGroup, write_task_views
 from workers.config import TrialConfig
 from workers.records import (

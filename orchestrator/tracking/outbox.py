@@ -23,7 +23,7 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
 from orchestrator.errors import first_line
-from orchestrator.tracking.store import TrackingError, health_problem, is_server
+from orchestrator.tracking.uri import TrackingError, health_problem, is_server
 from workers.records import tag_filter
 
 log = logging.getLogger("auxrl")

@@ -38,14 +38,8 @@ from typing import Any
 
 from orchestrator.errors import UserError, redact
 from orchestrator.tracking.grid_summary import SUMMARY_FILE
-from orchestrator.tracking.store import (
-    CONFIG_FILE,
-    CURVE_FILE,
-    client_for,
-    code_commit,
-    sqlite_file,
-    store_error,
-)
+from orchestrator.tracking.store import CONFIG_FILE, CURVE_FILE, client_for, code_commit, store_error
+from orchestrator.tracking.uri import sqlite_file
 from workers.records import (
     COUNTED_TAG,
     IMPORTED_FROM_TAG,

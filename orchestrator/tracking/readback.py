@@ -17,14 +17,13 @@ from orchestrator.scoring import RunData, score_metric
 from orchestrator.spec import GridSpec, SpecError, parse_spec
 from orchestrator.tracking.counting import one_run_per_trial
 from orchestrator.tracking.reader import Reader, reader_for
-from orchestrator.tracking.store import (
+from orchestrator.tracking.store import client_for, store_error
+from orchestrator.tracking.uri import (
     TrackingError,
-    client_for,
     is_server,
     limit_http_retries,
     resolve_tracking_uri,
     sqlite_file,
-    store_error,
     unreachable,
 )
 from workers.config import TrialConfig

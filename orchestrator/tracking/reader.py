@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 from urllib.parse import unquote, urlsplit
 
-from orchestrator.tracking.store import is_server, sqlite_file
+from orchestrator.tracking.uri import is_server, sqlite_file
 from workers.metrics import Curve
 
 log = logging.getLogger("auxrl")

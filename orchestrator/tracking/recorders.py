@@ -30,9 +30,9 @@ from orchestrator.tracking.store import (
     flatten,
     get_or_create_experiment,
     log_params,
-    resolve_tracking_uri,
     trial_tags,
 )
+from orchestrator.tracking.uri import resolve_tracking_uri
 from orchestrator.trial_messages import StudyReport
 from workers.config import TrialConfig
 from workers.records import (

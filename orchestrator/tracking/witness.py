@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from orchestrator.tracking.store import sqlite_file
+from orchestrator.tracking.uri import sqlite_file
 
 
 @dataclass(frozen=True)
