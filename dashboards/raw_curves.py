@@ -71,18 +71,26 @@ def read_runs(path: Path) -> list[RunRecord]:
             rows.setdefault(row["run_id"], []).append(row)
     runs = []
     for run_id, points in rows.items():
-        head = points[0]
-        steps = [int(p["step"]) for p in points if p["step"] != ""]
-        values = [float(p["value"]) for p in points if p["step"] != ""]
-        curve = Curve.of(steps, values) if steps else None
-        total = int(head["total_steps"])
-        done = total if head["status"] == Status.FINISHED else (steps[-1] if steps else 0)
-        runs.append(RunRecord(run_id=run_id, env=head["env"], algo=head["algo"], aux=head["aux"],
-                              seed=seed_of(head["seed"]), her=her_of(head["her"]), status=head["status"],
-                              total_steps=total, metric=head["metric"], curve=curve, steps_done=done,
-                              diverged_at=int(head["diverged_at"]) if head["diverged_at"] else None,
-                              machine=tuple((name, head[name]) for name in MACHINE if head[name])))
+        try:
+            runs.append(_run_of(run_id, points))
+        except (ValueError, TypeError) as err:  # a TagError among them: an edited seed or her
+            raise CurvesError(f"{path}: run {run_id[:8]}: {err} (the file was edited or cut short)") from None
     return runs
+
+
+def _run_of(run_id: str, points: list[dict[str, str]]) -> RunRecord:
+    """One run of a curves file, from its rows."""
+    head = points[0]
+    steps = [int(p["step"]) for p in points if p["step"] != ""]
+    values = [float(p["value"]) for p in points if p["step"] != ""]
+    curve = Curve.of(steps, values) if steps else None
+    total = int(head["total_steps"])
+    done = total if head["status"] == Status.FINISHED else (steps[-1] if steps else 0)
+    return RunRecord(run_id=run_id, env=head["env"], algo=head["algo"], aux=head["aux"],
+                     seed=seed_of(head["seed"]), her=her_of(head["her"]), status=head["status"],
+                     total_steps=total, metric=head["metric"], curve=curve, steps_done=done,
+                     diverged_at=int(head["diverged_at"]) if head["diverged_at"] else None,
+                     machine=tuple((name, head[name]) for name in MACHINE if head[name]))
 
 
 def read_record(directory: Path, experiment: str | None = None) -> ExperimentRecord:

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from dashboards.analysis import has_diverged, run_best, score_cells, task_rank
-from orchestrator.costs import on_kind, steps_per_sec
 from orchestrator.costs import pace as grid_pace
+from orchestrator.costs import steps_per_sec
 from orchestrator.tracking.readback import RECENT_RATES, ExperimentRecord, RunRecord
 from workers.config import TrialConfig
 from workers.records import ACTIVE, UNSUCCESSFUL, Status
@@ -127,9 +127,9 @@ def grid_status(record: ExperimentRecord) -> GridStatus:
     for cfg in trials or []:
         planned.setdefault(cfg.cell, []).append(cfg)
     benchmarked = {key: steps_per_sec(plan[0])[0] for key, plan in planned.items()}
+    # every run of the grid, on whichever machines it ran: the ETA is for this grid, read from anywhere
     ratios = [r.steps_per_sec / benchmarked[r.cell] for r in record.runs
-              if r.steps_per_sec and r.cell in benchmarked and not has_diverged(r)
-              and on_kind(r.machine_params.cpu_model, r.machine_params.cpu_isa)]
+              if r.steps_per_sec and r.cell in benchmarked and not has_diverged(r)]
     pace = grid_pace(ratios)
     scored_cells = score_cells(record.runs, record.expected)
     scores = {c.key: c for c in scored_cells}

@@ -29,6 +29,12 @@ def cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return F.cross_entropy(logits.float(), target.float())
 
 
+def class_frequencies(target: torch.Tensor) -> torch.Tensor:
+    """The best guess that ignores the input: the log of each bin's frequency in the batch, as logits (its
+    cross-entropy is the bins' entropy, the yardstick aux/target_var)."""
+    return target.float().mean(dim=0, keepdim=True).clamp_min(1e-6).log()
+
+
 register_task(AuxTask("rwbin", "reward bin classification: which of 4 reward bins r_t falls in",
                       width=lambda target_dim: len(EDGES) + 1, target=reward_bin, color="#e377c2",
-                      loss=cross_entropy))
+                      loss=cross_entropy, constant=class_frequencies))

@@ -140,8 +140,8 @@ def on_kind(cpu_model: str | None, cpu_isa: str | None, kind: str | None = None)
 
 def pace(ratios: Iterable[float]) -> float | None:
     """A grid's pace: the median of its runs' measured / benchmarked training rates (finite and positive ones),
-    of runs that did not diverge, on one CPU kind (the callers' part); None without any. The one rule of the
-    status's ETA and the dry run's hours."""
+    of runs that did not diverge (the callers' part; the dry run, pricing this machine, reads only runs of its
+    CPU kind: ``on_kind``); None without any. The one rule of the status's ETA and the dry run's hours."""
     usable = sorted(r for r in ratios if math.isfinite(r) and r > 0)
     return float(statistics.median(usable)) if usable else None
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -23,9 +24,16 @@ def write_state(path: str | os.PathLike, data: dict[str, Any], fmt: int) -> None
     """``data`` with ``format: fmt`` at ``path``, atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps({**data, "format": fmt}, indent=2) + "\n")
-    os.replace(tmp, path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)  # one per writer
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps({**data, "format": fmt}, indent=2) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def read_state(path: str | os.PathLike, fmt: int, *, what: str, remedy: str, legacy: bool = False

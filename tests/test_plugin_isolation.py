@@ -98,3 +98,16 @@ def test_an_agent_config_that_loosens_the_rules_is_refused_at_registration(tmp_p
     err = _refused(tmp_path, capsys, "myplug_loose")
     assert "cannot register agent 'loosetd3': its config loosens auxrl's rules" in err, err
     assert "LooseConfig.extra='allow'" in err and "LooseConfig.allow_inf_nan=True" in err
+
+
+def test_a_plugin_another_plugin_imports_is_still_a_plugin_when_named(tmp_path, monkeypatch, capsys,
+                                                                      fresh_registry):  # noqa: F811
+    """Plugin A imports plugin B, whose names then carry A's origin; naming B after A still finds what B defines
+    (where it was registered from), instead of refusing B as registering nothing."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "myplug_b.py").write_text(textwrap.dedent(GOOD_TASK.format(name="btask", width="1",
+                                                                           target="b.rew[:, None]")))
+    (tmp_path / "myplug_a.py").write_text("import myplug_b  # noqa: F401\n")
+    path = write_spec(tmp_path, spec_text("ab", algos="[td3]", aux="[btask]", seeds="[0]"))
+    assert cli.main(["submit", str(path), "--dry-run", "--plugin", "myplug_a", "--plugin", "myplug_b"]) == 0, \
+        capsys.readouterr().err

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import os
 import sys
 import textwrap
 from pathlib import Path
@@ -36,7 +37,12 @@ EXAMPLES = ("examples.kstep_forward", "examples.ddpg")
 def fresh_registry():
     """Whatever a test's plugins register is gone after it (the examples stay: other tests share them)."""
     tasks, agents, loaded, modules, path = set(TASKS), set(AGENTS), set(plugins.LOADED), set(sys.modules), sys.path[:]
+    probed = os.environ.get(plugins.PROBED)
     yield
+    if probed is None:  # the probes this test's plugins had: a later test's plugin of the same name probes again
+        os.environ.pop(plugins.PROBED, None)
+    else:
+        os.environ[plugins.PROBED] = probed
     sys.path[:] = path  # the loader appended the test's directory
     importlib.invalidate_caches()
     for name in set(TASKS) - tasks:
@@ -295,7 +301,7 @@ def test_a_task_with_a_loss_of_its_own_trains_on_it_and_a_loss_that_is_not_a_sca
     loss = [m.value for m in sorted(client.get_metric_history(run.info.run_id, "aux/loss"), key=lambda m: m.step)]
     spread = [m.value for m in client.get_metric_history(run.info.run_id, "aux/target_var")]
     assert loss and all(math.isfinite(v) for v in loss + spread)
-    assert loss[-1] < min(spread)  # cross-entropy of the four logits below that of a constant guess
+    assert loss[-1] < 0.5 * min(spread)  # cross-entropy well below the bins' entropy (the best guess without input)
     monkeypatch.chdir(tmp_path)
     _plugin(tmp_path, "myplug_loss", "import torch\nfrom workers.plugin_api import AuxTask, register_task\n"
             "register_task(AuxTask('vecloss', 'a loss per sample', width=lambda d: 1, target=lambda b, d: "

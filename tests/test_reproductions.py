@@ -144,4 +144,5 @@ def test_every_file_of_a_committed_export_is_in_the_repository():
     if not listed or not (root / ".git").exists():
         pytest.skip("no committed export, or not a git checkout")
     ignored = subprocess.run(["git", "check-ignore", "--no-index", *listed], cwd=root, capture_output=True, text=True)
+    assert ignored.returncode in (0, 1), ignored.stderr  # 1: none ignored; anything else: git could not say
     assert ignored.stdout.split() == [], "ignored by .gitignore, so never committed"

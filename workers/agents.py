@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 from pydantic import BaseModel, PrivateAttr, ValidationError, model_serializer, model_validator
 
-from workers.registry import check_new_name, origin
+from workers.registry import check_new_name, defined_here, origin
 from workers.strict import StrictModel, loosened
 
 if TYPE_CHECKING:  # the registry imports no torch: a spec is read without it (workers/hyperparams.py)
@@ -127,6 +127,7 @@ def register_agent(name: str, cls: type | str, config: type[BaseModel], *, style
     """Add an agent: from then on ``algo: <name>``, its ``<name>:`` block and its flags are valid in specs, flags
     and trials, and the report, the dry run and the tuner know it."""
     check_new_name("agent", name, AGENTS, _field_names())
+    defined_here("agent", name)
     if not (isinstance(config, type) and issubclass(config, StrictModel)):
         raise ValueError(f"cannot register agent {name!r}: its config must be a workers.strict.StrictModel subclass "
                          "(no unknown key, finite numbers)")

@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from workers.registry import BUILT_IN, check_new_name, origin
+from workers.registry import BUILT_IN, check_new_name, defined_here, origin
 
 if TYPE_CHECKING:
     import torch
@@ -52,6 +52,10 @@ class AuxTask:
     loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
     """Its loss of OFENet's prediction against its target, both (batch, width), as a 0-d tensor (None: the mean
     squared error, the paper's). A classification or contrastive task brings its own (examples/reward_bins.py)."""
+    constant: Callable[[torch.Tensor], torch.Tensor] | None = None
+    """With its own ``loss``: the best prediction that ignores the input, for a batch of targets, (1, width) or
+    (batch, width) (None: the batch's mean target). Its loss is the yardstick ``aux/target_var`` (for
+    cross-entropy on logits: the log of the classes' frequencies, whose loss is their entropy)."""
 
 
 TASKS: dict[str, AuxTask] = {}
@@ -62,6 +66,7 @@ def register_task(task: AuxTask) -> AuxTask:
     reserved = {BASELINE: "it is the baseline (no OFENet)", **{name: f"it is refused: {why}" for name, why in
                                                               REFUSED_TASKS.items()}}
     check_new_name("auxiliary task", task.name, TASKS, reserved)
+    defined_here("auxiliary task", task.name)
     TASKS[task.name] = dataclasses.replace(task, origin=origin())
     return TASKS[task.name]
 
@@ -165,11 +170,12 @@ def part_loss(task: AuxTask, prediction: torch.Tensor, target: torch.Tensor) -> 
 
 
 def constant_loss(task: AuxTask, target: torch.Tensor) -> torch.Tensor:
-    """One task's loss for a prediction of the batch's mean target: for the mean squared error, the target's
-    variance per dimension, averaged; for a task's own loss, that loss of the constant prediction."""
+    """One task's loss for the best prediction that ignores the input: for the mean squared error (the batch's mean
+    target), the target's variance per dimension, averaged; for a task's own loss, that loss of its ``constant``."""
     if task.loss is None:
         return target.var(dim=0, unbiased=False).mean()
-    return task.loss(target.mean(dim=0, keepdim=True).expand_as(target), target)
+    best = task.constant(target) if task.constant is not None else target.mean(dim=0, keepdim=True)
+    return task.loss(best.expand_as(target), target)
 
 
 def parse_objective(spelling: str) -> Objective:

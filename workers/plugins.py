@@ -24,13 +24,14 @@ import importlib
 import importlib.util
 import json
 import os
+import signal
 import subprocess
 import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from workers.registry import importing
+from workers.registry import DEFINED_IN, importing
 
 PLUGINS_HELP = ("modules to import before the trial is built, each registering auxiliary tasks or agents "
                 "(workers.auxiliary.register_task, workers.agents.register_agent); looked up on the Python path "
@@ -135,26 +136,35 @@ def _import(module: str):
                           "define and register") from None
     except Exception as err:  # a plugin's own error, e.g. a name registered twice: one line, naming it
         raise PluginError(f"plugin {module}: failed to import: {_first_line(err)}") from None
-    def mine(registry, before):  # new here, or registered by this module in an import before (a test's, say)
-        return tuple(n for n, entry in registry.items() if n not in before or getattr(entry, "origin", "") == module)
+    def mine(kind, registry, before):  # new here, or registered by this module's code in an import before (by
+        # another plugin that imports it, or a test)
+        return tuple(n for n, entry in registry.items() if n not in before or getattr(entry, "origin", "") == module
+                     or DEFINED_IN.get((kind, n), "") in (module, f"{module}.__init__")
+                     or DEFINED_IN.get((kind, n), "").startswith(module + "."))
 
-    return imported, mine(TASKS, tasks), mine(AGENTS, agents)
+    return imported, mine("auxiliary task", TASKS, tasks), mine("agent", AGENTS, agents)
 
 
 def _probe(module: str) -> None:
-    """Import ``module`` in a Python process of its own first: a PluginError where it does not return in time,
-    ends that process, or fails (its own line). What it registers is then checked by the import here."""
+    """Import ``module`` in a Python process of its own first (its own session, killed whole at the time limit):
+    a PluginError where it does not return in time, ends that process, fails, or registers nothing (its own
+    line), before auxrl's own process imports it."""
     limit = float(os.environ.get("AUXRL_PLUGIN_TIMEOUT") or 120)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p), PROBED: module}
+    proc = subprocess.Popen([sys.executable, "-c", f"from workers.plugins import probe_main; probe_main({module!r})"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
+                            text=True, start_new_session=True)
     try:
-        done = subprocess.run([sys.executable, "-c", f"from workers.plugins import probe_main; probe_main({module!r})"],
-                              env=env, capture_output=True, text=True, timeout=limit, stdin=subprocess.DEVNULL)
+        out, _ = proc.communicate(timeout=limit)
     except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # the probe and anything its import started
+        proc.communicate()
         raise PluginError(f"plugin {module}: its import did not return within {limit:g} s (does it wait on the "
                           "network, a lock or input?); fix it, or raise AUXRL_PLUGIN_TIMEOUT (seconds)") from None
-    marks = [line[len(PROBE_MARK):] for line in done.stdout.splitlines() if line.startswith(PROBE_MARK)]
+    marks = [line[len(PROBE_MARK):] for line in out.splitlines() if line.startswith(PROBE_MARK)]
     if not marks:
-        raise PluginError(f"plugin {module}: its import ended the Python process (exit code {done.returncode}: "
+        raise PluginError(f"plugin {module}: its import ended the Python process (exit code {proc.returncode}: "
                           "sys.exit or os._exit at import?); a plugin's import may only define and register")
     problem = json.loads(marks[-1]).get("error")
     if problem:
@@ -162,13 +172,16 @@ def _probe(module: str) -> None:
 
 
 def probe_main(module: str) -> None:
-    """The probe's process (``_probe``): import ``module``, print what came of it on one marked line."""
+    """The probe's process (``_probe``): import ``module``, say what came of it on one marked line of the real
+    stdout (a plugin may replace sys.stdout), and end at once (a thread the import left running keeps no one)."""
     try:
-        _import(module)
-        result = {}
+        _, tasks, agents = _import(module)
+        result = {} if tasks or agents else {"error": _registers_nothing(module)}
     except PluginError as err:
         result = {"error": str(err)}
-    print(PROBE_MARK + json.dumps(result), flush=True)
+    sys.__stdout__.write(PROBE_MARK + json.dumps(result) + "\n")
+    sys.__stdout__.flush()
+    os._exit(0)
 
 
 def _registers_nothing(module: str) -> str:

@@ -16,6 +16,18 @@ NAME = re.compile(r"[a-z][a-z0-9_]*")  # a name that is a spec value, a flag pre
 _importing: list[str] = []
 
 
+DEFINED_IN: dict[tuple[str, str], str] = {}
+"""(kind, name) -> the module whose code called the register function: the plugin that defines the name, even
+when another plugin's import imported it (its ``origin`` is then that other plugin)."""
+
+
+def defined_here(kind: str, name: str, depth: int = 2) -> None:
+    """Note the module ``depth`` frames up (the register function's caller) as where ``name`` is defined."""
+    import sys
+
+    DEFINED_IN[(kind, name)] = sys._getframe(depth).f_globals.get("__name__", "")
+
+
 def origin() -> str:
     """The module registering now: the plugin being imported, else auxrl itself."""
     return _importing[-1] if _importing else BUILT_IN
