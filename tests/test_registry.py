@@ -97,7 +97,10 @@ class RandomConfig(StrictModel):
 
 
 class RandomAgent:
-    """Uniform random actions; its 'update' fits a linear critic to rewards (so it trains something)."""
+    """Uniform random actions; its 'update' fits a linear critic to rewards (so it trains something). It follows
+    the Agent protocol by hand, without TorchAgent: its action scale too."""
+
+    action_scale = None  # actions rescaled to the env's bounds
 
     def __init__(self, features, act_dim: int, cfg: RandomConfig, device: torch.device):
         self.features, self.act_dim, self.device = features, act_dim, device
