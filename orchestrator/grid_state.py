@@ -11,7 +11,7 @@ from ray import tune
 
 from orchestrator.errors import SubmitError
 from orchestrator.spec import RESUMABLE_CHANGES, GridSpec, storage_root
-from orchestrator.state_files import StateFileError, read_state, write_state
+from orchestrator.state_files import load_state, write_state
 from orchestrator.trial_messages import TrialAssignment
 from orchestrator.yaml_files import SpecError, parse_yaml_mapping, read_yaml_text
 from workers.plugins import load_plugins
@@ -55,14 +55,7 @@ class GridState:
         path = Path(experiment_path) / GRID_FILE
         remedy = (f"resume it with the auxrl version that started it, or remove {experiment_path} to run the grid "
                   "afresh (its MLflow runs stay)")
-        data = read_state(path, GRID_FORMAT, what="the grid's record beside Tune's state", remedy=remedy)
-        if data is None:
-            return None
-        try:
-            return cls(**data)
-        except TypeError:
-            raise StateFileError(f"{path} (the grid's record beside Tune's state) does not hold one: "
-                                 f"{remedy}") from None
+        return load_state(path, cls, GRID_FORMAT, what="the grid's record beside Tune's state", remedy=remedy)
 
 
 def incompatible(experiment_path: str, why: str) -> SubmitError:

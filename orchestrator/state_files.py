@@ -56,3 +56,15 @@ def read_state(path: str | os.PathLike, fmt: int, *, what: str, remedy: str, leg
         raise StateFileError(f"{path} ({what}) is of format {found}, this auxrl reads {fmt} (written by another "
                              f"auxrl version): {remedy}")
     return data
+
+
+def load_state(path: str | os.PathLike, cls: type, fmt: int, *, what: str, remedy: str):
+    """``cls(**object)`` of the state file at ``path`` (``read_state``'s rules); None where there is none; a
+    StateFileError where its keys are not ``cls``'s."""
+    data = read_state(path, fmt, what=what, remedy=remedy)
+    if data is None:
+        return None
+    try:
+        return cls(**data)
+    except TypeError:
+        raise StateFileError(f"{path} ({what}) does not hold one: {remedy}") from None

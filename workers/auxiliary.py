@@ -276,6 +276,11 @@ def probe_batch(obs_dim: int, act_dim: int, size: int, needs: tuple[Need, ...] =
     return buffer.sample(size)
 
 
+def _said(err: BaseException) -> str:
+    """An exception as one short line: its type and its message's first line."""
+    return f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]}"
+
+
 def check_objective(objective: Objective, obs_dim: int, act_dim: int, target_dim: int, where: str = "",
                     batch_size: int = PROBE_BATCH, device: torch.device | str = "cpu") -> None:
     """Each part's target computed on probe batches (``probe_batch``, with what the parts need) of the trial's
@@ -293,7 +298,7 @@ def check_objective(objective: Objective, obs_dim: int, act_dim: int, target_dim
                 target, width = task.target(batch, target_dim), task.width(target_dim)
             except Exception as err:
                 raise ValueError(f"{where}{who}: its target failed on a sampled batch of {size}: "
-                                 f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]}") from None
+                                 f"{_said(err)}") from None
             if not isinstance(target, torch.Tensor):
                 raise ValueError(f"{where}{who}: its target is a {type(target).__name__}, not a torch tensor")
             if tuple(target.shape) != (size, width):
@@ -314,7 +319,7 @@ def check_objective(objective: Objective, obs_dim: int, act_dim: int, target_dim
                     loss = part_loss(task, torch.zeros_like(target), target)
                 except Exception as err:
                     raise ValueError(f"{where}{who}: its loss failed on a sampled batch of {size}: "
-                                     f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]}") from None
+                                     f"{_said(err)}") from None
                 if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
                     shape = tuple(loss.shape) if isinstance(loss, torch.Tensor) else type(loss).__name__
                     raise ValueError(f"{where}{who}: its loss must be a 0-d tensor (a mean over the batch), not "

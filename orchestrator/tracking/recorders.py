@@ -17,7 +17,7 @@ from mlflow.entities import Metric, Param, RunTag
 
 from orchestrator.errors import redact
 from orchestrator.run_flags import run_config_yaml
-from orchestrator.state_files import StateFileError, read_state, write_state
+from orchestrator.state_files import load_state, write_state
 from orchestrator.tracking.counting import recount_experiment
 from orchestrator.tracking.outbox import Outbox, Write, find_run, made_before, metric, send_write
 from orchestrator.tracking.store import (
@@ -74,13 +74,7 @@ class RunHandle:
         """The directory's handle; None when it has none; a StateFileError (one line) when it cannot be used."""
         path = Path(directory) / RUN_FILE
         remedy = f"remove {directory} to start afresh"
-        data = read_state(path, RUN_FORMAT, what="the MLflow run its checkpoint records into", remedy=remedy)
-        if data is None:
-            return None
-        try:
-            return cls(**data)
-        except TypeError:
-            raise StateFileError(f"{path} does not hold a run handle: {remedy}") from None
+        return load_state(path, cls, RUN_FORMAT, what="the MLflow run its checkpoint records into", remedy=remedy)
 
 
 def run_exists(tracking_uri: str, run_id: str) -> bool:
