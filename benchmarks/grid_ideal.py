@@ -37,7 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from orchestrator.spec import parse_spec  # noqa: E402
+from orchestrator.rules.spec import parse_spec  # noqa: E402
 from workers.device import machine  # noqa: E402
 from workers.trial import Trial  # noqa: E402
 

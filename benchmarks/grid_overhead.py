@@ -23,7 +23,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from orchestrator.spec import load_spec  # noqa: E402
+from orchestrator.rules.spec import load_spec  # noqa: E402
 from workers.device import machine  # noqa: E402
 
 

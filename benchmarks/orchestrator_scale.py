@@ -133,7 +133,7 @@ def measure(trials: int, concurrent: int, work: Path) -> Scale:
     import ray
 
     from orchestrator.driver import submit
-    from orchestrator.spec import parse_spec
+    from orchestrator.rules.spec import parse_spec
 
     name = f"scale{trials}"
     storage, db = work / "ray", work / "mlflow.db"

@@ -6,13 +6,13 @@ import argparse
 import logging
 import signal
 
-from orchestrator.errors import UserError
+from orchestrator.rules.errors import UserError
 
 log = logging.getLogger("auxrl")
 
 
 class InertStream:
-    """A terminal stream whose text is made inert (orchestrator.errors.inert) on its way out: names, tags and
+    """A terminal stream whose text is made inert (orchestrator.rules.errors.inert) on its way out: names, tags and
     messages read from a store or a plugin cannot retitle, clear or move the user's terminal. ``control`` writes
     auxrl's own sequences (``status --watch`` clearing the screen) unchanged."""
 
@@ -20,7 +20,7 @@ class InertStream:
         self.stream = stream
 
     def write(self, text: str) -> int:
-        from orchestrator.errors import inert
+        from orchestrator.rules.errors import inert
 
         return self.stream.write(inert(text))
 
@@ -116,7 +116,7 @@ TAG_HELP = ("a tag KEY=VALUE set on the runs (repeatable; beside a spec's tags:)
 
 def parse_tags(values: list[str] | None) -> dict[str, str]:
     """``--tag KEY=VALUE`` flags as a dict, each checked as a spec's ``tags:`` are (one line where one is not)."""
-    from orchestrator.spec import check_tags
+    from orchestrator.rules.spec import check_tags
 
     tags = {}
     for value in values or []:

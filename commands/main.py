@@ -19,8 +19,8 @@ from commands.transfer import cmd_export, cmd_import
 from commands.tune import cmd_tune
 from commands.ui import cmd_ui
 from orchestrator.cluster.services import SERVICES
-from orchestrator.errors import UserError, bounded, inert, redact
-from orchestrator.run_flags import add_trial_flags, non_negative, positive
+from orchestrator.rules.errors import UserError, bounded, inert, redact
+from orchestrator.rules.run_flags import add_trial_flags, non_negative, positive
 from workers.metrics import SE80_READINGS
 
 
@@ -61,7 +61,7 @@ def _add_plugin(parser, *, trust: bool = False) -> None:
 def load_plugins_first(argv: Sequence[str]) -> None:
     """The plugins ``--plugin`` names (and, for ``auxrl run --config FILE``, the file's ``plugins:``) imported
     before the parser is built: their agents' flags (``--ddpg-lr``) and their names as choices are then in it."""
-    from orchestrator.run_flags import config_plugins
+    from orchestrator.rules.run_flags import config_plugins
     from workers.plugins import load_plugins
 
     pre = argparse.ArgumentParser(add_help=False)

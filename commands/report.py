@@ -8,7 +8,7 @@ from collections import Counter
 from pathlib import Path
 
 from commands.common import UsageError
-from orchestrator.spec import directory_name
+from orchestrator.rules.spec import directory_name
 
 
 def cmd_report(args: argparse.Namespace) -> int:

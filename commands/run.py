@@ -7,7 +7,7 @@ import argparse
 import sys
 
 from commands.common import Stopped, UsageError, parse_tags, stop_on_signals
-from orchestrator.run_flags import config_source, trial_config_from_args
+from orchestrator.rules.run_flags import config_source, trial_config_from_args
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -7,12 +7,12 @@ import sys
 from pathlib import Path
 
 from commands.common import UsageError, parse_tags, stop_on_signals
-from orchestrator.errors import redact
+from orchestrator.rules.errors import redact
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
-    from orchestrator.shards import Shard
-    from orchestrator.spec import load_spec
+    from orchestrator.rules.shards import Shard
+    from orchestrator.rules.spec import load_spec
 
     shard = Shard.parse(args.shard) if args.shard is not None else None
     if args.shards is not None and not args.dry_run:
@@ -90,7 +90,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
 def print_scores(grid: str, tracking_uri: str) -> None:
     """The grid's score table, as ``auxrl status`` prints it (read back from MLflow: one result per trial)."""
     from dashboards.status import grid_status, render
-    from orchestrator.errors import UserError
+    from orchestrator.rules.errors import UserError
     from orchestrator.tracking.readback import load_experiment
 
     try:

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import argparse
 
-from orchestrator.errors import redact
+from orchestrator.rules.errors import redact
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from orchestrator.shards import Shard
+    from orchestrator.rules.shards import Shard
     from orchestrator.tracking.portable import export_grid
     from orchestrator.tracking.uri import limit_http_retries, resolve_tracking_uri
 

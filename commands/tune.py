@@ -9,7 +9,7 @@ from commands.common import UsageError
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from orchestrator.spec import load_spec
+    from orchestrator.rules.spec import load_spec
 
     spec = load_spec(args.spec, plugins=args.plugin or ())  # a SpecError is a UserError: one line, exit 2
     if spec.tune is None:

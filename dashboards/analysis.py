@@ -1,7 +1,7 @@
 """What the report computes from the runs read back from MLflow: pure functions, no I/O.
 
 Groups are env x algo x her (SE80's unit, Sect. 6); within a group, each auxiliary task has
-its seeds. Scores come from the one scorer (orchestrator.scoring), the same the driver logs
+its seeds. Scores come from the one scorer (orchestrator.rules.scoring), the same the driver logs
 with, so the report and MLflow agree on every run, a partial grid included.
 
 A diverged run (``RunData.diverged``: tagged so, or NaN / inf in its curve) counts toward its cell's
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from orchestrator.scoring import RunData, score_runs
+from orchestrator.rules.scoring import RunData, score_runs
 from orchestrator.tracking.readback import RunRecord
 from workers.auxiliary import order as order_tasks
 from workers.auxiliary import task_names
@@ -102,7 +102,7 @@ def result_curve(run: RunRecord) -> Curve | None:
 
 
 def has_diverged(run: RunRecord) -> bool:
-    """The scorer's rule (orchestrator.scoring.RunData.diverged), for a run read back from MLflow."""
+    """The scorer's rule (orchestrator.rules.scoring.RunData.diverged), for a run read back from MLflow."""
     return run.data().diverged
 
 
@@ -166,7 +166,7 @@ def missing_runs(runs: Sequence[RunRecord], expected: dict[tuple, int] | None) -
 
 def score_cells(runs: Sequence[RunRecord], expected: dict[tuple, int] | None = None, *,
                 smooth_k: int = 1) -> list[Cell]:
-    """Cells of every group, each run scored by orchestrator.scoring against its group's baseline (on curves
+    """Cells of every group, each run scored by orchestrator.rules.scoring against its group's baseline (on curves
     smoothed over ``smooth_k`` evaluations: the ``smoothed`` reading; 1: as logged)."""
     data = [r.data() for r in runs]
     # Trials of the spec with no run yet are pending for the scorer: a baseline still to come

@@ -77,7 +77,7 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80
     notes += map_notes
     for cell in cells:
         # SE80 is only ever 0 for a scored run (finished, finite curve) whose step-0 evaluation met the
-        # threshold: a diverged run has no SE80 (orchestrator.scoring), so it never makes this note.
+        # threshold: a diverged run has no SE80 (orchestrator.rules.scoring), so it never makes this note.
         at_start = sum(v == 0.0 for v in cell.se80)
         if at_start:
             notes.append(f"{cell.group.label} / {cell.aux}: SE80 = 0 for {at_start} of {cell.scored} scored seeds: "

@@ -10,7 +10,7 @@ wherever the store is reachable: a grid started by ``ray job submit`` on a clust
 The ETA counts training steps at training rates only: a run's own ``time/steps_per_sec`` (the trial logs it
 from the end of its warm-up, whose random steps run far faster; a running run's is the median of its last
 readback.RECENT_RATES, so that one slow or fast interval does not swing it), and for trials that have none yet the rates
-of orchestrator/costs.py scaled by this grid's pace (the median of measured / benchmarked rate over the runs
+of orchestrator/rules/costs.py scaled by this grid's pace (the median of measured / benchmarked rate over the runs
 that logged one), divided by the trials running now (or the spec's max_concurrent while trials are left to
 fill it). Until some run has logged a training rate there is no ETA, and it says so.
 """
@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from dashboards.analysis import has_diverged, run_best, score_cells, task_rank
-from orchestrator.costs import pace as grid_pace
-from orchestrator.costs import steps_per_sec
+from orchestrator.rules.costs import pace as grid_pace
+from orchestrator.rules.costs import steps_per_sec
 from orchestrator.tracking.readback import RECENT_RATES, ExperimentRecord, RunRecord
 from workers.config import TrialConfig
 from workers.records import ACTIVE, UNSUCCESSFUL, Status
@@ -67,7 +67,7 @@ class GridStatus:
     measured: int = 0
     """Runs that logged a training rate (what the ETA stands on)."""
     pace: float | None = None
-    """Median of measured / benchmarked training rate: how this grid runs against orchestrator/costs.py."""
+    """Median of measured / benchmarked training rate: how this grid runs against orchestrator/rules/costs.py."""
     running: int = 0
     """Trials running now."""
 
@@ -219,7 +219,7 @@ def render(status: GridStatus) -> str:
         at_once = f"{status.parallel} trials at once" + (
             f" (execution.max_concurrent; {status.running} running now)" if status.parallel > status.running else "")
         # No pace: every trial left has its own rate, or (a run that logged its last step, not yet ended) none left.
-        others = (f"trials without one at orchestrator/costs.py's rates x {status.pace:.2f}, this grid's pace"
+        others = (f"trials without one at orchestrator/rules/costs.py's rates x {status.pace:.2f}, this grid's pace"
                   if status.pace is not None else "no trial left without one")
         logged = f"{status.measured} run{'' if status.measured == 1 else 's'} logged"
         lines.append(f"ETA: about {_duration(eta)} at {at_once}: training steps left at the "

@@ -13,8 +13,8 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from orchestrator import http_ok
-from orchestrator.errors import UserError
+from orchestrator.rules.http import http_ok
+from orchestrator.rules.errors import UserError
 from orchestrator.tracking.counting import recount_experiment
 from orchestrator.tracking.store import NOT_PERMITTED, client_for, refusal, store_error
 from orchestrator.tracking.uri import unreachable

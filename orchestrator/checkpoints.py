@@ -1,7 +1,7 @@
 """A grid trial's checkpoints in Tune's storage, and which one a trial resumes from when the one Tune
 names is gone or unreadable.
 
-Tune keeps ``KEEP_CHECKPOINTS`` directories ``checkpoint_NNNNNN`` per trial (orchestrator/costs.py), so
+Tune keeps ``KEEP_CHECKPOINTS`` directories ``checkpoint_NNNNNN`` per trial (orchestrator/rules/costs.py), so
 beside a bad newest checkpoint there is usually an intact older one. Two places meet a bad one:
 
 - the driver, when Tune's saved state names checkpoints that no longer exist (a driver SIGKILLed after

@@ -26,8 +26,8 @@ from pathlib import Path
 import ray
 from ray import tune
 
-from orchestrator.costs import KEEP_CHECKPOINTS
-from orchestrator.errors import SubmitError, redact, writable_dir_problem
+from orchestrator.rules.costs import KEEP_CHECKPOINTS
+from orchestrator.rules.errors import SubmitError, redact, writable_dir_problem
 from orchestrator.grid_callback import LiveGrid, RecordingCallback, live_grid
 from orchestrator.grid_state import GridState, check_resumable, errored_trials, incompatible
 from orchestrator.planning import (
@@ -37,8 +37,8 @@ from orchestrator.planning import (
     memory_requests,
 )
 from orchestrator.ray_runtime import init_ray
-from orchestrator.shards import Shard, check_shard_resume, fingerprint, tune_name
-from orchestrator.spec import GridSpec
+from orchestrator.rules.shards import Shard, check_shard_resume, fingerprint, tune_name
+from orchestrator.rules.spec import GridSpec
 from orchestrator.tracking.counting import finished_in_store, partitions_in_store
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.store import check_store
@@ -46,7 +46,7 @@ from orchestrator.tracking.uri import is_server, limit_http_retries, resolve_tra
 from orchestrator.tracking.views import runs_url, view_url
 from orchestrator.tracking.witness import StoreWitness
 from orchestrator.trainable import run_trial_on_tune
-from orchestrator.trial_messages import GRID_PARAM, TrialAssignment
+from orchestrator.rules.trial_messages import GRID_PARAM, TrialAssignment
 from workers.config import TrialConfig
 from workers.plugins import load_plugins
 from workers.records import Status
@@ -132,7 +132,7 @@ def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracki
     """Run (or, with ``resume``, finish) the spec's grid. Everything that can be checked before a
     trial starts is checked first (tracking URI and store, storage, the resumed directory, the Ray
     cluster): each failure is a SubmitError with nothing started and nothing recorded. One driver runs a
-    grid at a time (``one_driver``). ``shard`` runs one part of the grid only (orchestrator.shards)."""
+    grid at a time (``one_driver``). ``shard`` runs one part of the grid only (orchestrator.rules.shards)."""
     with contextlib.ExitStack() as held:
         return _submit(spec, spec_text, address=address, tracking_uri=tracking_uri, resume=resume,
                        max_concurrent=max_concurrent, progress=progress, ray_init_kwargs=ray_init_kwargs, tags=tags,

@@ -9,11 +9,11 @@ from pathlib import Path
 
 from ray import tune
 
-from orchestrator.errors import SubmitError
-from orchestrator.spec import RESUMABLE_CHANGES, GridSpec, storage_root
-from orchestrator.state_files import load_state, write_state
-from orchestrator.trial_messages import TrialAssignment
-from orchestrator.yaml_files import SpecError, parse_yaml_mapping, read_yaml_text
+from orchestrator.rules.errors import SubmitError
+from orchestrator.rules.spec import RESUMABLE_CHANGES, GridSpec, storage_root
+from orchestrator.rules.state_files import load_state, write_state
+from orchestrator.rules.trial_messages import TrialAssignment
+from orchestrator.rules.yaml_files import SpecError, parse_yaml_mapping, read_yaml_text
 from workers.plugins import load_plugins
 
 log = logging.getLogger("auxrl")
@@ -40,7 +40,7 @@ class GridState:
     trials_finished: int = 0
     trials_failed: int = 0
     shard: str | None = None
-    """``K/N`` for one part of the grid (orchestrator.shards); None for the whole grid."""
+    """``K/N`` for one part of the grid (orchestrator.rules.shards); None for the whole grid."""
     keys: list[str] | None = None
     """A shard's trials as Tune runs them (those finished in the store before it started are not among them), so
     that a resume restores the same search; None: every trial of the grid (or of the shard)."""
@@ -96,7 +96,7 @@ def check_resumed_plugins(spec_path: str, given: list[str] | tuple[str, ...], sh
     if not isinstance(name, str):
         return
     storage = execution.get("storage_path")
-    from orchestrator.shards import tune_name
+    from orchestrator.rules.shards import tune_name
 
     where = storage_root(storage) / tune_name(name, shard) if storage is None or isinstance(storage, str) else None
     state = GridState.read(str(where)) if where is not None else None

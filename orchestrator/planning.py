@@ -13,7 +13,7 @@ from typing import Any
 
 import ray
 
-from orchestrator.costs import (
+from orchestrator.rules.costs import (
     GIB,
     KEEP_CHECKPOINTS,
     Footprint,
@@ -24,9 +24,9 @@ from orchestrator.costs import (
     rates_note,
     trial_seconds,
 )
-from orchestrator.errors import SubmitError
-from orchestrator.shards import Shard, partition
-from orchestrator.spec import GridSpec
+from orchestrator.rules.errors import SubmitError
+from orchestrator.rules.shards import Shard, partition
+from orchestrator.rules.spec import GridSpec
 from workers.config import TrialConfig, checkpoint_interval
 from workers.envs import env_info
 from workers.records import her_text
@@ -45,7 +45,7 @@ def trial_table(spec: GridSpec, trials: list[TrialConfig] | None = None) -> list
 
 
 def footprints(spec: GridSpec, trials: list[TrialConfig] | None = None) -> dict[str, Footprint]:
-    """Each trial's memory and checkpoint size (orchestrator.costs) from its env's dims: computed once per
+    """Each trial's memory and checkpoint size (orchestrator.rules.costs) from its env's dims: computed once per
     distinct config but for the seed (a cell's seeds share it), so a large grid answers in seconds."""
     out: dict[str, Footprint] = {}
     by_config: dict[str, Footprint] = {}
@@ -84,7 +84,7 @@ def memory_requests(spec: GridSpec) -> dict[str, int]:
 
 
 def longest_first(trials: Iterable[TrialConfig]) -> list[TrialConfig]:
-    """The order the driver hands trials to Tune: longest first by the measured rates (orchestrator/costs.py),
+    """The order the driver hands trials to Tune: longest first by the measured rates (orchestrator/rules/costs.py),
     so that a grid's makespan is close to total work / workers instead of ending on one long trial."""
     return sorted(trials, key=lambda cfg: -trial_seconds(cfg))
 
@@ -145,7 +145,7 @@ def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: in
     trials = shard.trials(spec.trials()) if shard else spec.trials()
     if shard:
         print(f"shard {shard.label} of grid {spec.name}: {len(trials)} of its {len(spec.trials())} trials "
-              f"(the same on every machine: orchestrator/shards.py)\n", file=out)
+              f"(the same on every machine: orchestrator/rules/shards.py)\n", file=out)
     rows = trial_table(spec, trials)
     prints = footprints(spec, trials)
     configs = {cfg.key: cfg for cfg in trials}
@@ -241,7 +241,7 @@ def unpriced(spec: GridSpec, trials: list[TrialConfig]) -> list[str]:
 def print_shards(spec: GridSpec, count: int, out=None, *, cpus: int | None = None, cpus_from: str = "",
                  tracking_uri: str | None = None) -> None:
     """``--dry-run --shards N``: each part's trials, CPU-hours and wall clock on ``cpus`` CPUs, and how even the
-    partition is (its prices are machine-independent: orchestrator.shards; the hours are this machine's)."""
+    partition is (its prices are machine-independent: orchestrator.rules.shards; the hours are this machine's)."""
     out = out or sys.stdout
     pace = store_pace(spec, tracking_uri)
     scale = 1.0 / pace.ratio if pace else 1.0
@@ -311,7 +311,7 @@ def machine_ram() -> int:
 
 
 def check_trial_fits_here(cfg: TrialConfig) -> None:
-    """``auxrl run``'s check before its trial allocates anything: the trial's peak memory (orchestrator.costs,
+    """``auxrl run``'s check before its trial allocates anything: the trial's peak memory (orchestrator.rules.costs,
     from its env's dims, as ``submit`` reckons it) against this machine's RAM, refused with the numbers."""
     info = env_info(cfg.env, cfg.make_kwargs)
     need = footprint(cfg, info.obs_dim, info.act_dim, cfg.target_dim(info), checkpoint_interval(cfg)).peak

@@ -54,7 +54,7 @@ def init_ray(address: str | None = None, *, plugins: list[str] | tuple[str, ...]
     """
     import ray
 
-    from orchestrator.errors import UserError, first_line
+    from orchestrator.rules.errors import UserError, first_line
 
     configure_environment()
     if ray.is_initialized():

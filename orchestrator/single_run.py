@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from orchestrator.errors import SubmitError, UserError, redact, writable_dir_problem
+from orchestrator.rules.errors import SubmitError, UserError, redact, writable_dir_problem
 
 log = logging.getLogger("auxrl")
 

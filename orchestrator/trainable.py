@@ -11,7 +11,7 @@ would diverge again. Its last report says why (``divergence``) and the driver re
 The first report of each start carries what the trial found out about itself (``TrialStart``: its
 ``run_params``, precision used, CPU model and ISA, and ``run_tags``, why ``precision: auto`` fell back
 to fp32, for its MLflow run; and ``notes``, lines for the driver to print: the worker's own log does
-not reach the user's terminal). The reports' shape: orchestrator/trial_messages.py.
+not reach the user's terminal). The reports' shape: orchestrator/rules/trial_messages.py.
 
 A checkpoint that does not load (a corrupt or deleted file) is not the end of the trial: it resumes
 from the newest older checkpoint of the trial that loads (orchestrator/checkpoints.py) and its first
@@ -27,8 +27,8 @@ from typing import Any
 from ray import tune
 
 from orchestrator.checkpoints import name_of, older_checkpoints
-from orchestrator.errors import first_line
-from orchestrator.trial_messages import Records, TrialAssignment, TrialReport, TrialStart
+from orchestrator.rules.errors import first_line
+from orchestrator.rules.trial_messages import Records, TrialAssignment, TrialReport, TrialStart
 from workers.config import TrialConfig, checkpoint_due, checkpoint_interval
 from workers.guards import Diverged
 from workers.records import Divergence

@@ -32,16 +32,16 @@ from ray import tune
 from ray.tune.schedulers import ASHAScheduler
 from ray.tune.search.optuna import OptunaSearch
 
-from orchestrator.errors import UserError, first_line, writable_dir_problem
+from orchestrator.rules.errors import UserError, first_line, writable_dir_problem
 from orchestrator.ray_runtime import init_ray
-from orchestrator.scoring import group_reference
-from orchestrator.spec import GridSpec, parse_spec
+from orchestrator.rules.scoring import group_reference
+from orchestrator.rules.spec import GridSpec, parse_spec
 from orchestrator.tracking.readback import baseline_runs
 from orchestrator.tracking.recorders import StudyRecorder
 from orchestrator.tracking.store import check_store
 from orchestrator.tracking.uri import limit_http_retries, resolve_tracking_uri
-from orchestrator.trial_messages import OBJECTIVE, TIME_ATTR, StudyReport
-from orchestrator.tune_spec import Range, TuneSpec
+from orchestrator.rules.trial_messages import OBJECTIVE, TIME_ATTR, StudyReport
+from orchestrator.rules.tune_spec import Range, TuneSpec
 from workers.config import TrialConfig
 from workers.metrics import Reference
 from workers.records import Status
@@ -289,7 +289,7 @@ def check_resume(storage, name: str, tspec, *, resume: bool, where: str) -> None
 def search_estimate(spec: GridSpec) -> str:
     """What the search costs at most, said before it starts: every study's trials x seeds at full length (ASHA
     stops the weak ones early), at the measured rates."""
-    from orchestrator.costs import rates_note, steps_per_sec
+    from orchestrator.rules.costs import rates_note, steps_per_sec
 
     tspec, studies = spec.tune, cells(spec)
     seconds = sum(tspec.n_trials * len(tspec.seeds) * c.steps / steps_per_sec(c)[0] for c in studies)

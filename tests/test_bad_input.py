@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from commands import main as cli
-from orchestrator.spec import MAX_TRIALS
+from orchestrator.rules.spec import MAX_TRIALS
 
 ROOT = Path(__file__).resolve().parents[1]
 AXES = "grid: {env: [Pendulum-v1], algo: [td3], aux: [none], seed: [0]}\n"

@@ -184,7 +184,7 @@ def check_views_menu(driver, runs_page: str, view_name: str, tasks: list[str], o
 
 def test_runs_page_and_report_inside_mlflow(local_ray, browser, tmp_path):
     from orchestrator.driver import submit
-    from orchestrator.spec import load_spec
+    from orchestrator.rules.spec import load_spec
 
     path = write_spec(tmp_path, spec_text("browse", algos="[td3]", seeds="[0, 1]"))
     uri = f"sqlite:///{tmp_path}/mlflow.db"
@@ -258,7 +258,7 @@ if __name__ == "__main__":
 def test_auxrl_ui_stops_its_mlflow_ui_on_sigterm_and_sighup(tmp_path, sig):
     """`auxrl ui` as a real process: once its MLflow UI answers, the signal ends it and the UI with every worker
     (before: SIGTERM left `mlflow ui` running under PID 1, still answering /health)."""
-    from orchestrator import http_ok
+    from orchestrator.rules.http import http_ok
     from orchestrator.cluster.processes import descendants, is_running
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from orchestrator.costs import RATES, cpu_kind, measured_rates, rates_note, steps_per_sec
+from orchestrator.rules.costs import RATES, cpu_kind, measured_rates, rates_note, steps_per_sec
 from workers.config import TrialConfig
 
 
@@ -34,7 +34,7 @@ def test_the_dry_run_prices_at_the_pace_this_store_measured_on_this_cpu_kind(tmp
     from mlflow.tracking import MlflowClient
 
     from orchestrator.planning import print_dry_run
-    from orchestrator.spec import parse_spec
+    from orchestrator.rules.spec import parse_spec
     from workers.device import hardware
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"
@@ -68,7 +68,7 @@ def test_trials_whose_memory_differs_by_a_few_mb_share_one_request_so_tune_reuse
     a request within 10% of a larger one takes it. Far apart ones (HalfCheetah's 1M buffer, Pendulum's) keep
     their own, and resources.memory, where a spec sets it, is every trial's."""
     from orchestrator.planning import footprints, memory_requests
-    from orchestrator.spec import parse_spec
+    from orchestrator.rules.spec import parse_spec
 
     small = parse_spec("name: g\ngrid: {env: [Pendulum-v1], algo: [td3, sac], aux: [none, rwp, fsp], seed: [0, 1]}\n"
                        "train: {steps: 10000}\n", check_envs=False)

@@ -20,8 +20,8 @@ from mlflow.tracking import MlflowClient
 
 import tests.envs.faulty  # registers the faulty environments
 from orchestrator.driver import submit
-from orchestrator.scoring import RunData, group_reference, score_runs
-from orchestrator.spec import load_spec
+from orchestrator.rules.scoring import RunData, group_reference, score_runs
+from orchestrator.rules.spec import load_spec
 from tests.conftest import tiny
 from tests.test_grid import ROOT, children, spec_text, write_spec
 from workers.cpu import cpu_has_bf16

@@ -81,7 +81,7 @@ def test_failed_trials_are_retried_by_what_status_advises_and_an_unreadable_chec
         tmp_path, local_ray, caplog):
     from dashboards.status import grid_status, render
     from orchestrator.driver import submit
-    from orchestrator.spec import load_spec
+    from orchestrator.rules.spec import load_spec
     from orchestrator.tracking.readback import load_experiment
     from tests.test_grid import spec_text, steps_of
 

@@ -17,7 +17,7 @@ import yaml
 from mlflow.tracking import MlflowClient
 
 from orchestrator.driver import submit
-from orchestrator.spec import load_spec
+from orchestrator.rules.spec import load_spec
 from workers.auxiliary import color
 from workers.config import TrialConfig
 from workers.metrics import Curve, baseline_reference, normalized_max_return, se80

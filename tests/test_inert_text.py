@@ -1,5 +1,5 @@
 """Text from outside is inert (issue 47, family 4), as a property over random strings: every terminal line auxrl
-prints from data has no control character left (``orchestrator.errors.inert``), and a report page whose store
+prints from data has no control character left (``orchestrator.rules.errors.inert``), and a report page whose store
 holds random strings in every place a store's text reaches the page (a machine's params, the commit tag) has
 the same structure as a page of plain values: no element, attribute or script comes from the data."""
 
@@ -9,7 +9,7 @@ import random
 import re
 from html.parser import HTMLParser
 
-from orchestrator.errors import inert
+from orchestrator.rules.errors import inert
 
 SPECIAL = ["<script>alert(1)</script>", "</td></tr></table>", "' onmouseover='x", '" autofocus onfocus="x', "&amp;",
            "&#x3c;", "<!--", "]]>", "\x1b]0;pwned\x07", "\x1b[2J", "\x9b31m", "\u202e", "\r", "\x00", "javascript:"]

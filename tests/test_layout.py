@@ -21,8 +21,9 @@ def modules() -> dict[str, Path]:
     return out
 
 
-def imports(name: str, path: Path, known: dict[str, Path]) -> set[str]:
-    """The repository's modules ``name`` imports (a benchmark script imports its siblings by their bare name)."""
+def imports(name: str, path: Path, known: dict[str, Path], ancestors: bool = False) -> set[str]:
+    """The repository's modules ``name`` imports (a benchmark script imports its siblings by their bare name);
+    a package's own ``__init__`` above ``name`` counts only with ``ancestors``."""
     siblings = {m.rsplit(".", 1)[-1] for m in known if m.startswith("benchmarks.")}
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
@@ -37,7 +38,7 @@ def imports(name: str, path: Path, known: dict[str, Path]) -> set[str]:
                 target = f"benchmarks.{target}"
             while target and target not in known:
                 target = target.rpartition(".")[0]
-            if target and target != name and not name.startswith(f"{target}."):  # a package's own __init__
+            if target and target != name and (ancestors or not name.startswith(f"{target}.")):
                 out.add(target)
     return out
 
@@ -74,6 +75,48 @@ def test_no_import_circle():
     for name in sorted(graph):
         visit(name, [])
     assert circles == []
+
+
+def folder_of(name: str, known: dict[str, Path]) -> str:
+    """The folder a module sits in, as a dotted name (a package's ``__init__`` sits in its own folder)."""
+    return name if known[name].name == "__init__.py" else name.rpartition(".")[0]
+
+
+def test_no_import_circle_between_folders():
+    """At every level: ``orchestrator/`` and its ``rules/``, ``tracking/`` and ``cluster/`` are floors too (issue
+    48), so no folder imports one that imports it back, however many folders the circle passes through."""
+    known = modules()
+    arrows: dict[str, set[str]] = {}
+    for name, path in known.items():
+        for target in imports(name, path, known, ancestors=True):
+            if (here := folder_of(name, known)) != (there := folder_of(target, known)):
+                arrows.setdefault(here, set()).add(there)
+    circles, done = [], set()
+
+    def visit(folder: str, trail: list[str]) -> None:
+        if folder in trail:
+            circles.append(" -> ".join([*trail[trail.index(folder):], folder]))
+            return
+        if folder in done:
+            return
+        for target in sorted(arrows.get(folder, ())):
+            visit(target, [*trail, folder])
+        done.add(folder)
+
+    for folder in sorted(arrows):
+        visit(folder, [])
+    assert circles == []
+    assert arrows["orchestrator.rules"] <= {"workers"}  # the floor every other orchestrator folder stands on
+
+
+def test_the_orchestrators_rules_import_neither_ray_nor_mlflow():
+    found = []
+    for path in (ROOT / "orchestrator" / "rules").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            found += [f"{path.name}: {n}" for n in names if n.split(".")[0] in ("ray", "mlflow")]
+    assert found == []
 
 
 # The record protocol's literals, each spelled in its one module (issue 48): a metric name, the cell's her tag

@@ -6,10 +6,10 @@ import pytest
 import ray
 from mlflow.tracking import MlflowClient
 
-from orchestrator.costs import GIB, PROCESS_BYTES, footprint, transition_bytes
+from orchestrator.rules.costs import GIB, PROCESS_BYTES, footprint, transition_bytes
 from orchestrator.driver import submit
-from orchestrator.errors import SubmitError
-from orchestrator.spec import load_spec
+from orchestrator.rules.errors import SubmitError
+from orchestrator.rules.spec import load_spec
 from tests.test_grid import ROOT, spec_text, write_spec
 from workers.config import TrialConfig
 

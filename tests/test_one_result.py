@@ -12,7 +12,7 @@ from mlflow.tracking import MlflowClient
 from dashboards.report import build, close
 from dashboards.status import grid_status, render
 from orchestrator.driver import submit
-from orchestrator.spec import load_spec
+from orchestrator.rules.spec import load_spec
 from orchestrator.tracking.counting import Marker, TrialCounts
 from orchestrator.tracking.readback import baseline_runs, load_experiment
 from orchestrator.tracking.views import TaskGroup
@@ -158,7 +158,7 @@ def test_two_grids_side_by_side_on_their_shared_cells_and_pooled_only_for_one_di
 
 def test_a_specs_description_and_tags_and_tag_flags_land_on_the_runs(tmp_path, local_ray, capsys):
     from commands import main as cli
-    from orchestrator.spec import SpecError, parse_spec
+    from orchestrator.rules.spec import SpecError, parse_spec
 
     plain = spec_text("described", algos="[td3]", aux="[none]", seeds="[0]")
     text = plain + "description: the pilot of a width sweep\ntags: {sweep: widths, owner: ada}\n"

@@ -10,7 +10,7 @@ from mlflow.tracking import MlflowClient
 from torch import nn
 
 from commands import main as cli
-from orchestrator.spec import SpecError, parse_spec
+from orchestrator.rules.spec import SpecError, parse_spec
 from workers.config import TrialConfig
 from workers.presets import PRESETS
 from workers.trial import Trial
@@ -129,7 +129,7 @@ def test_the_paper_grid_dry_run_shows_preset_sac_evaluation_and_fetch_score():
     import io
 
     from orchestrator.planning import print_dry_run
-    from orchestrator.spec import load_spec
+    from orchestrator.rules.spec import load_spec
 
     out = io.StringIO()
     print_dry_run(load_spec("experiments/paper.yaml", check_envs=False), out)
@@ -148,7 +148,7 @@ def test_the_dry_run_columns_line_up_whatever_the_lengths_of_the_names():
     import io
 
     from orchestrator.planning import print_dry_run
-    from orchestrator.spec import load_spec
+    from orchestrator.rules.spec import load_spec
 
     out = io.StringIO()
     print_dry_run(load_spec("experiments/halfcheetah_combo.yaml", check_envs=False), out)
@@ -239,7 +239,7 @@ def test_a_grid_started_before_the_new_fields_keeps_its_digest():
     """Specs' digests leave the fields added by issue 24 out at their defaults: experiments/halfcheetah_cpu.yaml
     has the digest auxrl gave it before (commit 3ba0ac7), so its running grid still resumes. A grid with a goal
     env keeps predict_goals in it: FetchSlide's target changed (25 -> 31 dims), and such a grid is refused."""
-    from orchestrator.spec import load_spec
+    from orchestrator.rules.spec import load_spec
 
     assert load_spec("experiments/halfcheetah_cpu.yaml", check_envs=False).digest() == "042f1ad0cafc"
     base = "name: d\ngrid: {env: [ENV], algo: [td3], aux: [fsp], seed: [0]}\ntrain: {steps: 100}\n"

@@ -14,7 +14,7 @@ from pydantic import Field
 from torch import nn
 
 from commands import main as cli
-from orchestrator.spec import SpecError, parse_spec
+from orchestrator.rules.spec import SpecError, parse_spec
 from tests.conftest import tiny
 from tests.test_auxiliary import hand_made_batch
 from workers.agents import AGENTS, register_agent

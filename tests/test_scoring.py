@@ -1,4 +1,4 @@
-"""The one scorer (orchestrator.scoring): pure unit tests with hand-computed oracles, and the
+"""The one scorer (orchestrator.rules.scoring): pure unit tests with hand-computed oracles, and the
 driver's and the report's paths held to the same answer on the same runs."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dashboards.analysis import score_cells
-from orchestrator.scoring import RunData, group_reference, score_metric, score_runs
+from orchestrator.rules.scoring import RunData, group_reference, score_metric, score_runs
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.readback import load_experiment
 from orchestrator.tracking.store import client_for

@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from orchestrator import costs
-from orchestrator.shards import Shard, ShardError, part_prices, partition, price
-from orchestrator.spec import load_spec
+from orchestrator.rules import costs
+from orchestrator.rules.shards import Shard, ShardError, part_prices, partition, price
+from orchestrator.rules.spec import load_spec
 from tests.servers import MlflowServer
 from workers.records import COUNTED_TAG, IMPORTED_FROM_TAG, KIND_TAG, SHARD_TAG, SPEC_DIGEST_TAG
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from orchestrator.spec import load_spec
+from orchestrator.rules.spec import load_spec
 from tests.servers import MlflowServer
 from tests.slurm import Cluster, slurm_fixture  # noqa: F401 (the fixture "cluster")
 from workers.records import KIND_TAG, SHARD_TAG, SPEC_DIGEST_TAG, TRIAL_KEY_TAG, Kind

@@ -9,7 +9,7 @@ import pytest
 
 from orchestrator.cluster.local import LocalCluster
 from orchestrator.grid_state import GRID_FILE, GridState
-from orchestrator.state_files import StateFileError
+from orchestrator.rules.state_files import StateFileError
 from orchestrator.tracking.recorders import RUN_FILE, RunHandle
 
 BROKEN = {"cut short": '{"grid": "g", "dig', "not an object": "[1, 2, 3]", "a newer format": '{"format": 99}'}

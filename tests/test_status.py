@@ -96,8 +96,8 @@ def test_the_eta_counts_training_steps_at_training_rates_scaled_to_this_grids_pa
     interval slowed by a test beside the grid does not swing the ETA; the pending ones at costs.py's rates
     times the median measured / benchmarked ratio of the runs that logged a rate; warm-up steps are not
     counted."""
-    from orchestrator.costs import steps_per_sec
-    from orchestrator.spec import parse_spec
+    from orchestrator.rules.costs import steps_per_sec
+    from orchestrator.rules.spec import parse_spec
 
     uri = paced_store(tmp_path, {200: 50.0, 300: 50.0, 400: 50.0, 500: 5.0})  # its last interval 10x slower
     plan = {c.aux: c for c in parse_spec(PACED, check_envs=False).trials()}
@@ -188,7 +188,7 @@ def test_status_counts_diverged_runs_apart_and_its_best_eval_is_finite(tmp_path,
 def test_the_progress_bar_and_status_count_the_same_pending_trials(tmp_path):
     """The driver's bar counts from its recorder what `auxrl status` counts from MLflow (Tune's own list holds
     only the trials it has created so far: it said "pending 0" where status said 6)."""
-    from orchestrator.spec import parse_spec
+    from orchestrator.rules.spec import parse_spec
     from orchestrator.tracking.grid import GridRecorder
 
     spec = parse_spec(SPEC.replace("seed: [0, 1]", "seed: [0, 1, 2]"), check_envs=False)
@@ -217,9 +217,9 @@ def test_the_progress_bar_counts_its_rate_from_what_this_session_trains(tmp_path
     from types import SimpleNamespace
 
     from orchestrator.grid_callback import LiveGrid, RecordingCallback, live_grid
-    from orchestrator.spec import parse_spec
+    from orchestrator.rules.spec import parse_spec
     from orchestrator.tracking.grid import GridRecorder
-    from orchestrator.trial_messages import TrialAssignment, TrialReport, TrialStart
+    from orchestrator.rules.trial_messages import TrialAssignment, TrialReport, TrialStart
 
     spec = parse_spec(SPEC, check_envs=False)
     trials = {c.key: c for c in spec.trials()}

@@ -7,11 +7,11 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from orchestrator.spec import load_spec
+from orchestrator.rules.spec import load_spec
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.outbox import Outbox
 from orchestrator.tracking.recorders import StudyRecorder
-from orchestrator.trial_messages import StudyReport
+from orchestrator.rules.trial_messages import StudyReport
 from tests.servers import MlflowServer
 
 

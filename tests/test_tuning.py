@@ -10,7 +10,7 @@ from mlflow.tracking import MlflowClient
 from optuna.storages.journal import JournalFileBackend
 
 from commands import main as cli
-from orchestrator.spec import SpecError, load_spec
+from orchestrator.rules.spec import SpecError, load_spec
 
 SPEC = """\
 name: tt
@@ -109,7 +109,7 @@ def test_spec_without_tune_section_is_refused(tmp_path, capsys):
 def test_objective_is_normalised_auc_with_a_baseline_else_the_last_evaluations():
     import numpy as np
 
-    from orchestrator.spec import TuneSpec
+    from orchestrator.rules.spec import TuneSpec
     from orchestrator.tuning import objective_of
     from workers.metrics import Reference
 
@@ -136,7 +136,7 @@ def test_optuna_dashboard_opens_the_journal_auxrl_tune_writes(tmp_path, monkeypa
         pytest.skip("optuna-dashboard (pip install 'auxrl[studies]') or headless Chromium is missing")
     from selenium.webdriver.common.by import By
 
-    from orchestrator import http_ok
+    from orchestrator.rules.http import http_ok
     from orchestrator.browse import stop_ui
     from tests.test_browse import chromium, free_port, wait_for
 

@@ -98,7 +98,7 @@ class AgentKind:
     """Per preset name, a layer for this agent's trials (its own block under its name, trial fields), applied
     after the preset's own layers (workers/presets.py)."""
     priced_as: str | None = None
-    """The agent whose measured rates price its trials until rates of its own are measured (orchestrator/costs.py)."""
+    """The agent whose measured rates price its trials until rates of its own are measured (orchestrator/rules/costs.py)."""
     always_dumped: bool = False
     """Its block is part of every spec's and trial's dump, given or not (TD3's and SAC's: the digests of grids
     started before agents were a registry hold them); other agents' blocks only where given."""

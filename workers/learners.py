@@ -1,5 +1,5 @@
 """What a trial trains, built in one place: OFENet and its auxiliary learner, the agent's view of the features
-and the agent. The trial and the memory estimate (orchestrator/costs.py) both call ``build_learners``, so both
+and the agent. The trial and the memory estimate (orchestrator/rules/costs.py) both call ``build_learners``, so both
 size the same networks."""
 
 from __future__ import annotations

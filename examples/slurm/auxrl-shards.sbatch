@@ -65,13 +65,13 @@ fi
 python=$AUXRL_HOME/.venv/bin/python
 [ -x "$AUXRL_HOME/.venv/bin/auxrl" ] || fail "no $AUXRL_HOME/.venv/bin/auxrl: set AUXRL_HOME to a checkout with its .venv"
 
-# The shard's Tune directory, as auxrl names it (orchestrator.spec.storage_root, orchestrator.shards.Shard).
+# The shard's Tune directory, as auxrl names it (orchestrator.rules.spec.storage_root, orchestrator.rules.shards.Shard).
 state=$("$python" - "$SPEC" "$shard" <<'EOF'
 import sys
 
-from orchestrator.errors import UserError
-from orchestrator.shards import Shard
-from orchestrator.spec import load_spec
+from orchestrator.rules.errors import UserError
+from orchestrator.rules.shards import Shard
+from orchestrator.rules.spec import load_spec
 
 try:
     spec = load_spec(sys.argv[1], check_envs=False)

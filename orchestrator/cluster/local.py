@@ -11,7 +11,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from orchestrator import http_ok
+from orchestrator.rules.http import http_ok
 from orchestrator.cluster.processes import (
     is_running,
     make_traversable,
@@ -38,7 +38,7 @@ from orchestrator.cluster.services import (
     ray_head_command,
     ray_worker_command,
 )
-from orchestrator.state_files import read_state, write_state
+from orchestrator.rules.state_files import read_state, write_state
 
 STOP_SIGNALS = {"postgres": signal.SIGINT}  # PostgreSQL's fast shutdown (SIGTERM waits for clients)
 

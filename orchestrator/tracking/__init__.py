@@ -12,5 +12,5 @@
 - ``views``: MLflow's task views and addresses;
 - ``readback``: what the dashboards and the tuner read back (runs, curves, expected counts).
 
-Scoring (SE80, normalised max return) is not here: ``orchestrator.scoring`` is pure.
+Scoring (SE80, normalised max return) is not here: ``orchestrator.rules.scoring`` is pure.
 """

@@ -7,7 +7,7 @@ parent of the same spec, ``auxrl run`` twice); exactly one of them is its result
   with it, and runs outside any grid (no parent) count only where the experiment holds no grid;
 - of the runs left for one trial, the newest finished one counts, else the newest (``preferred``).
 
-The parts of a grid run in shards (orchestrator.shards) and the runs imported from an export
+The parts of a grid run in shards (orchestrator.rules.shards) and the runs imported from an export
 (tracking.portable) are grid runs of the same spec digest, so the rule pools them as one grid: each (cell, seed)
 counts once however many machines made its runs.
 
@@ -142,7 +142,7 @@ def _trial_runs_and_parents(client, experiment_id: str) -> tuple[list[Marker], l
 
 def finished_trials(client, experiment_id: str, digest: str) -> set[tuple[CellKey, int]]:
     """The trials (cell, seed) with a FINISHED run under any grid run of spec digest ``digest``: its shards',
-    its imports', its earlier runs'. A shard started afresh runs none of them again (orchestrator.shards)."""
+    its imports', its earlier runs'. A shard started afresh runs none of them again (orchestrator.rules.shards)."""
     markers, parents = _trial_runs_and_parents(client, experiment_id)
     same = {p.info.run_id for p in parents if p.data.tags.get(SPEC_DIGEST_TAG) == digest}
     return {m.trial for m in markers if m.parent_run_id in same and m.status == Status.FINISHED}

@@ -11,8 +11,8 @@ from typing import Any
 
 from mlflow.tracking import MlflowClient
 
-from orchestrator.run_flags import SOURCE_LINE, SOURCE_RUN, run_config_yaml
-from orchestrator.scoring import RunData, group_of, score_runs
+from orchestrator.rules.run_flags import SOURCE_LINE, SOURCE_RUN, run_config_yaml
+from orchestrator.rules.scoring import RunData, group_of, score_runs
 from orchestrator.tracking.counting import Marker, TrialCounts, recount_experiment
 from orchestrator.tracking.grid_summary import SUMMARY_FILE, SummaryRow, score_batch, summary_csv, summary_row
 from orchestrator.tracking.outbox import Outbox, Write, made_before, metric, send_write
@@ -81,9 +81,9 @@ class GridRecorder:
         self.tags = dict(tags or {})
         """The user's tags (the spec's ``tags:`` and ``--tag``): on the parent and every trial run."""
         self.shard = shard
-        """``K/N`` when this is one part of the grid (orchestrator.shards): tagged on the parent and its runs."""
+        """``K/N`` when this is one part of the grid (orchestrator.rules.shards): tagged on the parent and its runs."""
         self.partition = partition
-        """A shard's split of the grid (orchestrator.shards.fingerprint), tagged on its parent."""
+        """A shard's split of the grid (orchestrator.rules.shards.fingerprint), tagged on its parent."""
         self.description = description
         self.tracking_uri = tracking_uri
         self.experiment = experiment
@@ -402,7 +402,7 @@ class GridRecorder:
         return out
 
     def score(self, only_group_of: str | None = None) -> list[SummaryRow]:
-        """Score the grid with the one scorer (orchestrator.scoring) and log ``se80`` /
+        """Score the grid with the one scorer (orchestrator.rules.scoring) and log ``se80`` /
         ``norm_max_return`` once per scored run; returns one summary row per trial of the grid
         (or of one trial's group), scored or not, for the parent's summary CSV."""
         # One trial's group only, at each trial's end: the whole grid's run data each time grew as trials x

@@ -1,4 +1,4 @@
-"""A grid's summary: one ``SummaryRow`` per trial, scored by the one scorer (orchestrator.scoring), as the driver
+"""A grid's summary: one ``SummaryRow`` per trial, scored by the one scorer (orchestrator.rules.scoring), as the driver
 counts its trials and the grid's parent run keeps them (``summary.csv``); and what a scored run is given."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import io
 from collections.abc import Sequence
 from typing import TypedDict
 
-from orchestrator.scoring import RunScore
+from orchestrator.rules.scoring import RunScore
 from orchestrator.tracking.outbox import metric
 from workers.records import SCORE_METRIC_TAG, SCORED_TAG, her_text
 

@@ -16,7 +16,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from orchestrator.errors import UserError, redact
+from orchestrator.rules.errors import UserError, redact
 from orchestrator.tracking.counting import recount_experiment
 from orchestrator.tracking.portable import Export, ExportError, RunFile, read_export
 from orchestrator.tracking.store import (

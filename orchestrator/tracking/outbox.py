@@ -22,7 +22,7 @@ from typing import Any
 from mlflow.entities import Metric, Param, RunTag
 from mlflow.tracking import MlflowClient
 
-from orchestrator.errors import first_line
+from orchestrator.rules.errors import first_line
 from orchestrator.tracking.uri import TrackingError, health_problem, is_server
 from workers.records import tag_filter
 

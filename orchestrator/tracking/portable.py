@@ -36,7 +36,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from orchestrator.errors import UserError, redact
+from orchestrator.rules.errors import UserError, redact
 from orchestrator.tracking.grid_summary import SUMMARY_FILE
 from orchestrator.tracking.store import CONFIG_FILE, CURVE_FILE, client_for, code_commit, store_error
 from orchestrator.tracking.uri import sqlite_file
@@ -211,13 +211,13 @@ def export_grid(name: str, folder: str | os.PathLike, *, tracking_uri: str, shar
 
 def _of_shard(runs: list, of_grid: list, shard: str | None, spec_text: str) -> tuple[list, list]:
     """The grid runs and trial runs an export holds: all of the grid's; with ``shard``, the trials of that part of
-    the spec (orchestrator.shards), under whichever grid run made them (a part started afresh skips trials that
+    the spec (orchestrator.rules.shards), under whichever grid run made them (a part started afresh skips trials that
     another part or an import finished), and those grid runs."""
     ids = {p.info.run_id for p in of_grid}
     trials = [r for r in runs if r.data.tags.get(KIND_TAG) == Kind.TRIAL and r.data.tags.get(PARENT_TAG) in ids]
     if shard is None:
         return of_grid, trials
-    from orchestrator.shards import Shard
+    from orchestrator.rules.shards import Shard
     from orchestrator.tracking.readback import grid_spec
 
     spec = grid_spec(spec_text)

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit
 
-from orchestrator.errors import inert
-from orchestrator.scoring import RunData, score_metric
-from orchestrator.spec import GridSpec, SpecError, parse_spec
+from orchestrator.rules.errors import inert
+from orchestrator.rules.scoring import RunData, score_metric
+from orchestrator.rules.spec import GridSpec, SpecError, parse_spec
 from orchestrator.tracking.counting import one_run_per_trial
 from orchestrator.tracking.reader import Reader, reader_for
 from orchestrator.tracking.store import client_for, store_error
@@ -118,7 +118,7 @@ class RunRecord:
         return self.cell, self.seed
 
     def data(self) -> RunData:
-        """The run as the scorer sees it (orchestrator.scoring)."""
+        """The run as the scorer sees it (orchestrator.rules.scoring)."""
         return RunData(key=self.run_id, env=self.env, algo=self.algo, her=self.her, aux=self.aux, seed=self.seed,
                        status=self.status, total_steps=self.total_steps, curve=self.curve, metric=self.metric,
                        diverged_at=self.diverged_at)
@@ -321,7 +321,7 @@ def log_figures(run_id: str, figures: dict[str, Any], *, tracking_uri: str | Non
 
 @dataclass(frozen=True)
 class MeasuredPace:
-    """How fast trials trained on this CPU kind in a store, against ``orchestrator.costs``' rates."""
+    """How fast trials trained on this CPU kind in a store, against ``orchestrator.rules.costs``' rates."""
 
     ratio: float
     """Median of each run's last time/steps_per_sec over the rate costs.py holds for its cell."""
@@ -333,7 +333,7 @@ def measured_pace(tracking_uri: str, kind: str, *, limit: int = 500) -> Measured
     """The pace of the store's newest trial runs (``limit`` at most) that logged a training rate on a CPU of
     ``kind`` (their cpu_model / cpu_isa params); None where the store holds none, or is a tracking server or a
     file that does not exist (the dry run starts nothing and waits on nothing)."""
-    from orchestrator.costs import on_kind, pace, steps_per_sec
+    from orchestrator.rules.costs import on_kind, pace, steps_per_sec
 
     if (path := sqlite_file(tracking_uri)) is None or not path.is_file():
         return None

@@ -15,9 +15,9 @@ from typing import Any
 
 from mlflow.entities import Metric, Param, RunTag
 
-from orchestrator.errors import redact
-from orchestrator.run_flags import run_config_yaml
-from orchestrator.state_files import load_state, write_state
+from orchestrator.rules.errors import redact
+from orchestrator.rules.run_flags import run_config_yaml
+from orchestrator.rules.state_files import load_state, write_state
 from orchestrator.tracking.counting import recount_experiment
 from orchestrator.tracking.outbox import Outbox, Write, find_run, made_before, metric, send_write
 from orchestrator.tracking.store import (
@@ -33,7 +33,7 @@ from orchestrator.tracking.store import (
     trial_tags,
 )
 from orchestrator.tracking.uri import resolve_tracking_uri
-from orchestrator.trial_messages import StudyReport
+from orchestrator.rules.trial_messages import StudyReport
 from workers.config import TrialConfig
 from workers.records import (
     EVAL_PREFIX,

@@ -12,7 +12,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from orchestrator.errors import first_line
+from orchestrator.rules.errors import first_line
 from orchestrator.tracking.uri import TrackingError, probing_http, sqlite_file, unreachable
 from workers.auxiliary import color as task_color
 from workers.config import TrialConfig
@@ -283,7 +283,7 @@ def artifact_location(tracking_uri: str, name: str) -> str | None:
         return None
     from uuid import uuid4
 
-    from orchestrator.spec import directory_name
+    from orchestrator.rules.spec import directory_name
 
     folder = path.resolve().parent / "mlruns"
     return (folder / f"{directory_name(name)}-{uuid4().hex[:8]}").as_uri()

@@ -18,8 +18,8 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, Field, PrivateAttr, ValidationError, ValidationInfo, field_validator
 
-from orchestrator.tune_spec import TuneSpec
-from orchestrator.yaml_files import SpecError, locate, parse_yaml_mapping, read_yaml_text
+from orchestrator.rules.tune_spec import TuneSpec
+from orchestrator.rules.yaml_files import SpecError, locate, parse_yaml_mapping, read_yaml_text
 from workers.agents import AGENTS, AgentBlocks, AgentKind, check_algo
 from workers.auxiliary import check_objective, check_task, parse_objective
 from workers.config import (

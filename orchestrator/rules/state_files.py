@@ -13,7 +13,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from orchestrator.errors import UserError
+from orchestrator.rules.errors import UserError
 
 
 class StateFileError(UserError):

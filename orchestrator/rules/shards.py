@@ -19,8 +19,8 @@ import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from orchestrator.costs import RATES, steps_per_sec
-from orchestrator.errors import UserError
+from orchestrator.rules.costs import RATES, steps_per_sec
+from orchestrator.rules.errors import UserError
 from workers.config import TrialConfig
 
 PRICE_KIND = RATES[0].kind
@@ -76,7 +76,7 @@ def tune_name(grid: str, shard: Shard | None) -> str:
 
 def fingerprint(trials: Sequence[TrialConfig], count: int) -> str:
     """The partition in N parts as a short digest of its parts' keys: shards of one spec made by auxrl versions
-    whose rates differ (the prices come from orchestrator/costs.py) would split the grid otherwise, and are told
+    whose rates differ (the prices come from orchestrator/rules/costs.py) would split the grid otherwise, and are told
     apart by it (tag ``auxrl.partition`` on a shard's grid run)."""
     import hashlib
 

@@ -15,7 +15,7 @@ import yaml
 from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
 
-from orchestrator.errors import UserError
+from orchestrator.rules.errors import UserError
 from workers.agents import AGENTS
 from workers.config import TrialConfig, checkpoint_interval, describe_validation_error
 from workers.hyperparams import OFENetConfig
@@ -160,7 +160,7 @@ def config_source(path: str | None) -> str | None:
     """The run a config.yaml was recorded with (its ``# source run:`` line), or None."""
     if not path:
         return None
-    from orchestrator.yaml_files import read_yaml_text
+    from orchestrator.rules.yaml_files import read_yaml_text
 
     for line in read_yaml_text(path, "trial config", "a run's config.yaml").splitlines():
         if line.startswith(SOURCE_LINE):
@@ -174,7 +174,7 @@ def config_plugins(path: str | None) -> list[str]:
     said when it is read as the trial's config)."""
     if not path:
         return []
-    from orchestrator.yaml_files import SpecError, parse_yaml_mapping, read_yaml_text
+    from orchestrator.rules.yaml_files import SpecError, parse_yaml_mapping, read_yaml_text
 
     try:
         _, data = parse_yaml_mapping(read_yaml_text(path, "trial config"), path, "trial config")
@@ -185,7 +185,7 @@ def config_plugins(path: str | None) -> list[str]:
 
 
 def _file_data(path: str) -> dict[str, Any]:
-    from orchestrator.yaml_files import parse_yaml_mapping, read_yaml_text
+    from orchestrator.rules.yaml_files import parse_yaml_mapping, read_yaml_text
 
     _, data = parse_yaml_mapping(read_yaml_text(path, "trial config", "a run's config.yaml"), path,
                                  "trial config", "TrialConfig's fields (env, algo, aux, seed, steps, ...)")

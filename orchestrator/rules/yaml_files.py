@@ -9,7 +9,7 @@ from typing import Any
 
 import yaml
 
-from orchestrator.errors import UserError
+from orchestrator.rules.errors import UserError
 from workers.config import cut
 
 
