@@ -22,8 +22,8 @@ from speed_config import speed_config
 
 import workers.nets as nets
 import workers.ofenet as ofenet
-import workers.sac as sac
-import workers.td3 as td3
+import workers.sac_torch as sac
+import workers.td3_torch as td3
 from workers.device import machine
 from workers.trial import Trial
 

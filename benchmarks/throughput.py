@@ -172,6 +172,7 @@ def rates(args: argparse.Namespace) -> None:
     print(f"auxrl training rates (default precision: auto), {args.threads} torch thread(s), {args.steps} timed "
           f"training steps, Table 1 OFENet presets; {machine()}")
     print(f"{'env':<20} {'algo':<5} {'aux':<5} {'her':<5} {'steps/s':>8}")
+    by_agent: dict[str, list] = {}
     for env in RATE_ENVS:
         for her in ((False, True) if env.startswith("Fetch") else (False,)):
             for algo in ("td3", "sac"):
@@ -179,6 +180,11 @@ def rates(args: argparse.Namespace) -> None:
                     rate = measure({"impl": "ours", "env": env, "algo": algo, "aux": aux, "her": her,
                                     "steps": args.steps, "threads": args.threads})
                     print(f"{env:<20} {algo:<5} {aux:<5} {her!s:<5} {rate:>8.1f}", flush=True)
+                    by_agent.setdefault(algo, []).append([env, aux != "none", her, round(rate, 1)])
+    from orchestrator.rules.costs import cpu_kind
+
+    print("\nbenchmarks/results/rates.json's entry for this CPU kind (its \"kinds\" list):")
+    print(json.dumps({"kind": cpu_kind(), "machine": machine(), "rates": by_agent}))
 
 
 def main() -> None:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from orchestrator.rules.scoring import RunData, score_runs
+from orchestrator.rules.scoring import RunData, ScoringGroup, group_of, score_runs
 from orchestrator.tracking.readback import RunRecord
 from workers.auxiliary import order as order_tasks
 from workers.auxiliary import task_names
@@ -29,22 +29,11 @@ def task_rank(aux: str) -> int:
     return order_tasks([*task_names(), aux]).index(aux)
 
 
-@dataclass(frozen=True)
-class Group:
-    env: str
-    algo: str
-    her: bool
-
-    @property
-    def label(self) -> str:
-        return f"{self.env} / {self.algo}{' + HER' if self.her else ''}"
-
-
 @dataclass
 class Cell:
     """One group x auxiliary task: its runs and their scores (None where undefined)."""
 
-    group: Group
+    group: ScoringGroup
     aux: str
     runs: list[RunRecord]
     expected: int | None
@@ -149,10 +138,10 @@ def seed_band(curves: Sequence[Curve], k: int = 1, band: str = "minmax", *, reps
     return common, mean, low, high
 
 
-def groups_of(runs: Sequence[RunRecord]) -> dict[Group, dict[str, list[RunRecord]]]:
-    out: dict[Group, dict[str, list[RunRecord]]] = {}
+def groups_of(runs: Sequence[RunRecord]) -> dict[ScoringGroup, dict[str, list[RunRecord]]]:
+    out: dict[ScoringGroup, dict[str, list[RunRecord]]] = {}
     for run in sorted(runs, key=lambda r: (r.env, r.algo, r.her, r.seed)):
-        out.setdefault(Group(run.env, run.algo, run.her), {}).setdefault(run.aux, []).append(run)
+        out.setdefault(group_of(run.env, run.algo, run.her), {}).setdefault(run.aux, []).append(run)
     return out
 
 

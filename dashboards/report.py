@@ -28,7 +28,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from dashboards.analysis import Group, aggregate, has_diverged, missing_runs, score_cells
+from dashboards.analysis import aggregate, has_diverged, missing_runs, score_cells
 from dashboards.contents import Report
 from dashboards.efficiency_map import efficiency_figure
 from dashboards.figures import aux_loss_figure, curves_figure, smoothing_for
@@ -102,4 +102,4 @@ def close(report: Report) -> None:
         plt.close(fig)
 
 
-__all__ = ["Group", "Report", "aggregate_rows", "build", "close", "write"]
+__all__ = ["Report", "aggregate_rows", "build", "close", "write"]

@@ -13,12 +13,13 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from orchestrator.rules.http import http_ok
 from orchestrator.rules.errors import UserError
+from orchestrator.rules.http import http_ok
+from orchestrator.rules.scoring import group_of
 from orchestrator.tracking.counting import recount_experiment
 from orchestrator.tracking.store import NOT_PERMITTED, client_for, refusal, store_error
 from orchestrator.tracking.uri import unreachable
-from orchestrator.tracking.views import VIEW_TAG_PREFIX, TaskGroup, runs_url, view_url, write_task_views
+from orchestrator.tracking.views import VIEW_TAG_PREFIX, TaskView, runs_url, view_url, write_task_views
 from workers.config import SCORES
 from workers.records import CellKey, Kind, cell_problem, kind_filter
 
@@ -35,12 +36,13 @@ class ExperimentLink:
     """(group label, link) of each task view: the group's runs grouped by task, charted per task."""
 
 
-def task_groups(client, experiment_id: str) -> list[TaskGroup]:
-    """The env x algo x her groups of the experiment's trial runs, each with the metric it is scored by."""
+def task_views(client, experiment_id: str) -> list[TaskView]:
+    """The task views of the experiment's trial runs: their env x algo x her groups, each with its score metric."""
     runs = client.search_runs([experiment_id], kind_filter(Kind.TRIAL), max_results=50_000)
     cells = [(CellKey.from_tags(t)[0], t) for t in (r.data.tags for r in runs) if cell_problem(t) is None]
-    return list({TaskGroup(cell.env, cell.algo, cell.her, SCORES.get(t.get("score", "return"), SCORES["return"])): None
-                 for cell, t in cells})
+    views = (TaskView(group_of(cell.env, cell.algo, cell.her), SCORES.get(t.get("score", "return"), SCORES["return"]))
+             for cell, t in cells)
+    return list(dict.fromkeys(views))
 
 
 def experiment_links(uri: str, base: str) -> list[ExperimentLink]:
@@ -54,17 +56,16 @@ def experiment_links(uri: str, base: str) -> list[ExperimentLink]:
         links = []
         for e in experiments:
             url = runs_url(base, e.experiment_id)
-            groups = task_groups(client, e.experiment_id)
+            views = task_views(client, e.experiment_id)
             try:
                 recount_experiment(client, e.experiment_id)  # runs of `auxrl run` or of an older auxrl
-                groups = write_task_views(client, e.experiment_id, groups)
+                views = write_task_views(client, e.experiment_id, views)
             except Exception as err:  # a login that may read only: the views the grid's driver wrote still open
                 if refusal(err) != NOT_PERMITTED:
                     raise
-                groups = sorted((g for g in groups if VIEW_TAG_PREFIX + g.view_id in e.tags),
-                                key=lambda g: (g.env, g.algo, g.her))
+                views = sorted((v for v in views if VIEW_TAG_PREFIX + v.view_id in e.tags), key=lambda v: v.group)
             links.append(ExperimentLink(e.name, e.experiment_id, url,
-                                        tuple((g.label, view_url(url, g)) for g in groups)))
+                                        tuple((v.label, view_url(url, v)) for v in views)))
     except UserError:
         raise
     except Exception as err:

@@ -26,8 +26,6 @@ from pathlib import Path
 import ray
 from ray import tune
 
-from orchestrator.rules.costs import KEEP_CHECKPOINTS
-from orchestrator.rules.errors import SubmitError, redact, writable_dir_problem
 from orchestrator.grid_callback import LiveGrid, RecordingCallback, live_grid
 from orchestrator.grid_state import GridState, check_resumable, errored_trials, incompatible
 from orchestrator.planning import (
@@ -37,8 +35,11 @@ from orchestrator.planning import (
     memory_requests,
 )
 from orchestrator.ray_runtime import init_ray
+from orchestrator.rules.costs import KEEP_CHECKPOINTS
+from orchestrator.rules.errors import SubmitError, redact, writable_dir_problem
 from orchestrator.rules.shards import Shard, check_shard_resume, fingerprint, tune_name
 from orchestrator.rules.spec import GridSpec
+from orchestrator.rules.trial_messages import GRID_PARAM, TrialAssignment
 from orchestrator.tracking.counting import finished_in_store, partitions_in_store
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.store import check_store
@@ -46,7 +47,6 @@ from orchestrator.tracking.uri import is_server, limit_http_retries, resolve_tra
 from orchestrator.tracking.views import runs_url, view_url
 from orchestrator.tracking.witness import StoreWitness
 from orchestrator.trainable import run_trial_on_tune
-from orchestrator.rules.trial_messages import GRID_PARAM, TrialAssignment
 from workers.config import TrialConfig
 from workers.plugins import load_plugins
 from workers.records import Status
@@ -289,7 +289,7 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     log.info("grid %s: %d finished, %d failed (%d diverged) in %.0f s", spec.name, finished, failed, diverged,
              time.perf_counter() - start)
     served = is_server(uri)  # a tracking server serves the UI the links open
-    views = tuple((g.label, view_url(runs_url(uri, recorder.experiment_id), g)) for g in recorder.task_groups) \
+    views = tuple((g.label, view_url(runs_url(uri, recorder.experiment_id), g)) for g in recorder.task_views) \
         if served else ()
     return SubmitResult(finished=finished + finished_before, failed=failed, diverged=diverged,
                         interrupted=interrupted or undelivered > 0,

@@ -16,8 +16,8 @@ from tqdm.auto import tqdm
 
 from orchestrator.checkpoints import replace_missing
 from orchestrator.grid_state import GRID_FORMAT, IncompatibleGrid
-from orchestrator.tracking.grid import GridRecorder
 from orchestrator.rules.trial_messages import TrialAssignment, TrialReport
+from orchestrator.tracking.grid import GridRecorder
 from workers.records import FAILURE_TAG, RETRIES_TAG, Status
 
 log = logging.getLogger("auxrl")

@@ -32,16 +32,16 @@ from ray import tune
 from ray.tune.schedulers import ASHAScheduler
 from ray.tune.search.optuna import OptunaSearch
 
-from orchestrator.rules.errors import UserError, first_line, writable_dir_problem
 from orchestrator.ray_runtime import init_ray
+from orchestrator.rules.errors import UserError, first_line, writable_dir_problem
 from orchestrator.rules.scoring import group_reference
 from orchestrator.rules.spec import GridSpec, parse_spec
+from orchestrator.rules.trial_messages import OBJECTIVE, TIME_ATTR, StudyReport
+from orchestrator.rules.tune_spec import Range, TuneSpec
 from orchestrator.tracking.readback import baseline_runs
 from orchestrator.tracking.recorders import StudyRecorder
 from orchestrator.tracking.store import check_store
 from orchestrator.tracking.uri import limit_http_retries, resolve_tracking_uri
-from orchestrator.rules.trial_messages import OBJECTIVE, TIME_ATTR, StudyReport
-from orchestrator.rules.tune_spec import Range, TuneSpec
 from workers.config import TrialConfig
 from workers.metrics import Reference
 from workers.records import Status

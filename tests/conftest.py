@@ -6,7 +6,8 @@ import pytest
 import ray
 
 from workers.config import TrialConfig
-from workers.hyperparams import SACConfig, TD3Config
+from workers.sac import SACConfig
+from workers.td3 import TD3Config
 
 
 def tiny(**overrides) -> TrialConfig:

@@ -9,9 +9,9 @@ import socket
 import subprocess
 from pathlib import Path
 
-from orchestrator.rules.http import http_ok
 from orchestrator.cluster.processes import stop_tree, wait_until_ready, which
 from orchestrator.cluster.services import auth_ini, mlflow_auth_env, mlflow_command
+from orchestrator.rules.http import http_ok
 
 
 def free_port() -> int:

@@ -258,8 +258,8 @@ if __name__ == "__main__":
 def test_auxrl_ui_stops_its_mlflow_ui_on_sigterm_and_sighup(tmp_path, sig):
     """`auxrl ui` as a real process: once its MLflow UI answers, the signal ends it and the UI with every worker
     (before: SIGTERM left `mlflow ui` running under PID 1, still answering /health)."""
-    from orchestrator.rules.http import http_ok
     from orchestrator.cluster.processes import descendants, is_running
+    from orchestrator.rules.http import http_ok
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     port = free_port()

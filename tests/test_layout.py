@@ -132,6 +132,23 @@ LITERAL_EXCEPTIONS = {('get("her"', "workers/presets.py"),  # a spec's own her: 
                       ('== "true"', "dashboards/tables.py")}  # auxrl.commit_dirty
 
 
+PACKAGE_FLOORS = ("workers", "orchestrator", "dashboards", "commands")
+
+
+def test_the_built_in_agents_are_named_only_in_their_own_modules():
+    """TD3 and SAC register as a plugin's agent does (issue 48): their names, presets, digest fields and styles in
+    their own modules, their rates in benchmarks/results/rates.json; no other module of the package names them
+    (the benchmarks choose what they measure by name)."""
+    own = {"workers/td3.py": ('"td3"', "'td3'"), "workers/sac.py": ('"sac"', "'sac'")}
+    found = []
+    for path in (p for floor in PACKAGE_FLOORS for p in (ROOT / floor).rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        text = path.read_text()
+        found += [f"{rel}: {literal}" for owner, literals in own.items() if rel != owner
+                  for literal in literals if literal in text]
+    assert found == []
+
+
 def test_the_record_protocols_literals_are_spelled_in_their_one_module():
     found = []
     for owner, literals in SPELLED_ONCE.items():

@@ -6,8 +6,8 @@ import pytest
 import ray
 from mlflow.tracking import MlflowClient
 
-from orchestrator.rules.costs import GIB, PROCESS_BYTES, footprint, transition_bytes
 from orchestrator.driver import submit
+from orchestrator.rules.costs import GIB, PROCESS_BYTES, footprint, transition_bytes
 from orchestrator.rules.errors import SubmitError
 from orchestrator.rules.spec import load_spec
 from tests.test_grid import ROOT, spec_text, write_spec

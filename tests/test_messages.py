@@ -6,7 +6,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-from orchestrator.rules.trial_messages import OBJECTIVE, TIME_ATTR, StudyReport, TrialAssignment, TrialReport, TrialStart
+from orchestrator.rules.trial_messages import (
+    OBJECTIVE,
+    TIME_ATTR,
+    StudyReport,
+    TrialAssignment,
+    TrialReport,
+    TrialStart,
+)
 from workers.config import checkpoint_due
 from workers.device import hardware
 from workers.guards import Diverged, check_metrics

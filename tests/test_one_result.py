@@ -12,10 +12,11 @@ from mlflow.tracking import MlflowClient
 from dashboards.report import build, close
 from dashboards.status import grid_status, render
 from orchestrator.driver import submit
+from orchestrator.rules.scoring import group_of
 from orchestrator.rules.spec import load_spec
 from orchestrator.tracking.counting import Marker, TrialCounts
 from orchestrator.tracking.readback import baseline_runs, load_experiment
-from orchestrator.tracking.views import TaskGroup
+from orchestrator.tracking.views import TaskView
 from tests.test_grid import children, spec_text, write_spec
 from workers.config import CellKey
 
@@ -30,7 +31,7 @@ def _grid(tmp_path, text: str, uri: str, **kw):
 def view_runs(client, experiment: str) -> set[str]:
     """The runs MLflow's task views of the experiment show: their saved search filter, run by MLflow."""
     exp = client.get_experiment_by_name(experiment)
-    groups = {TaskGroup(r.data.tags["env"], r.data.tags["algo"], r.data.tags["her"] == "true")
+    groups = {TaskView(group_of(r.data.tags["env"], r.data.tags["algo"], r.data.tags["her"] == "true"))
               for r in client.search_runs([exp.experiment_id], "tags.`auxrl.kind` = 'trial'")}
     return {r.info.run_id for g in groups for r in client.search_runs([exp.experiment_id], g.search_filter)}
 

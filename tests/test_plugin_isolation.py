@@ -88,7 +88,8 @@ def test_an_agent_config_that_loosens_the_rules_is_refused_at_registration(tmp_p
     (tmp_path / "myplug_loose.py").write_text(textwrap.dedent("""
         from pydantic import ConfigDict
         from workers.agents import register_agent
-        from workers.td3 import TD3, TD3Config
+        from workers.td3 import TD3Config
+        from workers.td3_torch import TD3
 
         class LooseConfig(TD3Config):
             model_config = ConfigDict(extra="allow", allow_inf_nan=True)

@@ -222,7 +222,7 @@ def _plugin(tmp_path, name: str, source: str) -> str:
      "name; choose another"),
     (GOOD_TASK.format(name="none", width="1", target="b.rew[:, None]"),
      "cannot register auxiliary task 'none': it is the baseline (no OFENet)"),
-    ("from workers.agents import register_agent\nfrom workers.td3 import TD3, TD3Config\n"
+    ("from workers.agents import register_agent\nfrom workers.td3 import TD3Config\nfrom workers.td3_torch import TD3\n"
      "register_agent('steps', TD3, TD3Config)", "cannot register agent 'steps': a field of"),
 ])
 def test_a_plugin_that_cannot_be_used_is_refused_in_one_line_before_anything_runs(

@@ -126,8 +126,8 @@ def test_dry_run_prints_trials_count_and_cost_without_ray(tmp_path, capsys, monk
 
 def test_the_dry_runs_wall_clock_schedules_longest_first_on_the_cpus_given():
     """The makespan of trials handed out longest first to the free slots, as the driver orders them."""
-    from orchestrator.rules.costs import trial_seconds
     from orchestrator.planning import longest_first, wall_clock_seconds
+    from orchestrator.rules.costs import trial_seconds
     from orchestrator.rules.spec import parse_spec
 
     trials = parse_spec(GOOD, check_envs=False).trials()
@@ -154,8 +154,8 @@ def test_the_dry_runs_wall_clock_shares_the_cores_among_fractional_trials():
     """Four trials at 0.5 CPU on 2 cores run at half a core each, not at a core each: the FetchSlide grid's
     baseline (b seconds alone) ends at 2b, and the three OFENet trials (t each) then share 2 cores at 2/3 of
     one, so the grid takes 2b + 1.5 (t - b). Before, the dry run said t (1.2 h for a 2.0 h grid)."""
-    from orchestrator.rules.costs import trial_seconds
     from orchestrator.planning import wall_clock_seconds
+    from orchestrator.rules.costs import trial_seconds
     from orchestrator.rules.spec import load_spec
 
     trials = load_spec("experiments/fetchslide_td3_80k.yaml", check_envs=False).trials()

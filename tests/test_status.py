@@ -218,8 +218,8 @@ def test_the_progress_bar_counts_its_rate_from_what_this_session_trains(tmp_path
 
     from orchestrator.grid_callback import LiveGrid, RecordingCallback, live_grid
     from orchestrator.rules.spec import parse_spec
-    from orchestrator.tracking.grid import GridRecorder
     from orchestrator.rules.trial_messages import TrialAssignment, TrialReport, TrialStart
+    from orchestrator.tracking.grid import GridRecorder
 
     spec = parse_spec(SPEC, check_envs=False)
     trials = {c.key: c for c in spec.trials()}

@@ -8,10 +8,10 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from orchestrator.rules.spec import load_spec
+from orchestrator.rules.trial_messages import StudyReport
 from orchestrator.tracking.grid import GridRecorder
 from orchestrator.tracking.outbox import Outbox
 from orchestrator.tracking.recorders import StudyRecorder
-from orchestrator.rules.trial_messages import StudyReport
 from tests.servers import MlflowServer
 
 

@@ -136,8 +136,8 @@ def test_optuna_dashboard_opens_the_journal_auxrl_tune_writes(tmp_path, monkeypa
         pytest.skip("optuna-dashboard (pip install 'auxrl[studies]') or headless Chromium is missing")
     from selenium.webdriver.common.by import By
 
-    from orchestrator.rules.http import http_ok
     from orchestrator.browse import stop_ui
+    from orchestrator.rules.http import http_ok
     from tests.test_browse import chromium, free_port, wait_for
 
     monkeypatch.chdir(tmp_path)

@@ -1,16 +1,17 @@
-"""The hyperparameters of auxrl's built-in parts as pydantic models: OFENet's, TD3's, SAC's and HER's.
+"""The hyperparameters of OFENet and HER as pydantic models (an agent's are in its registration's module:
+workers/td3.py, sac.py).
 
 They are here, apart from the networks they configure, because they import no torch: reading a spec (its
 blocks are these models), building the command line's flags and ``auxrl status`` take a fraction of a
 second, where importing torch takes 2.5-3.5 s on a 2-core VM. Each implementation imports its model from
-here (workers/ofenet.py, td3.py, sac.py, her.py); the agents' registrations name theirs (workers/agents.py).
+here (workers/ofenet.py, her.py).
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from workers.strict import StrictModel, Widths
 
@@ -40,47 +41,6 @@ class OFENetConfig(StrictModel):
         True, description="on goal envs (FetchSlide) fsp/fsdp predict the whole observation, achieved and desired "
         "goal included (31 dims: the paper's o_t, Table 1, and the authors' code); false: the 'observation' part "
         "only (25 dims)")
-
-
-class TD3Config(StrictModel):
-    hidden: Widths = Field((256, 256), min_length=1, description="actor and critic hidden widths")
-    lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of actor and critic")
-    gamma: float = Field(0.99, gt=0, le=1, description="discount factor")
-    tau: float = Field(0.005, gt=0, le=1, description="Polyak rate of the target networks")
-    exploration_noise: float = Field(0.1, ge=0, description="Gaussian action noise std (x max_action)")
-    policy_noise: float = Field(0.2, ge=0, description="target policy smoothing noise std (x max_action)")
-    noise_clip: float = Field(0.5, ge=0, description="clip of the target policy noise (x max_action)")
-    policy_freq: int = Field(2, ge=1, description="actor and target updates every N critic updates")
-
-
-class SACConfig(StrictModel):
-    hidden: Widths = Field((256, 256), min_length=1, description="actor and critic hidden widths")
-    lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of actor and critic")
-    alpha_lr: float = Field(3e-4, gt=0, le=1, description="Adam learning rate of the temperature")
-    gamma: float = Field(0.99, gt=0, le=1, description="discount factor")
-    tau: float = Field(0.005, gt=0, le=1, description="Polyak rate of the target critic")
-    init_alpha: float = Field(0.1, gt=0, le=1e3, description="initial temperature, the fixed one when autotune is off "
-                              "(pytorch_sac: 0.1; authors: 0.05)")
-    autotune: bool = Field(True, description="learn the temperature towards target entropy -dim(a) (authors: false)")
-    # Bounded so that exp(log_std) stays a usable std in fp32 and bf16 (e^10 = 22,026; e^-30 = 9e-14).
-    log_std_min: float = Field(-5.0, ge=-30, le=10, description="lower bound of the actor's log-std (pytorch_sac: "
-                               "-5; authors: -20)")
-    log_std_max: float = Field(2.0, ge=-30, le=10, description="upper bound of the actor's log-std")
-    init: Literal["torch", "orthogonal"] = Field("torch", description="weights of actor and critics: torch's default "
-                                                 "or orthogonal with zero biases (pytorch_sac, authors)")
-    actor_freq: int = Field(1, ge=1, description="actor and temperature updates every N critic updates")
-    target_freq: int = Field(1, ge=1, description="target critic updates every N critic updates")
-    # The authors' agent/sac.py multiplies the tanh action by max_action = 1.0 (0.4 on Humanoid) and clamps
-    # it to the env's range: Pendulum's torque reaches +-1 of +-2 (docs/fidelity.md, row 5).
-    max_action: float | None = Field(None, gt=0, description="None: the actor's [-1, 1] action is rescaled to "
-                                     "the env's bounds; a number m: the env gets m times it, clipped to the bounds "
-                                     "(the authors' code: 1.0, Humanoid 0.4)")
-
-    @model_validator(mode="after")
-    def _log_std_bounds_ordered(self) -> SACConfig:
-        if self.log_std_min >= self.log_std_max:
-            raise ValueError(f"log_std_min ({self.log_std_min}) must be below log_std_max ({self.log_std_max})")
-        return self
 
 
 class HERConfig(StrictModel):

@@ -53,28 +53,14 @@ def _extend(base: Mapping[str, Any], more: Mapping[str, Any]) -> dict[str, Any]:
 
 # A preset: part fields ("ofenet" or an agent's name) for every trial, and "when": (condition, layer) pairs whose
 # layer (part fields and trial fields) holds for the trials matching every key of the condition (env with
-# today's id, algo, her). Later layers win over earlier ones; a trial's own values win over all.
-_AUTHORS: dict[str, Any] = {
-    "ofenet": {"lr": 1e-3, "bn_momentum": 0.1, "bn_eps": 1e-5},
-    "sac": {"autotune": False, "init_alpha": 0.05, "log_std_min": -20.0, "log_std_max": 2.0, "init": "orthogonal"},
-    "when": [({"algo": "td3"}, {"eval_episodes": 10}),
-             # train.yaml: replay_buffer_capacity: ${num_train_steps}; 3M covers the paper's longest run
-             # (Humanoid), capacity is min(buffer_size, steps) (docs/fidelity.md, row 7)
-             ({"algo": "sac"}, {"eval_episodes": 100, "buffer_size": 3_000_000})],
-}
+# today's id, algo, her). Later layers win over earlier ones; a trial's own values win over all. What a preset
+# sets for one agent is in that agent's registration (``presets``: workers/td3.py, sac.py), applied after
+# these layers, with "when" layers of its own.
+_AUTHORS: dict[str, Any] = {"ofenet": {"lr": 1e-3, "bn_momentum": 0.1, "bn_eps": 1e-5}}
 PRESETS: dict[str, dict[str, Any]] = {
     "authors": _AUTHORS,
-    "authors-code": _extend(_AUTHORS, {
-        "ofenet": {"batch": "separate"},
-        "sac": {"max_action": 1.0},
-        "when": [({"env": "Humanoid-v5", "algo": "sac"}, {"sac": {"max_action": 0.4}}),
-                 ({"env": "FetchSlideDense-v4", "algo": "sac"}, {"ofenet": {"layers": 6, "units": 40}})],
-    }),
-    "ota2020": {
-        "ofenet": {"lr": 3e-4, "bn_momentum": 0.01, "bn_eps": 1e-3},
-        "sac": {"autotune": True, "init_alpha": 0.1, "log_std_min": -5.0, "log_std_max": 2.0, "init": "torch"},
-        "when": [({"algo": "td3"}, {"eval_episodes": 10}), ({"algo": "sac"}, {"eval_episodes": 10})],
-    },
+    "authors-code": _extend(_AUTHORS, {"ofenet": {"batch": "separate"}}),
+    "ota2020": {"ofenet": {"lr": 3e-4, "bn_momentum": 0.01, "bn_eps": 1e-3}},
 }
 
 
@@ -99,11 +85,12 @@ def apply_preset(data: Mapping[str, Any]) -> dict[str, Any]:
     preset = PRESETS[check_preset(name)]
     trial = {"env": PAPER_ALIASES.get(out.get("env"), out.get("env")), "algo": out.get("algo"),
              "her": bool(out.get("her", False))}
-    layers = [preset, *(layer for when, layer in preset.get("when", [])
-                        if all(trial.get(key) == value for key, value in when.items()))]
     agent = AGENTS.get(out.get("algo"))  # a registered agent's own layer for this preset (register_agent)
-    if agent is not None and name in agent.presets:
-        layers.append(agent.presets[name])
+    layers = []
+    for layer in (preset, agent.presets.get(name) if agent is not None else None):
+        if layer:
+            layers += [layer, *(more for when, more in layer.get("when", [])
+                                if all(trial.get(key) == value for key, value in when.items()))]
     nested: dict[str, dict[str, Any]] = {part: {} for part in parts()}
     fields: dict[str, Any] = {}
     for layer in layers:

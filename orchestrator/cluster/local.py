@@ -11,7 +11,6 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from orchestrator.rules.http import http_ok
 from orchestrator.cluster.processes import (
     is_running,
     make_traversable,
@@ -38,6 +37,7 @@ from orchestrator.cluster.services import (
     ray_head_command,
     ray_worker_command,
 )
+from orchestrator.rules.http import http_ok
 from orchestrator.rules.state_files import read_state, write_state
 
 STOP_SIGNALS = {"postgres": signal.SIGINT}  # PostgreSQL's fast shutdown (SIGTERM waits for clients)

@@ -2,7 +2,8 @@
 machines, and each trial's memory and checkpoint size (what Ray is asked to reserve for it).
 
 RATES holds training env steps/s at 1 torch thread on every paper environment, as printed by
-``benchmarks/throughput.py --rates``, for each kind of CPU they were measured on (the same code runs
+``benchmarks/throughput.py --rates`` into benchmarks/results/rates.json, for each kind of CPU they were
+measured on (the same code runs
 at different speeds per kind: bf16 gained 1.7x on an AMD EPYC and 5-10% on an Intel Xeon with AMX).
 A machine of another kind borrows the first kind's rates, and the estimate says so; an environment
 not in the table is assumed to train at HalfCheetah's rate, and the estimate says that too.
@@ -10,10 +11,12 @@ not in the table is assumed to train at HalfCheetah's rate, and the estimate say
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 from workers.agents import AGENTS
 from workers.config import TrialConfig
@@ -33,92 +36,30 @@ class MeasuredRates:
     rates: Rates
 
 
-# Each measured with `benchmarks/throughput.py --rates --steps 1000`: training steps only, one
-# measurement at a time in a fresh process (benchmarks/results/throughput_rates*.txt).
-RATES: tuple[MeasuredRates, ...] = (
-    MeasuredRates("AMD EPYC / avx512_bf16", "a 2-core AMD EPYC VM (AVX512-BF16, no AMX), 2026-12-14, code of that day",
-                  {
-        ("Pendulum-v1", "td3", False, False): 362.1,
-        ("Pendulum-v1", "td3", True, False): 233.6,
-        ("Pendulum-v1", "sac", False, False): 238.3,
-        ("Pendulum-v1", "sac", True, False): 169.4,
-        ("Hopper-v5", "td3", False, False): 343.0,
-        ("Hopper-v5", "td3", True, False): 105.4,
-        ("Hopper-v5", "sac", False, False): 225.7,
-        ("Hopper-v5", "sac", True, False): 81.7,
-        ("HalfCheetah-v5", "td3", False, False): 345.9,
-        ("HalfCheetah-v5", "td3", True, False): 89.2,
-        ("HalfCheetah-v5", "sac", False, False): 224.7,
-        ("HalfCheetah-v5", "sac", True, False): 70.5,
-        ("Humanoid-v5", "td3", False, False): 225.2,
-        ("Humanoid-v5", "td3", True, False): 58.7,
-        ("Humanoid-v5", "sac", False, False): 155.4,
-        ("Humanoid-v5", "sac", True, False): 48.6,
-        ("FetchSlideDense-v4", "td3", False, False): 262.0,
-        ("FetchSlideDense-v4", "td3", True, False): 79.8,
-        ("FetchSlideDense-v4", "sac", False, False): 186.0,
-        ("FetchSlideDense-v4", "sac", True, False): 65.3,
-        ("FetchSlideDense-v4", "td3", False, True): 248.7,
-        ("FetchSlideDense-v4", "td3", True, True): 78.6,
-        ("FetchSlideDense-v4", "sac", False, True): 184.7,
-        ("FetchSlideDense-v4", "sac", True, True): 65.3,
-    }),
-    MeasuredRates("Intel Xeon / amx_bf16", "a 2-core Intel Xeon VM (AMX), 2026-12-16, workers of e82d9c4, beside a "
-                  "niced background grid (benchmarks/results/throughput_rates_amx.txt)", {
-        ("Pendulum-v1", "td3", False, False): 171.4,
-        ("Pendulum-v1", "td3", True, False): 131.4,
-        ("Pendulum-v1", "sac", False, False): 127.7,
-        ("Pendulum-v1", "sac", True, False): 84.8,
-        ("Hopper-v5", "td3", False, False): 167.5,
-        ("Hopper-v5", "td3", True, False): 42.0,
-        ("Hopper-v5", "sac", False, False): 101.9,
-        ("Hopper-v5", "sac", True, False): 36.0,
-        ("HalfCheetah-v5", "td3", False, False): 167.5,
-        ("HalfCheetah-v5", "td3", True, False): 47.3,
-        ("HalfCheetah-v5", "sac", False, False): 97.5,
-        ("HalfCheetah-v5", "sac", True, False): 36.6,
-        ("Humanoid-v5", "td3", False, False): 113.3,
-        ("Humanoid-v5", "td3", True, False): 28.5,
-        ("Humanoid-v5", "sac", False, False): 84.8,
-        ("Humanoid-v5", "sac", True, False): 23.5,
-        ("FetchSlideDense-v4", "td3", False, False): 131.3,
-        ("FetchSlideDense-v4", "td3", True, False): 33.6,
-        ("FetchSlideDense-v4", "sac", False, False): 87.8,
-        ("FetchSlideDense-v4", "sac", True, False): 29.8,
-        ("FetchSlideDense-v4", "td3", False, True): 141.9,
-        ("FetchSlideDense-v4", "td3", True, True): 37.8,
-        ("FetchSlideDense-v4", "sac", False, True): 82.3,
-        ("FetchSlideDense-v4", "sac", True, True): 30.1,
-    }),
-    MeasuredRates("AMD EPYC / none", "a 2-core AMD EPYC VM (AVX2 only, no AVX-512, no bf16: fp32), 2026-12-17 "
-                  "17:29-17:41 UTC, 500 timed steps each, an afternoon when the VM ran ~40% slower than its morning "
-                  "(benchmarks/results/throughput_rates_avx2.txt)", {
-        ("Pendulum-v1", "td3", False, False): 70.9,
-        ("Pendulum-v1", "td3", True, False): 54.2,
-        ("Pendulum-v1", "sac", False, False): 52.4,
-        ("Pendulum-v1", "sac", True, False): 38.9,
-        ("Hopper-v5", "td3", False, False): 77.5,
-        ("Hopper-v5", "td3", True, False): 23.2,
-        ("Hopper-v5", "sac", False, False): 46.9,
-        ("Hopper-v5", "sac", True, False): 22.1,
-        ("HalfCheetah-v5", "td3", False, False): 98.1,
-        ("HalfCheetah-v5", "td3", True, False): 21.5,
-        ("HalfCheetah-v5", "sac", False, False): 52.3,
-        ("HalfCheetah-v5", "sac", True, False): 16.1,
-        ("Humanoid-v5", "td3", False, False): 43.4,
-        ("Humanoid-v5", "td3", True, False): 13.2,
-        ("Humanoid-v5", "sac", False, False): 34.4,
-        ("Humanoid-v5", "sac", True, False): 12.6,
-        ("FetchSlideDense-v4", "td3", False, False): 71.5,
-        ("FetchSlideDense-v4", "td3", True, False): 18.0,
-        ("FetchSlideDense-v4", "sac", False, False): 40.4,
-        ("FetchSlideDense-v4", "sac", True, False): 15.3,
-        ("FetchSlideDense-v4", "td3", False, True): 50.2,
-        ("FetchSlideDense-v4", "td3", True, True): 17.1,
-        ("FetchSlideDense-v4", "sac", False, True): 47.0,
-        ("FetchSlideDense-v4", "sac", True, True): 16.5,
-    }),
-)
+RATES_FILE = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "rates.json"
+RATES_FORMAT = 1
+
+
+def load_rates(path: Path = RATES_FILE) -> tuple[MeasuredRates, ...]:
+    """Every CPU kind's measured rates in the data file (auxrl's own agents', each under its name); the rates a
+    registration brings (``register_agent(rates=...)``, a plugin's) are added where they are read
+    (``measured_rates``)."""
+    try:
+        doc = json.loads(path.read_text())
+        if doc.get("format") != RATES_FORMAT:
+            raise ValueError(f"format {doc.get('format')!r}, not {RATES_FORMAT}")
+        kinds = [(k["kind"], k["machine"], k["rates"]) for k in doc["kinds"]]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise RuntimeError(f"auxrl's measured rates ({path}) cannot be read: {err}") from None
+    out = []
+    for kind, machine, by_agent in kinds:
+        table = {(env, algo, bool(ofenet), bool(her)): float(rate)
+                 for algo, rows in by_agent.items() for env, ofenet, her, rate in rows}
+        out.append(MeasuredRates(kind, machine, table))
+    return tuple(out)
+
+
+RATES: tuple[MeasuredRates, ...] = load_rates()
 FALLBACK_ENV = "HalfCheetah-v5"
 
 
@@ -149,10 +90,10 @@ def pace(ratios: Iterable[float]) -> float | None:
 def measured_rates(kind: str | None = None) -> tuple[MeasuredRates, bool]:
     """The rates of ``kind`` (this machine's by default), or the first kind's, borrowed (False)."""
     kind = cpu_kind() if kind is None else kind
-    for measured in RATES:
-        if measured.kind == kind:
-            return measured, True
-    return RATES[0], False
+    measured, own = next(((m, True) for m in RATES if m.kind == kind), (RATES[0], False))
+    brought = {(env, name, ofenet, her): rate for name, agent in AGENTS.items()
+               for (env, ofenet, her), rate in agent.rates.get(measured.kind, {}).items()}
+    return (MeasuredRates(measured.kind, measured.machine, {**measured.rates, **brought}) if brought else measured), own
 
 
 def rates_note(kind: str | None = None) -> str:

@@ -85,13 +85,28 @@ class RunData:
         return self.status == Status.FINISHED and self.curve is not None and not self.diverged
 
     @property
-    def group(self) -> tuple[str, str, bool]:
+    def group(self) -> ScoringGroup:
         return group_of(self.env, self.algo, self.her)
 
 
-def group_of(env: str, algo: str, her: bool) -> tuple[str, str, bool]:
+@dataclass(frozen=True, order=True)
+class ScoringGroup:
+    """The group a run is scored in: its env x algo x her, against that group's baseline runs. The one type of it,
+    the scorer's, the report's and MLflow's task views' (orchestrator/tracking/views.py, ``TaskView``)."""
+
+    env: str
+    algo: str
+    her: bool
+
+    @property
+    def label(self) -> str:
+        """As the report and the status say it: ``FetchSlideDense-v4 / td3 + HER``."""
+        return f"{self.env} / {self.algo}{' + HER' if self.her else ''}"
+
+
+def group_of(env: str, algo: str, her: bool) -> ScoringGroup:
     """The group a run is scored in: its env x algo x her, against that group's baseline runs."""
-    return env, algo, her
+    return ScoringGroup(env, algo, bool(her))
 
 
 @dataclass(frozen=True)

@@ -323,27 +323,28 @@ class GridSpec(_SpecBlocks):
             mode="json", exclude={"resources": True, "execution": True, "tracking": True, **DESCRIPTIVE})))
 
     def _without_added_defaults(self, data: dict[str, Any]) -> dict[str, Any]:
-        """The spec's data without the fields added since grids became resumable (ADDED_FIELDS) where they
-        hold their default, so that a grid started before them keeps its digest: its trials computed what
-        the default computes. ``ofenet.predict_goals`` changed FetchSlide's target (25 -> 31 dims), so it is
-        left in, and such a grid refused, where the grid has a goal env."""
+        """The spec's data without the fields added since grids became resumable (OFENET_ADDED_FIELDS, an agent
+        registration's ``added_fields``) where they hold their default, so that a grid started before them keeps
+        its digest: its trials computed what the default computes. ``ofenet.predict_goals`` changed FetchSlide's
+        target (25 -> 31 dims), so it is left in, and such a grid refused, where the grid has a goal env."""
         keep = {"predict_goals"} if any(_goal_env_family(env) for env in self.envs) else set()
         if not data.get("plugins"):  # added with plugins (issue 36): a grid without any keeps its digest
             data.pop("plugins", None)
         blocks = [data, *(data.get("overrides") or {}).values()]
+        added = {"ofenet": (OFENetConfig, OFENET_ADDED_FIELDS),
+                 **{name: (kind.config, kind.added_fields) for name, kind in AGENTS.items() if kind.added_fields}}
         for block in blocks:
-            for part, fields in ADDED_FIELDS.items():
+            for part, (model, fields) in added.items():
                 values = block.get(part) or {}
-                model = OFENetConfig if part == "ofenet" else AGENTS[part].config
                 for name in fields:
                     if name not in keep and name in values and values[name] == model.model_fields[name].default:
                         del values[name]
         return data
 
 
-# Agent/OFENet fields added after grids became resumable (issue 24): a spec's digest leaves them out at their
-# default (GridSpec._without_added_defaults).
-ADDED_FIELDS = {"ofenet": ("batch", "predict_goals"), "sac": ("max_action",)}
+# OFENet fields added after grids became resumable (issue 24): a spec's digest leaves them out at their default
+# (GridSpec._without_added_defaults); an agent's are in its registration (``added_fields``).
+OFENET_ADDED_FIELDS = ("batch", "predict_goals")
 
 
 def _goal_env_family(env: str) -> bool:

@@ -7,31 +7,27 @@ import os
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import replace
-from typing import Any
-
-from mlflow.tracking import MlflowClient
 
 from orchestrator.rules.run_flags import SOURCE_LINE, SOURCE_RUN, run_config_yaml
 from orchestrator.rules.scoring import RunData, group_of, score_runs
 from orchestrator.tracking.counting import Marker, TrialCounts, recount_experiment
 from orchestrator.tracking.grid_summary import SUMMARY_FILE, SummaryRow, score_batch, summary_csv, summary_row
-from orchestrator.tracking.outbox import Outbox, Write, made_before, metric, send_write
+from orchestrator.tracking.outbox import Write, made_before, metric, send_write
+from orchestrator.tracking.recorder_base import OutboxRecorder
 from orchestrator.tracking.store import (
     CONFIG_FILE,
     CURVE_FILE,
     MAX_BATCH,
-    client_for,
     code_commit,
     curve_csv,
     flatten,
-    get_or_create_experiment,
     log_params,
     store_error,
     trial_tags,
 )
 from orchestrator.tracking.trial_state import TrialState
 from orchestrator.tracking.uri import TrackingError
-from orchestrator.tracking.views import TaskGroup, write_task_views
+from orchestrator.tracking.views import TaskView, write_task_views
 from workers.config import TrialConfig
 from workers.records import (
     ACTIVE,
@@ -60,7 +56,7 @@ COUNTED_AS = {Status.FINISHED: "finished", Status.RUNNING: "running", Status.SCH
               Status.FAILED: "failed", Status.KILLED: "failed"}
 
 
-class GridRecorder:
+class GridRecorder(OutboxRecorder):
     """Records a grid in MLflow from the driver: one parent run, one child run per trial key.
 
     A trial's run is found again by its deterministic key (tag ``auxrl.trial_key`` under the
@@ -85,8 +81,6 @@ class GridRecorder:
         self.partition = partition
         """A shard's split of the grid (orchestrator.rules.shards.fingerprint), tagged on its parent."""
         self.description = description
-        self.tracking_uri = tracking_uri
-        self.experiment = experiment
         self.grid_name = grid_name
         self.digest = digest
         self.trials = dict(trials)
@@ -100,54 +94,13 @@ class GridRecorder:
         for cfg in grid_trials:
             if cfg.key not in self.trials:
                 self._elsewhere.setdefault(group_of(cfg.env, cfg.algo, cfg.her), []).append(cfg)
-        self.spill_path = None if spill_path is None else str(spill_path)
+        super().__init__(tracking_uri, experiment, spill_path=spill_path)
         self.parent_run_id: str | None = None
-        self.task_groups: list[TaskGroup] = []
+        self.task_views: list[TaskView] = []
         """The experiment's task views (orchestrator.tracking.views), written when the parent opens."""
-        self._reset_caches()
-
-    def _reset_caches(self) -> None:
-        self._client: MlflowClient | None = None
-        self._experiment_id: str | None = None
         self._state: dict[str, TrialState] = {}
         self._synced = False
         self._counts: TrialCounts | None = None  # which run of each trial counts (tracking.counting)
-        self._outbox = Outbox(self.tracking_uri, self._send, journal=self.spill_path)
-
-    @property
-    def client(self) -> MlflowClient:
-        if self._client is None:
-            self._client = client_for(self.tracking_uri)
-        return self._client
-
-    @property
-    def experiment_id(self) -> str:
-        if self._experiment_id is None:
-            self._experiment_id = get_or_create_experiment(self.client, self.experiment)
-        return self._experiment_id
-
-    # -- the outbox
-    @property
-    def pending(self) -> int:
-        """Writes queued and not yet delivered."""
-        return len(self._outbox)
-
-    def _queue(self, op: str, key: str | None, **args: Any) -> None:
-        self._outbox.put(Write(op, key, args))
-
-    def flush(self, wait: float = 0.0) -> bool:
-        """Send what is queued; during an outage return at once (or keep trying for ``wait`` s)."""
-        return self._outbox.flush(wait)
-
-    @property
-    def outbox(self) -> Outbox:
-        """Its queue of writes (``peak``: the longest it has been; ``delivered``: writes the store took)."""
-        return self._outbox
-
-    @property
-    def lost(self) -> list[str]:
-        """The writes the store refused for good ('op: reason'): the grid's record is incomplete."""
-        return list(self._outbox.dropped)
 
     def _run_of(self, key: str | None) -> str:
         if key is None:
@@ -202,10 +155,6 @@ class GridRecorder:
         marker = Marker(state.run_id, cfg.cell, cfg.seed, state.status, state.start_time, self.parent_run_id)
         for run_id, value in self._counts.change(marker):
             self.client.set_tag(run_id, COUNTED_TAG, value)
-
-    def spill(self) -> int:
-        """Save undelivered writes to ``spill_path`` (for the next --resume); returns how many."""
-        return self._outbox.spill()
 
     def _replay_spilled(self, wait: float) -> None:
         writes = self._outbox.saved()
@@ -280,8 +229,8 @@ class GridRecorder:
             self.client.set_tag(self.parent_run_id, NOTE_TAG, self.description)
             self.client.set_experiment_tag(self.experiment_id, NOTE_TAG, self.description)
         self._counts = recount_experiment(self.client, self.experiment_id)  # a new spec digest counts alone
-        self.task_groups = write_task_views(self.client, self.experiment_id, (
-            TaskGroup(c.env, c.algo, c.her, c.score_metric) for c in self.trials.values()))
+        self.task_views = write_task_views(self.client, self.experiment_id, (
+            TaskView(group_of(c.env, c.algo, c.her), c.score_metric) for c in self.trials.values()))
         return self.parent_run_id
 
     def sync(self) -> None:

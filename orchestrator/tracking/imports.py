@@ -159,12 +159,13 @@ def _create(client, experiment_id: str, export: Export, run: RunFile, new_id: di
 
 def _write_views(client, experiment_id: str, spec_text: str) -> None:
     """MLflow's task views of the grid's groups, as a driver writes them (an imported grid browses as a native)."""
+    from orchestrator.rules.scoring import group_of
     from orchestrator.tracking.readback import grid_spec
-    from orchestrator.tracking.views import TaskGroup, write_task_views
+    from orchestrator.tracking.views import TaskView, write_task_views
 
     spec = grid_spec(spec_text)
     if spec is not None:
-        write_task_views(client, experiment_id, (TaskGroup(c.env, c.algo, c.her, c.score_metric)
+        write_task_views(client, experiment_id, (TaskView(group_of(c.env, c.algo, c.her), c.score_metric)
                                                  for c in spec.trials()))
 
 

@@ -1,7 +1,7 @@
 """The recorders besides the grid's: ``StudyRecorder`` (an Optuna study: a parent run, a child run
 per Optuna trial) and ``RunRecorder`` (``auxrl run``'s one run, with ``RunHandle``, the record in its
-checkpoint directory that lets ``--resume`` continue that run). Both write through an ``Outbox``
-like ``GridRecorder``, so an outage of the tracking server is met the same way everywhere."""
+checkpoint directory that lets ``--resume`` continue that run). Both are an ``OutboxRecorder``, as
+``GridRecorder`` is, so an outage of the tracking server is met the same way everywhere."""
 
 from __future__ import annotations
 
@@ -18,8 +18,10 @@ from mlflow.entities import Metric, Param, RunTag
 from orchestrator.rules.errors import redact
 from orchestrator.rules.run_flags import run_config_yaml
 from orchestrator.rules.state_files import load_state, write_state
+from orchestrator.rules.trial_messages import StudyReport
 from orchestrator.tracking.counting import recount_experiment
-from orchestrator.tracking.outbox import Outbox, Write, find_run, made_before, metric, send_write
+from orchestrator.tracking.outbox import Write, find_run, made_before, metric, send_write
+from orchestrator.tracking.recorder_base import OutboxRecorder
 from orchestrator.tracking.store import (
     CONFIG_FILE,
     CURVE_FILE,
@@ -28,12 +30,10 @@ from orchestrator.tracking.store import (
     client_for,
     curve_csv,
     flatten,
-    get_or_create_experiment,
     log_params,
     trial_tags,
 )
 from orchestrator.tracking.uri import resolve_tracking_uri
-from orchestrator.rules.trial_messages import StudyReport
 from workers.config import TrialConfig
 from workers.records import (
     EVAL_PREFIX,
@@ -87,7 +87,7 @@ def run_exists(tracking_uri: str, run_id: str) -> bool:
         return False
 
 
-class RunRecorder:
+class RunRecorder(OutboxRecorder):
     """``auxrl run``'s MLflow run: metrics buffered into batches of at most ``MAX_BATCH``, sent
     through an outbox every ``flush_seconds`` (and at each evaluation and at the end).
 
@@ -102,11 +102,8 @@ class RunRecorder:
     def __init__(self, cfg: TrialConfig, *, tracking_uri: str | None = None, experiment: str = DEFAULT_EXPERIMENT,
                  flush_seconds: float = 10.0, handle_dir: str | os.PathLike | None = None,
                  resume_run: str | None = None, supersedes: str | None = None):
-        self.tracking_uri = resolve_tracking_uri(tracking_uri)
-        self.client = client_for(self.tracking_uri)
+        super().__init__(resolve_tracking_uri(tracking_uri), experiment, at_once=True)
         self.cfg, self.flush_seconds = cfg, flush_seconds
-        self.experiment = experiment
-        self.experiment_id = get_or_create_experiment(self.client, experiment)
         self.handle_dir, self.resume_run, self.supersedes = handle_dir, resume_run, supersedes
         self.run_id: str | None = None
         self._logged: dict[str, int] = {}  # metric -> last step the resumed run held before this session
@@ -114,8 +111,7 @@ class RunRecorder:
         self._curves: dict[str, list[tuple[int, float]]] = {}  # evaluation metrics, for the artifact curve.csv
         self._pending: list[list] = []
         self._last_flush = time.monotonic()
-        self._outbox = Outbox(self.tracking_uri, self._send)
-        self._outbox.put(Write("create", None))
+        self._queue("create", None)
         if self.run_id is None:  # the store does not take even the run: say so now, not after training
             self._outbox.flush(wait=30)
 
@@ -132,43 +128,33 @@ class RunRecorder:
     def flush(self, wait: float = 0.0) -> bool:
         while self._pending:
             chunk, self._pending = self._pending[:MAX_BATCH], self._pending[MAX_BATCH:]
-            self._outbox.put(Write("log_batch", None, {"metrics": chunk}))
+            self._queue("log_batch", None, metrics=chunk)
         self._last_flush = time.monotonic()
-        return self._outbox.flush(wait)
+        return super().flush(wait)
 
     def describe(self, params: Mapping[str, str], tags: Mapping[str, str]) -> None:
         """What the trial found out about itself once built (precision used, CPU): params and tags. A
         resumed run keeps the params of its first session (a resume on another machine: its tags say so)."""
         fresh = [[k, v] for k, v in params.items() if k not in self._params]
-        self._outbox.put(Write("log_batch", None, {"params": fresh, "tags": list(tags.items())}))
+        self._queue("log_batch", None, params=fresh, tags=list(tags.items()))
 
     def diverged(self, divergence: Divergence, *, wait: float = 60.0) -> bool:
         """End the run FAILED as diverged (``Divergence.of`` the trial's ``Diverged``): its step, quantity and
         value as tags, its message as the failure reason."""
-        self._outbox.put(Write("log_batch", None, {"tags": divergence.tags()}))
+        self._queue("log_batch", None, tags=divergence.tags())
         return self.finish(Status.FAILED, divergence.reason, wait=wait)
 
     def finish(self, status: str = Status.FINISHED, reason: str | None = None, *, wait: float = 60.0) -> bool:
         """End the run as FINISHED, FAILED or KILLED (a failure's reason becomes a tag), with its evaluation
         curve as the artifact ``curve.csv``; True once everything reached the store within ``wait`` seconds."""
         if self._curves:
-            self._outbox.put(Write("log_text", None, {"text": curve_csv(self._curves), "artifact_file": CURVE_FILE}))
+            self._queue("log_text", None, text=curve_csv(self._curves), artifact_file=CURVE_FILE)
         if reason:
-            self._outbox.put(Write("log_batch", None, {"tags": [failure_tag(reason)]}))
+            self._queue("log_batch", None, tags=[failure_tag(reason)])
         self.flush()
-        self._outbox.put(Write("set_terminated", None, {"status": status}))
-        self._outbox.put(Write("recount", None, {}))  # which run of its trial counts now (tracking.counting)
+        self._queue("set_terminated", None, status=status)
+        self._queue("recount", None)  # which run of its trial counts now (tracking.counting)
         return self._outbox.flush(wait)
-
-    @property
-    def lost(self) -> list[str]:
-        """The writes the store refused for good ('op: reason'): the run's record is incomplete."""
-        return list(self._outbox.dropped)
-
-    @property
-    def last_error(self) -> str | None:
-        """The store's last refusal or outage (one line), if any."""
-        return self._outbox.last_error
 
     def _send(self, write: Write) -> None:
         if write.op == "create":
@@ -191,9 +177,9 @@ class RunRecorder:
         self._write_handle()
         if self.supersedes and run_exists(self.tracking_uri, self.supersedes) and \
                 self.client.get_run(self.supersedes).info.status == Status.RUNNING:
-            self._outbox.put(Write("log_batch", self.supersedes, {"tags": [failure_tag(
-                f"killed before its first checkpoint; run again from step 0 as run {run_id}")]}))
-            self._outbox.put(Write("set_terminated", self.supersedes, {"status": Status.KILLED}))
+            self._queue("log_batch", self.supersedes, tags=[failure_tag(
+                f"killed before its first checkpoint; run again from step 0 as run {run_id}")])
+            self._queue("set_terminated", self.supersedes, status=Status.KILLED)
 
     def _reopen(self) -> None:
         """Continue ``resume_run``: RUNNING again, the last step of each metric it holds, the params it
@@ -223,7 +209,7 @@ class RunRecorder:
                 self.handle_dir)
 
 
-class StudyRecorder:
+class StudyRecorder(OutboxRecorder):
     """MLflow side of one Optuna study: a parent run per study, a child run per Optuna trial.
 
     Trial runs are addressed by key (``trial{number}``); their writes go through an ``Outbox``
@@ -233,24 +219,10 @@ class StudyRecorder:
 
     def __init__(self, *, tracking_uri: str, experiment: str, study: str, cell: TrialConfig,
                  spill_path: str | os.PathLike | None = None):
-        self.tracking_uri, self.experiment, self.study, self.cell = tracking_uri, experiment, study, cell
-        self.spill_path = None if spill_path is None else str(spill_path)
-        self.client = client_for(tracking_uri)
-        self.experiment_id = get_or_create_experiment(self.client, experiment)
+        super().__init__(tracking_uri, experiment, spill_path=spill_path, at_once=True)
+        self.study, self.cell = study, cell
         self.parent_run_id: str | None = None
         self._runs: dict[str, str] = {}
-        self._outbox = Outbox(tracking_uri, self._send, journal=self.spill_path)
-
-    @property
-    def pending(self) -> int:
-        return len(self._outbox)
-
-    def flush(self, wait: float = 0.0) -> bool:
-        return self._outbox.flush(wait)
-
-    def spill(self) -> int:
-        """Save undelivered writes to ``spill_path`` (for the next --resume); returns how many."""
-        return self._outbox.spill()
 
     def open(self, *, spec_text: str, wait: float = 60.0) -> str:
         found = find_run(self.client, self.experiment_id, {KIND_TAG: Kind.STUDY, STUDY_TAG: self.study})
@@ -270,7 +242,7 @@ class StudyRecorder:
     def start_trial(self, number: int, params: Mapping[str, Any], seeds: list[int]) -> str:
         """Queue the trial's run; returns the key its later writes use."""
         key = f"trial{number}"
-        self._outbox.put(Write("create", key, {"number": number, "params": dict(params), "seeds": list(seeds)}))
+        self._queue("create", key, number=number, params=dict(params), seeds=list(seeds))
         return key
 
     def log_result(self, key: str, report: StudyReport, logged_steps: set[int]) -> None:
@@ -281,15 +253,15 @@ class StudyRecorder:
             if step not in logged_steps:
                 metrics.append(metric(f"{report.curve_metric}_seed_mean", value, step, now))
                 logged_steps.add(step)
-        self._outbox.put(Write("log_batch", key, {"metrics": metrics}))
+        self._queue("log_batch", key, metrics=metrics)
 
     def tag(self, key: str, name: str, value: str) -> None:
-        self._outbox.put(Write("log_batch", key, {"tags": [[name, value]]}))
+        self._queue("log_batch", key, tags=[[name, value]])
 
     def finish(self, key: str, status: str, reason: str | None = None) -> None:
         if reason:
             self.tag(key, *failure_tag(reason))
-        self._outbox.put(Write("set_terminated", key, {"status": status}))
+        self._queue("set_terminated", key, status=status)
 
     def run_id(self, key: str) -> str | None:
         return self._runs.get(key)

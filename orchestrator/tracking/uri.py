@@ -10,8 +10,8 @@ import socket
 from pathlib import Path
 from urllib.parse import quote, unquote, urlsplit
 
-from orchestrator.rules.http import http_problem
 from orchestrator.rules.errors import UserError, redact
+from orchestrator.rules.http import http_problem
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 SQLITE = "sqlite:///"

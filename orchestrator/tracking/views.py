@@ -33,6 +33,7 @@ from urllib.parse import quote
 
 from mlflow.tracking import MlflowClient
 
+from orchestrator.rules.scoring import ScoringGroup
 from workers.config import SCORES
 from workers.records import COUNTED_TAG, KIND_TAG, Kind, her_text
 
@@ -41,17 +42,17 @@ VIEW_PARAM = "viewStateShareKey"
 
 
 @dataclass(frozen=True)
-class TaskGroup:
-    """The runs one task view shows: an env x algo x her group, and the metric it is scored by."""
+class TaskView:
+    """The runs one task view shows: a scoring group's (env x algo x her), and the metric it is scored by."""
 
-    env: str
-    algo: str
-    her: bool
+    group: ScoringGroup
     metric: str = SCORES["return"]
 
     @property
     def label(self) -> str:
-        return f"{self.env} {self.algo}{'+her' if self.her else ''}"
+        """The view's own words for its group (``HalfCheetah-v5 td3+her``): its id and name, already stored in
+        users' stores, are made of them, so they stay as they are."""
+        return f"{self.group.env} {self.group.algo}{'+her' if self.group.her else ''}"
 
     @property
     def view_id(self) -> str:
@@ -63,7 +64,8 @@ class TaskGroup:
 
     @property
     def search_filter(self) -> str:
-        return (f"tags.env = '{self.env}' and tags.algo = '{self.algo}' and tags.her = '{her_text(self.her)}' "
+        g = self.group
+        return (f"tags.env = '{g.env}' and tags.algo = '{g.algo}' and tags.her = '{her_text(g.her)}' "
                 f"and tags.`{KIND_TAG}` = '{Kind.TRIAL}' and tags.`{COUNTED_TAG}` = 'true'")
 
 
@@ -82,18 +84,18 @@ def _chart(uuid: str, kind: str, metric: str, section: str) -> dict:
     return card
 
 
-def view_state(group: TaskGroup) -> dict:
+def view_state(view: TaskView) -> dict:
     """The runs page's state for one group's task view (the fields of MLflow 3.18's ExperimentPageUIState
     and search facets that a shared view carries)."""
     sections = [_section("auxrl-tasks", "tasks against the baseline", display=True, columns=2, cardHeight=420)]
     sections += [_section(f"auxrl-{name}", name, display=False) for name in ("aux", "train", "time")]
     sections += [_section("auxrl-model", "Model metrics", display=False), _section("auxrl-system", "System metrics",
                                                                                   display=False)]
-    charts = [_chart("auxrl-score", "LINE", group.metric, "auxrl-tasks"),
+    charts = [_chart("auxrl-score", "LINE", view.metric, "auxrl-tasks"),
               _chart("auxrl-norm", "BAR", "norm_max_return", "auxrl-tasks"),
               _chart("auxrl-se80", "BAR", "se80", "auxrl-tasks")]
     return {
-        "searchFilter": group.search_filter, "orderByKey": "attributes.start_time", "orderByAsc": False,
+        "searchFilter": view.search_filter, "orderByKey": "attributes.start_time", "orderByAsc": False,
         "startTime": "ALL", "lifecycleFilter": "Active", "modelVersionFilter": "All Runs", "datasetsFilter": [],
         "groupBy": {"aggregateFunction": "average", "groupByKeys": [{"mode": "tag", "groupByData": "aux"}]},
         "useGroupedValuesInCharts": True, "groupsExpanded": {}, "runsHiddenMode": "SHOW_ALL",
@@ -101,7 +103,7 @@ def view_state(group: TaskGroup) -> dict:
         "compareRunSections": sections, "compareRunCharts": charts,
         "globalLineChartConfig": {"xAxisKey": "step", "lineSmoothness": 0, "selectedXAxisMetricKey": ""},
         "selectedColumns": ["tags.`aux`", "tags.`seed`", "metrics.`norm_max_return`", "metrics.`se80`",
-                            f"metrics.`{group.metric}`"],
+                            f"metrics.`{view.metric}`"],
     }
 
 
@@ -129,27 +131,27 @@ def compare_url(base: str, experiment_id: str, run_ids: Sequence[str]) -> str:
     return f"{base.rstrip('/')}/#/compare-runs?runs={runs}&experiments={experiments}&{ML_WORKFLOW}"
 
 
-def view_url(runs_url: str, group: TaskGroup) -> str:
+def view_url(runs_url: str, view: TaskView) -> str:
     """The task view's link: the runs page (``runs_url``, already in the ML workflow) in chart mode."""
-    return f"{runs_url}&compareRunsMode=CHART&{VIEW_PARAM}={group.view_id}"
+    return f"{runs_url}&compareRunsMode=CHART&{VIEW_PARAM}={view.view_id}"
 
 
-def write_task_views(client: MlflowClient, experiment_id: str, groups: Iterable[TaskGroup]) -> list[TaskGroup]:
+def write_task_views(client: MlflowClient, experiment_id: str, views: Iterable[TaskView]) -> list[TaskView]:
     """Write (or refresh) one saved view per group into the experiment; an unchanged view is not rewritten
-    (its creation time stays). Returns the groups, ordered as the report orders its groups."""
-    ordered = sorted(set(groups), key=lambda g: (g.env, g.algo, g.her))
+    (its creation time stays). Returns the views, ordered as the report orders its groups."""
+    ordered = sorted(set(views), key=lambda v: v.group)
     held = client.get_experiment(experiment_id).tags
-    for group in ordered:
-        key, state = VIEW_TAG_PREFIX + group.view_id, json.dumps(view_state(group), separators=(",", ":"))
+    for view in ordered:
+        key, state = VIEW_TAG_PREFIX + view.view_id, json.dumps(view_state(view), separators=(",", ":"))
         try:
             old = json.loads(held[key]) if key in held else None
         except ValueError:
             old = None
-        if isinstance(old, dict) and old.get("state") == state and old.get("name") == group.view_name:
+        if isinstance(old, dict) and old.get("state") == state and old.get("name") == view.view_name:
             continue
         created = old.get("createdAt") if isinstance(old, dict) and isinstance(old.get("createdAt"), int) else \
             int(time.time() * 1000)
-        envelope = {"name": group.view_name, "createdAt": created, "updatedAt": int(time.time() * 1000),
+        envelope = {"name": view.view_name, "createdAt": created, "updatedAt": int(time.time() * 1000),
                     "state": state}
         _set_view(client, experiment_id, key, json.dumps(envelope, separators=(",", ":")))
     return ordered
