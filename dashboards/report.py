@@ -59,9 +59,12 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80
     figures["efficiency_map"], map_notes = efficiency_figure(cells, se80_reference)
     unfinished = [r for r in record.runs if r.status != Status.FINISHED and not has_diverged(r)]
     if unfinished:
-        statuses = ", ".join(sorted({r.status for r in unfinished}))
-        notes.append(f"{len(unfinished)} runs are not finished ({statuses}): drawn as far as they got, "
-                     "scored only where the baseline is finished")
+        words = {Status.KILLED: "stopped, resumable", Status.FAILED: "failed", Status.RUNNING: "running"}
+        by_status = {s: sum(r.status == s for r in unfinished) for s in sorted({r.status for r in unfinished})}
+        said = ", ".join(f"{n} {words.get(s, s.lower())}" for s, n in by_status.items())
+        resume = "; auxrl submit SPEC --resume continues the stopped ones" if Status.KILLED in by_status else ""
+        notes.append(f"{len(unfinished)} runs are not finished ({said}): drawn as far as they got, scored only where "
+                     f"the baseline is finished{resume}")
     if expected is None:
         notes.append("no grid spec found on a parent run: expected run counts unknown")
     elif missing := sum(missing_runs(record.runs, expected).values()):

@@ -1,11 +1,13 @@
 """``auxrl status GRID``: a grid's live state read back from MLflow, without the driver's terminal.
 
-Per env x algo x her x task cell: trials finished / running / failed / diverged / pending (pending: the
-spec's trials with no run yet, or a run not started; diverged: an ended run that went NaN or inf, by its
-``auxrl.diverged_at`` tag or, for runs recorded before that, its curve; counted there only, not as
-finished or failed), env steps done of the cell's total, the best finite evaluation so far of the runs
-that did not diverge, SE80 where the one scorer can score it, and an ETA. It reads MLflow only, so it works
-wherever the store is reachable: a grid started by ``ray job submit`` on a cluster included.
+Per env x algo x her x task cell: trials finished / running / failed / stopped / diverged / pending (pending:
+the spec's trials with no run yet, or a run not started; stopped: a run interrupted (KILLED: the driver stopped,
+a SIGTERM, a Slurm time limit), which ``--resume`` continues from its last checkpoint, so neither a result nor a
+failure; diverged: an ended run that went NaN or inf, by its ``auxrl.diverged_at`` tag or, for runs recorded
+before that, its curve; counted there only, not as finished or failed), env steps done of the cell's total, the
+best finite evaluation so far of the runs that did not diverge, SE80 where the one scorer can score it, and an
+ETA. It reads MLflow only, so it works wherever the store is reachable: a grid started by ``ray job submit`` on a
+cluster included.
 
 The ETA counts training steps at training rates only: a run's own ``time/steps_per_sec`` (the trial logs it
 from the end of its warm-up, whose random steps run far faster; a running run's is the median of its last
@@ -27,7 +29,7 @@ from orchestrator.rules.costs import pace as grid_pace
 from orchestrator.rules.costs import steps_per_sec
 from orchestrator.tracking.readback import RECENT_RATES, ExperimentRecord, RunRecord
 from workers.config import TrialConfig
-from workers.records import ACTIVE, UNSUCCESSFUL, Status
+from workers.records import ACTIVE, Status
 
 
 @dataclass(frozen=True)
@@ -39,6 +41,9 @@ class CellStatus:
     finished: int
     running: int
     failed: int
+    """Ended FAILED (an error), not diverged."""
+    stopped: int
+    """Ended KILLED: interrupted, and resumable (``auxrl submit SPEC --resume``)."""
     diverged: int
     pending: int
     steps_done: int
@@ -162,7 +167,8 @@ def grid_status(record: ExperimentRecord) -> GridStatus:
         cells.append(CellStatus(
             env=key[0], algo=key[1], her=key[2], aux=key[3],
             finished=sum(r.status == Status.FINISHED and r.run_id not in diverged for r in runs), running=len(running),
-            failed=sum(r.status in UNSUCCESSFUL and r.run_id not in diverged for r in runs),
+            failed=sum(r.status == Status.FAILED and r.run_id not in diverged for r in runs),
+            stopped=sum(r.status == Status.KILLED and r.run_id not in diverged for r in runs),
             diverged=len(diverged), pending=missing, steps_done=done, steps_total=total, best=best,
             se80=_se80_text(cell.se80, cell.unscored_reason, scored) if cell else "-",
             norm=_norm_text(cell.norm, cell.unscored_reason) if cell else "-",
@@ -182,7 +188,7 @@ def _duration(seconds: float) -> str:
 
 
 def render(status: GridStatus) -> str:
-    header = (f"{'cell':<36} {'done':>4} {'run':>4} {'fail':>4} {'div':>4} {'pend':>4} {'env steps':>21} "
+    header = (f"{'cell':<36} {'done':>4} {'run':>4} {'fail':>4} {'stop':>4} {'div':>4} {'pend':>4} {'env steps':>21} "
               f"{'best eval':>10} {'norm max':>15} {'SE80 (reached)':>15}")
     legend = ("best eval: the best evaluation of the cell's score (return; on goal envs success, a fraction of "
               "episodes); norm max: normalised max return, the best evaluation on the scale where the untrained "
@@ -193,12 +199,13 @@ def render(status: GridStatus) -> str:
     for c in status.cells:
         share = f"{c.steps_done:,}/{c.steps_total:,}"
         best = "-" if c.best is None else f"{c.best:,.1f}" if abs(c.best) >= 100 else f"{c.best:.3g}"
-        lines.append(f"{c.label:<36} {c.finished:>4} {c.running:>4} {c.failed:>4} {c.diverged:>4} {c.pending:>4} "
+        lines.append(f"{c.label:<36} {c.finished:>4} {c.running:>4} {c.failed:>4} {c.stopped:>4} {c.diverged:>4} "
+                     f"{c.pending:>4} "
                      f"{share:>21} {best:>10} {c.norm:>15} {c.se80:>15}")
     done = sum(c.steps_done for c in status.cells)
     total = sum(c.steps_total for c in status.cells)
     counts = {k: sum(getattr(c, k) for c in status.cells)
-              for k in ("finished", "running", "failed", "diverged", "pending")}
+              for k in ("finished", "running", "failed", "stopped", "diverged", "pending")}
     summary = ", ".join(f"{v} {k}" for k, v in counts.items())
     lines.append("-" * len(header))
     lines.append(f"{summary}; {done:,} of {total:,} env steps ({done / max(total, 1):.0%})")
@@ -209,7 +216,12 @@ def render(status: GridStatus) -> str:
         ended = [f"{counts['failed']} failed: auxrl submit SPEC --resume retries them from their last checkpoints"] \
             if counts["failed"] else []
         ended += [f"{counts['diverged']} diverged, not retried: auxrl report names where"] if counts["diverged"] else []
-        lines.append("nothing left to run" + (f" ({'; '.join(ended)})" if ended else ""))
+        if counts["stopped"]:  # interrupted, not ended: the grid is not done, only not running
+            lines.append(f"stopped, resumable: {counts['stopped']} trial{'' if counts['stopped'] == 1 else 's'} "
+                         "interrupted; auxrl submit SPEC --resume continues them from their last checkpoints"
+                         + (f" ({'; '.join(ended)})" if ended else ""))
+        else:
+            lines.append("nothing left to run" + (f" ({'; '.join(ended)})" if ended else ""))
     elif not status.parallel:
         lines.append("ETA: unknown (no trial is running now)")
     elif eta is None:

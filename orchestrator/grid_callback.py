@@ -111,8 +111,8 @@ class RecordingCallback(tune.Callback):
         self._bar.n, self._bar.initial = self.progress()  # tqdm's rate: (n - initial) / elapsed
         # The counts `auxrl status` prints, from the same record (Tune lists only the trials it has created).
         counts = self.recorder.counts()
-        self._bar.set_postfix_str(" ".join(f"{v} {k}" for k, v in counts.items() if v or k != "diverged"),
-                                  refresh=False)
+        said = " ".join(f"{v} {k}" for k, v in counts.items() if v or k not in ("diverged", "stopped"))
+        self._bar.set_postfix_str(said, refresh=False)
         self._bar.refresh()
 
     def on_step(self, iteration: int, trials: list, **info: Any) -> None:

@@ -83,7 +83,7 @@ def test_tables_hold_exactly_the_constructed_scores(store, tmp_path):
     assert rows[("Hopper-v5", "fsp")][SE80] == "baseline not finished yet: not scored"
     assert rows[("Hopper-v5", "fsp")]["runs / expected"] == "1 / 2"
     text = " ".join(report.notes)
-    assert "1 runs are not finished (RUNNING)" in text
+    assert "1 runs are not finished (1 running)" in text
     assert "3 of 8 trials of the grid have no run yet" in text  # Hopper: 2 baselines + 1 fsp seed missing
     assert "1 of 2 seeds reached the threshold" in text
     close(report)

@@ -141,7 +141,7 @@ def test_three_shards_into_one_server_are_one_grid_and_a_shard_run_again_adds_no
     assert not any("norm_max_return" in r.data.metrics or "auxrl.scored" in r.data.tags for r in trials)
     status = auxrl("status", "shardgrid", cwd=root, env=env)
     assert status.returncode == 0, status.stderr
-    assert "6 finished, 0 running, 0 failed, 0 diverged, 0 pending" in status.stdout, status.stdout
+    assert "6 finished, 0 running, 0 failed, 0 stopped, 0 diverged, 0 pending" in status.stdout, status.stdout
     # Part 2 again, afresh (its Tune state gone, as on another machine): nothing to run, nothing recorded.
     import shutil
 

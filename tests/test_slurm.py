@@ -121,9 +121,10 @@ def test_a_job_array_runs_the_grid_in_shards_resumes_a_stopped_one_and_records_n
         status = subprocess.run([str(ROOT / ".venv" / "bin" / "auxrl"), "status", GRID, "--tracking-uri", server.uri],
                                 capture_output=True, text=True, timeout=120)
         assert status.returncode == 0, status.stderr
-        totals = re.search(r"(\d+) finished, (\d+) running, (\d+) failed, (\d+) diverged, (\d+) pending", status.stdout)
+        totals = re.search(r"(\d+) finished, (\d+) running, (\d+) failed, (\d+) stopped, (\d+) diverged, (\d+) pending",
+                           status.stdout)
         assert totals, status.stdout
-        assert (int(totals[1]), int(totals[5])) == (len(keys), 0), status.stdout
+        assert (int(totals[1]), int(totals[4]), int(totals[6])) == (len(keys), 0, 0), status.stdout
 
         third = submit()
         check_states(cluster, third, completed, logs)

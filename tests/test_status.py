@@ -53,12 +53,12 @@ def test_status_prints_each_cell_with_counts_steps_best_se80_and_eta(store, caps
     out = capsys.readouterr().out
     rows = {line.split()[2]: line.split()[3:] for line in out.splitlines() if line.startswith("Pendulum-v1 td3")}
     # done, run, fail, div, pend, steps done/total, best, SE80 (reached)
-    assert rows["none"][:7] == ["2", "0", "0", "0", "0", "2,000/2,000", "100.0"]
-    assert rows["fsp"][:7] == ["1", "1", "0", "0", "0", "1,500/2,000", "200.0"]  # the running seed logged step 500
+    assert rows["none"][:8] == ["2", "0", "0", "0", "0", "0", "2,000/2,000", "100.0"]
+    assert rows["fsp"][:8] == ["1", "1", "0", "0", "0", "0", "1,500/2,000", "200.0"]  # the running seed logged step 500
     # norm max (n), then SE80 (reached): fsp's finished seed is 2x the baseline, its running seed not scored yet
-    assert rows["none"][7:] == ["1.00", "(n=2)", "0.80", "(2/2)"] and rows["fsp"][7:] == ["2.00", "(n=1)", "0.40",
+    assert rows["none"][8:] == ["1.00", "(n=2)", "0.80", "(2/2)"] and rows["fsp"][8:] == ["2.00", "(n=1)", "0.40",
                                                                                             "(1/1)"]
-    assert "3 finished, 1 running, 0 failed, 0 diverged, 0 pending; 3,500 of 4,000 env steps (88%)" in out
+    assert "3 finished, 1 running, 0 failed, 0 stopped, 0 diverged, 0 pending; 3,500 of 4,000 env steps (88%)" in out
     assert "ETA: about under a minute at 1 trials at once" in out  # 500 steps left at 50 steps/s: 10 s
     assert "SE80: the fraction of its training steps" in out  # the columns' units, under the table
 
@@ -139,7 +139,7 @@ def test_status_of_a_grid_with_no_run_yet_counts_every_trial_pending(tmp_path, c
     client.log_text(parent, SPEC, "spec.yaml")
     assert cli.main(["status", "live", "--tracking-uri", uri]) == 0
     out = capsys.readouterr().out
-    assert "0 finished, 0 running, 0 failed, 0 diverged, 4 pending; 0 of 4,000 env steps (0%)" in out
+    assert "0 finished, 0 running, 0 failed, 0 stopped, 0 diverged, 4 pending; 0 of 4,000 env steps (0%)" in out
     assert "ETA: unknown (no trial is running now)" in out
 
 
@@ -174,15 +174,38 @@ def test_status_counts_diverged_runs_apart_and_its_best_eval_is_finite(tmp_path,
     out = capsys.readouterr().out
     assert "div" in out.splitlines()[1].split()  # the header
     rows = {line.split()[2]: line.split()[3:] for line in out.splitlines() if line.startswith("Pendulum-v1 td3")}
-    assert rows["none"] == ["2", "0", "0", "1", "0", "3,000/3,000", "100.0", "1.00", "(n=2)", "0.80", "(2/2)"]
-    assert rows["fsp"] == ["1", "0", "0", "1", "1", "1,400/3,000", "200.0", "2.00", "(n=1)", "0.40",
+    assert rows["none"] == ["2", "0", "0", "0", "1", "0", "3,000/3,000", "100.0", "1.00", "(n=2)", "0.80", "(2/2)"]
+    assert rows["fsp"] == ["1", "0", "0", "0", "1", "1", "1,400/3,000", "200.0", "2.00", "(n=1)", "0.40",
                            "(1/1)"]  # diverged at 400 logged
     assert "nan" not in out.lower()
-    assert "3 finished, 0 running, 0 failed, 2 diverged, 1 pending; 4,400 of 6,000 env steps (73%)" in out
+    assert "3 finished, 0 running, 0 failed, 0 stopped, 2 diverged, 1 pending; 4,400 of 6,000 env steps (73%)" in out
 
     log_run(client, exp_id, parent, "fsp", 2, 2 * BASE, "FINISHED")
     assert cli.main(["status", "live", "--tracking-uri", uri]) == 0
     assert "nothing left to run (2 diverged, not retried: auxrl report names where)" in capsys.readouterr().out
+
+
+def test_a_stopped_run_is_counted_as_stopped_and_resumable_not_as_failed(tmp_path, capsys):
+    """A run interrupted (KILLED: Ctrl-C, SIGTERM, a Slurm time limit) is no failure: status counts it in its own
+    column, says it is resumable, and does not call a grid with one "nothing left to run" (issue 49, item 5)."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(tracking_uri=uri)
+    exp_id = client.create_experiment("live")
+    parent = client.create_run(exp_id, tags={"auxrl.kind": "grid"}).info.run_id
+    client.log_text(parent, SPEC, "spec.yaml")
+    log_run(client, exp_id, parent, "none", 0, BASE, "FINISHED")
+    log_run(client, exp_id, parent, "none", 1, BASE, "FINISHED")
+    log_run(client, exp_id, parent, "fsp", 0, BASE[:4], "KILLED", tags={"failure_reason": "interrupted"})
+    log_run(client, exp_id, parent, "fsp", 1, BASE[:4], "FAILED", tags={"failure_reason": "RuntimeError: boom"})
+
+    cells = {c.aux: c for c in grid_status(load_experiment("live", tracking_uri=uri)).cells}
+    assert (cells["fsp"].finished, cells["fsp"].failed, cells["fsp"].stopped) == (0, 1, 1)
+    assert cli.main(["status", "live", "--tracking-uri", uri]) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[1].split()[1:7] == ["done", "run", "fail", "stop", "div", "pend"]
+    assert "2 finished, 0 running, 1 failed, 1 stopped, 0 diverged, 0 pending" in out
+    assert "stopped, resumable: 1 trial interrupted; auxrl submit SPEC --resume continues them" in out
+    assert "nothing left to run" not in out and "1 failed: auxrl submit SPEC --resume retries them" in out
 
 
 def test_the_progress_bar_and_status_count_the_same_pending_trials(tmp_path):
@@ -205,7 +228,7 @@ def test_the_progress_bar_and_status_count_the_same_pending_trials(tmp_path):
     recorder.diverged(keys[1], Divergence(500, "diverged at step 500: aux/loss is nan", "aux/loss", "nan"))
     assert recorder.flush(wait=10)
     counts = recorder.counts()
-    assert counts == {"finished": 1, "running": 1, "failed": 0, "diverged": 1, "pending": 3}
+    assert counts == {"finished": 1, "running": 1, "failed": 0, "stopped": 0, "diverged": 1, "pending": 3}
     status = grid_status(load_experiment("live", tracking_uri=uri))
     assert {k: sum(getattr(c, k) for c in status.cells) for k in counts} == counts
 

@@ -46,7 +46,7 @@ class Status:
 
 ACTIVE = (Status.RUNNING, Status.SCHEDULED)  # a run still going
 ENDED = (Status.FINISHED, Status.FAILED, Status.KILLED)
-UNSUCCESSFUL = (Status.FAILED, Status.KILLED)  # an ended run that is no result (auxrl status counts it "failed")
+UNSUCCESSFUL = (Status.FAILED, Status.KILLED)  # an ended run that is no result (auxrl status: "failed", "stopped")
 
 
 class Kind:

@@ -53,7 +53,7 @@ from workers.records import (
 
 # How ``auxrl status`` counts a trial by its run's status (a diverged one is "diverged", one with no run "pending").
 COUNTED_AS = {Status.FINISHED: "finished", Status.RUNNING: "running", Status.SCHEDULED: "running",
-              Status.FAILED: "failed", Status.KILLED: "failed"}
+              Status.FAILED: "failed", Status.KILLED: "stopped"}
 
 
 class GridRecorder(OutboxRecorder):
@@ -265,9 +265,10 @@ class GridRecorder(OutboxRecorder):
 
     def counts(self) -> dict[str, int]:
         """The grid's trials by state as ``auxrl status`` counts them from MLflow: finished, running, failed,
-        diverged (failed by a non-finite number, counted there only) and pending (no run started yet)."""
+        stopped (KILLED: interrupted, resumable), diverged (failed by a non-finite number, counted there only) and
+        pending (no run started yet)."""
         self.sync()
-        out = dict.fromkeys(("finished", "running", "failed", "diverged", "pending"), 0)
+        out = dict.fromkeys(("finished", "running", "failed", "stopped", "diverged", "pending"), 0)
         for key in self.trials:
             state = self._state.get(key)
             status = state.status if state else Status.PENDING
