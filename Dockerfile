@@ -35,6 +35,7 @@ COPY workers ./workers
 COPY orchestrator ./orchestrator
 COPY dashboards ./dashboards
 COPY commands ./commands
+COPY auxrl ./auxrl
 COPY benchmarks/results/rates.json ./benchmarks/results/rates.json
 # [cluster]: Ray's dashboard, the PostgreSQL driver and the basic-auth app of the MLflow server.
 RUN if [ -f /tmp/build/pip-ca.crt ]; then export PIP_CERT=/tmp/build/pip-ca.crt; fi \

@@ -9,7 +9,8 @@ process (``x ceiling``: benchmarks/matmul_ceiling.py, every matmul of one step t
 row's precision), and the header names the CPU model, its vector and bf16 ISA.
 
 Rates (``--rates``): auxrl's default path (precision auto) on every paper environment, plain and
-fsp, TD3 and SAC (FetchSlideDense also with HER), the table ``orchestrator/rules/costs.py`` holds.
+fsp, TD3 and SAC (FetchSlideDense also with HER), the table in ``benchmarks/results/rates.json`` (read by
+``orchestrator/rules/costs.py``).
 
 auxrl's rate is its own ``time/steps_per_sec`` metric (env steps per second of wall time over
 each ``log_every`` interval, training steps only), the one ``auxrl run`` logs; the untimed

@@ -88,6 +88,10 @@ def draw(args: argparse.Namespace, record, formats: list[str]) -> int:
     out = Path(args.out or Path("reports") / directory_name(args.experiment))
     written = write(report, out, formats=formats, title=f"auxrl report: {args.experiment}", record=record)
     close(report)
+    from dashboards.headline import sentences
+
+    for line in sentences(report.headline):  # the answer first, then what qualifies it
+        print(line)
     for note in report.notes:
         print(f"note: {note}")
     print(f"scores read from the {report.se80_reference} curves")

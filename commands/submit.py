@@ -88,7 +88,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
 
 def print_scores(grid: str, tracking_uri: str) -> None:
-    """The grid's score table, as ``auxrl status`` prints it (read back from MLflow: one result per trial)."""
+    """The grid's score table, as ``auxrl status`` prints it (read back from MLflow: one result per trial), closed
+    by the grid's answer once every trial of the whole grid has ended (dashboards.status.render)."""
     from dashboards.status import grid_status, render
     from orchestrator.rules.errors import UserError
     from orchestrator.tracking.readback import load_experiment
@@ -97,3 +98,4 @@ def print_scores(grid: str, tracking_uri: str) -> None:
         print(render(grid_status(load_experiment(grid, tracking_uri=tracking_uri, allow_empty=True))))
     except UserError as err:  # the grid ran; only its summary could not be read back
         print(f"(the score table could not be read back: {err}; auxrl status {grid} prints it)")
+

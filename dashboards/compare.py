@@ -15,7 +15,8 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from dashboards.analysis import MIN_INTERVAL_SEEDS, Cell, result_curve, score_cells, seed_band
+from dashboards.analysis import Cell, result_curve, score_cells, seed_band
+from dashboards.headline import difference as seed_difference
 from orchestrator.tracking.readback import ExperimentRecord
 from workers.auxiliary import color
 from workers.auxiliary import order as order_tasks
@@ -45,16 +46,14 @@ def _mean_text(values: np.ndarray) -> str:
 
 def difference(a: np.ndarray, b: np.ndarray, *, reps: int = 2000, seed: int = 0) -> str:
     """mean(b) - mean(a) with a percentile bootstrap 95% interval (each grid's seeds resampled on their own);
-    below MIN_INTERVAL_SEEDS seeds on either side, the difference without an interval, said so."""
-    if not a.size or not b.size:
+    below MIN_INTERVAL_SEEDS seeds on either side, the difference without an interval, said so (the headline's
+    rule: dashboards.headline.difference)."""
+    d = seed_difference(a, b, reps=reps, seed=seed)
+    if d.point is None:
         return "-"
-    point = b.mean() - a.mean()
-    if min(a.size, b.size) < MIN_INTERVAL_SEEDS:
-        return f"{point:+.3f} (n={a.size} and {b.size}: not an interval)"
-    rng = np.random.default_rng(seed)
-    diffs = b[rng.integers(0, b.size, (reps, b.size))].mean(1) - a[rng.integers(0, a.size, (reps, a.size))].mean(1)
-    low, high = np.quantile(diffs, [0.025, 0.975])
-    return f"{point:+.3f} [{low:+.3f}, {high:+.3f}]"
+    if d.low is None:
+        return f"{d.point:+.3f} (n={a.size} and {b.size}: not an interval)"
+    return f"{d.point:+.3f} [{d.low:+.3f}, {d.high:+.3f}]"
 
 
 def compare(records: Sequence[ExperimentRecord], *, reps: int = 2000) -> Comparison:

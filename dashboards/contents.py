@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import matplotlib.pyplot as plt
 
 from dashboards.analysis import Aggregate, Cell
+from dashboards.headline import Line
 
 
 @dataclass
@@ -27,6 +28,8 @@ class Report:
     """The trailing mean of the drawn curves (and, under the smoothed reading, of the scored ones)."""
     machines: list[dict] = field(default_factory=list)
     """Machine and code rows: CPU, ISA, precision, commit, and how many runs each."""
+    headline: list[Line] = field(default_factory=list)
+    """The answer first: each task against its group's baseline (dashboards.headline)."""
 
     @property
     def reading(self) -> str:

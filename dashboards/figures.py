@@ -59,6 +59,13 @@ def smoothing_text(runs: Sequence[RunRecord], asked: int) -> str:
     return what + (" (the table's final is the last evaluation)" if used > 1 else "")
 
 
+def legend_below(ax) -> None:
+    """The panel's legend under its axes, never over a curve (the early curves are where a legend inside sat)."""
+    entries = len(ax.get_legend_handles_labels()[1])
+    ax.legend(fontsize=8, title="task (seeds)", title_fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2),
+              ncol=min(entries, 3) or 1, frameon=False)
+
+
 def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int,
                   all_runs: Sequence[RunRecord] | None = None, band: str = "minmax") -> plt.Figure:
     """Seed mean and min-max band of the runs that did not diverge; diverged runs are left out of both,
@@ -67,7 +74,7 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
     envs = sorted({r.env for r in runs})
     all_runs = runs if all_runs is None else all_runs
     asked, smooth_k = smooth_k, smoothing_for(all_runs, smooth_k)
-    fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 4.0), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
         env_runs = [r for r in runs if r.env == env and (r.curve is not None or has_diverged(r))]
         for drawn, aux in enumerate(order_tasks(r.aux for r in env_runs)):
@@ -86,7 +93,7 @@ def curves_figure(runs: Sequence[RunRecord], algo: str, her: bool, smooth_k: int
         ax.set_xlabel("training steps")
         ax.set_ylabel(_ylabel(env_runs))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, title="task (seeds)", title_fontsize=8)
+        legend_below(ax)
     fewest = {"se": 2, "ci": MIN_INTERVAL_SEEDS}.get(band, 1)
     few = f" (none where fewer than {fewest} seeds)" if fewest > 1 else ""
     title = f"{algo.upper()}{' + HER' if her else ''}: seed mean, band = {BANDS[band]}{few}, " + \
@@ -106,7 +113,7 @@ def aux_loss_figure(runs: Sequence[RunRecord], algo: str, her: bool) -> plt.Figu
     if not learners:
         return None
     envs = sorted({r.env for r in learners})
-    fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 4.0), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
         env_runs = [r for r in learners if r.env == env]
         relative_anywhere = False
@@ -126,7 +133,7 @@ def aux_loss_figure(runs: Sequence[RunRecord], algo: str, her: bool) -> plt.Figu
         if relative_anywhere:
             ax.axhline(1.0, color="#888888", linewidth=0.8, linestyle="--")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8, title="task (seeds)", title_fontsize=8)
+        legend_below(ax)
     suptitle(fig, f"{algo.upper()}{' + HER' if her else ''}: OFENet's auxiliary loss, seed mean, band = min-max; "
                 "over the loss of predicting the batch's mean target (dashed: 1, nothing learned beyond the mean)")
     fig.tight_layout()

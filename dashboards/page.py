@@ -117,6 +117,32 @@ def _run_links(report: Report, cell: Cell) -> str:
     return " ".join(out)
 
 
+HEADLINE_HELP = ("Each task's normalised max return and SE80 minus its baseline's (environment x algorithm), as the "
+                 "difference of the seed means with a bootstrap 95% interval over seeds where both sides have at "
+                 "least 3 scored seeds (below that, no interval: 2 seeds resample to the 2 values themselves); 'seeds' "
+                 "is the range of the task's own seeds. Higher normalised max return is better; a negative SE80 "
+                 "difference means the threshold was reached sooner. The baseline row is the reference every task is "
+                 "taken from.")
+
+
+def headline_html(report: Report) -> list[str]:
+    """The report's first screen: the answer in words per group, then as a table."""
+    if not report.headline:
+        return []
+    parts = ["<h2 id='answer'>The answer: each task against its baseline</h2>",
+             f"<p class='help'>{html.escape(HEADLINE_HELP)}</p>"]
+    groups = dict.fromkeys(line.group for line in report.headline)
+    for group in groups:
+        lines = [line for line in report.headline if line.group == group]
+        parts.append(f"<p><b>{html.escape(group.label)}</b></p><ul>"
+                     + "".join(f"<li>{html.escape(line.sentence())}</li>" for line in lines) + "</ul>")
+    rows = [{k: v for k, v in line.row().items() if k != "in words"} for line in report.headline]
+    parts.append("<table id='headline'><tr>" + "".join(f"<th>{html.escape(k)}</th>" for k in rows[0]) + "</tr>")
+    parts += ["<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in r.values()) + "</tr>" for r in rows]
+    parts.append("</table>")
+    return parts
+
+
 def embedded_png(fig: plt.Figure) -> str:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=DPI)
@@ -137,8 +163,9 @@ def write(report: Report, out: Path, *, formats: Sequence[str] = ("png",), title
             fig.savefig(path, dpi=DPI)
             written.append(path)
     agg = aggregate_rows(report.aggregates)
-    for stem, numbers, rows in (("table", report.numbers, report.table_rows), ("aggregate", agg, agg),
-                                ("machine", report.machines, report.machines)):
+    answer = [line.row() for line in report.headline]
+    for stem, numbers, rows in (("headline", answer, answer), ("table", report.numbers, report.table_rows),
+                                ("aggregate", agg, agg), ("machine", report.machines, report.machines)):
         write_csv(out / f"{stem}.csv", numbers)
         (out / f"{stem}.md").write_text(markdown_table(rows))
         written += [out / f"{stem}.csv", out / f"{stem}.md"]
@@ -149,8 +176,7 @@ def write(report: Report, out: Path, *, formats: Sequence[str] = ("png",), title
              f"<h1>{html.escape(title)}</h1>",
              f"<p id='se80-reading'><b>Scores read from the {html.escape(report.se80_reference)} curves.</b> SE80 "
              f"and normalised max return: {html.escape(report.reading)}.</p>"]
-    if report.notes:
-        parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in report.notes) + "</ul>")
+    parts += headline_html(report)
     for name, fig in report.figures.items():
         parts.append(f"<h2>{html.escape(heading(name))}</h2><img src='{embedded_png(fig)}' "
                      f"alt='{html.escape(heading(name))}'>")
@@ -164,6 +190,8 @@ def write(report: Report, out: Path, *, formats: Sequence[str] = ("png",), title
             parts += ["<tr>" + "".join(f"<td>{html_cells[k][i] if k in html_cells else html.escape(str(v))}</td>"
                                        for k, v in r.items()) + "</tr>" for i, r in enumerate(rows)]
         parts.append("</table>")
+    if report.notes:  # after the results: what qualifies them, not what they are
+        parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in report.notes) + "</ul>")
     read = [("Scores read from", f"{report.se80_reference}: {report.reading}. The other reading: auxrl report "
              f"--se80-reference {'smoothed' if report.se80_reference == 'raw' else 'raw'}."), *HOW_TO_READ]
     parts.append("<h2>How to read this</h2><dl>" + "".join(

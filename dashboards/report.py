@@ -32,6 +32,7 @@ from dashboards.analysis import aggregate, has_diverged, missing_runs, score_cel
 from dashboards.contents import Report
 from dashboards.efficiency_map import efficiency_figure
 from dashboards.figures import aux_loss_figure, curves_figure, smoothing_for
+from dashboards.headline import headline
 from dashboards.page import write
 from dashboards.tables import aggregate_rows, diverged_note, machine_rows, numeric_rows, table_rows
 from orchestrator.tracking.readback import ExperimentRecord
@@ -96,7 +97,7 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80
                      "runs only")
     return Report(figures, cells, aggregates, notes, table_rows(cells), numeric_rows(cells),
                   se80_reference=se80_reference, smoothing=smoothing, machines=machine_rows(record.runs),
-                  experiment_id=record.experiment_id, ui_base=record.ui_base)
+                  experiment_id=record.experiment_id, ui_base=record.ui_base, headline=headline(cells, reps=reps))
 
 
 

@@ -20,11 +20,12 @@ fill it). Until some run has logged a training rate there is no ETA, and it says
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from dashboards.analysis import has_diverged, run_best, score_cells, task_rank
+from dashboards.headline import Line, headline, sentences
 from orchestrator.rules.costs import pace as grid_pace
 from orchestrator.rules.costs import steps_per_sec
 from orchestrator.tracking.readback import RECENT_RATES, ExperimentRecord, RunRecord
@@ -75,6 +76,8 @@ class GridStatus:
     """Median of measured / benchmarked training rate: how this grid runs against orchestrator/rules/costs.py."""
     running: int = 0
     """Trials running now."""
+    headline: list[Line] = field(default_factory=list)
+    """Each task against its group's baseline (dashboards.headline), said under a finished grid."""
 
     @property
     def done(self) -> bool:
@@ -177,7 +180,8 @@ def grid_status(record: ExperimentRecord) -> GridStatus:
     parallel = running = sum(c.running for c in cells)
     if record.max_concurrent:  # between two trials a slot is briefly free (or all are): the spec's cap holds
         parallel = max(running, min(record.max_concurrent, running + sum(c.pending for c in cells)))
-    return GridStatus(record.experiment, cells, parallel, notes, measured=len(ratios), pace=pace, running=running)
+    return GridStatus(record.experiment, cells, parallel, notes, measured=len(ratios), pace=pace, running=running,
+                      headline=headline(scored_cells, reps=1000))
 
 
 def _duration(seconds: float) -> str:
@@ -222,6 +226,8 @@ def render(status: GridStatus) -> str:
                          + (f" ({'; '.join(ended)})" if ended else ""))
         else:
             lines.append("nothing left to run" + (f" ({'; '.join(ended)})" if ended else ""))
+            if status.headline:  # the answer, as the report opens with it
+                lines += ["the answer (auxrl report draws it):", *sentences(status.headline)]
     elif not status.parallel:
         lines.append("ETA: unknown (no trial is running now)")
     elif eta is None:

@@ -186,8 +186,13 @@ def aggregate_rows(aggregates: Sequence[Aggregate]) -> list[dict]:
             return f"n={fewest} per cell: not an interval"
         return f"[{fmt(low)}, {fmt(high)}]"
 
-    return [{"pooled": a.pooled, "aux": a.aux, "runs": a.runs, "IQM norm max return": fmt(a.iqm),
+    def number(x: float | None, fewest: int) -> str:  # below 3 seeds a cell, no aggregate is a number to quote
+        if x is not None and fewest < MIN_INTERVAL_SEEDS:
+            return f"too few seeds (n={fewest} per cell)"
+        return fmt(x)
+
+    return [{"pooled": a.pooled, "aux": a.aux, "runs": a.runs, "IQM norm max return": number(a.iqm, a.fewest),
              "IQM 95% CI": interval(a.iqm_low, a.iqm_high, a.fewest),
-             "P(improvement over baseline)": fmt(a.p_improve),
+             "P(improvement over baseline)": number(a.p_improve, a.fewest_pair),
              "P 95% CI": interval(a.p_low, a.p_high, a.fewest_pair) if a.p_improve is not None else "-",
              "diverged (left out)": a.diverged} for a in aggregates]

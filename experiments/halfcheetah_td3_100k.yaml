@@ -3,7 +3,7 @@
 # steps (10k of them the random warm-up), the authors' preset, evaluated every 5k over 10 episodes. It reads
 # the combination against its parts on one code. The paper's text gives no training length (1M steps is the
 # authors' code's default); this is the first tenth of that.
-# Cost (`auxrl submit experiments/halfcheetah_td3_100k.yaml --dry-run` on each kind, orchestrator/rules/costs.py's
+# Cost (`auxrl submit experiments/halfcheetah_td3_100k.yaml --dry-run` on each kind, orchestrator/costs.py's
 # rates): 12.5 CPU-h on an AVX2-only AMD EPYC, 3.0 on an AVX512-BF16 EPYC, 5.8 on an AMX Xeon.
 # Split: `--shards 6`, two trials each, run as halfcheetah_sac_100k.yaml's; exports under
 # docs/reproductions/halfcheetah_td3_100k/exports/.

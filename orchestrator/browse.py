@@ -112,7 +112,7 @@ def start_ui(uri: str, *, host: str = "127.0.0.1", port: int = 5000, workers: in
     check_address(host, port)
     argv = [which("mlflow"), "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port),
             "--workers", str(workers)]
-    log = open(log_path, "ab") if log_path else None  # noqa: SIM115 - the child owns it
+    log = open(log_path, "wb") if log_path else None  # noqa: SIM115 - the child owns it; one log per start
     # MLflow 3.18's job runner (GenAI jobs: nothing auxrl's runs use) starts 8 huey consumers, about 2 GB of
     # the UI's footprint here; off unless the user turned it on (tests/test_browse.py measures it).
     env = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", **os.environ}

@@ -18,7 +18,13 @@ def configure_environment() -> None:
     """Settings read by Ray Tune and MLflow when a grid runs (set once, before Tune builds its loop;
     a user's own values win)."""
     os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # MLflow is our logger; no CSV/TB files
-    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1")
+    # Tune's newer output engine prints its configuration box and "View detailed results here: <its storage>" even
+    # at verbose=0 (ray/tune/experimental/output.py: experiment_started), pointing away from MLflow; the older
+    # engine at verbose=0 prints nothing. auxrl's own progress bar and lines say what runs and where it is recorded.
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
+    # Ray's C++ core logs INFO lines to the driver's terminal ("Generated new authentication token and saved to
+    # ~/.ray/auth_token" on a new machine); its warnings and errors still show.
+    os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "warning")
     # Trials checkpoint at every evaluation by design; Tune's warning about frequent snapshots is noise here.
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     # MLflow prints a "View run ... at" line (and reads the run back) at every run's end on a server.

@@ -16,7 +16,10 @@ extras="${AUXRL_EXTRAS:-dev}"
 want="$(sha256sum "$root/pyproject.toml" | cut -c1-16)-$extras"
 if [[ ! -f "$stamp" || "$(cat "$stamp")" != "$want" ]]; then
   echo "[auxrl] installing the project with extras [$extras] into $venv (first time: a few minutes)" >&2
-  "$venv/bin/python" -m pip install --quiet -e "$root[$extras]"
+  # setuptools warns, in a box, at every editable install that a folder named like a package may shadow it: said
+  # for every project, actionable for none (auxrl's packages are the folders themselves).
+  PYTHONWARNINGS="ignore:Editable installation" "$venv/bin/python" -m pip install --quiet -e "$root[$extras]"
   echo "$want" >"$stamp"
 fi
+case ":$PATH:" in *":$venv/bin:"*) auxrl_on_path=1 ;; *) auxrl_on_path= ;; esac  # before this script: the user's
 export PATH="$venv/bin:$PATH"

@@ -268,11 +268,16 @@ def test_auxrl_ui_stops_its_mlflow_ui_on_sigterm_and_sighup(tmp_path, sig):
     try:
         while "MLflow UI on" not in (line := proc.stdout.readline()):  # printed once the UI answers
             assert line, "auxrl ui ended before its UI answered"
-        assert http_ok(f"http://127.0.0.1:{port}/health")
+        log = Path(line.rsplit("its log, every request: ", 1)[1].rstrip().rstrip(")"))
+        for _ in range(3):
+            assert http_ok(f"http://127.0.0.1:{port}/health")
         tree = descendants(proc.pid)
         assert len(tree) >= 2  # mlflow ui and its server worker(s)
         proc.send_signal(sig)
         assert proc.wait(timeout=30) == 0
+        # The terminal keeps its links in view: every request went to the log, none to the terminal.
+        rest = proc.stdout.read()
+        assert "GET /" not in rest and "GET /health" in log.read_text(), rest
         deadline = time.monotonic() + 15
         while time.monotonic() < deadline and any(is_running(p) for p in tree):
             time.sleep(0.2)

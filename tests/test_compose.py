@@ -214,5 +214,5 @@ def test_the_image_copies_every_package_pyproject_installs_before_installing_it(
     dockerfile = (ROOT / "Dockerfile").read_text()
     install = dockerfile.index('pip install -e "')
     copied = set(re.findall(r"^COPY (\S+) \./\S*$", dockerfile[:install], flags=re.MULTILINE))
-    assert packages == ["commands", "dashboards", "orchestrator", "workers"]  # what the check reads, read right
+    assert packages == ["auxrl", "commands", "dashboards", "orchestrator", "workers"]  # what the check reads
     assert [p for p in packages if p not in copied] == [], f"not copied before the install: {copied}"

@@ -8,7 +8,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 MAX_LINES = 450
-FLOORS = ("workers", "orchestrator", "dashboards", "commands", "benchmarks")
+FLOORS = ("workers", "orchestrator", "dashboards", "commands", "auxrl", "benchmarks")
 SIZED = ACYCLIC = FLOORS
 
 
@@ -132,7 +132,7 @@ LITERAL_EXCEPTIONS = {('get("her"', "workers/presets.py"),  # a spec's own her: 
                       ('== "true"', "dashboards/tables.py")}  # auxrl.commit_dirty
 
 
-PACKAGE_FLOORS = ("workers", "orchestrator", "dashboards", "commands")
+PACKAGE_FLOORS = ("workers", "orchestrator", "dashboards", "commands", "auxrl")
 
 
 def test_the_built_in_agents_are_named_only_in_their_own_modules():

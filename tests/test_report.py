@@ -680,6 +680,9 @@ def test_intervals_need_three_seeds_and_pooled_rows_say_what_they_pool():
                                                                  "td3 over 1 env"]
     assert rows["sac + td3 over 1 env", "fsp"]["IQM 95% CI"] == "n=2 per cell: not an interval"  # SAC: 2 seeds
     assert rows["sac over 1 env", "fsp"]["P 95% CI"] == "n=2 per cell: not an interval"
+    # and below 3 seeds a cell neither is a number to quote (P(improvement) 1.000 for 2 seeds a side, issue 49)
+    assert rows["sac over 1 env", "fsp"]["P(improvement over baseline)"] == "too few seeds (n=2 per cell)"
+    assert rows["sac + td3 over 1 env", "fsp"]["IQM norm max return"] == "too few seeds (n=2 per cell)"
     td3 = rows["td3 over 1 env", "fsp"]
     assert td3["IQM 95% CI"].startswith("[") and td3["P 95% CI"].startswith("[") and td3["runs"] == 3
     assert rows["td3 over 1 env", "none"]["P 95% CI"] == "-"

@@ -115,6 +115,9 @@ class AgentKind:
     added_fields: tuple[str, ...] = ()
     """Fields of its config added after grids of it were started: a spec's digest leaves them out where they
     hold their default, so that such a grid keeps its digest (orchestrator/rules/spec.py)."""
+    rank: int | None = None
+    """Where it comes in every list (choices, flags, dumps, the report's legends): auxrl's own agents 0 (TD3) and
+    1 (SAC), whichever module is imported first; None (a plugin's): after them, in the order they register."""
     origin: str = "auxrl"
     """The module that registered it: auxrl, or a plugin's (workers/plugins.py)."""
 
@@ -137,7 +140,8 @@ AGENTS: dict[str, AgentKind] = {}
 def register_agent(name: str, cls: type | str, config: type[BaseModel], *, style: AgentStyle | None = None,
                    presets: Mapping[str, Mapping[str, Any]] | None = None, priced_as: str | None = None,
                    rates: Mapping[str, Mapping[tuple[str, bool, bool], float]] | None = None,
-                   always_dumped: bool = False, added_fields: tuple[str, ...] = ()) -> AgentKind:
+                   always_dumped: bool = False, added_fields: tuple[str, ...] = (), rank: int | None = None
+                   ) -> AgentKind:
     """Add an agent: from then on ``algo: <name>``, its ``<name>:`` block and its flags are valid in specs, flags
     and trials, and the report, the dry run and the tuner know it."""
     check_new_name("agent", name, AGENTS, _field_names())
@@ -155,7 +159,10 @@ def register_agent(name: str, cls: type | str, config: type[BaseModel], *, style
                          f"{config.__name__}")
     AGENTS[name] = AgentKind(name, cls, config, style or AgentStyle(), dict(presets or {}), priced_as,
                              {kind: dict(table) for kind, table in (rates or {}).items()}, always_dumped,
-                             tuple(added_fields), origin())
+                             tuple(added_fields), rank, origin())
+    ordered = sorted(AGENTS.values(), key=lambda k: (k.rank is None, k.rank or 0))  # stable: registration order
+    AGENTS.clear()
+    AGENTS.update((kind.name, kind) for kind in ordered)
     return AGENTS[name]
 
 

@@ -7,11 +7,7 @@ agents are there however auxrl was entered (a command, a Ray worker, a test).
 
 from __future__ import annotations
 
-# TD3 registers first: the registry's order is every list's (choices, flags, dumps).
-from workers import td3  # noqa: F401
-
-# isort: split
-from workers import sac  # noqa: F401
+from workers import sac, td3  # noqa: F401  (their rank orders them, TD3 first, whichever is imported first)
 from workers.agent_registry import (
     AGENTS,
     Agent,

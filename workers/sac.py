@@ -68,4 +68,4 @@ PRESETS = {
 # Its block is part of every spec's and trial's dump, given or not (the digests of grids started before agents were
 # a registry hold it); max_action came after grids became resumable, so a digest leaves it out at its default.
 register_agent("sac", "workers.sac_torch:SAC", SACConfig, style=AgentStyle(":", "s", 1, hollow=True),
-               presets=PRESETS, always_dumped=True, added_fields=("max_action",))
+               presets=PRESETS, always_dumped=True, added_fields=("max_action",), rank=1)

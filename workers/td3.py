@@ -34,4 +34,4 @@ PRESETS = {"authors": {"eval_episodes": 10}, "authors-code": {"eval_episodes": 1
 # Its block is part of every spec's and trial's dump, given or not: the digests of grids started before agents
 # were a registry hold it.
 register_agent("td3", "workers.td3_torch:TD3", TD3Config, style=AgentStyle("-", "o", -1), presets=PRESETS,
-               always_dumped=True)
+               always_dumped=True, rank=0)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -89,10 +90,10 @@ class RunData:
         return group_of(self.env, self.algo, self.her)
 
 
-@dataclass(frozen=True, order=True)
-class ScoringGroup:
+class ScoringGroup(NamedTuple):
     """The group a run is scored in: its env x algo x her, against that group's baseline runs. The one type of it,
-    the scorer's, the report's and MLflow's task views' (orchestrator/tracking/views.py, ``TaskView``)."""
+    the scorer's, the report's and MLflow's task views' (orchestrator/tracking/views.py, ``TaskView``); a tuple, as
+    cheap to build and compare as the scorer's (env, algo, her) was (it keys every run of a grid)."""
 
     env: str
     algo: str

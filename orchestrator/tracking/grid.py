@@ -9,7 +9,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import replace
 
 from orchestrator.rules.run_flags import SOURCE_LINE, SOURCE_RUN, run_config_yaml
-from orchestrator.rules.scoring import RunData, group_of, score_runs
+from orchestrator.rules.scoring import RunData, ScoringGroup, group_of, score_runs
 from orchestrator.tracking.counting import Marker, TrialCounts, recount_experiment
 from orchestrator.tracking.grid_summary import SUMMARY_FILE, SummaryRow, score_batch, summary_csv, summary_row
 from orchestrator.tracking.outbox import Write, made_before, metric, send_write
@@ -84,10 +84,10 @@ class GridRecorder(OutboxRecorder):
         self.grid_name = grid_name
         self.digest = digest
         self.trials = dict(trials)
-        self._groups: dict[tuple, list[str]] = {}  # scoring's group -> its trials' keys (``_group_keys``)
+        self._groups: dict[ScoringGroup, list[str]] = {}  # scoring's group -> its trials' keys (``_group_keys``)
         for key, cfg in self.trials.items():
             self._groups.setdefault(group_of(cfg.env, cfg.algo, cfg.her), []).append(key)
-        self._elsewhere: dict[tuple, list[TrialConfig]] = {}
+        self._elsewhere: dict[ScoringGroup, list[TrialConfig]] = {}
         """A shard's view of the rest of the grid: per scoring group, the trials other parts run. The scorer sees
         them as pending, so a group whose baseline seeds are partly elsewhere is not scored against the part
         here (auxrl status and the report score the pooled grid)."""
