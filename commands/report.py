@@ -104,7 +104,7 @@ def draw(args: argparse.Namespace, record, formats: list[str]) -> int:
 
 def compare_grids(args: argparse.Namespace, formats: list[str]) -> int:
     """``auxrl report A B ...``: the grids side by side (dashboards.compare), written to --out."""
-    from dashboards.compare import compare, write_comparison
+    from dashboards.compare import compare, differences_text, write_comparison
     from dashboards.tables import markdown_table
     from orchestrator.tracking.readback import load_experiment
 
@@ -113,6 +113,8 @@ def compare_grids(args: argparse.Namespace, formats: list[str]) -> int:
     if not result.shared:
         raise UsageError(f"{' and '.join(args.experiment)} share no cell (env x algo x her x task): nothing to compare")
     out = Path(args.out or Path("reports") / directory_name("-vs-".join(args.experiment)))
+    for line in differences_text(result):  # what the grids differ in, first
+        print(line)
     for note in write_comparison(result, records, out, formats=formats):
         print(f"note: {note}")
     print(markdown_table(result.rows))

@@ -34,6 +34,11 @@ class Comparison:
     """Per grid, its cells the others lack (named, not compared)."""
     rows: list[dict]
     figures: dict[str, plt.Figure]
+    differences: list[tuple[str, list[str]]] = ()
+    """Every setting in which the grids' specs differ (``ofenet.units``: one value per grid), resolved presets
+    included (``spec_differences``), first; then each grid's commit and machine."""
+    provenance: list[str] = ()
+    """Per grid: its commits and machines, as its runs recorded them."""
 
 
 def _scored(values: Sequence[float | None]) -> np.ndarray:
@@ -42,6 +47,55 @@ def _scored(values: Sequence[float | None]) -> np.ndarray:
 
 def _mean_text(values: np.ndarray) -> str:
     return "-" if not values.size else f"{values.mean():.3f} (n={values.size})"
+
+
+def _seeds_text(values: np.ndarray) -> str:
+    """The seeds' range: what n = 2 shows instead of an interval."""
+    if not values.size:
+        return "-"
+    return f"{values.min():.3f}" if values.size == 1 else f"{values.min():.3f} to {values.max():.3f}"
+
+
+def _flat(data, prefix: str = "") -> dict[str, str]:
+    out: dict[str, str] = {}
+    for key, value in (data or {}).items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = "default" if value is None else str(value)
+    return out
+
+
+def spec_differences(records: Sequence[ExperimentRecord]) -> list[tuple[str, list[str]]]:
+    """Every setting in which the grids differ, with each grid's value: their specs as written (name, tags and
+    description aside), and the resolved config of their trials (a preset's values, an env's Table 1 widths), per
+    cell the grids share. A grid without a readable spec has "?" for all."""
+    from orchestrator.tracking.readback import grid_spec
+
+    specs = [grid_spec(r.spec_text) for r in records]
+    said = [_flat(s.model_dump(mode="json", exclude={"name", "tags", "description"})) if s else {} for s in specs]
+    trials = [{c.cell: _flat(c.resolved()) for c in s.trials()} if s else {} for s in specs]
+    shared = [cell for cell in trials[0] if all(cell in other for other in trials[1:])]
+    for cell in shared:  # a trial's resolved settings, the seed aside (every grid has its own seeds)
+        for grid, by_cell in zip(said, trials, strict=True):
+            grid.update({f"trial.{k}": v for k, v in by_cell[cell].items() if k not in ("seed", "checkpoint_dir")})
+    keys = list(dict.fromkeys(k for grid in said for k in grid))
+    out = []
+    for key in keys:
+        values = [grid.get(key, "(not set)") if spec else "?" for grid, spec in zip(said, specs, strict=True)]
+        if len(set(values)) > 1:
+            out.append((key, values))
+    return [(k, v) for k, v in out if not (k.startswith("trial.") and (k[6:], v) in out)]
+
+
+def provenance(record: ExperimentRecord) -> str:
+    """A grid's commits and machines, as its runs recorded them (``auxrl.commit``, ``cpu_model``, ``cpu_isa``)."""
+    from workers.records import COMMIT_TAG
+
+    commits = sorted({dict(r.machine).get(COMMIT_TAG, "")[:12] or "not recorded" for r in record.runs})
+    cpus = sorted({f"{dict(r.machine).get('cpu_model', 'not recorded')} ({dict(r.machine).get('cpu_isa', '?')})"
+                   for r in record.runs})
+    return f"{record.experiment}: commit {', '.join(commits)}; {', '.join(cpus)}; {len(record.runs)} runs"
 
 
 def difference(a: np.ndarray, b: np.ndarray, *, reps: int = 2000, seed: int = 0) -> str:
@@ -64,22 +118,37 @@ def compare(records: Sequence[ExperimentRecord], *, reps: int = 2000) -> Compari
     only = {name: [k for k in by_key if k not in shared] for name, by_key in zip(names, cells, strict=True)}
     rows = []
     for key in shared:
-        row: dict = {"env": key.env, "algo": key.algo, "her": her_text(key.her), "aux": key.aux}
-        norms = []
+        row: dict = {"env": key.env, "algo": key.algo, "her": her_text(key.her),
+                     "aux": "baseline (each grid's own reference)" if key.aux == "none" else key.aux}
+        norms, se80s = [], []
         for name, by_key in zip(names, cells, strict=True):
             cell: Cell = by_key[key]
             norm, se80 = _scored(cell.norm), _scored(cell.se80)
             norms.append(norm)
+            se80s.append(se80)
             row[f"{name}: norm max return"] = cell.unscored_reason or _mean_text(norm)
+            row[f"{name}: seeds"] = "-" if cell.unscored_reason else _seeds_text(norm)
             row[f"{name}: SE80"] = cell.unscored_reason or _mean_text(se80)
-        for name, norm in zip(names[1:], norms[1:], strict=True):
-            row[f"{name} - {names[0]}: norm max return"] = difference(norms[0], norm, reps=reps)
+        for name, norm, se80 in zip(names[1:], norms[1:], se80s[1:], strict=True):
+            # a baseline's normalised max return is 1 by construction in each grid (its own reference): no
+            # difference to show; its SE80 (how soon it reached its own 80%) still differs
+            row[f"{name} - {names[0]}: norm max return"] = "reference" if key.aux == "none" else \
+                difference(norms[0], norm, reps=reps)
+            row[f"{name} - {names[0]}: SE80"] = difference(se80s[0], se80, reps=reps)
         rows.append(row)
     figures = {}
     for algo, her in dict.fromkeys((k.algo, k.her) for k in shared):
         figures[f"compare_{algo}{'_her' if her else ''}"] = _overlay(records, [k for k in shared
                                                                               if (k.algo, k.her) == (algo, her)])
-    return Comparison(names, shared, only, rows, figures)
+    return Comparison(names, shared, only, rows, figures, spec_differences(records),
+                      [provenance(r) for r in records])
+
+
+def figure_title(algo: str, her: bool, grids: Sequence[str]) -> str:
+    """A comparison figure's title in words: ``Learning curves, TD3: wide (solid) vs narrow (dashed)``."""
+    words = {"-": "solid", "--": "dashed", ":": "dotted", "-.": "dash-dot"}
+    styled = " vs ".join(f"{g} ({words[s]})" for g, s in zip(grids, LINESTYLES * len(grids), strict=False))
+    return f"Learning curves, {algo.upper()}{' + HER' if her else ''}: {styled}"
 
 
 def _overlay(records: Sequence[ExperimentRecord], keys: Sequence[CellKey]) -> plt.Figure:
@@ -87,7 +156,7 @@ def _overlay(records: Sequence[ExperimentRecord], keys: Sequence[CellKey]) -> pl
     from dashboards.figures import SCORE_LABELS
 
     envs = sorted({k.env for k in keys})
-    fig, axes = plt.subplots(1, len(envs), figsize=(4.6 * len(envs), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.6 * len(envs), 4.8), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
         for aux in order_tasks(k.aux for k in keys if k.env == env):
             key = next(k for k in keys if k.env == env and k.aux == aux)
@@ -104,10 +173,11 @@ def _overlay(records: Sequence[ExperimentRecord], keys: Sequence[CellKey]) -> pl
         metrics = sorted({r.metric for record in records for r in record.runs if r.env == env})
         ax.set_ylabel(" / ".join(SCORE_LABELS.get(m, m) for m in metrics))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, title="task, grid (seeds)", title_fontsize=7)
+        ax.legend(fontsize=7, title="task, grid (seeds)", title_fontsize=7, loc="upper center",
+                  bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)
     algo, her = keys[0].algo, keys[0].her
-    fig.suptitle(f"{algo.upper()}{' + HER' if her else ''}: the grids' shared cells, seed mean (line style: grid), "
-                 "band = min-max across seeds; no seed pooled across grids", fontsize=9, wrap=True)
+    fig.suptitle(f"{figure_title(algo, her, [r.experiment for r in records])}: seed mean, band = min-max across "
+                 "seeds; no seed pooled across grids", fontsize=9, wrap=True)
     fig.tight_layout()
     return fig
 
@@ -131,7 +201,7 @@ def write_comparison(result: Comparison, records: Sequence[ExperimentRecord], ou
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>auxrl: {html.escape(title)}</title><style>"
              "body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}td,th{border:1px solid #ccc;"
              "padding:3px 6px;font-size:13px}img{max-width:100%}</style></head><body>",
-             f"<h1>{html.escape(title)}</h1>",
+             f"<h1>{html.escape(title)}</h1>", *differences_html(result),
              "<p>Each grid is scored against its own baseline; a difference is the later grid's mean minus the "
              "first's, "
              "with a bootstrap 95% interval over their seeds (none from fewer than 3 seeds a side); no seed is pooled "
@@ -141,7 +211,8 @@ def write_comparison(result: Comparison, records: Sequence[ExperimentRecord], ou
     for name, fig in result.figures.items():
         for fmt in formats:
             fig.savefig(out / f"{name}.{fmt}", dpi=DPI)
-        parts.append(f"<h2>{html.escape(name)}</h2><img src='{embedded_png(fig)}' alt='{html.escape(name)}'>")
+        words = figure_title(*_algo_her(name), result.grids)
+        parts.append(f"<h2>{html.escape(words)}</h2><img src='{embedded_png(fig)}' alt='{html.escape(words)}'>")
         plt.close(fig)
     header = "".join(f"<th>{html.escape(k)}</th>" for k in result.rows[0])
     body = "".join("<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in row.values()) + "</tr>"
@@ -149,3 +220,29 @@ def write_comparison(result: Comparison, records: Sequence[ExperimentRecord], ou
     parts.append(f"<h2>Shared cells</h2><table><tr>{header}</tr>{body}</table></body></html>")
     (out / "index.html").write_text("\n".join(parts))
     return notes
+
+
+def _algo_her(name: str) -> tuple[str, bool]:
+    """``compare_sac_her`` -> ("sac", True)."""
+    algo, _, her = name.removeprefix("compare_").partition("_")
+    return algo, bool(her)
+
+
+def differences_text(result: Comparison) -> list[str]:
+    """How the grids differ, then where each ran: the comparison's first lines (the CLI's and the page's)."""
+    lines = [f"how {' and '.join(result.grids)} differ ({len(result.differences)} settings):"]
+    lines += [f"  {key}: " + " | ".join(f"{g} {v}" for g, v in zip(result.grids, values, strict=True))
+              for key, values in result.differences] or ["  in no setting: the same spec (another run of it)"]
+    lines += ["where each ran:", *(f"  {p}" for p in result.provenance)]
+    return lines
+
+
+def differences_html(result: Comparison) -> list[str]:
+    rows = "".join("<tr><td>" + html.escape(key) + "</td>" + "".join(f"<td>{html.escape(v)}</td>" for v in values)
+                   + "</tr>" for key, values in result.differences)
+    head = "".join(f"<th>{html.escape(g)}</th>" for g in result.grids)
+    return [f"<h2>How the grids differ ({len(result.differences)} settings)</h2>",
+            f"<table id='differences'><tr><th>setting</th>{head}</tr>{rows}</table>" if rows else
+            "<p>In no setting: the same spec (another run of it).</p>",
+            "<p>Where each ran:</p><ul>" + "".join(f"<li>{html.escape(p)}</li>" for p in result.provenance)
+            + "</ul>"]

@@ -109,14 +109,14 @@ def test_the_counted_tag_follows_the_rule_as_a_rerun_goes_on():
     assert counts.change(Marker("g", failed.cell, 0, "RUNNING", 2, "p2")) == [("g", "true"), ("f", "false")]
 
 
-def _synthetic(client, exp_name: str, digest: str, scale: float, seeds=(0, 1, 2)) -> None:
+def _synthetic(client, exp_name: str, digest: str, scale: float, seeds=(0, 1, 2), extra: str = "") -> None:
     """A grid (parent run with a spec digest) of Pendulum td3 none / fsp, fsp's curve ``scale`` x the baseline's."""
     import numpy as np
     from mlflow.entities import Metric
 
     exp_id = client.create_experiment(exp_name)
     spec = f"name: {exp_name}\ngrid: {{env: [Pendulum-v1], algo: [td3], aux: [none, fsp], seed: [0, 1, 2]}}\n" \
-           "train: {steps: 1000}\n"
+           "train: {steps: 1000}\n" + extra
     parent = client.create_run(exp_id, run_name=exp_name, tags={"auxrl.kind": "grid",
                                                                 "auxrl.spec_digest": digest}).info.run_id
     client.log_text(parent, spec, "spec.yaml")
@@ -138,15 +138,26 @@ def test_two_grids_side_by_side_on_their_shared_cells_and_pooled_only_for_one_di
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     client = MlflowClient(tracking_uri=uri)
     _synthetic(client, "old", "d1", 1.5)
-    _synthetic(client, "new", "d2", 2.0)
+    _synthetic(client, "new", "d2", 2.0, extra="ofenet: {units: 20}\n")
     out = tmp_path / "cmp"
     assert cli.main(["report", "old", "new", "--tracking-uri", uri, "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    # how the two differ opens it: the spec's field and the resolved width the trials ran (the default for Pendulum: 10)
+    assert said.startswith("how old and new differ (2 settings):\n"), said
+    assert "  ofenet.units: old default | new 20\n" in said and "  trial.ofenet.units: old 10 | new 20\n" in said
+    assert "where each ran:\n  old: commit not recorded" in said
     rows = {r["aux"]: r for r in csv.DictReader((out / "compare.csv").open())}
+    base = rows.pop("baseline (each grid's own reference)")  # shown once, as the reference, not as +0.000
+    assert base["new - old: norm max return"] == "reference" and base["new - old: SE80"].startswith("+0.000")
+    assert rows["fsp"]["new: seeds"] == "2.000" or " to " in rows["fsp"]["new: seeds"]
+    assert rows["fsp"]["new - old: SE80"] != "-"
     # each grid against its own baseline: fsp 1.5x and 2x (seed factors cancel within a grid's own reference)
     assert rows["fsp"]["old: norm max return"] == "1.500 (n=3)" and rows["fsp"]["new: norm max return"] == "2.000 (n=3)"
     diff = rows["fsp"]["new - old: norm max return"]
-    assert diff.startswith("+0.500 [") and rows["none"]["new - old: norm max return"].startswith("+0.000")
-    assert (out / "compare_td3.png").is_file() and "no seed is pooled" in (out / "index.html").read_text()
+    assert diff.startswith("+0.500 [")
+    page = (out / "index.html").read_text()
+    assert (out / "compare_td3.png").is_file() and "no seed is pooled" in page
+    assert "Learning curves, TD3: old (solid) vs new (dashed)" in page and "<h2>compare_td3" not in page
     # pooling two specs is refused in one line; one spec digest is one report of all their seeds
     assert cli.main(["report", "old", "new", "--pool", "--tracking-uri", uri, "--no-attach"]) == 2
     assert "--pool: the grids are of different specs" in capsys.readouterr().err
