@@ -3,10 +3,12 @@ a killed driver's local Ray left behind."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import re
 import signal
+import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,9 +24,6 @@ def configure_environment() -> None:
     # at verbose=0 (ray/tune/experimental/output.py: experiment_started), pointing away from MLflow; the older
     # engine at verbose=0 prints nothing. auxrl's own progress bar and lines say what runs and where it is recorded.
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
-    # Ray's C++ core logs INFO lines to the driver's terminal ("Generated new authentication token and saved to
-    # ~/.ray/auth_token" on a new machine); its warnings and errors still show.
-    os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "warning")
     # Trials checkpoint at every evaluation by design; Tune's warning about frequent snapshots is noise here.
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     # MLflow prints a "View run ... at" line (and reads the run back) at every run's end on a server.
@@ -81,8 +80,9 @@ def init_ray(address: str | None = None, *, plugins: list[str] | tuple[str, ...]
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGHUP)} \
         if threading.current_thread() is threading.main_thread() else {}
     try:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
-                 **kwargs)
+        with cpp_info_left_out():
+            ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
+                     **kwargs)
     except ray.exceptions.AuthenticationError as err:
         token = os.environ.get("RAY_AUTH_TOKEN_PATH") or ("$RAY_AUTH_TOKEN" if os.environ.get("RAY_AUTH_TOKEN")
                                                           else "~/.ray/auth_token")
@@ -95,6 +95,32 @@ def init_ray(address: str | None = None, *, plugins: list[str] | tuple[str, ...]
         for sig, handler in handlers.items():
             if handler is not None:
                 signal.signal(sig, handler)
+
+
+CPP_INFO = re.compile(rb"^\[[0-9 :,.-]+ I \d+ \d+\] ")  # Ray's C++ core at INFO: "[date time I pid tid] ..."
+
+
+@contextlib.contextmanager
+def cpp_info_left_out():
+    """While Ray starts, the INFO lines its C++ core writes to this process's stderr are left out ("Generated new
+    authentication token and saved to ~/.ray/auth_token" on a new machine; RAY_BACKEND_LOG_LEVEL would print a
+    line of its own saying so); every other line, its warnings and errors, goes through once it has started."""
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as caught:
+        os.dup2(caught.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            caught.seek(0)
+            kept = b"".join(line for line in caught if not CPP_INFO.match(line))
+            if kept:
+                os.write(2, kept)
 
 
 @dataclass(frozen=True)

@@ -138,3 +138,23 @@ def test_the_callback_pickles_as_a_plain_versioned_handle():
     state = {"format": GRID_FORMAT + 1, "grid": "smoke", "digest": "abc123"}
     with pytest.raises(IncompatibleGrid, match="format"):
         RecordingCallback.__new__(RecordingCallback).__setstate__(state)
+
+
+def test_a_grid_on_a_new_machine_prints_auxrls_lines_and_none_of_its_libraries_boxes(tmp_path):
+    """A quiet terminal (issue 49, item 8): on a machine where Ray has never run (an empty HOME: Ray makes its
+    ~/.ray/auth_token and its C++ core says so at INFO), `auxrl submit` prints its own lines and the grid's
+    answer, and neither that line nor Tune's configuration box nor its "View detailed results here" pointer."""
+    home = tmp_path / "home"
+    home.mkdir()
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(SPEC.format(name="quiet", storage=tmp_path / "ray"))
+    env = {**{k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}, "HOME": str(home)}
+    done = auxrl("submit", str(spec), "--no-progress", "--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db",
+                 cwd=tmp_path, env=env)
+    said = done.stdout + done.stderr
+    assert done.returncode == 0, said[-3000:]
+    assert (home / ".ray" / "auth_token").is_file()  # Ray made it: the line it logs for that was left out
+    for noise in ("authentication_token_loader", "Generated new authentication token", "Configuration for experiment",
+                  "View detailed results here", "Trial status", "╭"):
+        assert noise not in said, (noise, said[-3000:])
+    assert "grid quiet: 1 trials finished, 0 failed" in said and "the answer (auxrl report draws it):" in said
