@@ -113,6 +113,9 @@ class Line:
                      + ("" if s.low is None else f", 95% interval {s.interval}") + ")")
         else:
             said += f"; SE80: {self.reached} of its seeds reached the threshold"
+        if at_start := int((self.se80 == 0).sum()):
+            said += (f" (SE80 0 for {at_start}: the threshold was met at step 0, before any training: a weak "
+                     "baseline range, not a fast learner)")
         return said
 
     def _se80_mean(self) -> str:

@@ -240,7 +240,9 @@ def render(status: GridStatus) -> str:
         others = (f"trials without one at orchestrator/rules/costs.py's rates x {status.pace:.2f}, this grid's pace"
                   if status.pace is not None else "no trial left without one")
         logged = f"{status.measured} run{'' if status.measured == 1 else 's'} logged"
-        lines.append(f"ETA: about {_duration(eta)} at {at_once}: training steps left at the "
+        when = _duration(eta)
+        when = when if when.startswith("under") else f"about {when}"
+        lines.append(f"ETA: {when} at {at_once}: training steps left at the "
                      f"training rates {logged} (a running one's: the median of its last "
                      f"{RECENT_RATES}; {others})")
     lines.append(legend)

@@ -59,7 +59,7 @@ def test_status_prints_each_cell_with_counts_steps_best_se80_and_eta(store, caps
     assert rows["none"][8:] == ["1.00", "(n=2)", "0.80", "(2/2)"] and rows["fsp"][8:] == ["2.00", "(n=1)", "0.40",
                                                                                             "(1/1)"]
     assert "3 finished, 1 running, 0 failed, 0 stopped, 0 diverged, 0 pending; 3,500 of 4,000 env steps (88%)" in out
-    assert "ETA: about under a minute at 1 trials at once" in out  # 500 steps left at 50 steps/s: 10 s
+    assert "ETA: under a minute at 1 trials at once" in out  # 500 steps left at 50 steps/s: 10 s
     assert "SE80: the fraction of its training steps" in out  # the columns' units, under the table
 
 
@@ -334,4 +334,4 @@ def test_a_run_that_logged_its_last_step_but_has_not_ended_has_an_eta_without_a_
                     "spec.yaml")
     log_run(client, exp_id, parent, "none", 0, BASE, "RUNNING")  # every step logged, no rate, not ended
     assert cli.main(["status", "live", "--tracking-uri", uri]) == 0
-    assert "ETA: about under a minute at 1 trials at once" in capsys.readouterr().out
+    assert "ETA: under a minute at 1 trials at once" in capsys.readouterr().out
