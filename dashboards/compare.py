@@ -223,7 +223,7 @@ def write_comparison(result: Comparison, records: Sequence[ExperimentRecord], ou
 
 
 def _algo_her(name: str) -> tuple[str, bool]:
-    """``compare_sac_her`` -> ("sac", True)."""
+    """A comparison figure's name as (algo, her): ``compare_sac_her`` is SAC with HER."""
     algo, _, her = name.removeprefix("compare_").partition("_")
     return algo, bool(her)
 
