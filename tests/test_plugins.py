@@ -28,7 +28,7 @@ from workers.agents import AGENTS
 from workers.auxiliary import TASKS
 from workers.her import HERConfig, HerReplayBuffer
 from workers.registry import BUILT_IN
-from workers.replay import NextObs, ReplayBuffer
+from workers.replay import KStepReturn, NextActions, NextDones, NextObs, NextRewards, ReplayBuffer
 
 EXAMPLES = ("examples.kstep_forward", "examples.ddpg")
 
@@ -106,6 +106,71 @@ def test_her_batches_carry_next_obs_with_the_relabelled_goal():
     assert torch.equal(ahead[:, 0], batch.next_obs)
     relabelled = batch.obs[:, 3] != batch.obs[:, 3].round()  # achieved goals are random, real goals integers
     assert relabelled.any() and (~relabelled).any()
+
+
+@pytest.mark.parametrize("capacity", [64, 7])  # 7: wrapped, the oldest episode half overwritten
+def test_rewards_actions_dones_and_k_step_returns_follow_each_transitions_episode(capacity):
+    """Issue 49, item 7: three episodes (terminated, truncated, still running), every stored value its own number
+    (observation t+v, reward t+v, action 10(t+v)), each need against the episode by hand."""
+    needs = (NextRewards(3), NextActions(2), NextDones(3), KStepReturn(3, 0.5))
+    buffer = ReplayBuffer(1, 1, capacity, seed=0, needs=needs)
+    episodes = {}  # first observation of each step -> (its episode's values from it on, how the episode ended)
+    for base, (length, how) in zip((0, 100, 200), ((4, "terminated"), (3, "truncated"), (2, "running")),
+                                     strict=True):
+        values = [base + t for t in range(length)]
+        for t, v in enumerate(values):
+            last = t == length - 1
+            buffer.add(np.array([v], np.float32), np.array([10.0 * v], np.float32), float(v),
+                       np.array([v + 1], np.float32), last and how == "terminated", last and how == "truncated")
+            episodes[v] = (values[t:], how)
+    batch = buffer.sample(300)
+    for i, v in enumerate(batch.obs[:, 0].tolist()):
+        rest, how = episodes[v]
+        rewards = [*rest, 0.0, 0.0, 0.0][:3]
+        inside = [1.0] * min(3, len(rest)) + [0.0] * (3 - min(3, len(rest)))
+        assert batch.extras["next_rew_3"][i].tolist() == rewards
+        assert batch.extras["next_rew_3_valid"][i].tolist() == inside
+        after = [10.0 * x for x in rest[1:3]]
+        assert batch.extras["next_act_2"][i, :, 0].tolist() == [*after, 0.0, 0.0][:2]
+        assert batch.extras["next_act_2_valid"][i].tolist() == [1.0] * len(after) + [0.0] * (2 - len(after))
+        dones = [1.0 if how == "terminated" and j == len(rest) - 1 else 0.0 for j in range(3)]
+        assert batch.extras["next_done_3"][i].tolist() == dones
+        to_go = sum(r * 0.5 ** j for j, r in enumerate(rest[:3]))
+        whole = len(rest) >= 3 or how == "terminated"  # a time limit or the newest step cut the rest short
+        assert batch.extras["kstep_return_3_0.5"][i].item() == pytest.approx(to_go), (v, rest)
+        assert batch.extras["kstep_return_3_0.5_valid"][i].item() == float(whole), (v, rest, how)
+
+
+def test_her_batches_carry_the_rewards_of_the_relabelled_goal():
+    dims = {"observation": 2, "achieved_goal": 1, "desired_goal": 1}
+
+    def reward(achieved, goal, _):
+        return -np.abs(achieved - goal)[:, 0]
+
+    buffer = HerReplayBuffer(4, 1, 200, seed=0, key_dims=dims, compute_reward=reward, cfg=HERConfig(),
+                             needs=(NextObs(3), NextRewards(3), KStepReturn(3, 0.9)))
+    rng = np.random.default_rng(0)
+    for episode in range(6):
+        obs = np.array([0.0, 0.0, 0.0, float(episode)], np.float32)
+        for t in range(10):
+            nxt = np.array([t + 1.0, 0.0, rng.standard_normal(), float(episode)], np.float32)
+            buffer.add(obs, np.zeros(1, np.float32), float(reward(nxt[None, 2:3], nxt[None, 3:4], None)[0]), nxt,
+                       False, t == 9)
+            obs = nxt
+    batch = buffer.sample(256)
+    ahead, rewards, valid = (batch.extras[k].numpy() for k in ("next_obs_3", "next_rew_3", "next_rew_3_valid"))
+    goal = batch.obs[:, 3].numpy()[:, None]
+    expected = -np.abs(ahead[:, :, 2] - goal) * valid  # each step's achieved goal against the batch's goal
+    assert np.allclose(rewards, expected) and np.allclose(rewards[:, 0], batch.rew.numpy())
+    assert np.allclose(batch.extras["kstep_return_3_0.9"].numpy(), (rewards * 0.9 ** np.arange(3)).sum(axis=1))
+    relabelled = goal[:, 0] != np.round(goal[:, 0])
+    assert relabelled.any() and (~relabelled).any()
+
+
+def test_a_need_with_a_bad_argument_is_refused_at_once():
+    for bad in (lambda: NextRewards(0), lambda: NextActions(True), lambda: KStepReturn(5, 1.5)):
+        with pytest.raises(ValueError, match=r"k must be a positive int|a discount in"):
+            bad()
 
 
 # --- the example plugins, end to end -------------------------------------------------------------------------

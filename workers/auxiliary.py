@@ -45,8 +45,9 @@ class AuxTask:
     color: str | None = None
     """Its line and marker colour in the report's figures (None: one of COMBINATION_COLORS, stable per name)."""
     needs: tuple[Need, ...] = ()
-    """What its target reads beyond the batch's own fields, put into ``batch.extras`` by the replay buffer
-    (workers.replay.NextObs: the next k observations)."""
+    """What its target reads beyond the batch's own fields, put into ``batch.extras`` by the replay buffer: every
+    kind is in workers.replay.NEEDS (the next k observations, rewards, actions or terminal flags, a k-step
+    discounted return), each HER-relabelled where it depends on the goal."""
     origin: str = BUILT_IN
     """The module that registered it (set by register_task): auxrl, or a plugin's."""
     loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None

@@ -16,7 +16,17 @@ import numpy as np
 import torch
 
 from workers.hyperparams import HERConfig
-from workers.replay import Batch, CircularBuffer, Need, ObservationStore
+from workers.replay import (
+    Batch,
+    CircularBuffer,
+    Need,
+    NextActions,
+    NextDones,
+    NextObs,
+    NextRewards,
+    ObservationStore,
+    discounted,
+)
 
 RewardFn = Callable[[np.ndarray, np.ndarray, dict | None], np.ndarray]
 
@@ -77,7 +87,9 @@ class HerReplayBuffer(CircularBuffer):
         next_obs = self.observations.next_obs(idx, _take)
 
         relabel = self.rng.random(batch_size) < self.relabel_fraction
-        following = {need: self.observations.following(idx, need.k, _take) for need in self.needs}
+        following = {need: self.observations.following(idx, need.k, _take) for need in self.needs
+                     if isinstance(need, NextObs)}
+        goals = None
         if relabel.any():
             t = absolute[relabel]
             end = np.where(self.ep_end[idx[relabel]] < 0, self.added, self.ep_end[idx[relabel]])
@@ -91,14 +103,38 @@ class HerReplayBuffer(CircularBuffer):
             rew[relabel] = self.compute_reward(next_obs[relabel, self.achieved], goals, None)
 
         def tensor(array: np.ndarray) -> torch.Tensor:
-            return torch.from_numpy(array).to(self.device)
+            return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32)).to(self.device)
+
+        extras = {}
+        for need, (steps, valid) in following.items():
+            extras[need.key], extras[need.key + "_valid"] = tensor(np.stack(steps, axis=1)), tensor(valid)
+        for need in self.needs:
+            if isinstance(need, NextObs):
+                continue
+            k = need.k + 1 if isinstance(need, NextActions) else need.k
+            slots, valid = self.observations.chain(idx, k)
+            if isinstance(need, NextActions):  # a_{t+1} ... a_{t+k}
+                extras[need.key] = tensor(self.act[slots[:, 1:]] * valid[:, 1:, None])
+                extras[need.key + "_valid"] = tensor(valid[:, 1:])
+                continue
+            dones = self.terminated[slots] * valid
+            if isinstance(need, NextDones):
+                extras[need.key], extras[need.key + "_valid"] = tensor(dones), tensor(valid)
+                continue
+            rewards = self.rew[slots] * valid  # NextRewards, KStepReturn: under the relabelled goal where relabelled
+            if goals is not None:
+                for j in range(k):
+                    achieved = self.observations.next_obs(slots[relabel, j], _take)[:, self.achieved]
+                    rewards[relabel, j] = self.compute_reward(achieved, goals, None) * valid[relabel, j]
+            if isinstance(need, NextRewards):
+                extras[need.key], extras[need.key + "_valid"] = tensor(rewards), tensor(valid)
+            else:
+                extras[need.key] = tensor(discounted(rewards, valid, float(need.gamma)))
+                extras[need.key + "_valid"] = tensor(valid[:, -1] | (dones > 0).any(axis=1))
 
         return Batch(obs=tensor(obs), act=tensor(self.act[idx]), rew=tensor(rew.astype(np.float32)),
                      next_obs=tensor(next_obs), terminated=tensor(self.terminated[idx]),
-                     truncated=tensor(self.truncated[idx]),
-                     extras={key: value for need, (steps, valid) in following.items() for key, value in
-                             ((need.key, tensor(np.stack(steps, axis=1))),
-                              (need.key + "_valid", tensor(valid.astype(np.float32))))})
+                     truncated=tensor(self.truncated[idx]), extras=extras)
 
     def _rows(self, name: str, slots: np.ndarray) -> np.ndarray:
         return getattr(self, name)[slots]  # fancy indexing: a copy of these rows only

@@ -49,16 +49,98 @@ class NextObs:
     k: int
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.k, int) and self.k >= 1):
-            raise ValueError(f"NextObs(k): k must be a positive int, not {self.k!r}")
+        _check_k(type(self).__name__, self.k)
 
     @property
     def key(self) -> str:
         return f"next_obs_{self.k}"
 
 
-Need = NextObs
-"""What a task may ask of the replay buffer (workers.auxiliary.AuxTask.needs)."""
+@dataclass(frozen=True)
+class NextRewards:
+    """The rewards on the way to those observations, r_t ... r_{t+k-1} (r_t is the batch's own ``rew``), as
+    ``extras[key]`` (batch, k) with ``_valid`` (batch, k) as NextObs's (0.0 past the episode's end, where the
+    reward is 0.0). HER batches recompute them for the relabelled goal (the env's ``compute_reward`` of each
+    step's achieved goal)."""
+
+    k: int
+
+    def __post_init__(self) -> None:
+        _check_k(type(self).__name__, self.k)
+
+    @property
+    def key(self) -> str:
+        return f"next_rew_{self.k}"
+
+
+@dataclass(frozen=True)
+class NextActions:
+    """The actions taken at o_{t+1} ... o_{t+k}, a_{t+1} ... a_{t+k}, as ``extras[key]`` (batch, k, act_dim, the
+    agent's normalised [-1, 1] range) with ``_valid`` (batch, k): 0.0 where that step is not in the buffer's
+    episode (it ended, or is still to come), its action 0."""
+
+    k: int
+
+    def __post_init__(self) -> None:
+        _check_k(type(self).__name__, self.k)
+
+    @property
+    def key(self) -> str:
+        return f"next_act_{self.k}"
+
+
+@dataclass(frozen=True)
+class NextDones:
+    """Whether each of the transitions t ... t+k-1 ended its episode in a terminal state (1.0; a time limit is
+    no terminal state), as ``extras[key]`` (batch, k), with ``_valid`` as NextRewards's."""
+
+    k: int
+
+    def __post_init__(self) -> None:
+        _check_k(type(self).__name__, self.k)
+
+    @property
+    def key(self) -> str:
+        return f"next_done_{self.k}"
+
+
+@dataclass(frozen=True)
+class KStepReturn:
+    """The discounted sum of the next ``k`` rewards, r_t + gamma r_{t+1} + ... + gamma^(k-1) r_{t+k-1}, cut where
+    the episode ends, as ``extras[key]`` (batch,) with ``_valid`` (batch,): 1.0 where the sum is whole (k steps,
+    or the episode terminated within them), 0.0 where a time limit or the buffer's newest step cut it short.
+    Relabelled with the rewards under HER. Not scaled: a target of it is as large as the env's rewards make it."""
+
+    k: int
+    gamma: float = 0.99
+
+    def __post_init__(self) -> None:
+        _check_k(type(self).__name__, self.k)
+        if not (isinstance(self.gamma, int | float) and 0.0 < float(self.gamma) <= 1.0):
+            raise ValueError(f"KStepReturn(gamma): a discount in (0, 1], not {self.gamma!r}")
+
+    @property
+    def key(self) -> str:
+        return f"kstep_return_{self.k}_{self.gamma:g}"
+
+
+def _check_k(name: str, k) -> None:
+    if not (isinstance(k, int) and not isinstance(k, bool) and k >= 1):
+        raise ValueError(f"{name}(k): k must be a positive int, not {k!r}")
+
+
+Need = NextObs | NextRewards | NextActions | NextDones | KStepReturn
+"""What a task may ask of the replay buffer (workers.auxiliary.AuxTask.needs): every kind is listed here and in
+docs/extending.md; each puts ``extras[need.key]`` and ``extras[need.key + "_valid"]`` into every batch."""
+NEEDS = (NextObs, NextRewards, NextActions, NextDones, KStepReturn)
+
+
+def discounted(rewards, valid, gamma: float):
+    """sum_j gamma^j r_{t+j} over the steps inside the episode (numpy or torch, (batch, k) -> (batch,))."""
+    weights = gamma ** np.arange(rewards.shape[1], dtype=np.float32)
+    if isinstance(rewards, torch.Tensor):
+        return (rewards * valid * torch.as_tensor(weights, device=rewards.device)).sum(dim=1)
+    return (rewards * valid * weights).sum(axis=1)
 
 
 class ObservationStore:
@@ -112,18 +194,24 @@ class ObservationStore:
             out[k] = self.finals[slot] if self.has_final[slot] else self.to_row(self.pending)
         return out
 
-    def following(self, idx: np.ndarray, k: int, take) -> tuple[list, np.ndarray]:
-        """The next ``k`` observations of slots ``idx``: a list of k gathered arrays (o_{t+1} ... o_{t+k}) and a
-        (len(idx), k) bool mask of those inside the episode. A slot whose episode ended (or the newest slot)
-        has no successor: the chain stays on it, repeating its final observation, masked off."""
+    def chain(self, idx: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The slots of transitions t, t+1, ..., t+k-1 of each slot ``idx`` (len(idx), k), and a bool mask of those
+        inside the transition's episode. A slot whose episode ended (or the newest slot) has no successor: the
+        chain stays on it, masked off."""
         slot, alive = np.asarray(idx), np.ones(len(idx), bool)
-        steps, valid = [self.next_obs(slot, take)], [alive.copy()]
+        slots, valid = [slot], [alive.copy()]
         for _ in range(1, k):
             alive &= ~(self.has_final[slot] | (slot == self.newest))
             slot = np.where(alive, (slot + 1) % self.capacity, slot)
-            steps.append(self.next_obs(slot, take))
+            slots.append(slot)
             valid.append(alive.copy())
-        return steps, np.stack(valid, axis=1)
+        return np.stack(slots, axis=1), np.stack(valid, axis=1)
+
+    def following(self, idx: np.ndarray, k: int, take) -> tuple[list, np.ndarray]:
+        """The next ``k`` observations of slots ``idx``: a list of k gathered arrays (o_{t+1} ... o_{t+k}) and a
+        (len(idx), k) bool mask of those inside the episode; past its end its final observation repeats."""
+        slots, valid = self.chain(idx, k)
+        return [self.next_obs(slots[:, j], take) for j in range(k)], valid
 
     def meta(self) -> dict:
         """What changes after a transition is added (a few rows): saved whole with every checkpoint."""
@@ -345,10 +433,33 @@ class ReplayBuffer(CircularBuffer):
 
     def _extras(self, rows: np.ndarray) -> dict[str, torch.Tensor]:
         out = {}
+
+        def mask(valid: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(valid.astype(np.float32)).to(self.device)
+
+        def stored(name: str, k: int) -> tuple[torch.Tensor, torch.Tensor]:  # transitions t ... t+k-1, masked
+            slots, valid = self.observations.chain(rows, k)
+            array = getattr(self, name)
+            values = self._take(array, slots.reshape(-1)).reshape(*slots.shape, *array.shape[1:])
+            valid_f = mask(valid)
+            return values * (valid_f if values.dim() == 2 else valid_f[..., None]), valid_f
+
         for need in self.needs:
-            steps, valid = self.observations.following(rows, need.k, self._take)
-            out[need.key] = torch.stack(steps, dim=1)
-            out[need.key + "_valid"] = torch.from_numpy(valid.astype(np.float32)).to(self.device)
+            if isinstance(need, NextObs):
+                steps, valid = self.observations.following(rows, need.k, self._take)
+                out[need.key], out[need.key + "_valid"] = torch.stack(steps, dim=1), mask(valid)
+            elif isinstance(need, NextRewards):
+                out[need.key], out[need.key + "_valid"] = stored("rew", need.k)
+            elif isinstance(need, NextDones):
+                out[need.key], out[need.key + "_valid"] = stored("terminated", need.k)
+            elif isinstance(need, NextActions):  # a_{t+1} ... a_{t+k}: transitions t+1 ... t+k
+                acts, valid = stored("act", need.k + 1)
+                out[need.key], out[need.key + "_valid"] = acts[:, 1:], valid[:, 1:]
+            elif isinstance(need, KStepReturn):
+                rewards, valid = stored("rew", need.k)
+                dones, _ = stored("terminated", need.k)
+                out[need.key] = discounted(rewards, valid, float(need.gamma))
+                out[need.key + "_valid"] = torch.maximum(valid[:, -1], dones.max(dim=1).values)
         return out
 
     def _take(self, array: torch.Tensor, rows: np.ndarray) -> torch.Tensor:
