@@ -110,8 +110,7 @@ def efficiency_figure(cells: Sequence[Cell], reading: str = "raw") -> tuple[plt.
                 line.set_linestyle(agent_style(cell.group.algo).linestyle)
             artists = [bars[0], *bars[1], *bars[2]]
             if any(v == 0.0 for v in cell.se80 if v is not None):
-                # SE80 0: the threshold was met at step 0, before any training: a weak baseline range, not a
-                # fast learner; crossed out so that it never reads as the best point of the map.
+                # SE80 0 (scoring.SE80_AT_START): crossed out so that it never reads as the best point of the map.
                 first = not any(line.get_label() == STEP0_LABEL for line in ax.get_lines())
                 artists += ax.plot([0.0], [y], marker="x", color="black", markersize=9, linestyle="none",
                                    label=STEP0_LABEL if first else "_nolegend_")  # at the bar's SE80-0 end

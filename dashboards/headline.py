@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dashboards.analysis import MIN_INTERVAL_SEEDS, Cell
-from orchestrator.rules.scoring import ScoringGroup
+from orchestrator.rules.scoring import SE80_AT_START, ScoringGroup
 
 
 @dataclass(frozen=True)
@@ -114,8 +114,7 @@ class Line:
         else:
             said += f"; SE80: {self.reached} of its seeds reached the threshold"
         if at_start := int((self.se80 == 0).sum()):
-            said += (f" (SE80 0 for {at_start}: the threshold was met at step 0, before any training: a weak "
-                     "baseline range, not a fast learner)")
+            said += f" (SE80 0 for {at_start}: {SE80_AT_START})"
         return said
 
     def _se80_mean(self) -> str:

@@ -35,6 +35,7 @@ from dashboards.figures import aux_loss_figure, curves_figure, smoothing_for
 from dashboards.headline import headline
 from dashboards.page import write
 from dashboards.tables import aggregate_rows, diverged_note, machine_rows, numeric_rows, table_rows
+from orchestrator.rules.scoring import SE80_AT_START
 from orchestrator.tracking.readback import ExperimentRecord
 from workers.metrics import SE80_READINGS
 from workers.records import Status
@@ -85,8 +86,7 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80
         at_start = sum(v == 0.0 for v in cell.se80)
         if at_start:
             notes.append(f"{cell.group.label} / {cell.aux}: SE80 = 0 for {at_start} of {cell.scored} scored seeds: "
-                         "the threshold was met at step 0, before any training (a weak baseline range, not a fast "
-                         "learner)")
+                         f"{SE80_AT_START}")
     aggregates = aggregate(cells, reps=reps)
     algos = sorted({c.group.algo for c in cells})
     if len(algos) > 1:  # the pooled rows, then a set per algorithm, which pools none

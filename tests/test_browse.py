@@ -127,22 +127,29 @@ def check_pages(driver, base: str, experiment_id: str, grid: str, parent_run_id:
     driver.save_screenshot(str(out / "browse_report.png"))
 
 
-def check_task_view(driver, url: str, tasks: list[str], out: Path, name: str = "browse_tasks.png") -> None:
-    """Open a task view (orchestrator.tracking.views) as printed by `auxrl ui`: the group's runs grouped by task,
-    the score charted per task (seed mean, min-max band) in the first section, a legend entry per task."""
+def check_task_view(driver, url: str, runs: list[str], out: Path, name: str = "browse_tasks.png", *,
+                    scored: bool = True) -> None:
+    """Open a task view (orchestrator.tracking.views) as printed by `auxrl ui`: every seed's run listed flat (not
+    nested under the grid's run, which would hide them from the charts), each drawn in its task's colour (its
+    ``mlflow.runColor``, the report's) in the first section's score chart and norm-max-vs-SE80 scatter, with the
+    per-seed bars in the second (the scatter and bars where the runs were ``scored``: MLflow hides an empty
+    chart)."""
     from selenium.webdriver.common.by import By
 
     driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride",  # the issue's 1600 x 1000
                            {"width": 1600, "height": 1000, "deviceScaleFactor": 1, "mobile": False})
     driver.get(url)
     body = lambda d: d.find_element(By.TAG_NAME, "body").text  # noqa: E731
-    wait_for(driver, lambda d: all(f"Group: {t}" in body(d) for t in tasks), "a row group per task")
-    wait_for(driver, lambda d: "tasks against the baseline" in body(d), "the task section first")
-    legend = wait_for(driver, lambda d: (lambda texts: texts if all(f"{t} (eval/return)" in texts for t in tasks)
-                                         else None)([e.text for e in d.find_elements(By.CSS_SELECTOR, ".legendtext")
-                                                     ] + body(d).splitlines()), "a legend entry per task")
-    assert legend
+    wait_for(driver, lambda d: all(r in body(d) for r in runs), "a row per seed's run")
+    wait_for(driver, lambda d: "tasks against the baseline, every seed" in body(d), "the task section first")
+    if scored:
+        wait_for(driver, lambda d: "norm_max_return vs. se80" in body(d), "the scatter of a dot per seed")
+    # The score chart's legend names seeds' runs (it may show only its first rows).
+    wait_for(driver, lambda d: any(line.split(" (")[0] in runs and line.endswith(")") for line in body(d).splitlines()),
+             "a legend entry naming a seed's run")
     text = body(driver)
+    assert "Group:" not in text, "a task view's runs are the seeds, not groups"
+    assert "SE80 0 = met at step 0" in text  # the scores section says what an SE80 of 0 is
     # The task section comes before MLflow's own ones (the aux/train/time sections, collapsed, and Model metrics).
     assert text.index("tasks against the baseline") < min(text.index(name) for name in ("Model metrics",
                                                                                         "System metrics")), text
@@ -153,7 +160,7 @@ def check_task_view(driver, url: str, tasks: list[str], out: Path, name: str = "
 
 
 def check_views_menu(driver, runs_page: str, view_name: str, tasks: list[str], out: Path) -> None:
-    """Reach a task view the other way, through the runs page's "Views" menu. MLflow 3.18 opens it in table
+    """Reach the task means view through the runs page's "Views" menu. MLflow 3.18 opens it in table
     mode (its menu navigates to ``runs?viewStateShareKey=ID``, dropping the URL's ``compareRunsMode`` and
     ``workflowType``, and a view's state cannot carry either): the grouped table answers there, a row per task
     with its seed means of the scores, and the "Chart" switch (the second of the two at the top left) opens the
@@ -177,7 +184,8 @@ def check_views_menu(driver, runs_page: str, view_name: str, tasks: list[str], o
     driver.save_screenshot(str(out / "browse_views_menu.png"))
     chart = driver.find_element(By.CSS_SELECTOR, "input[value='CHART']")
     driver.execute_script("arguments[0].click()", chart)
-    wait_for(driver, lambda d: "tasks against the baseline" in body(d), "the task charts after the Chart switch")
+    wait_for(driver, lambda d: "task means; band: the seeds' min to max" in body(d),
+             "the charts after the Chart switch")
     time.sleep(2)
     driver.save_screenshot(str(out / "browse_views_menu_chart.png"))
 
@@ -202,8 +210,10 @@ def test_runs_page_and_report_inside_mlflow(local_ray, browser, tmp_path):
     try:
         check_pages(browser, base, experiment_id, "browse", result.parent_run_id,
                     ["none s0 td3 Pendulum-v1", "fsp s1 td3 Pendulum-v1"], out)
-        check_task_view(browser, link.views[0][1], ["none", "fsp"], out)
-        check_views_menu(browser, link.url, "auxrl: tasks vs baseline, Pendulum-v1 td3", ["none", "fsp"], out)
+        scored = any("norm_max_return" in r.data.metrics for r in client.search_runs([experiment_id]))
+        seeds = [f"{t} s{s} td3 Pendulum-v1" for t in ("none", "fsp") for s in (0, 1)]
+        check_task_view(browser, link.views[0][1], seeds, out, scored=scored)
+        check_views_menu(browser, link.url, "auxrl: task means, Pendulum-v1 td3", ["none", "fsp"], out)
     finally:
         stop_ui(ui)
 
@@ -243,12 +253,14 @@ if __name__ == "__main__":
     port = free_port()
     base = f"http://127.0.0.1:{port}"
     link = next(lk for lk in experiment_links(args.tracking_uri, base) if lk.name == args.grid)
-    tasks = sorted({r.aux for r in record.runs}, key=lambda t: t != "none")
+    group = record.runs[0]
+    seeds = [r.info.run_name for r in client.search_runs([experiment_id], "tags.`auxrl.kind` = 'trial' and "
+                                                    f"tags.env = '{group.env}' and tags.algo = '{group.algo}'")]
     ui = start_ui(args.tracking_uri, port=port)
     try:
         with chromium() as driver:
             check_pages(driver, base, experiment_id, args.grid, record.parent_run_id, names, Path(args.out))
-            check_task_view(driver, link.views[0][1], tasks, Path(args.out))
+            check_task_view(driver, link.views[0][1], seeds[:8], Path(args.out))
         print(f"wrote {args.out}/browse_runs.png, browse_report.png and browse_tasks.png ({link.views[0][0]})")
     finally:
         stop_ui(ui)

@@ -132,6 +132,8 @@ def test_tiny_grid_end_to_end(tmp_path, local_ray):
             else:
                 assert run.data.tags["se80_reached"] == "true"
                 assert run.data.metrics["se80"] == pytest.approx(expected_se80)
+                # An SE80 of 0 says why where MLflow's table shows it (tracking.views), and only then.
+                assert ("se80_note" in run.data.tags) == (expected_se80 == 0.0), run.data.tags.get("se80_note")
     assert scored_groups >= 1
 
 

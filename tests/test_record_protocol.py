@@ -20,9 +20,9 @@ COMMITTED = ROOT / "docs" / "reproductions" / "pendulum_cpu"
 # Where a run of this test may differ from the committed ones without the protocol differing: the shard it ran in
 # (these ran whole), a checkout with uncommitted files, a CPU on which bf16 was refused; a score is logged only
 # where the group's baseline is complete in the part (a shard's runs were scored or not by where their seeds ran),
-# with the tags scoring adds.
+# with the tags scoring adds (``se80_note`` on a run whose SE80 is 0, new since those exports: issue 49).
 MAY_DIFFER = {"auxrl.shard", "auxrl.commit_dirty", "precision_fallback", "se80", "norm_max_return", "auxrl.scored",
-              "auxrl.score_metric", "se80_reached"}
+              "auxrl.score_metric", "se80_reached", "se80_note"}
 
 
 def _runs(folder: Path) -> dict[tuple[str, str, str], dict]:

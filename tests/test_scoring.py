@@ -93,3 +93,17 @@ def test_driver_and_report_agree_when_one_baseline_seed_failed(tmp_path):
     client = client_for(uri)
     logged = client.get_run(driver["Pendulum-v1/td3/fsp/seed0"]["run_id"]).data.metrics
     assert logged["se80"] == pytest.approx(0.4) and logged["norm_max_return"] == pytest.approx(2.0)
+
+
+def test_a_run_whose_se80_is_0_is_told_why_in_its_tags_and_no_other_is():
+    """What the driver logs on a scored run (tracking.grid_summary.score_batch): an SE80 of 0 (the threshold met
+    at step 0) carries ``se80_note``, which MLflow's task view shows beside it; an SE80 above 0 does not."""
+    from orchestrator.rules.scoring import SE80_AT_START
+    from orchestrator.tracking.grid_summary import score_batch
+
+    at_start = np.full(11, 90.0)  # 90 from step 0: above the threshold 80 before any training
+    scores = {s.run.key: s for s in score_runs([run("none", 0, BASE), run("fsp", 0, at_start)])}
+    tags = {key: dict(score_batch(s)["tags"]) for key, s in scores.items()}
+    assert scores["Pendulum-v1/td3/fsp/seed0"].se80 == 0.0
+    assert tags["Pendulum-v1/td3/fsp/seed0"]["se80_note"] == f"SE80 0: {SE80_AT_START}"
+    assert "se80_note" not in tags["Pendulum-v1/td3/none/seed0"]

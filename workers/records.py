@@ -71,6 +71,7 @@ FAILED_TRIALS_TAG = "auxrl.failed_trials"  # on a finished grid's parent: how ma
 RETRIES_TAG = "auxrl.retries"  # a trial Tune retried from its checkpoint: how many times
 SCORED_TAG = "auxrl.scored"  # "true" once the driver logged the run's se80 / norm_max_return
 SCORE_METRIC_TAG = "auxrl.score_metric"  # the metric those scores were read from
+SE80_NOTE_TAG = "se80_note"  # on a scored run whose SE80 is 0: why (orchestrator.rules.scoring.SE80_AT_START)
 COUNTED_TAG = "auxrl.counted"  # "true" on the run of its trial that counts, "false" on the others (tracking.counting)
 STUDY_TAG = "auxrl.study"  # an Optuna study's name, on its parent run
 RESUMED_WITH_TAG = "auxrl.resumed_with"  # ``auxrl run --resume``: the params this session changed

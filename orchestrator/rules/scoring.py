@@ -38,6 +38,8 @@ from workers.records import ENDED, SUCCESS_RATE_METRIC, Status
 
 # What a run can be scored by (its ``score`` tag names one; workers.config.SCORES).
 SCORE_METRICS = tuple(SCORES.values())
+# What an SE80 of 0 means, wherever one is shown (the report, its headline, the run's se80_note tag in MLflow).
+SE80_AT_START = "the threshold was met at step 0, before any training: a weak baseline range, not a fast learner"
 
 
 def score_metric(available: Iterable[str], score: str | None = None) -> str:

@@ -8,9 +8,9 @@ import io
 from collections.abc import Sequence
 from typing import TypedDict
 
-from orchestrator.rules.scoring import RunScore
+from orchestrator.rules.scoring import SE80_AT_START, RunScore
 from orchestrator.tracking.outbox import metric
-from workers.records import SCORE_METRIC_TAG, SCORED_TAG, her_text
+from workers.records import SCORE_METRIC_TAG, SCORED_TAG, SE80_NOTE_TAG, her_text
 
 SUMMARY_FILE = "summary.csv"  # artifact of the grid's parent run
 
@@ -61,8 +61,10 @@ def score_batch(score: RunScore) -> dict[str, list]:
     metrics = [metric("norm_max_return", score.norm_max_return, 0)]
     if score.se80 is not None:
         metrics.append(metric("se80", score.se80, 0))
-    return {"metrics": metrics, "tags": [["se80_reached", str(score.reached).lower()], [SCORED_TAG, "true"],
-                                         [SCORE_METRIC_TAG, score.run.metric]]}
+    tags = [["se80_reached", str(score.reached).lower()], [SCORED_TAG, "true"], [SCORE_METRIC_TAG, score.run.metric]]
+    if score.se80 == 0.0:  # drawn in the task view's scatter at 0; its table says why
+        tags.append([SE80_NOTE_TAG, f"SE80 0: {SE80_AT_START}"])
+    return {"metrics": metrics, "tags": tags}
 
 
 def summary_csv(rows: Sequence[SummaryRow]) -> str:

@@ -8,15 +8,19 @@ preset, and auxrl does, per env x algo x her group (the unit SE80 is scored in, 
 
 - the group's trial runs only, one per trial: the run that status, report and scoring count (search filter on
   the tags ``env``, ``algo``, ``her``, ``auxrl.kind`` and ``auxrl.counted``, tracking.counting);
-- grouped by the tag ``aux`` with the average as aggregate: the chart view draws one line per task, the
-  seed mean with a min-max band, and the baseline is the group ``none``;
-- the charts first in view: the score metric (``eval/return``, or the env's success metric) two columns
-  wide, then ``norm_max_return`` and ``se80`` as bars per task; the ``aux``, ``train``, ``time`` and system
-  sections after them, collapsed; every group shown (MLflow's default draws the first 10 runs only);
-- the runs table's columns: task, seed, the scores.
+- the task view: every seed, in its task's colour (below), ordered by name (MLflow nests a grid's trials under
+  its collapsed parent, out of the charts, when runs are ordered by start time): the score metric
+  (``eval/return``, or the env's success metric) as a line per seed and ``norm_max_return`` against ``se80`` as
+  a dot per seed (an SE80 of 0 drawn on its axis), then a bar per seed for each score; a task's n and spread
+  are its colour's lines, dots and bars, and the sections' names say so and what an SE80 of 0 is;
+- the task means view: grouped by the tag ``aux`` with the average as aggregate, one line per task, the seed
+  mean with its min-max band (its section's name says so), the scores' means as bars per task;
+- the ``aux``, ``train``, ``time`` and system sections after them, collapsed; every run shown (MLflow's
+  default draws the first 10 runs only); the runs table's columns: task, seed, the scores, ``se80_note``.
 
 What a view cannot preset, and stays a click: the colour of a group (MLflow hashes the group's id; a
-colour picked in the UI stays in that browser's local storage); which runs are expanded, pinned or
+colour picked in the UI stays in that browser's local storage: the task means view's legend names them);
+a chart's title (MLflow titles it by its metrics); which runs are expanded, pinned or
 hidden (MLflow leaves those out of a shared view); the compare-runs page's parallel coordinates (its
 default, the first three differing params and the first shared metric, is that page's own state).
 A run's own colour is a tag (``mlflow.runColor``), which auxrl sets to its task's colour (tracking.store).
@@ -35,7 +39,7 @@ from mlflow.tracking import MlflowClient
 
 from orchestrator.rules.scoring import ScoringGroup
 from workers.config import SCORES
-from workers.records import COUNTED_TAG, KIND_TAG, Kind, her_text
+from workers.records import COUNTED_TAG, KIND_TAG, SE80_NOTE_TAG, Kind, her_text
 
 VIEW_TAG_PREFIX = "mlflow.sharedViewState."
 VIEW_PARAM = "viewStateShareKey"
@@ -84,27 +88,64 @@ def _chart(uuid: str, kind: str, metric: str, section: str) -> dict:
     return card
 
 
-def view_state(view: TaskView) -> dict:
-    """The runs page's state for one group's task view (the fields of MLflow 3.18's ExperimentPageUIState
-    and search facets that a shared view carries)."""
-    sections = [_section("auxrl-tasks", "tasks against the baseline", display=True, columns=2, cardHeight=420)]
-    sections += [_section(f"auxrl-{name}", name, display=False) for name in ("aux", "train", "time")]
+SEEDS_SECTION = "tasks against the baseline, every seed"
+SCORES_SECTION = "per seed: SE80 0 = met at step 0, before training"
+MEANS_SECTION = "task means; band: the seeds' min to max"
+
+
+def _page(view: TaskView, *, sections: list[dict], charts: list[dict], group: bool) -> dict:
+    """The runs page's state (the fields of MLflow 3.18's ExperimentPageUIState and search facets that a shared
+    view carries). Ungrouped, the runs are ordered by name: MLflow nests child runs under their parent (the
+    grid's run, collapsed, which hides them from the charts) only when they are ordered by start time."""
+    sections = sections + [_section(f"auxrl-{name}", name, display=False) for name in ("aux", "train", "time")]
     sections += [_section("auxrl-model", "Model metrics", display=False), _section("auxrl-system", "System metrics",
                                                                                   display=False)]
-    charts = [_chart("auxrl-score", "LINE", view.metric, "auxrl-tasks"),
-              _chart("auxrl-norm", "BAR", "norm_max_return", "auxrl-tasks"),
-              _chart("auxrl-se80", "BAR", "se80", "auxrl-tasks")]
+    order = ("attributes.start_time", False) if group else ("tags.`mlflow.runName`", True)
     return {
-        "searchFilter": view.search_filter, "orderByKey": "attributes.start_time", "orderByAsc": False,
+        "searchFilter": view.search_filter, "orderByKey": order[0], "orderByAsc": order[1],
         "startTime": "ALL", "lifecycleFilter": "Active", "modelVersionFilter": "All Runs", "datasetsFilter": [],
-        "groupBy": {"aggregateFunction": "average", "groupByKeys": [{"mode": "tag", "groupByData": "aux"}]},
-        "useGroupedValuesInCharts": True, "groupsExpanded": {}, "runsHiddenMode": "SHOW_ALL",
+        "groupBy": {"aggregateFunction": "average", "groupByKeys": [{"mode": "tag", "groupByData": "aux"}]}
+        if group else None,
+        "useGroupedValuesInCharts": group, "groupsExpanded": {}, "runsHiddenMode": "SHOW_ALL",
         "hideEmptyCharts": True, "isAccordionReordered": True, "viewMaximized": False, "runListHidden": False,
         "compareRunSections": sections, "compareRunCharts": charts,
         "globalLineChartConfig": {"xAxisKey": "step", "lineSmoothness": 0, "selectedXAxisMetricKey": ""},
         "selectedColumns": ["tags.`aux`", "tags.`seed`", "metrics.`norm_max_return`", "metrics.`se80`",
-                            f"metrics.`{view.metric}`"],
+                            f"metrics.`{view.metric}`", f"tags.`{SE80_NOTE_TAG}`"],
     }
+
+
+def view_state(view: TaskView) -> dict:
+    """The task view: every seed of the group, each drawn in its task's colour (the run's ``mlflow.runColor``,
+    the report's colour), so a task's n and spread are the lines, dots and bars of its colour; the score per
+    step, norm max return against SE80 (a dot a seed, SE80 0 drawn on its axis), and a bar per seed for each."""
+    sections = [_section("auxrl-tasks", SEEDS_SECTION, display=True, columns=2, cardHeight=420),
+                _section("auxrl-scores", SCORES_SECTION, display=True, columns=2, cardHeight=360)]
+    scatter = {"uuid": "auxrl-norm-se80", "type": "SCATTER", "xaxis": {"key": "norm_max_return", "type": "METRIC"},
+               "yaxis": {"key": "se80", "type": "METRIC"}, "runsCountToCompare": 100,
+               "metricSectionId": "auxrl-tasks", "deleted": False, "isGenerated": False}
+    charts = [_chart("auxrl-score", "LINE", view.metric, "auxrl-tasks"), scatter,
+              _chart("auxrl-norm", "BAR", "norm_max_return", "auxrl-scores"),
+              _chart("auxrl-se80", "BAR", "se80", "auxrl-scores")]
+    return _page(view, sections=sections, charts=charts, group=False)
+
+
+def means_state(view: TaskView) -> dict:
+    """The task means view: the group's runs grouped by task, the score's seed mean with its min-max band, and
+    the table's rows the tasks' seed means. MLflow colours a group itself (not the report's colours: its legend
+    names each)."""
+    sections = [_section("auxrl-means", MEANS_SECTION, display=True, columns=2, cardHeight=420)]
+    charts = [_chart("auxrl-score-mean", "LINE", view.metric, "auxrl-means"),
+              _chart("auxrl-norm-mean", "BAR", "norm_max_return", "auxrl-means"),
+              _chart("auxrl-se80-mean", "BAR", "se80", "auxrl-means")]
+    return _page(view, sections=sections, charts=charts, group=True)
+
+
+def saved_views(view: TaskView) -> list[tuple[str, str, dict]]:
+    """(id, name, state) of the views written for one group: the task view (every seed; the link auxrl prints)
+    and its task means (in the runs page's Views menu)."""
+    return [(view.view_id, view.view_name, view_state(view)),
+            (view.view_id + "-means", f"auxrl: task means, {view.label}", means_state(view))]
 
 
 ML_WORKFLOW = "workflowType=machine_learning"
@@ -141,17 +182,17 @@ def write_task_views(client: MlflowClient, experiment_id: str, views: Iterable[T
     (its creation time stays). Returns the views, ordered as the report orders its groups."""
     ordered = sorted(set(views), key=lambda v: v.group)
     held = client.get_experiment(experiment_id).tags
-    for view in ordered:
-        key, state = VIEW_TAG_PREFIX + view.view_id, json.dumps(view_state(view), separators=(",", ":"))
+    for view_id, name, page in (saved for view in ordered for saved in saved_views(view)):
+        key, state = VIEW_TAG_PREFIX + view_id, json.dumps(page, separators=(",", ":"))
         try:
             old = json.loads(held[key]) if key in held else None
         except ValueError:
             old = None
-        if isinstance(old, dict) and old.get("state") == state and old.get("name") == view.view_name:
+        if isinstance(old, dict) and old.get("state") == state and old.get("name") == name:
             continue
         created = old.get("createdAt") if isinstance(old, dict) and isinstance(old.get("createdAt"), int) else \
             int(time.time() * 1000)
-        envelope = {"name": view.view_name, "createdAt": created, "updatedAt": int(time.time() * 1000),
+        envelope = {"name": name, "createdAt": created, "updatedAt": int(time.time() * 1000),
                     "state": state}
         _set_view(client, experiment_id, key, json.dumps(envelope, separators=(",", ":")))
     return ordered
