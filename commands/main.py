@@ -118,6 +118,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "there (docs/cluster.md). With --dry-run: that part's trials and cost")
     sm.add_argument("--shards", type=positive, metavar="N", default=None,
                     help="with --dry-run: the grid in N parts, a line each (trials, CPU-hours, wall clock)")
+    sm.add_argument("--reuse-baseline-from", metavar="GRID", default=None,
+                    help="take each baseline trial (aux none) whose resolved config grid GRID's finished run of the "
+                    "same cell and seed shares from that run instead of running it (a baseline trains without "
+                    "OFENet: two grids that differ only there run the same baseline); --dry-run says which and why "
+                    "not (docs/browsing.md)")
 
     rp = sub.add_parser(
         "report", formatter_class=HelpFormatter,

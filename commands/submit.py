@@ -19,6 +19,11 @@ def cmd_submit(args: argparse.Namespace) -> int:
         raise UsageError("--shards N prints the parts of a --dry-run; to run one part: --shard K/N")
     if args.shards is not None and shard is not None:
         raise UsageError("--shard and --shards: give one (--shard K/N for a part, --shards N for every part)")
+    if args.reuse_baseline_from is not None and (shard is not None or args.shards is not None):
+        raise UsageError("--reuse-baseline-from takes a whole grid's baseline runs when it starts, not a shard's")
+    if args.reuse_baseline_from is not None and args.resume:
+        raise UsageError("--reuse-baseline-from applies when a grid starts; --resume finishes it with the runs it "
+                         "took then")
 
     if args.resume:  # a plugin the grid started with, missing now: said by name before the spec is read
         from orchestrator.grid_state import check_resumed_plugins
@@ -39,14 +44,14 @@ def cmd_submit(args: argparse.Namespace) -> int:
             print_shards(spec, args.shards, cpus=cpus, cpus_from=cpus_from, tracking_uri=args.tracking_uri)
         else:
             print_dry_run(spec, per_trial=args.trials, cpus=cpus, cpus_from=cpus_from, shard=shard,
-                          tracking_uri=args.tracking_uri)
+                          tracking_uri=args.tracking_uri, reuse_from=args.reuse_baseline_from)
         return 0
     from orchestrator.driver import submit
 
     stop_on_signals()  # SIGTERM / SIGHUP stop the grid as Ctrl-C does: its runs KILLED, resumable
     result = submit(spec, Path(args.spec).read_text(), address=args.address, tracking_uri=args.tracking_uri,
                     resume=args.resume, max_concurrent=args.max_concurrent, progress=not args.no_progress,
-                    tags=tags, shard=shard)
+                    tags=tags, shard=shard, reuse_baseline_from=args.reuse_baseline_from)
     flag = f" --shard {shard.label}" if shard else ""
     what = f"shard {shard.label} of grid {spec.name}" if shard else f"grid {spec.name}"
     if result.store_gone:  # the grid ran; its record or its state did not survive it: no resume advice
@@ -65,6 +70,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
     diverged = f" ({result.diverged} diverged)" if result.diverged else ""
     before = f", {result.finished_before} of them earlier in this store (not run again)" \
         if result.finished_before else ""
+    if result.reused:
+        before += f", {result.reused} baseline trials taken from grid {args.reuse_baseline_from} (not run)"
     parent = f"MLflow parent run {result.parent_run_id} in " if result.parent_run_id else ""
     print(f"{what}{already}: {result.finished} trials finished{before}, {result.failed} failed{diverged} "
           f"({parent}{redact(result.tracking_uri)})")

@@ -95,7 +95,16 @@ def provenance(record: ExperimentRecord) -> str:
     commits = sorted({dict(r.machine).get(COMMIT_TAG, "")[:12] or "not recorded" for r in record.runs})
     cpus = sorted({f"{dict(r.machine).get('cpu_model', 'not recorded')} ({dict(r.machine).get('cpu_isa', '?')})"
                    for r in record.runs})
-    return f"{record.experiment}: commit {', '.join(commits)}; {', '.join(cpus)}; {len(record.runs)} runs"
+    taken = {r.reused_from_grid for r in record.runs if r.reused_from_grid}
+    reused = "".join(f"; {sum(r.reused_from_grid == g for r in record.runs)} baseline runs are grid {g}'s "
+                     f"(--reuse-baseline-from {g}), not trained here" for g in sorted(taken))
+    return f"{record.experiment}: commit {', '.join(commits)}; {', '.join(cpus)}; {len(record.runs)} runs{reused}"
+
+
+def _same_baseline_runs(record: ExperimentRecord, key: CellKey, reference: str) -> bool:
+    """Whether every run of ``record``'s baseline cell ``key`` is one of grid ``reference``'s (reused)."""
+    runs = [r for r in record.runs if (r.env, r.algo, r.her, r.aux) == tuple(key)]
+    return bool(runs) and all(r.reused_from_grid == reference for r in runs)
 
 
 def difference(a: np.ndarray, b: np.ndarray, *, reps: int = 2000, seed: int = 0) -> str:
@@ -129,12 +138,15 @@ def compare(records: Sequence[ExperimentRecord], *, reps: int = 2000) -> Compari
             row[f"{name}: norm max return"] = cell.unscored_reason or _mean_text(norm)
             row[f"{name}: seeds"] = "-" if cell.unscored_reason else _seeds_text(norm)
             row[f"{name}: SE80"] = cell.unscored_reason or _mean_text(se80)
-        for name, norm, se80 in zip(names[1:], norms[1:], se80s[1:], strict=True):
-            # a baseline's normalised max return is 1 by construction in each grid (its own reference): no
-            # difference to show; its SE80 (how soon it reached its own 80%) still differs
+        for record, name, norm, se80 in zip(records[1:], names[1:], norms[1:], se80s[1:], strict=True):
+            # a baseline's normalised max return is scaled by its own grid's reference (made of those very runs):
+            # across grids that compares two scales, not a task, so it is not shown as a difference; its SE80 (how
+            # soon it reached its own 80%) still differs, unless they are the same runs (--reuse-baseline-from)
+            same = key.aux == "none" and _same_baseline_runs(record, key, names[0])
             row[f"{name} - {names[0]}: norm max return"] = "reference" if key.aux == "none" else \
                 difference(norms[0], norm, reps=reps)
-            row[f"{name} - {names[0]}: SE80"] = difference(se80s[0], se80, reps=reps)
+            row[f"{name} - {names[0]}: SE80"] = f"the same runs (reused from {names[0]})" if same else \
+                difference(se80s[0], se80, reps=reps)
         rows.append(row)
     figures = {}
     for algo, her in dict.fromkeys((k.algo, k.her) for k in shared):

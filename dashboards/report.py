@@ -41,6 +41,15 @@ from workers.metrics import SE80_READINGS
 from workers.records import Status
 
 
+def reused_baselines(runs) -> dict[str, list[str]]:
+    """Grid -> the cells and seeds (``td3 s0``) of the runs taken from it by ``--reuse-baseline-from``."""
+    out: dict[str, list[str]] = {}
+    for r in sorted(runs, key=lambda r: (r.env, r.algo, r.her, r.seed)):
+        if r.reused_from_grid:
+            out.setdefault(r.reused_from_grid, []).append(f"{r.env} {r.algo}{'+her' if r.her else ''} s{r.seed}")
+    return out
+
+
 def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80_reference: str = "raw",
           band: str = "minmax") -> Report:
     """The report of ``record``: curves smoothed by a trailing mean over ``smooth_k`` evaluations (at most a
@@ -67,6 +76,9 @@ def build(record: ExperimentRecord, *, smooth_k: int = 3, reps: int = 2000, se80
         resume = "; auxrl submit SPEC --resume continues the stopped ones" if Status.KILLED in by_status else ""
         notes.append(f"{len(unfinished)} runs are not finished ({said}): drawn as far as they got, scored only where "
                      f"the baseline is finished{resume}")
+    for source, runs in reused_baselines(record.runs).items():
+        notes.append(f"{len(runs)} baseline runs are grid {source}'s ({', '.join(runs)}): taken by "
+                     f"--reuse-baseline-from {source} (the same resolved config), not trained in this grid")
     if expected is None:
         notes.append("no grid spec found on a parent run: expected run counts unknown")
     elif missing := sum(missing_runs(record.runs, expected).values()):

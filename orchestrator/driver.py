@@ -42,6 +42,7 @@ from orchestrator.rules.spec import GridSpec
 from orchestrator.rules.trial_messages import GRID_PARAM, TrialAssignment
 from orchestrator.tracking.counting import finished_in_store, partitions_in_store
 from orchestrator.tracking.grid import GridRecorder
+from orchestrator.tracking.reuse import plan_reuse
 from orchestrator.tracking.store import check_store
 from orchestrator.tracking.uri import is_server, limit_http_retries, resolve_tracking_uri
 from orchestrator.tracking.views import runs_url, view_url
@@ -80,6 +81,8 @@ class SubmitResult:
     was run."""
     finished_before: int = 0
     """Of a shard's trials: those that had finished in the store before it started (not run again)."""
+    reused: int = 0
+    """Of the finished: baseline trials taken from another grid's runs (--reuse-baseline-from), not run."""
     tracking_uri: str = ""
     task_views: tuple[tuple[str, str], ...] = ()
     """(group, link) of the grid's task views in MLflow's UI, where a tracking server serves it."""
@@ -128,20 +131,23 @@ def one_driver(storage: str, grid: str) -> Iterator[None]:
 def submit(spec: GridSpec, spec_text: str, *, address: str | None = None, tracking_uri: str | None = None,
            resume: bool = False, max_concurrent: int | None = None, progress: bool = True,
            ray_init_kwargs: dict | None = None, tags: dict[str, str] | None = None,
-           shard: Shard | None = None) -> SubmitResult:
+           shard: Shard | None = None, reuse_baseline_from: str | None = None) -> SubmitResult:
     """Run (or, with ``resume``, finish) the spec's grid. Everything that can be checked before a
     trial starts is checked first (tracking URI and store, storage, the resumed directory, the Ray
     cluster): each failure is a SubmitError with nothing started and nothing recorded. One driver runs a
-    grid at a time (``one_driver``). ``shard`` runs one part of the grid only (orchestrator.rules.shards)."""
+    grid at a time (``one_driver``). ``shard`` runs one part of the grid only (orchestrator.rules.shards).
+    ``reuse_baseline_from`` takes the baseline trials whose resolved config grid GRID's runs share from those
+    runs instead of running them (orchestrator.tracking.reuse)."""
     with contextlib.ExitStack() as held:
         return _submit(spec, spec_text, address=address, tracking_uri=tracking_uri, resume=resume,
                        max_concurrent=max_concurrent, progress=progress, ray_init_kwargs=ray_init_kwargs, tags=tags,
-                       held=held, shard=shard)
+                       held=held, shard=shard, reuse_from=reuse_baseline_from)
 
 
 def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri: str | None, resume: bool,
             max_concurrent: int | None, progress: bool, ray_init_kwargs: dict | None,
-            tags: dict[str, str] | None, held: contextlib.ExitStack, shard: Shard | None) -> SubmitResult:
+            tags: dict[str, str] | None, held: contextlib.ExitStack, shard: Shard | None,
+            reuse_from: str | None = None) -> SubmitResult:
     everything = spec.trials()
     trials: dict[str, TrialConfig] = {cfg.key: cfg for cfg in (shard.trials(everything) if shard else everything)}
     digest = spec.digest()
@@ -160,6 +166,11 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     if not resume and exists:
         raise SubmitError(f"{what} already exists at {experiment_path}: finish it with "
                           f"--resume, or rename the grid (name:) / remove that directory")
+    if reuse_from and (shard or resume):
+        raise SubmitError("--reuse-baseline-from: " + ("a grid's baseline runs are taken when the whole grid starts, "
+                                                        "not into one of its shards" if shard else
+                                                        "taken when a grid starts; --resume finishes it with the runs "
+                                                        "it took then"))
     previous = check_resumable(experiment_path, spec) if resume else None
     if previous is not None:
         digest = previous.digest  # the grid keeps the identity it was started with (its MLflow parent run's tag)
@@ -186,6 +197,11 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
         check_local_resources(spec, requests)
     limit_http_retries()
     check_store(uri)
+    reuse = plan_reuse(reuse_from, list(trials.values()), tracking_uri=uri) if reuse_from else None
+    for line in reuse.lines() if reuse else ():
+        log.info("%s", line)
+    taken = set(reuse.taken if reuse else previous.reused if previous is not None else ())
+    to_run = {key: cfg for key, cfg in trials.items() if key not in taken}  # Tune's trials: the taken are runs only
     finished_before = 0
     if shard and not resume:  # a shard run again (elsewhere, or afresh) adds no second result: tracking.counting
         split = fingerprint(everything, shard.count)
@@ -216,7 +232,10 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
                                   parent_run_id=previous.parent_run_id if previous is not None else None)
     state = GridState(grid=spec.name, digest=digest, tracking_uri=redact(uri), parent_run_id=parent,  # no password
                       plugins={plugin.module: plugin.version for plugin in load_plugins(spec.plugins)},
-                      shard=shard.label if shard else None, keys=list(trials) if shard else None)
+                      shard=shard.label if shard else None, keys=list(trials) if shard else None,
+                      reused=sorted(taken))
+    if reuse is not None:
+        recorder.take(reuse)  # before Tune starts: the group's baseline is finished from the first trial's end
     state.write(experiment_path)
     log.info("%s: %d trials, tracking %s (parent run %s), Tune storage %s", what, len(trials), uri, parent,
              experiment_path)
@@ -227,16 +246,16 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     assignments = {key: TrialAssignment(key=key, trial=cfg.model_dump(mode="json"),
                                         checkpoint_every=spec.execution.checkpoint_every,
                                         segments_dir=str(Path(experiment_path) / "replay" / key.replace("/", "_"))
-                                        ).to_dict() for key, cfg in trials.items()}
+                                        ).to_dict() for key, cfg in to_run.items()}
     trainable = tune.with_resources(tune.with_parameters(run_trial_on_tune, assignments=assignments),
                                     lambda config: {"cpu": cpu, "gpu": gpu,
                                                     "memory": requests[TrialAssignment.key_of(config)]})
     # Longest trials first (estimated from measured steps/s): a grid's makespan is then close to
     # total work / workers instead of ending on one long trial while the other workers idle. The search is
     # over the keys alone (TrialAssignment says why).
-    param_space = {GRID_PARAM: tune.grid_search([cfg.key for cfg in longest_first(trials.values())])}
+    param_space = {GRID_PARAM: tune.grid_search([cfg.key for cfg in longest_first(to_run.values())])}
     held.enter_context(live_grid(spec.name, digest, LiveGrid(  # until submit returns: the callbacks drive it
-        recorder, total_steps=sum(c.steps for c in trials.values()), progress=progress)))
+        recorder, total_steps=sum(c.steps for c in to_run.values()), progress=progress)))
     concurrent = spec.execution.max_concurrent if max_concurrent is None else max_concurrent
     if resume:
         try:
@@ -263,7 +282,8 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     interrupted = False
     witness = StoreWitness.of(uri)
     try:
-        tuner.fit()
+        if to_run:  # every trial taken from another grid: nothing for Tune
+            tuner.fit()
     except KeyboardInterrupt:
         interrupted = True
     rows = recorder.score()
@@ -295,4 +315,4 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
                         interrupted=interrupted or undelivered > 0,
                         parent_run_id=parent, experiment_path=experiment_path, undelivered=undelivered,
                         tracking_uri=uri, task_views=views, lost=tuple(recorder.lost), finished_before=finished_before,
-                        store_gone=gone)
+                        store_gone=gone, reused=len(taken))

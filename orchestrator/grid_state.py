@@ -44,6 +44,9 @@ class GridState:
     keys: list[str] | None = None
     """A shard's trials as Tune runs them (those finished in the store before it started are not among them), so
     that a resume restores the same search; None: every trial of the grid (or of the shard)."""
+    reused: list[str] = field(default_factory=list)
+    """Baseline trials taken from another grid's runs when it started (--reuse-baseline-from, tracking.reuse):
+    runs of this grid, never Tune's trials."""
 
     def write(self, experiment_path: str) -> None:
         data = asdict(self)

@@ -135,14 +135,26 @@ def _duration(seconds: float) -> str:
 
 
 def print_dry_run(spec: GridSpec, out=None, *, per_trial: bool = False, cpus: int | None = None,
-                  cpus_from: str = "", shard: Shard | None = None, tracking_uri: str | None = None) -> None:
+                  cpus_from: str = "", shard: Shard | None = None, tracking_uri: str | None = None,
+                  reuse_from: str | None = None) -> None:
     """The grid (or one ``shard`` of it) before it runs: a row per cell (env x algo x her x task: its seeds share
     everything else), or per trial with ``per_trial``; the trial count, env steps and CPU-hours; the wall-clock
-    time on ``cpus`` CPUs (``cpus_from`` says whose); the largest trial's memory and the checkpoint storage."""
+    time on ``cpus`` CPUs (``cpus_from`` says whose); the largest trial's memory and the checkpoint storage.
+    ``reuse_from``: the baseline trials that grid's runs would give (tracking.reuse) are said, and not priced."""
     out = out or sys.stdout
     pace = store_pace(spec, tracking_uri)
     scale = 1.0 / pace.ratio if pace else 1.0  # the store's measured pace on this CPU kind, where it has one
     trials = shard.trials(spec.trials()) if shard else spec.trials()
+    if reuse_from:
+        from orchestrator.tracking.reuse import plan_reuse
+        from orchestrator.tracking.uri import resolve_tracking_uri
+
+        reuse = plan_reuse(reuse_from, trials, tracking_uri=resolve_tracking_uri(tracking_uri or spec.tracking.uri))
+        print("\n".join(reuse.lines()) + "\n", file=out)
+        trials = [cfg for cfg in trials if cfg.key not in reuse.taken]
+        if not trials:
+            print("nothing left to run: every trial is taken", file=out)
+            return
     if shard:
         print(f"shard {shard.label} of grid {spec.name}: {len(trials)} of its {len(spec.trials())} trials "
               f"(the same on every machine: orchestrator/rules/shards.py)\n", file=out)

@@ -14,6 +14,7 @@ from orchestrator.tracking.counting import Marker, TrialCounts, recount_experime
 from orchestrator.tracking.grid_summary import SUMMARY_FILE, SummaryRow, score_batch, summary_csv, summary_row
 from orchestrator.tracking.outbox import Write, made_before, metric, send_write
 from orchestrator.tracking.recorder_base import OutboxRecorder
+from orchestrator.tracking.reuse import Reuse, copy_taken
 from orchestrator.tracking.store import (
     CONFIG_FILE,
     CURVE_FILE,
@@ -40,6 +41,7 @@ from workers.records import (
     NOTE_TAG,
     PARENT_TAG,
     PARTITION_TAG,
+    REUSED_FROM_GRID_TAG,
     SHARD_TAG,
     SPEC_DIGEST_TAG,
     TRIAL_KEY_TAG,
@@ -232,6 +234,15 @@ class GridRecorder(OutboxRecorder):
         self.task_views = write_task_views(self.client, self.experiment_id, (
             TaskView(group_of(c.env, c.algo, c.her), c.score_metric) for c in self.trials.values()))
         return self.parent_run_id
+
+    def take(self, reuse: Reuse) -> int:
+        """Make the trials ``reuse`` takes from another grid runs of this one (tracking.reuse), counted by the one
+        rule; the parent says which grid they came from. Returns how many runs were made."""
+        made = copy_taken(self.client, reuse, self.trials, experiment_id=self.experiment_id,
+                          parent_run_id=self.parent_run_id, grid_name=self.grid_name, user_tags=self.tags)
+        self.client.set_tag(self.parent_run_id, REUSED_FROM_GRID_TAG, reuse.source)
+        self._counts = recount_experiment(self.client, self.experiment_id)
+        return len(made)
 
     def sync(self) -> None:
         """Read the runs an earlier session left under the parent (once per session)."""

@@ -164,7 +164,7 @@ def export_grid(name: str, folder: str | os.PathLike, *, tracking_uri: str, shar
                           "one; single runs of auxrl run are not a grid)")
     digest = parents[-1].data.tags.get(SPEC_DIGEST_TAG)
     of_grid = [p for p in parents if p.data.tags.get(SPEC_DIGEST_TAG) == digest]
-    spec_text = _artifact_text(client, of_grid[-1].info.run_id, SPEC_FILE)
+    spec_text = artifact_text(client, of_grid[-1].info.run_id, SPEC_FILE)
     if spec_text is None:
         raise ExportError(f"grid {name!r}'s parent run {of_grid[-1].info.run_id} holds no {SPEC_FILE}")
     chosen, trials = _of_shard(runs, of_grid, shard, spec_text)
@@ -231,7 +231,7 @@ def _of_shard(runs: list, of_grid: list, shard: str | None, spec_text: str) -> t
     return [p for p in of_grid if p.data.tags.get(SHARD_TAG) == shard or p.info.run_id in made], trials
 
 
-def _artifact_text(client, run_id: str, path: str) -> str | None:
+def artifact_text(client, run_id: str, path: str) -> str | None:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             return Path(client.download_artifacts(run_id, path, tmp)).read_text()
@@ -247,7 +247,7 @@ def _write_run(client, run, into: Path) -> int:
     except Exception:
         listed = set()
     artifacts = {name: text for name in TEXT_ARTIFACTS if name in listed
-                 and (text := _artifact_text(client, run_id, name)) is not None}
+                 and (text := artifact_text(client, run_id, name)) is not None}
     record = {"run_id": run_id, "name": run.info.run_name, "status": run.info.status,
               "start_time": run.info.start_time, "end_time": run.info.end_time, "params": dict(run.data.params),
               "tags": {k: v for k, v in run.data.tags.items() if k != COUNTED_TAG}, "artifacts": artifacts}

@@ -39,6 +39,7 @@ from workers.records import (
     PARENT_TAG,
     PLUGINS_TAG,
     RATE,
+    REUSED_FROM_GRID_TAG,
     SCORE_TAG,
     SPEC_DIGEST_TAG,
     CellKey,
@@ -97,6 +98,8 @@ class RunRecord:
     """When it started (ms since the epoch): which of several runs of one trial is the newer."""
     plugins: str | None = None
     """The plugins its trial ran with, ``module version`` each (tag ``auxrl.plugins``); None without any."""
+    reused_from_grid: str | None = None
+    """The grid whose run this baseline run is (``--reuse-baseline-from``, tracking.reuse); None: trained here."""
     machine: tuple[tuple[str, str], ...] = ()
     """Where and how it computed: the params of workers.records.MachineParams (``cpu_model``, ``cpu_isa``,
     ``precision_used``, ``gpu_model``) its trial logged, and the tags ``auxrl.commit`` / ``auxrl.commit_dirty``
@@ -284,7 +287,7 @@ def _record(reader: Reader, run: Any, metric: str, histories: dict[tuple[str, st
         curve=curve, steps_done=done, steps_per_sec=_rate(histories.get((run_id, RATE)), run.data.metrics.get(RATE)),
         warmup=int(params["warmup_steps"]) if params.get("warmup_steps", "").isdigit() else 0,
         diverged_at=diverged_step(tags), failure_reason=tags.get(FAILURE_TAG), divergence=Divergence.from_tags(tags),
-        plugins=tags.get(PLUGINS_TAG),
+        plugins=tags.get(PLUGINS_TAG), reused_from_grid=tags.get(REUSED_FROM_GRID_TAG),
         machine=tuple((name, value) for name, value in [*MachineParams.from_params(params)._asdict().items(),
                                                           *((t, tags.get(t)) for t in MACHINE_TAGS)]
                       if value is not None),
