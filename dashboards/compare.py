@@ -59,6 +59,8 @@ def _seeds_text(values: np.ndarray) -> str:
 def _flat(data, prefix: str = "") -> dict[str, str]:
     out: dict[str, str] = {}
     for key, value in (data or {}).items():
+        if isinstance(value, list) and len(value) == 1 and isinstance(value[0], dict):
+            value = value[0]  # a spec's one grid block: its axes one by one (grid.seed: [0, 1] | [0, 1, 2])
         if isinstance(value, dict):
             out.update(_flat(value, f"{prefix}{key}."))
         else:
