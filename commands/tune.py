@@ -25,9 +25,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     for result in results:  # history and importances of each study, attached to its parent run
         log_figures(result.parent_run_id, study_figures(result.optuna_study), tracking_uri=args.tracking_uri)
-    for result in results:  # the objective each study maximised, where its number is shown
-        print(f"{result.study}: objective {result.objective} ({result.objective_note}), best "
-              f"{result.best_objective:.4f} with {result.best} over {result.trials} trials")
+    for result in results:  # the objective each study maximised and the best beside its references, on one scale
+        print("\n".join(result.lines()))
     text = snippet(results)
     out = Path(args.out or f"{spec.name}.best.yaml")
     out.write_text(text)

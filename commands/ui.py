@@ -65,8 +65,8 @@ def cmd_ui(args: argparse.Namespace) -> int:
         print("  no experiments yet: run a grid (auxrl submit SPEC) or a trial (auxrl run ...)")
     for link in links:
         print(f"  {link.name:<24} {link.url}")
-        for label, url in link.views:
-            print(f"    tasks vs baseline, {label}: {url}")
+        for label, url in link.views:  # a study's view is labelled "study NAME" (orchestrator.tracking.views)
+            print(f"    {label if label.startswith('study ') else f'tasks vs baseline, {label}'}: {url}")
     sys.stdout.flush()
     if proc is None:
         return 0

@@ -19,9 +19,17 @@ from orchestrator.rules.scoring import group_of
 from orchestrator.tracking.counting import recount_experiment
 from orchestrator.tracking.store import NOT_PERMITTED, client_for, refusal, store_error
 from orchestrator.tracking.uri import unreachable
-from orchestrator.tracking.views import VIEW_TAG_PREFIX, TaskView, runs_url, view_url, write_task_views
+from orchestrator.tracking.views import (
+    VIEW_TAG_PREFIX,
+    StudyView,
+    TaskView,
+    runs_url,
+    view_url,
+    write_study_views,
+    write_task_views,
+)
 from workers.config import SCORES
-from workers.records import CellKey, Kind, cell_problem, kind_filter
+from workers.records import STUDY_TAG, CellKey, Kind, cell_problem, kind_filter
 
 UI_WORKERS = 1
 READY_TIMEOUT_S = 60.0
@@ -45,6 +53,13 @@ def task_views(client, experiment_id: str) -> list[TaskView]:
     return list(dict.fromkeys(views))
 
 
+def study_views(client, experiment_id: str) -> list[StudyView]:
+    """The study views of the experiment's Optuna studies (``auxrl tune``'s study runs)."""
+    runs = client.search_runs([experiment_id], kind_filter(Kind.STUDY), max_results=10_000)
+    return sorted({StudyView(t[STUDY_TAG], SCORES.get(t.get("score", "return"), SCORES["return"]))
+                   for t in (r.data.tags for r in runs) if t.get(STUDY_TAG)}, key=lambda v: v.study)
+
+
 def experiment_links(uri: str, base: str) -> list[ExperimentLink]:
     """Each experiment's runs page and, where it holds trial runs, its task views (written or refreshed
     here, so that runs recorded by ``auxrl run`` or an older auxrl get them too)."""
@@ -56,16 +71,18 @@ def experiment_links(uri: str, base: str) -> list[ExperimentLink]:
         links = []
         for e in experiments:
             url = runs_url(base, e.experiment_id)
-            views = task_views(client, e.experiment_id)
+            views, studies = task_views(client, e.experiment_id), study_views(client, e.experiment_id)
             try:
                 recount_experiment(client, e.experiment_id)  # runs of `auxrl run` or of an older auxrl
                 views = write_task_views(client, e.experiment_id, views)
+                studies = write_study_views(client, e.experiment_id, studies)
             except Exception as err:  # a login that may read only: the views the grid's driver wrote still open
                 if refusal(err) != NOT_PERMITTED:
                     raise
                 views = sorted((v for v in views if VIEW_TAG_PREFIX + v.view_id in e.tags), key=lambda v: v.group)
+                studies = [v for v in studies if VIEW_TAG_PREFIX + v.view_id in e.tags]
             links.append(ExperimentLink(e.name, e.experiment_id, url,
-                                        tuple((v.label, view_url(url, v)) for v in views)))
+                                        tuple((v.label, view_url(url, v)) for v in [*views, *studies])))
     except UserError:
         raise
     except Exception as err:

@@ -11,16 +11,23 @@ Objective (maximised), documented in the spec's ``tune.objective``:
 - ``auc``: mean over evaluation points of the seed-mean curve normalised by the cell's
   baseline, (v - R0) / (Rmax - R0), i.e. the normalised area divided by the curve's length
   (1.0: as good as the baseline's best throughout). R0 and Rmax come from finished
-  ``aux: none`` runs of the same env x algo x her in the spec's MLflow experiment. Where the
-  experiment holds none, ``auxrl tune`` first runs them (a grid of the cell's baseline trials, once per
-  seed of ``tune.seeds``, recorded in the same experiment: ``run_missing_baselines``). A baseline that
-  is degenerate (docs/scoring.md) normalises nothing: that study falls back to ``final`` and says so in
-  its final lines, the snippet and its parent run's tags (``objective_used``, ``objective_note``);
+  ``aux: none`` runs of the same env x algo x her in the spec's MLflow experiment (else the tuner's
+  ``<name>.tune-references``). Where neither holds one, ``auxrl tune`` first runs them (a grid of the cell's
+  baseline trials, once per seed of ``tune.seeds``, in the references experiment:
+  orchestrator.tuning_references). A baseline that is degenerate (docs/scoring.md) normalises nothing:
+  that study falls back to ``final`` and says so in its final lines, the snippet and its parent run's tags
+  (``objective_used``, ``objective_note``);
 - ``final``: mean of the seed-mean curve's last ``last_k`` evaluations.
+
+The best is read against two references on the same objective and scale (orchestrator.tuning_references): the
+baseline (no OFENet) and the cell at OFENet's default widths, run or reused. A trial ASHA stopped early is scored on
+the part it ran: it is tagged ``stopped_by``, drawn grey in MLflow, and the best is the best of the trials that ran
+the full length (a stopped trial that scored higher is said, not ranked with them).
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 from dataclasses import dataclass
@@ -35,19 +42,21 @@ from ray.tune.search.optuna import OptunaSearch
 from orchestrator.ray_runtime import init_ray
 from orchestrator.rules.errors import UserError, first_line, writable_dir_problem
 from orchestrator.rules.scoring import group_reference
-from orchestrator.rules.spec import GridSpec, parse_spec
+from orchestrator.rules.spec import GridSpec
 from orchestrator.rules.trial_messages import OBJECTIVE, TIME_ATTR, StudyReport
 from orchestrator.rules.tune_spec import Range, TuneSpec
-from orchestrator.tracking.readback import baseline_runs
 from orchestrator.tracking.recorders import StudyRecorder
 from orchestrator.tracking.store import check_store
 from orchestrator.tracking.uri import limit_http_retries, resolve_tracking_uri
+from orchestrator.tuning_references import ReferenceScore, baseline_of, references, run_missing_references
 from workers.config import TrialConfig
 from workers.metrics import Reference
-from workers.records import Status
+from workers.records import RUN_COLOR_TAG, Status
 from workers.trial import Trial
 
 log = logging.getLogger("auxrl")
+
+STOPPED_COLOR = "#bbbbbb"  # an ASHA-stopped study trial's run colour in MLflow
 
 
 def search_space(space: dict[str, list | Range]) -> dict[str, Any]:
@@ -93,6 +102,10 @@ def run_tuning_trial(config: dict[str, Any]) -> None:
             trial.close()
 
 
+def _params(params: dict[str, Any]) -> str:
+    return ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in params.items())
+
+
 class TuningCallback(tune.Callback):
     """Sends each tuning trial's reports to its MLflow run (driver side)."""
 
@@ -118,6 +131,7 @@ class TuningCallback(tune.Callback):
         last = trial.last_result.get(TIME_ATTR, 0)
         if last < self.recorder.cell.steps:
             self.recorder.tag(key, "stopped_by", f"ASHA at env step {last}")
+            self.recorder.tag(key, RUN_COLOR_TAG, STOPPED_COLOR)  # grey in MLflow's charts: not a full-length trial
         self.recorder.finish(key, Status.FINISHED)
 
     def on_trial_error(self, iteration: int, trials: list, trial, **info: Any) -> None:
@@ -138,47 +152,26 @@ class StudyResult:
     """The objective the study maximised: ``auc`` or ``final`` (the one asked, or the fallback)."""
     objective_note: str = ""
     """What the objective was normalised by, or why it fell back (said where its number is shown)."""
+    ranking: Ranking | None = None
+    baseline: ReferenceScore | None = None
+    """The baseline's objective (no OFENet) on the study's scale (orchestrator.tuning_references)."""
+    default: ReferenceScore | None = None
+    """The cell's objective at OFENet's default widths, on the study's scale."""
 
-
-def baseline_spec_text(spec_text: str, spec: GridSpec, cells_: list[TrialConfig]) -> str:
-    """A grid of the baseline trials (``aux: none``, each seed of ``tune.seeds``) of the cells' groups, with
-    the spec's own settings, in its experiment; its Tune state under the storage root's ``tune-baselines``."""
-    data = yaml.safe_load(spec_text)
-    data.pop("tune", None)
-    data["grid"] = [{"env": [c.env], "algo": [c.algo], "aux": ["none"], "seed": list(spec.tune.seeds), "her": [c.her]}
-                    for c in cells_]
-    data.setdefault("execution", {})["storage_path"] = str(spec.storage_root / "tune-baselines")
-    if spec.plugins:  # those --plugin gave as well as the spec's: the baseline trials need them as the studies do
-        data["plugins"] = list(spec.plugins)
-    return yaml.safe_dump(data, sort_keys=False)
-
-
-def run_missing_baselines(spec: GridSpec, spec_text: str, *, address: str | None, uri: str) -> list[TrialConfig]:
-    """Runs the baselines ``auc`` needs where the experiment holds no finished one (once: a later
-    ``auxrl tune`` finds them), and returns the cells it ran them for. A baseline trial that fails stops
-    the tuning before any study starts, with what failed."""
-    if spec.tune.objective != "auc":
-        return []
-    groups: dict[tuple, TrialConfig] = {}
-    for cell in cells(spec):
-        if group_reference(baseline_runs(spec.name, cell, tracking_uri=uri))[0] is None:
-            groups.setdefault((cell.env, cell.algo, cell.her), cell)
-    if not groups:
-        return []
-    from orchestrator.driver import submit
-
-    text = baseline_spec_text(spec_text, spec, list(groups.values()))
-    baseline = parse_spec(text, "the tuner's baseline grid", check_envs=False)
-    labels = ", ".join(f"{c.env} {c.algo}{'+her' if c.her else ''}" for c in groups.values())
-    log.info("tune: objective auc needs a finished baseline of %s in experiment %s: running its aux: none trials "
-             "(seeds %s) first", labels, spec.name, list(spec.tune.seeds))
-    resume = (baseline.storage_root / baseline.name / "tuner.pkl").exists()
-    result = submit(baseline, text, address=address, tracking_uri=uri, resume=resume, progress=True)
-    if result.failed or result.interrupted:
-        raise UserError(f"auxrl tune: the baseline trials objective auc needs ({labels}) did not all finish "
-                        f"({result.failed} failed{', interrupted' if result.interrupted else ''}); see experiment "
-                        f"{spec.name}, or set tune.objective: final")
-    return list(groups.values())
+    def lines(self) -> list[str]:
+        """What ``auxrl tune`` prints of the study: the best beside its references, and how its trials ran."""
+        out = [f"{self.study}: objective {self.objective} ({self.objective_note})",
+               f"  {'best':<9} {self.best_objective:.4f}    {_params(self.best)}"
+               + (f" (trial {self.ranking.best.number}, of {len(self.ranking.full)} full-length trials)"
+                  if self.ranking else "")]
+        out += [r.line(name) for name, r in (("default", self.default), ("baseline", self.baseline)) if r]
+        if self.ranking:
+            r = self.ranking
+            out.append(f"  trials: {self.trials} finished, {len(r.full)} ran the full length, {len(r.stopped)} "
+                       "stopped early by ASHA (scored on the part they ran: ranked apart, grey in MLflow)")
+            if r.note:
+                out.append(f"  note: {r.note}")
+        return out
 
 
 def cells(spec: GridSpec) -> list[TrialConfig]:
@@ -216,14 +209,14 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         check_resume(storage, study_name(spec, cell), tspec, resume=resume, where=optuna_storage_url)
     log.info("tune: %s", search_estimate(spec))
     init_ray(address, plugins=spec.plugins)
-    run_missing_baselines(spec, spec_text, address=address, uri=uri)
+    run_missing_references(spec, spec_text, cells(spec), address=address, uri=uri)
     results = []
     for cell in cells(spec):
         name = study_name(spec, cell)
-        ref, why = group_reference(baseline_runs(spec.name, cell, tracking_uri=uri))
+        ref, why = group_reference(baseline_of(spec, cell, uri))
         objective, note = tspec.objective, ""
         if objective == "auc":
-            if ref is None:  # run_missing_baselines ran it, so only a degenerate one is left
+            if ref is None:  # run_missing_references ran it, so only a degenerate one is left
                 objective, note = "final", f"auc could not be normalised ({why}): the last {tspec.last_k} evaluations"
                 log.warning("tune: study %s: objective final, not auc: %s", name, note)
             else:
@@ -253,14 +246,64 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         tuner.fit()
         study = _load_study(storage, name)
         study.set_user_attr(SPACE_ATTR, space_text(tspec))  # what a --resume must search again
-        best = study.best_trial
-        recorder.close(study, normalised=objective == "auc", wait=spec.tracking.outage_wait,
-                       tags={"objective_used": objective, "objective_note": note})
+        ranking = rank(study, cell)
+        scale = TuneSpec.model_validate({**tspec.model_dump(mode="json"), "objective": objective})
+        baseline, default = references(spec, cell, functools.partial(objective_of, spec=scale, ref=ref), uri=uri)
+        recorder.close(study, best=ranking.best, normalised=objective == "auc", wait=spec.tracking.outage_wait,
+                       tags={"objective_used": objective, "objective_note": note,
+                             "stopped_early": str(len(ranking.stopped))},
+                       metrics={"reference/baseline_objective": baseline.objective,
+                                "reference/default_objective": default.objective})
+        best = ranking.best
         results.append(StudyResult(study=name, cell=cell, best=dict(best.params), best_objective=float(best.value),
                                    trials=len(_completed_trials(storage, name)),
                                    parent_run_id=recorder.parent_run_id, optuna_study=study,
-                                   objective=objective, objective_note=note))
+                                   objective=objective, objective_note=note, ranking=ranking, baseline=baseline,
+                                   default=default))
     return results
+
+
+def rounds(cell: TrialConfig) -> int:
+    """The evaluation rounds of a study trial that runs the full length (step 0, every eval_every, the end):
+    the reports Optuna holds of it (``run_tuning_trial``)."""
+    return 1 + len([*range(cell.eval_every, cell.steps, cell.eval_every), cell.steps])
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """A study's trials split by how far they ran: the best is the best of those that ran the full length."""
+
+    best: Any  # the optuna FrozenTrial ranked best
+    full: list
+    stopped: list
+    """Trials ASHA stopped early, scored on the part they ran (``ran_full_length``: no)."""
+    note: str = ""
+    """Where a stopped trial scored above the best, or no trial ran the full length: said with the best."""
+
+
+def ran_full_length(trial, cell: TrialConfig) -> bool:
+    """Whether an Optuna trial of the study ran every evaluation round. Optuna holds a report of each round but
+    the last as an intermediate value (measured: Tune hands the result ASHA stops a trial on, at a rung or at
+    max_t, to the searcher as its completion only), so a full-length trial has ``rounds - 1`` of them and one
+    stopped at the last rung before the end ``rounds - 2``."""
+    return len(trial.intermediate_values) >= rounds(cell) - 1
+
+
+def rank(study, cell: TrialConfig) -> Ranking:
+    import optuna
+
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and t.value is not None]
+    full = [t for t in done if ran_full_length(t, cell)]
+    stopped = [t for t in done if t not in full]
+    top = max(done, key=lambda t: t.value)
+    if not full:
+        return Ranking(top, full, stopped, f"no trial ran the full {cell.steps:,} steps: the best is trial "
+                                           f"{top.number}'s, scored on the part ASHA let it run")
+    best = max(full, key=lambda t: t.value)
+    note = "" if top in full else (f"trial {top.number} scored {top.value:.4f} on the part ASHA let it run "
+                                   f"({len(top.intermediate_values) + 1} of {rounds(cell)} evaluations): not "
+                                   "ranked against the full-length ones")
+    return Ranking(best, full, stopped, note)
 
 
 SPACE_ATTR = "auxrl.space"
@@ -336,6 +379,9 @@ def snippet(results: list[StudyResult]) -> str:
     for r in results:
         lines.append(f"#   {r.study}: {r.best} -> objective {r.objective} {r.best_objective:.4f} over {r.trials} "
                      f"trials ({r.objective_note})")
+        for name, ref in (("default widths", r.default), ("baseline", r.baseline)):
+            if ref is not None and ref.objective is not None:
+                lines.append(f"#     {name}: {ref.objective:.4f} ({ref.what}, seeds {list(ref.seeds)})")
     per_env: dict[str, StudyResult] = {}
     for r in results:
         if r.cell.env not in per_env or r.best_objective > per_env[r.cell.env].best_objective:

@@ -36,18 +36,28 @@ def _no_ray_left_behind():
 GOOD_SPACE = "{layers: [1, 2], units: [4, 8], lr: {low: 1.0e-4, high: 1.0e-3, log: true}}"
 
 
-def test_study_runs_resumes_and_records(tmp_path, monkeypatch):
+def test_study_runs_resumes_and_records(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     spec = tmp_path / "spec.yaml"
     spec.write_text(SPEC.format(space=GOOD_SPACE, storage=tmp_path / "ray"))
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     assert cli.main(["tune", str(spec), "--tracking-uri", uri]) == 0
+    out = capsys.readouterr().out
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name("tt")
-    baselines = client.search_runs([exp.experiment_id], "tags.`auxrl.kind` = 'trial' and tags.aux = 'none'")
+    refs = client.get_experiment_by_name("tt.tune-references")  # not the spec's experiment: tuning_references
+    baselines = client.search_runs([refs.experiment_id], "tags.`auxrl.kind` = 'trial' and tags.aux = 'none'")
     # objective auc needs the cell's baseline: the experiment had none, so tune ran it first, once per seed
     assert sorted(int(r.data.tags["seed"]) for r in baselines) == [0, 1]
     assert {r.info.status for r in baselines} == {"FINISHED"}
+    # ... and the cell at OFENet's default widths, the other reference the best is read against
+    defaults = client.search_runs([refs.experiment_id], "tags.`auxrl.kind` = 'trial' and tags.aux = 'fsp'")
+    assert sorted(int(r.data.tags["seed"]) for r in defaults) == [0, 1]
+    assert {r.data.params["ofenet.units"] for r in defaults} == {"10"}  # Table 1's Pendulum width: the default
+    # Printed beside the best, on the study's scale, with how its trials ran (ASHA-stopped ones ranked apart).
+    assert "  best      " in out and "  default   " in out and "OFENet default widths 2x10" in out
+    assert "  baseline  " in out and "no OFENet (seeds 0, 1)" in out
+    assert "stopped early by ASHA (scored on the part they ran: ranked apart, grey in MLflow)" in out
     journal = tmp_path / "ray" / "optuna" / "tt.journal"
     storage = optuna.storages.JournalStorage(JournalFileBackend(str(journal)))
     study = optuna.load_study(study_name="tt.Pendulum-v1.td3.fsp", storage=storage)
@@ -62,8 +72,9 @@ def test_study_runs_resumes_and_records(tmp_path, monkeypatch):
     study = optuna.load_study(study_name="tt.Pendulum-v1.td3.fsp", storage=storage)
     assert len(study.trials) == 6  # resume added trials to the same study
 
+    references = client.search_runs([refs.experiment_id], "tags.`auxrl.kind` = 'trial'")
+    assert sorted(r.data.tags["aux"] for r in references) == ["fsp", "fsp", "none", "none"]  # found: not run again
     runs = client.search_runs([exp.experiment_id])
-    assert len([r for r in runs if r.data.tags.get("aux") == "none"]) == 2  # the resume found them: not run again
     parents = [r for r in runs if r.data.tags.get("auxrl.kind") == "study"]
     trials = [r for r in runs if r.data.tags.get("auxrl.kind") == "tuning-trial"]
     assert len(parents) == 1 and len(trials) == 6
@@ -78,6 +89,14 @@ def test_study_runs_resumes_and_records(tmp_path, monkeypatch):
         str(used == "auc").lower()
     artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
     assert "optimization_history.png" in artifacts and "spec.yaml" in artifacts
+    assert {"reference/baseline_objective", "reference/default_objective"} <= set(parent.data.metrics)
+    # The best is a trial that ran the full length; the stopped ones are tagged and grey.
+    best = next(r for r in trials if r.data.tags["trial"] == parent.data.tags["best_trial"])
+    assert "stopped_by" not in best.data.tags
+    for run in trials:
+        assert ("stopped_by" in run.data.tags) == (run.data.tags.get("mlflow.runColor") == "#bbbbbb")
+    # The tuning experiment's views show the study's trials (tracking.views.StudyView).
+    assert "mlflow.sharedViewState.auxrl-study-tt.Pendulum-v1.td3.fsp" in client.get_experiment(exp.experiment_id).tags
 
 
 @pytest.mark.parametrize(("space", "message"), [
@@ -211,3 +230,26 @@ def test_auc_is_normalised_by_a_baseline_the_experiment_already_holds_and_none_i
     assert "R0 -1500, Rmax -500" in (tmp_path / "tt.best.yaml").read_text()
     runs = client.search_runs([exp_id], "tags.aux = 'none'")
     assert len(runs) == 2  # the experiment's own baseline: nothing run
+
+
+def test_a_trial_asha_stopped_is_never_ranked_best_against_full_length_ones_without_saying_so():
+    """``rank``: the best is the best trial that ran every evaluation; a stopped one that scored higher on its part
+    is named in the note. Optuna trials made by hand, as Tune leaves them (the last round is not an intermediate
+    value: orchestrator.tuning.ran_full_length)."""
+    from optuna.distributions import CategoricalDistribution
+    from optuna.trial import create_trial
+
+    from orchestrator.rules.spec import parse_spec
+    from orchestrator.tuning import cells, rank
+
+    cell = cells(parse_spec(SPEC.format(space="{units: [4, 8]}", storage="/tmp/unused"), check_envs=False))[0]
+    study = optuna.create_study(direction="maximize")
+    units = {"units": CategoricalDistribution([4, 8])}
+    study.add_trial(create_trial(value=0.5, params={"units": 4}, distributions=units,
+                                 intermediate_values={1: 0.1, 2: 0.3}))  # 3 rounds: step 0, 150, 300
+    study.add_trial(create_trial(value=0.9, params={"units": 8}, distributions=units, intermediate_values={1: 0.9}))
+    ranking = rank(study, cell)
+    assert ranking.best.number == 0 and [t.number for t in ranking.stopped] == [1]
+    assert ranking.note == ("trial 1 scored 0.9000 on the part ASHA let it run (2 of 3 evaluations): not ranked "
+                            "against the full-length ones")
+    assert study.best_trial.number == 1  # what Optuna alone would have called best

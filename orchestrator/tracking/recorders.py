@@ -34,6 +34,7 @@ from orchestrator.tracking.store import (
     trial_tags,
 )
 from orchestrator.tracking.uri import resolve_tracking_uri
+from orchestrator.tracking.views import StudyView, write_study_views
 from workers.config import TrialConfig
 from workers.records import (
     EVAL_PREFIX,
@@ -42,6 +43,7 @@ from workers.records import (
     MAX_TAG_VALUE,
     PARENT_TAG,
     RESUMED_WITH_TAG,
+    RUN_COLOR_TAG,
     STUDY_TAG,
     Divergence,
     Kind,
@@ -235,6 +237,7 @@ class StudyRecorder(OutboxRecorder):
             self.parent_run_id = self.client.create_run(self.experiment_id, run_name=f"study {self.study}",
                                                         tags=tags).info.run_id
             self.client.log_text(self.parent_run_id, spec_text, "spec.yaml")
+        write_study_views(self.client, self.experiment_id, [StudyView(self.study, self.cell.score_metric)])
         if writes := self._outbox.saved():
             self._outbox.deliver_saved(writes, wait)
         return self.parent_run_id
@@ -298,31 +301,36 @@ class StudyRecorder(OutboxRecorder):
         cfg = self.cell
         tags = {**trial_tags(cfg), **cfg.cell.tags(",".join(map(str, seeds))), KIND_TAG: Kind.TUNING_TRIAL,
                 "study": self.study, "trial": str(number), PARENT_TAG: self.parent_run_id}
+        tags.pop(RUN_COLOR_TAG)  # a colour per trial (MLflow's), not the task's: one study's trials are one task
         run_id = self.client.create_run(self.experiment_id, run_name=f"{self.study}/trial{number}",
                                         tags=tags).info.run_id
         log_params(self.client, run_id, flatten({**cfg.resolved(), "tune_params": dict(params)}).items())
         self._runs[key] = run_id
 
-    def close(self, study, *, normalised: bool, wait: float = 300.0, tags: dict[str, str] | None = None) -> bool:
+    def close(self, study, *, normalised: bool, wait: float = 300.0, tags: dict[str, str] | None = None,
+              best=None, metrics: dict[str, float | None] | None = None) -> bool:
         """Best parameters as params of the study's parent (its figures are drawn by dashboards/).
 
         First delivers what is queued (waiting up to ``wait`` s for a server that does not
         answer); if that fails, saves it to ``spill_path`` and leaves the parent for the next
-        ``--resume``. Returns whether everything was recorded.
+        ``--resume``. Returns whether everything was recorded. ``best``: the trial ranked best (default: Optuna's
+        best, stopped trials included); ``metrics``: the study's references (None: none to show, not logged).
         """
         if not self.flush(wait):
             count = self.spill()
             log.error("tracking server %s did not take %d writes of study %s; saved in %s for `auxrl tune "
                       "--resume`", self.tracking_uri, count, self.study, self.spill_path)
             return False
-        best = study.best_trial
+        best = best or study.best_trial
         client, run_id = self.client, self.parent_run_id
         # MLflow params are immutable: the first best stays as params; tags always hold the current best.
         logged = client.get_run(run_id).data.params
         params = [Param(f"best.{k}", str(v)) for k, v in best.params.items() if f"best.{k}" not in logged]
         client.log_batch(run_id, params=params,
                          metrics=[Metric("best_objective", float(best.value), int(time.time() * 1000),
-                                         len(study.trials))],
+                                         len(study.trials)),
+                                  *(Metric(k, float(v), int(time.time() * 1000), len(study.trials))
+                                    for k, v in (metrics or {}).items() if v is not None)],
                          tags=[RunTag("objective_normalised", str(normalised).lower()),
                                *(RunTag(k, v[:MAX_TAG_VALUE]) for k, v in (tags or {}).items()),
                                RunTag("best_trial", str(best.number)),

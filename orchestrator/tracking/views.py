@@ -93,7 +93,12 @@ SCORES_SECTION = "per seed: SE80 0 = met at step 0, before training"
 MEANS_SECTION = "task means; band: the seeds' min to max"
 
 
-def _page(view: TaskView, *, sections: list[dict], charts: list[dict], group: bool) -> dict:
+def _task_columns(view: TaskView) -> list[str]:
+    return ["tags.`aux`", "tags.`seed`", "metrics.`norm_max_return`", "metrics.`se80`", f"metrics.`{view.metric}`",
+            f"tags.`{SE80_NOTE_TAG}`"]
+
+
+def _page(search_filter: str, columns: list[str], *, sections: list[dict], charts: list[dict], group: bool) -> dict:
     """The runs page's state (the fields of MLflow 3.18's ExperimentPageUIState and search facets that a shared
     view carries). Ungrouped, the runs are ordered by name: MLflow nests child runs under their parent (the
     grid's run, collapsed, which hides them from the charts) only when they are ordered by start time."""
@@ -102,7 +107,7 @@ def _page(view: TaskView, *, sections: list[dict], charts: list[dict], group: bo
                                                                                   display=False)]
     order = ("attributes.start_time", False) if group else ("tags.`mlflow.runName`", True)
     return {
-        "searchFilter": view.search_filter, "orderByKey": order[0], "orderByAsc": order[1],
+        "searchFilter": search_filter, "orderByKey": order[0], "orderByAsc": order[1],
         "startTime": "ALL", "lifecycleFilter": "Active", "modelVersionFilter": "All Runs", "datasetsFilter": [],
         "groupBy": {"aggregateFunction": "average", "groupByKeys": [{"mode": "tag", "groupByData": "aux"}]}
         if group else None,
@@ -110,8 +115,7 @@ def _page(view: TaskView, *, sections: list[dict], charts: list[dict], group: bo
         "hideEmptyCharts": True, "isAccordionReordered": True, "viewMaximized": False, "runListHidden": False,
         "compareRunSections": sections, "compareRunCharts": charts,
         "globalLineChartConfig": {"xAxisKey": "step", "lineSmoothness": 0, "selectedXAxisMetricKey": ""},
-        "selectedColumns": ["tags.`aux`", "tags.`seed`", "metrics.`norm_max_return`", "metrics.`se80`",
-                            f"metrics.`{view.metric}`", f"tags.`{SE80_NOTE_TAG}`"],
+        "selectedColumns": columns,
     }
 
 
@@ -127,7 +131,7 @@ def view_state(view: TaskView) -> dict:
     charts = [_chart("auxrl-score", "LINE", view.metric, "auxrl-tasks"), scatter,
               _chart("auxrl-norm", "BAR", "norm_max_return", "auxrl-scores"),
               _chart("auxrl-se80", "BAR", "se80", "auxrl-scores")]
-    return _page(view, sections=sections, charts=charts, group=False)
+    return _page(view.search_filter, _task_columns(view), sections=sections, charts=charts, group=False)
 
 
 def means_state(view: TaskView) -> dict:
@@ -138,7 +142,7 @@ def means_state(view: TaskView) -> dict:
     charts = [_chart("auxrl-score-mean", "LINE", view.metric, "auxrl-means"),
               _chart("auxrl-norm-mean", "BAR", "norm_max_return", "auxrl-means"),
               _chart("auxrl-se80-mean", "BAR", "se80", "auxrl-means")]
-    return _page(view, sections=sections, charts=charts, group=True)
+    return _page(view.search_filter, _task_columns(view), sections=sections, charts=charts, group=True)
 
 
 def saved_views(view: TaskView) -> list[tuple[str, str, dict]]:
@@ -146,6 +150,45 @@ def saved_views(view: TaskView) -> list[tuple[str, str, dict]]:
     and its task means (in the runs page's Views menu)."""
     return [(view.view_id, view.view_name, view_state(view)),
             (view.view_id + "-means", f"auxrl: task means, {view.label}", means_state(view))]
+
+
+@dataclass(frozen=True)
+class StudyView:
+    """An Optuna study's trials (``auxrl tune``): each trial's run, its objective per env step and its seed-mean
+    curve, the ASHA-stopped ones grey (their run colour, orchestrator.tuning)."""
+
+    study: str
+    metric: str = SCORES["return"]
+
+    @property
+    def label(self) -> str:
+        return f"study {self.study}"
+
+    @property
+    def view_id(self) -> str:
+        return "auxrl-study-" + re.sub(r"[^A-Za-z0-9._-]+", "_", self.study.replace("+", "-"))
+
+    @property
+    def view_name(self) -> str:
+        return f"auxrl: {self.label}"
+
+    def state(self) -> dict:
+        search = f"tags.study = '{self.study}' and tags.`{KIND_TAG}` = '{Kind.TUNING_TRIAL}'"
+        sections = [_section("auxrl-study", "study trials; ASHA-stopped ones grey", display=True, columns=2,
+                             cardHeight=420)]
+        charts = [_chart("auxrl-objective", "LINE", "objective", "auxrl-study"),
+                  _chart("auxrl-study-curve", "LINE", f"{self.metric}_seed_mean", "auxrl-study"),
+                  _chart("auxrl-objective-bar", "BAR", "objective", "auxrl-study")]
+        columns = ["tags.`trial`", "params.`tune_params.layers`", "params.`tune_params.units`",
+                   "params.`tune_params.lr`", "metrics.`objective`", "tags.`stopped_by`"]
+        return _page(search, columns, sections=sections, charts=charts, group=False)
+
+
+def write_study_views(client: MlflowClient, experiment_id: str, views: Iterable[StudyView]) -> list[StudyView]:
+    """Write (or refresh) one saved view per study into the experiment."""
+    ordered = sorted(set(views), key=lambda v: v.study)
+    _write_views(client, experiment_id, [(v.view_id, v.view_name, v.state()) for v in ordered])
+    return ordered
 
 
 ML_WORKFLOW = "workflowType=machine_learning"
@@ -172,7 +215,7 @@ def compare_url(base: str, experiment_id: str, run_ids: Sequence[str]) -> str:
     return f"{base.rstrip('/')}/#/compare-runs?runs={runs}&experiments={experiments}&{ML_WORKFLOW}"
 
 
-def view_url(runs_url: str, view: TaskView) -> str:
+def view_url(runs_url: str, view: TaskView | StudyView) -> str:
     """The task view's link: the runs page (``runs_url``, already in the ML workflow) in chart mode."""
     return f"{runs_url}&compareRunsMode=CHART&{VIEW_PARAM}={view.view_id}"
 
@@ -181,8 +224,14 @@ def write_task_views(client: MlflowClient, experiment_id: str, views: Iterable[T
     """Write (or refresh) one saved view per group into the experiment; an unchanged view is not rewritten
     (its creation time stays). Returns the views, ordered as the report orders its groups."""
     ordered = sorted(set(views), key=lambda v: v.group)
+    _write_views(client, experiment_id, [saved for view in ordered for saved in saved_views(view)])
+    return ordered
+
+
+def _write_views(client: MlflowClient, experiment_id: str, saved: list[tuple[str, str, dict]]) -> None:
+    """Each (id, name, state) as the experiment's saved view; an unchanged one is not rewritten."""
     held = client.get_experiment(experiment_id).tags
-    for view_id, name, page in (saved for view in ordered for saved in saved_views(view)):
+    for view_id, name, page in saved:
         key, state = VIEW_TAG_PREFIX + view_id, json.dumps(page, separators=(",", ":"))
         try:
             old = json.loads(held[key]) if key in held else None
@@ -195,7 +244,6 @@ def write_task_views(client: MlflowClient, experiment_id: str, views: Iterable[T
         envelope = {"name": name, "createdAt": created, "updatedAt": int(time.time() * 1000),
                     "state": state}
         _set_view(client, experiment_id, key, json.dumps(envelope, separators=(",", ":")))
-    return ordered
 
 
 def _set_view(client: MlflowClient, experiment_id: str, key: str, value: str) -> None:
