@@ -19,11 +19,10 @@ def cmd_submit(args: argparse.Namespace) -> int:
         raise UsageError("--shards N prints the parts of a --dry-run; to run one part: --shard K/N")
     if args.shards is not None and shard is not None:
         raise UsageError("--shard and --shards: give one (--shard K/N for a part, --shards N for every part)")
-    if args.reuse_baseline_from is not None and (shard is not None or args.shards is not None):
-        raise UsageError("--reuse-baseline-from takes a whole grid's baseline runs when it starts, not a shard's")
-    if args.reuse_baseline_from is not None and args.resume:
-        raise UsageError("--reuse-baseline-from applies when a grid starts; --resume finishes it with the runs it "
-                         "took then")
+    if args.reuse_baseline_from is not None:
+        from orchestrator.tracking.reuse import check_reuse
+
+        check_reuse(shard=shard is not None or args.shards is not None, resume=args.resume)
 
     if args.resume:  # a plugin the grid started with, missing now: said by name before the spec is read
         from orchestrator.grid_state import check_resumed_plugins

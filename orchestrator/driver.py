@@ -42,7 +42,7 @@ from orchestrator.rules.spec import GridSpec
 from orchestrator.rules.trial_messages import GRID_PARAM, TrialAssignment
 from orchestrator.tracking.counting import finished_in_store, partitions_in_store
 from orchestrator.tracking.grid import GridRecorder
-from orchestrator.tracking.reuse import plan_reuse
+from orchestrator.tracking.reuse import check_reuse, plan_reuse
 from orchestrator.tracking.store import check_store
 from orchestrator.tracking.uri import is_server, limit_http_retries, resolve_tracking_uri
 from orchestrator.tracking.views import runs_url, view_url
@@ -166,11 +166,8 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
     if not resume and exists:
         raise SubmitError(f"{what} already exists at {experiment_path}: finish it with "
                           f"--resume, or rename the grid (name:) / remove that directory")
-    if reuse_from and (shard or resume):
-        raise SubmitError("--reuse-baseline-from: " + ("a grid's baseline runs are taken when the whole grid starts, "
-                                                        "not into one of its shards" if shard else
-                                                        "taken when a grid starts; --resume finishes it with the runs "
-                                                        "it took then"))
+    if reuse_from:
+        check_reuse(shard=shard is not None, resume=resume)
     previous = check_resumable(experiment_path, spec) if resume else None
     if previous is not None:
         digest = previous.digest  # the grid keeps the identity it was started with (its MLflow parent run's tag)
@@ -197,11 +194,6 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
         check_local_resources(spec, requests)
     limit_http_retries()
     check_store(uri)
-    reuse = plan_reuse(reuse_from, list(trials.values()), tracking_uri=uri) if reuse_from else None
-    for line in reuse.lines() if reuse else ():
-        log.info("%s", line)
-    taken = set(reuse.taken if reuse else previous.reused if previous is not None else ())
-    to_run = {key: cfg for key, cfg in trials.items() if key not in taken}  # Tune's trials: the taken are runs only
     finished_before = 0
     if shard and not resume:  # a shard run again (elsewhere, or afresh) adds no second result: tracking.counting
         split = fingerprint(everything, shard.count)
@@ -219,6 +211,11 @@ def _submit(spec: GridSpec, spec_text: str, *, address: str | None, tracking_uri
                                 experiment_path=experiment_path, already_finished=True, tracking_uri=uri,
                                 finished_before=finished_before)
         trials = {key: cfg for key, cfg in trials.items() if key not in done}
+    reuse = plan_reuse(reuse_from, list(trials.values()), tracking_uri=uri) if reuse_from else None
+    for line in reuse.lines() if reuse else ():
+        log.info("%s", line)
+    taken = set(reuse.taken if reuse else previous.reused if previous is not None else ())
+    to_run = {key: cfg for key, cfg in trials.items() if key not in taken}  # Tune's trials: the taken are runs only
     os.makedirs(storage, exist_ok=True)
     held.enter_context(one_driver(storage, run_name))  # checked here, last: nothing is written before it
     init_ray(address, plugins=spec.plugins, **(ray_init_kwargs or {}))

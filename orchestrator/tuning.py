@@ -44,7 +44,7 @@ from orchestrator.rules.errors import UserError, first_line, writable_dir_proble
 from orchestrator.rules.scoring import group_reference
 from orchestrator.rules.spec import GridSpec
 from orchestrator.rules.trial_messages import OBJECTIVE, TIME_ATTR, StudyReport
-from orchestrator.rules.tune_spec import Range, TuneSpec
+from orchestrator.rules.tune_spec import TUNABLE, Range, TuneSpec
 from orchestrator.tracking.recorders import StudyRecorder
 from orchestrator.tracking.store import check_store
 from orchestrator.tracking.uri import limit_http_retries, resolve_tracking_uri
@@ -83,7 +83,7 @@ def run_tuning_trial(config: dict[str, Any]) -> None:
     base = dict(config["base"])
     tspec = TuneSpec.model_validate(config["tune"])
     ref = Reference(**config["ref"]) if config.get("ref") else None
-    ofenet = {**base.get("ofenet", {}), **{k: config[k] for k in ("layers", "units", "lr") if k in config}}
+    ofenet = {**base.get("ofenet", {}), **{k: config[k] for k in TUNABLE if k in config}}
     trials = [Trial(TrialConfig.model_validate({**base, "seed": seed, "ofenet": ofenet})) for seed in tspec.seeds]
     cfg = trials[0].cfg
     try:
@@ -117,7 +117,7 @@ class TuningCallback(tune.Callback):
         self.recorder.flush()  # retries buffered writes once due (returns at once during an outage)
 
     def on_trial_start(self, iteration: int, trials: list, trial, **info: Any) -> None:
-        params = {k: trial.config[k] for k in ("layers", "units", "lr") if k in trial.config}
+        params = {k: trial.config[k] for k in TUNABLE if k in trial.config}
         key = self.recorder.start_trial(self.next_number, params, self.seeds)
         self._runs[trial.trial_id] = (key, set())
         self.next_number += 1
@@ -128,11 +128,7 @@ class TuningCallback(tune.Callback):
 
     def on_trial_complete(self, iteration: int, trials: list, trial, **info: Any) -> None:
         key, _ = self._runs[trial.trial_id]
-        last = trial.last_result.get(TIME_ATTR, 0)
-        if last < self.recorder.cell.steps:
-            self.recorder.tag(key, "stopped_by", f"ASHA at env step {last}")
-            self.recorder.tag(key, RUN_COLOR_TAG, STOPPED_COLOR)  # grey in MLflow's charts: not a full-length trial
-        self.recorder.finish(key, Status.FINISHED)
+        self.recorder.finish(key, Status.FINISHED)  # stopped early or not: said once the study ends (``rank``)
 
     def on_trial_error(self, iteration: int, trials: list, trial, **info: Any) -> None:
         key, _ = self._runs[trial.trial_id]
@@ -246,7 +242,11 @@ def tune_spec(spec: GridSpec, spec_text: str, *, address: str | None = None, tra
         tuner.fit()
         study = _load_study(storage, name)
         study.set_user_attr(SPACE_ATTR, space_text(tspec))  # what a --resume must search again
-        ranking = rank(study, cell)
+        ranking = rank(study, cell, name)
+        for t in ranking.stopped:  # the one rule (ran_full_length) says which, and MLflow shows them grey
+            recorder.tag(f"trial{t.number}", "stopped_by",
+                         f"ASHA after {len(t.intermediate_values) + 1} of {rounds(cell)} evaluations")
+            recorder.tag(f"trial{t.number}", RUN_COLOR_TAG, STOPPED_COLOR)
         scale = TuneSpec.model_validate({**tspec.model_dump(mode="json"), "objective": objective})
         baseline, default = references(spec, cell, functools.partial(objective_of, spec=scale, ref=ref), uri=uri)
         recorder.close(study, best=ranking.best, normalised=objective == "auc", wait=spec.tracking.outage_wait,
@@ -289,10 +289,13 @@ def ran_full_length(trial, cell: TrialConfig) -> bool:
     return len(trial.intermediate_values) >= rounds(cell) - 1
 
 
-def rank(study, cell: TrialConfig) -> Ranking:
+def rank(study, cell: TrialConfig, name: str = "") -> Ranking:
     import optuna
 
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and t.value is not None]
+    if not done:
+        raise UserError(f"study {name or study.study_name}: no trial completed ({len(study.trials)} failed or "
+                        "pruned): see the tuning trials' runs in MLflow and Tune's trial logs")
     full = [t for t in done if ran_full_length(t, cell)]
     stopped = [t for t in done if t not in full]
     top = max(done, key=lambda t: t.value)
@@ -336,8 +339,14 @@ def search_estimate(spec: GridSpec) -> str:
 
     tspec, studies = spec.tune, cells(spec)
     seconds = sum(tspec.n_trials * len(tspec.seeds) * c.steps / steps_per_sec(c)[0] for c in studies)
+    # The references (orchestrator.tuning_references), where missing: the default widths and the baseline per cell
+    # (a baseline is shared by its group's cells: at most one per cell), each seed at full length.
+    references = sum(len(tspec.seeds) * c.steps * (1 / steps_per_sec(c)[0] + 1 / steps_per_sec(
+        c.model_copy(update={"aux": "none"}))[0]) for c in studies)
     return (f"{len(studies)} studies x {tspec.n_trials} trials x {len(tspec.seeds)} seeds: at most about "
-            f"{seconds / 3600:,.1f} CPU-hours ({rates_note()}; ASHA stops weak trials early, evaluation not priced)")
+            f"{seconds / 3600:,.2f} CPU-hours, and up to {references / 3600:,.2f} for the references the best is read "
+            f"against where the store lacks them ({rates_note()}; ASHA stops weak trials early, evaluation not "
+            "priced)")
 
 
 def _optuna_storage(url: str):

@@ -2,12 +2,14 @@
 each as the seed mean of its runs on the study's own objective and scale, run or reused.
 
 Both are ordinary trial runs (the cell's baseline trials, and the cell's trials with the spec's own OFENet settings,
-once per seed of ``tune.seeds``). Where the spec's experiment (a grid the user ran of it) or the tuner's own
-references experiment (``<spec name>.tune-references``) holds finished, counted runs of them (the baseline: of its
-group; the default widths: whose resolved config is the trial's, the rule of ``--reuse-baseline-from``,
-tracking.reuse.difference), they are used as they are; otherwise ``auxrl tune`` runs the missing ones first, as one
-grid in the references experiment, before any study starts. Not in the spec's own experiment: a grid of another spec
-digest there would be its newest grid, and the user's grid's runs would no longer count (tracking.counting).
+once per seed of ``tune.seeds``). Where the spec's experiment (a grid the user ran of it) or one of the tuner's own
+references experiments (``<spec name>.tune-references.<digest>``) holds finished, counted runs of them (the
+baseline: of its group; the default widths: whose resolved config is the trial's, the rule of
+``--reuse-baseline-from``, tracking.reuse.difference), they are used as they are; otherwise ``auxrl tune`` runs the
+missing ones first, as one grid, before any study starts. That grid has an experiment of its own, named by the
+digest of what it runs: in an experiment that holds another grid, the newer grid's spec digest is the one that
+counts (tracking.counting), so a grid of references beside the user's grid, or beside an earlier set of references
+(another cell tuned later), would make those runs stop counting.
 Their objective is computed by the very function a study trial's is (``objective_of``), so the three numbers are
 on one scale: with ``auc``, 1.0 is the baseline's best throughout.
 """
@@ -32,20 +34,22 @@ from workers.records import COUNTED_TAG, KIND_TAG, CellKey, Kind, Status, tag_fi
 log = logging.getLogger("auxrl")
 
 
-def references_experiment(spec: GridSpec) -> str:
-    """The experiment (and grid name) the tuner's reference runs are recorded in."""
-    return f"{spec.name}.tune-references"
+def references_prefix(spec: GridSpec) -> str:
+    """The tuner's reference experiments are named this, then the digest of what each ran."""
+    return f"{spec.name}.tune-references."
 
 
-def experiments(spec: GridSpec) -> tuple[str, str]:
-    """Where references are looked for, in this order: the spec's experiment, then the tuner's own."""
-    return spec.name, references_experiment(spec)
+def experiments(spec: GridSpec, uri: str) -> list[str]:
+    """Where references are looked for, in this order: the spec's experiment, then the tuner's own (newest first)."""
+    prefix = references_prefix(spec)
+    found = client_for(uri).search_experiments(filter_string=f"name LIKE '{prefix}%'", order_by=["creation_time DESC"])
+    return [spec.name, *(e.name for e in found if e.name.startswith(prefix))]
 
 
 def baseline_of(spec: GridSpec, cell: TrialConfig, uri: str) -> list:
     """The baseline runs (scoring.RunData) of ``cell``'s group that the study is normalised by and read against:
     the first of ``experiments`` that holds a finished one."""
-    for experiment in experiments(spec):
+    for experiment in experiments(spec, uri):
         runs = baseline_runs(experiment, cell, tracking_uri=uri)
         if any(r.scorable for r in runs):
             return runs
@@ -59,7 +63,8 @@ class ReferenceScore:
     objective: float | None
     seeds: tuple[int, ...]
     what: str
-    """``no OFENet`` / ``OFENet 2x10, lr 0.001`` (the default widths)."""
+    """``no OFENet`` / ``OFENet default widths 2x10, lr 0.0003`` (the spec's own OFENet settings: Table 1's widths
+    where it sets none)."""
 
     def line(self, name: str) -> str:
         if self.objective is None:
@@ -83,10 +88,10 @@ def default_runs(client, experiment_id: str, cell: TrialConfig, seeds) -> dict[i
     return out
 
 
-def defaults_of(client, spec: GridSpec, cell: TrialConfig) -> dict[int, object]:
+def defaults_of(client, spec: GridSpec, cell: TrialConfig, uri: str) -> dict[int, object]:
     """Seed -> ``cell``'s run at the default widths, from the first of ``experiments`` that has one of that seed."""
     found: dict[int, object] = {}
-    for name in reversed(experiments(spec)):  # the spec's own experiment's runs win
+    for name in reversed(experiments(spec, uri)):  # the earlier in the list win
         if (experiment := client.get_experiment_by_name(name)) is not None:
             found |= default_runs(client, experiment.experiment_id, cell, spec.tune.seeds)
     return found
@@ -95,23 +100,24 @@ def defaults_of(client, spec: GridSpec, cell: TrialConfig) -> dict[int, object]:
 def missing_defaults(spec: GridSpec, cells: list[TrialConfig], uri: str) -> list[TrialConfig]:
     """The cells whose default-widths runs lack some seed of ``tune.seeds``."""
     client = client_for(uri)
-    return [c for c in cells if len(defaults_of(client, spec, c)) < len(spec.tune.seeds)]
+    return [c for c in cells if len(defaults_of(client, spec, c, uri)) < len(spec.tune.seeds)]
 
 
 def references_spec_text(spec_text: str, spec: GridSpec, baselines: list[TrialConfig],
                          defaults: list[TrialConfig]) -> str:
     """One grid of the missing references in the spec's experiment, with the spec's own settings: the baseline
     trials (``aux: none``) of ``baselines``' groups and the trials of ``defaults``' cells, each seed of
-    ``tune.seeds``. Its Tune state goes under the storage root's ``tune-references/<its blocks' digest>``, so a
-    resume finds the same grid and another set of references another directory."""
+    ``tune.seeds``. It is named (its experiment too) by its blocks' digest, and its Tune state goes under the
+    storage root's ``tune-references/<digest>``: a resume finds the same grid, another set of references makes
+    another."""
     data = yaml.safe_load(spec_text)
     data.pop("tune", None)
-    data["name"] = references_experiment(spec)
     seeds = list(spec.tune.seeds)
     blocks = [{"env": [c.env], "algo": [c.algo], "aux": ["none"], "seed": seeds, "her": [c.her]} for c in baselines]
     blocks += [{"env": [c.env], "algo": [c.algo], "aux": [c.aux], "seed": seeds, "her": [c.her]} for c in defaults]
     data["grid"] = blocks
     digest = hashlib.sha256(yaml.safe_dump(blocks).encode()).hexdigest()[:10]
+    data["name"] = references_prefix(spec) + digest
     data.setdefault("execution", {})["storage_path"] = str(spec.storage_root / "tune-references" / digest)
     if spec.plugins:  # those --plugin gave as well as the spec's: the trials need them as the studies do
         data["plugins"] = list(spec.plugins)
@@ -164,7 +170,7 @@ def references(spec: GridSpec, cell: TrialConfig, objective, *, uri: str) -> tup
     baseline = ReferenceScore(None if base_mean is None else objective(base_mean),
                          tuple(sorted(r.seed for r in base)), "no OFENet")
     client = client_for(uri)
-    found = defaults_of(client, spec, cell)
+    found = defaults_of(client, spec, cell, uri)
     curves = []
     for run in found.values():
         history = sorted(client.get_metric_history(run.info.run_id, cell.score_metric), key=lambda m: m.step)

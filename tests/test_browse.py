@@ -255,7 +255,8 @@ if __name__ == "__main__":
     link = next(lk for lk in experiment_links(args.tracking_uri, base) if lk.name == args.grid)
     group = record.runs[0]
     seeds = [r.info.run_name for r in client.search_runs([experiment_id], "tags.`auxrl.kind` = 'trial' and "
-                                                    f"tags.env = '{group.env}' and tags.algo = '{group.algo}'")]
+                                                    f"tags.env = '{group.env}' and tags.algo = '{group.algo}' and "
+                                                    f"tags.her = '{str(group.her).lower()}'")]
     ui = start_ui(args.tracking_uri, port=port)
     try:
         with chromium() as driver:

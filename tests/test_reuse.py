@@ -76,9 +76,12 @@ def test_a_wider_ofenet_grid_takes_the_first_grids_baseline_runs_and_says_so(tmp
     # The trials run here were trained here: none of them is a copy.
     assert all("auxrl.reused_from" not in r.data.tags for k, r in wide.items() if k != taken.data.tags[
         "auxrl.trial_key"])
-    # The grid's scores are its own: the fsp trials scored against a baseline of the taken run and seed 1.
-    assert all(r.data.tags.get("auxrl.scored") == "true" or "norm_max_return" not in r.data.metrics
-               for r in wide.values())
+    # The grid's scores are its own: the taken run is scored as its grid's others are (all of the group or, where
+    # this short baseline is degenerate, none), and by metrics logged here, not copied.
+    assert len({r.data.tags.get("auxrl.scored") for r in wide.values()}) == 1
+    assert ("norm_max_return" in taken.data.metrics) == (wide["Pendulum-v1/td3/fsp/seed0/her0"].data.tags.get(
+        "auxrl.scored") == "true")
+    assert taken.data.tags.get("auxrl.commit") == source.data.tags.get("auxrl.commit")  # the code that trained it
 
     assert cli.main(["report", "wide", "--tracking-uri", uri, "--out", str(tmp_path / "report")]) == 0
     out = capsys.readouterr().out

@@ -45,7 +45,7 @@ def test_study_runs_resumes_and_records(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name("tt")
-    refs = client.get_experiment_by_name("tt.tune-references")  # not the spec's experiment: tuning_references
+    (refs,) = client.search_experiments(filter_string="name LIKE 'tt.tune-references.%'")  # tuning_references
     baselines = client.search_runs([refs.experiment_id], "tags.`auxrl.kind` = 'trial' and tags.aux = 'none'")
     # objective auc needs the cell's baseline: the experiment had none, so tune ran it first, once per seed
     assert sorted(int(r.data.tags["seed"]) for r in baselines) == [0, 1]
@@ -90,11 +90,17 @@ def test_study_runs_resumes_and_records(tmp_path, monkeypatch, capsys):
     artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
     assert "optimization_history.png" in artifacts and "spec.yaml" in artifacts
     assert {"reference/baseline_objective", "reference/default_objective"} <= set(parent.data.metrics)
-    # The best is a trial that ran the full length; the stopped ones are tagged and grey.
+    # The best is a trial that ran the full length; the stopped ones (the one rule: Optuna's record of each) are
+    # tagged and grey, and the study run says how many.
+    from orchestrator.tuning import cells, rank
+
+    ranking = rank(study, cells(load_spec(spec))[0])
     best = next(r for r in trials if r.data.tags["trial"] == parent.data.tags["best_trial"])
-    assert "stopped_by" not in best.data.tags
-    for run in trials:
-        assert ("stopped_by" in run.data.tags) == (run.data.tags.get("mlflow.runColor") == "#bbbbbb")
+    assert int(parent.data.tags["best_trial"]) == ranking.best.number and "stopped_by" not in best.data.tags
+    stopped = {str(t.number) for t in ranking.stopped}
+    assert {r.data.tags["trial"] for r in trials if "stopped_by" in r.data.tags} == stopped
+    assert {r.data.tags["trial"] for r in trials if r.data.tags.get("mlflow.runColor") == "#bbbbbb"} == stopped
+    assert parent.data.tags["stopped_early"] == str(len(stopped))
     # The tuning experiment's views show the study's trials (tracking.views.StudyView).
     assert "mlflow.sharedViewState.auxrl-study-tt.Pendulum-v1.td3.fsp" in client.get_experiment(exp.experiment_id).tags
 
@@ -206,7 +212,7 @@ def test_auc_on_a_degenerate_baseline_falls_back_to_final_and_says_so_where_the_
     assert "degenerate" in study.data.tags["objective_note"]
 
 
-def test_auc_is_normalised_by_a_baseline_the_experiment_already_holds_and_none_is_run(tmp_path, monkeypatch):
+def test_auc_is_normalised_by_a_baseline_the_experiment_already_holds_and_no_baseline_is_run(tmp_path, monkeypatch):
     from mlflow.entities import Metric
 
     monkeypatch.chdir(tmp_path)
@@ -228,8 +234,13 @@ def test_auc_is_normalised_by_a_baseline_the_experiment_already_holds_and_none_i
     assert cli.main(["tune", str(spec), "--tracking-uri", uri]) == 0
     assert "-> objective auc " in (tmp_path / "tt.best.yaml").read_text()
     assert "R0 -1500, Rmax -500" in (tmp_path / "tt.best.yaml").read_text()
-    runs = client.search_runs([exp_id], "tags.aux = 'none'")
-    assert len(runs) == 2  # the experiment's own baseline: nothing run
+    # The experiment's own baseline normalised it: no baseline was run anywhere; only the default widths (the cell's
+    # other reference) were, in the tuner's references experiment.
+    everywhere = [e.experiment_id for e in client.search_experiments()]
+    assert len(client.search_runs(everywhere, "tags.aux = 'none'")) == 2
+    (refs,) = client.search_experiments(filter_string="name LIKE 'tt.tune-references.%'")
+    assert sorted(r.data.tags["aux"] for r in client.search_runs([refs.experiment_id])
+                  if r.data.tags.get("auxrl.kind") == "trial") == ["fsp", "fsp"]
 
 
 def test_a_trial_asha_stopped_is_never_ranked_best_against_full_length_ones_without_saying_so():

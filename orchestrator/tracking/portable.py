@@ -38,7 +38,7 @@ from typing import Any
 
 from orchestrator.rules.errors import UserError, redact
 from orchestrator.tracking.grid_summary import SUMMARY_FILE
-from orchestrator.tracking.store import CONFIG_FILE, CURVE_FILE, client_for, code_commit, store_error
+from orchestrator.tracking.store import CONFIG_FILE, CURVE_FILE, artifact_text, client_for, code_commit, store_error
 from orchestrator.tracking.uri import sqlite_file
 from workers.records import (
     COUNTED_TAG,
@@ -229,14 +229,6 @@ def _of_shard(runs: list, of_grid: list, shard: str | None, spec_text: str) -> t
     trials = [r for r in trials if r.data.tags.get(TRIAL_KEY_TAG) in keys]
     made = {r.data.tags.get(PARENT_TAG) for r in trials}
     return [p for p in of_grid if p.data.tags.get(SHARD_TAG) == shard or p.info.run_id in made], trials
-
-
-def artifact_text(client, run_id: str, path: str) -> str | None:
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            return Path(client.download_artifacts(run_id, path, tmp)).read_text()
-    except Exception:  # the run holds no such artifact
-        return None
 
 
 def _write_run(client, run, into: Path) -> int:

@@ -20,8 +20,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 from orchestrator.rules.errors import UserError
-from orchestrator.tracking.portable import artifact_text
-from orchestrator.tracking.store import CONFIG_FILE, client_for, flatten, log_params, trial_tags
+from orchestrator.tracking.store import CONFIG_FILE, artifact_text, client_for, flatten, log_params, trial_tags
 from orchestrator.tracking.uri import sqlite_file, unreachable
 from workers.auxiliary import BASELINE
 from workers.config import TrialConfig
@@ -31,6 +30,7 @@ from workers.records import (
     GRID_TAG,
     KIND_TAG,
     MACHINE_PARAMS,
+    MACHINE_TAGS,
     PARENT_TAG,
     REUSED_FROM_GRID_TAG,
     REUSED_FROM_TAG,
@@ -51,8 +51,9 @@ RESULT_NEUTRAL = frozenset({"checkpoint_every", "checkpoint_dir"})
 SCORES_OF_ITS_GRID = frozenset({"norm_max_return", "se80"})
 """Metrics scored against the source grid's baseline: the new grid scores its runs itself."""
 NOT_COPIED = frozenset({PARENT_TAG, GRID_TAG, TRIAL_KEY_TAG, SHARD_TAG, COUNTED_TAG, SCORED_TAG, SCORE_METRIC_TAG,
-                        "se80_reached", SE80_NOTE_TAG, "mlflow.parentRunId", "mlflow.runName"})
-"""The source run's tags that belong to its own grid: the new grid writes its own."""
+                        "se80_reached", SE80_NOTE_TAG})
+"""The source run's tags that belong to its own grid (with MLflow's own, ``mlflow.*``): the new grid writes its
+own."""
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,15 @@ class Reuse:
                "same resolved config: nothing a baseline trains with differs), not run again"]
         out += [f"  runs afresh: {key}: {why}" for key, why in self.refused.items()]
         return out
+
+
+def check_reuse(*, shard: bool, resume: bool) -> None:
+    """Where ``--reuse-baseline-from`` applies: when a whole grid starts."""
+    if shard:
+        raise UserError("--reuse-baseline-from takes a whole grid's baseline runs when it starts, not a shard's")
+    if resume:
+        raise UserError("--reuse-baseline-from applies when a grid starts; --resume finishes it with the runs it "
+                        "took then")
 
 
 def difference(params: Mapping[str, str], cfg: TrialConfig) -> str | None:
@@ -130,22 +140,21 @@ def plan_reuse(source: str, trials: Sequence[TrialConfig], *, tracking_uri: str)
 
 def copy_taken(client, reuse: Reuse, trials: Mapping[str, TrialConfig], *, experiment_id: str, parent_run_id: str,
                grid_name: str, user_tags: Mapping[str, str]) -> list[str]:
-    """Make each taken run a run of the new grid under ``parent_run_id`` (finished, its curves and params the
-    source's); a trial that has a run under that parent already (a resumed grid) is left as it is. Returns the
-    new runs' ids."""
+    """Make each taken run a run of the new grid under ``parent_run_id`` (finished; its params, curves, code
+    commit and machine the source's). Returns the new runs' ids. ``auxrl.counted`` is left to the one counting
+    rule, once the runs are all there."""
     from mlflow.entities import Metric
 
-    held = {r.data.tags.get(TRIAL_KEY_TAG) for r in client.search_runs(
-        [experiment_id], tag_filter({PARENT_TAG: parent_run_id}), max_results=50_000)}
     made = []
     for key, source in reuse.taken.items():
-        if key in held:
-            continue
         cfg = trials[key]
         tags = {k: v for k, v in source.data.tags.items() if k not in NOT_COPIED and not k.startswith("mlflow.")}
         tags |= {**user_tags, **trial_tags(cfg), TRIAL_KEY_TAG: key, PARENT_TAG: parent_run_id, GRID_TAG: grid_name,
                  REUSED_FROM_TAG: source.info.run_id, REUSED_FROM_GRID_TAG: reuse.source}
-        tags.pop(COUNTED_TAG, None)  # set by the one counting rule, once the runs are all there
+        for name in MACHINE_TAGS:  # the code that trained it, not this checkout (trial_tags' commit)
+            tags.pop(name, None)
+            if name in source.data.tags:
+                tags[name] = source.data.tags[name]
         run = client.create_run(experiment_id, run_name=cfg.run_name, tags=tags,
                                 start_time=source.info.start_time)
         run_id = run.info.run_id

@@ -308,6 +308,17 @@ def get_or_create_experiment(client: MlflowClient, name: str) -> str:
     return experiment.experiment_id
 
 
+def artifact_text(client, run_id: str, path: str) -> str | None:
+    """A run's text artifact at ``path``, or None where it holds none."""
+    import tempfile
+
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            return Path(client.download_artifacts(run_id, path, tmp)).read_text()
+    except Exception:  # the run holds no such artifact
+        return None
+
+
 def log_params(client: MlflowClient, run_id: str, params: Iterable[tuple[str, str]]) -> None:
     from mlflow.entities import Param
 

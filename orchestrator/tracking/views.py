@@ -38,6 +38,7 @@ from urllib.parse import quote
 from mlflow.tracking import MlflowClient
 
 from orchestrator.rules.scoring import ScoringGroup
+from orchestrator.rules.tune_spec import TUNABLE
 from workers.config import SCORES
 from workers.records import COUNTED_TAG, KIND_TAG, SE80_NOTE_TAG, Kind, her_text
 
@@ -179,8 +180,8 @@ class StudyView:
         charts = [_chart("auxrl-objective", "LINE", "objective", "auxrl-study"),
                   _chart("auxrl-study-curve", "LINE", f"{self.metric}_seed_mean", "auxrl-study"),
                   _chart("auxrl-objective-bar", "BAR", "objective", "auxrl-study")]
-        columns = ["tags.`trial`", "params.`tune_params.layers`", "params.`tune_params.units`",
-                   "params.`tune_params.lr`", "metrics.`objective`", "tags.`stopped_by`"]
+        columns = ["tags.`trial`", *(f"params.`tune_params.{name}`" for name in TUNABLE), "metrics.`objective`",
+                   "tags.`stopped_by`"]
         return _page(search, columns, sections=sections, charts=charts, group=False)
 
 
