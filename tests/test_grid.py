@@ -108,10 +108,11 @@ def test_tiny_grid_end_to_end(tmp_path, local_ray):
     assert report.machines[0]["precision"] in ("fp32", "bf16")
     close(report)
 
-    # The experiment's task view, one per env x algo group (orchestrator.tracking.views).
+    # The experiment's task view and its task means, one of each per env x algo group (orchestrator.tracking.views).
     held = client.get_experiment_by_name("tiny").tags
     assert {k for k in held if k.startswith("mlflow.sharedViewState.")} == {
-        "mlflow.sharedViewState.auxrl-tasks-Pendulum-v1-sac", "mlflow.sharedViewState.auxrl-tasks-Pendulum-v1-td3"}
+        f"mlflow.sharedViewState.auxrl-tasks-Pendulum-v1-{algo}{means}" for algo in ("sac", "td3")
+        for means in ("", "-means")}
 
     scored_groups = 0
     for algo in ("td3", "sac"):
