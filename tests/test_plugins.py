@@ -249,14 +249,18 @@ def test_auxrl_tune_searches_a_plugin_task_under_a_plugin_agent(tmp_path, monkey
         ray.shutdown()
     assert code == 0, capsys.readouterr().err
     client = MlflowClient(uri)
-    runs = client.search_runs([client.get_experiment_by_name("tp").experiment_id])
+    # The study in the spec's experiment; the references it is read against in the tuner's own (tuning_references).
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()
+                               if e.name == "tp" or e.name.startswith("tp.tune-references.")])
     kinds = {}
     for run in runs:
         kinds.setdefault(run.data.tags.get("auxrl.kind"), []).append(run)
     assert len(kinds["study"]) == 1 and len(kinds["tuning-trial"]) == 2
     baseline, = (r for r in kinds["trial"] if r.data.tags["aux"] == "none")  # ddpg's baseline, run first
+    default, = (r for r in kinds["trial"] if r.data.tags["aux"] == "fsp3")  # the plugin task at default widths
+    assert default.info.status == "FINISHED" and default.data.tags["algo"] == "ddpg"
     assert baseline.info.status == "FINISHED" and baseline.data.tags["algo"] == "ddpg"
-    for run in [*kinds["study"], *kinds["tuning-trial"], baseline]:
+    for run in [*kinds["study"], *kinds["tuning-trial"], baseline, default]:
         assert run.data.tags["auxrl.plugins"].startswith("examples.kstep_forward sha256:"), run.data.tags
         assert run.data.tags["auxrl.plugins"].endswith(", examples.ddpg 1.1")
     assert {r.data.tags["study"] for r in kinds["tuning-trial"]} == {"tp.Pendulum-v1.ddpg.fsp3"}
