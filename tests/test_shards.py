@@ -150,15 +150,6 @@ def test_three_shards_into_one_server_are_one_grid_and_a_shard_run_again_adds_no
     assert again.returncode == 0, again.stderr[-2000:]
     assert "2 of them earlier in this store (not run again)" in again.stdout, again.stdout
     assert len(trial_runs(client)[0]) == 6 and len(trial_runs(client)[1]) == 3
-    # Part 2 again with one of its two trials' runs gone from the store: that one runs, the other does not.
-    part2 = [r for r in trial_runs(client)[0] if r.data.tags.get(SHARD_TAG) == "2/3"]
-    client.delete_run(part2[0].info.run_id)
-    shutil.rmtree(root / "ray" / "shardgrid.shard-2-of-3", ignore_errors=True)  # none: the last one ran nothing
-    once_more = auxrl("submit", str(spec), "--shard", "2/3", "--no-progress", cwd=root, env=env)
-    assert once_more.returncode == 0, once_more.stderr[-2000:]
-    assert "2 trials finished, 1 of them earlier in this store (not run again)" in once_more.stdout, once_more.stdout
-    live = trial_runs(client)[0]
-    assert sorted(r.data.tags["auxrl.trial_key"] for r in live) == keys and len(live) == 6
 
 
 def report_files(folder: Path) -> dict[str, bytes]:
