@@ -112,3 +112,4 @@ def test_a_baseline_that_trained_otherwise_runs_afresh_and_bad_uses_are_refused(
     assert cli.main(["submit", str(longer), "--resume", "--reuse-baseline-from", "short"]) == 2
     assert "applies when a grid starts" in capsys.readouterr().err
 
+
