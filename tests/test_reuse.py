@@ -29,6 +29,17 @@ def trial_runs(uri: str, grid: str) -> dict[str, object]:
         [experiment.experiment_id], "tags.`auxrl.kind` = 'trial'")}
 
 
+def dry_run_after(tmp_path, capsys, source: str, first: dict, second: tuple[str, dict]) -> tuple[str, Path, str]:
+    """Grid ``source`` run (``write``'s settings ``first``), then the dry run of a second grid that reuses its baseline:
+    the store's URI, the second spec's path and what the dry run printed."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert cli.main(["submit", str(write(tmp_path, source, **first)), "--tracking-uri", uri, "--no-progress"]) == 0
+    spec = write(tmp_path, second[0], **second[1])
+    capsys.readouterr()
+    assert cli.main(["submit", str(spec), "--dry-run", "--reuse-baseline-from", source, "--tracking-uri", uri]) == 0
+    return uri, spec, capsys.readouterr().out
+
+
 def test_what_makes_a_run_not_a_trials_baseline_is_named_param_by_param():
     spec = parse_spec(spec_text("a", algos="[td3]", seeds="[0]"), check_envs=False)
     cfg = next(c for c in spec.trials() if c.aux == "none")
@@ -44,16 +55,9 @@ def test_what_makes_a_run_not_a_trials_baseline_is_named_param_by_param():
 
 
 def test_a_wider_ofenet_grid_takes_the_first_grids_baseline_runs_and_says_so(tmp_path, local_ray, capsys):
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
-    first = write(tmp_path, "narrow", seeds="[0]")
-    assert cli.main(["submit", str(first), "--tracking-uri", uri, "--no-progress"]) == 0
-    second = write(tmp_path, "wide", seeds="[0, 1]", units=8)
-    capsys.readouterr()
-
     # The dry run: seed 0's baseline is taken, seed 1's has no run there and runs; only what runs is priced.
-    assert cli.main(["submit", str(second), "--dry-run", "--reuse-baseline-from", "narrow", "--tracking-uri",
-                     uri]) == 0
-    out = capsys.readouterr().out
+    uri, second, out = dry_run_after(tmp_path, capsys, "narrow", {"seeds": "[0]"},
+                                     ("wide", {"seeds": "[0, 1]", "units": 8}))
     assert "--reuse-baseline-from narrow: 1 of the grid's 2 baseline trials taken from grid narrow's runs" in out
     assert "runs afresh: Pendulum-v1/td3/none/seed1/her0: grid narrow has no counted run of this cell and seed" in out
     assert "\n3 trials, 900 env steps in all" in out
@@ -93,14 +97,8 @@ def test_a_wider_ofenet_grid_takes_the_first_grids_baseline_runs_and_says_so(tmp
 
 
 def test_a_baseline_that_trained_otherwise_runs_afresh_and_bad_uses_are_refused(tmp_path, local_ray, capsys):
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
-    first = write(tmp_path, "short", seeds="[0]", steps=200)
-    assert cli.main(["submit", str(first), "--tracking-uri", uri, "--no-progress"]) == 0
-    longer = write(tmp_path, "long", seeds="[0]", steps=300)
-    capsys.readouterr()
-    assert cli.main(["submit", str(longer), "--dry-run", "--reuse-baseline-from", "short", "--tracking-uri",
-                     uri]) == 0
-    out = capsys.readouterr().out
+    uri, longer, out = dry_run_after(tmp_path, capsys, "short", {"seeds": "[0]", "steps": 200},
+                                     ("long", {"seeds": "[0]", "steps": 300}))
     assert "0 of the grid's 1 baseline trials taken" in out
     assert "runs afresh: Pendulum-v1/td3/none/seed0/her0: steps = 300 here, 200 there" in out
     # A grid the store does not hold, and the flag where it cannot apply: one line each, exit 2, nothing started.
